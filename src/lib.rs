@@ -1,0 +1,6 @@
+//! gantrack: interaction-aware multi-agent tracking and probabilistic behaviour
+//! prediction with a conditional GAN (Li, Ma, Tomizuka, ICRA 2019).
+//!
+//! See `ARCHITECTURE.md` for the bird's-eye view and the code map.
+
+pub mod systems;

@@ -1,0 +1,1 @@
+//! Highway vehicles (paper Section V): NGSIM readers, simulator, smoothing, six-car scenes.

@@ -1,0 +1,1 @@
+//! The Lotka-Volterra predator-prey system (paper Section IV).
