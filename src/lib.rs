@@ -3,4 +3,9 @@
 //!
 //! See `ARCHITECTURE.md` for the bird's-eye view and the code map.
 
+pub mod baselines;
+pub mod eval;
+pub mod plot;
 pub mod systems;
+pub mod tracking;
+pub mod train;

@@ -1,0 +1,1 @@
+//! Baseline predictors (CAM, GMR, P-MLP, P-LSTM) with the same inputs and outputs as the generator.

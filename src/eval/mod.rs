@@ -1,0 +1,3 @@
+//! Evaluation: distribution statistics and the paper's studies.
+
+pub mod stats;

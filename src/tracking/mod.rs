@@ -1,0 +1,1 @@
+//! Mixture particle filter with the generator as implicit proposal (paper Section III-C).

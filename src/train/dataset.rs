@@ -1,0 +1,69 @@
+//! Windowed training data: a history window of states and the action that follows it.
+
+use serde::{Deserialize, Serialize};
+
+/// Training or evaluation examples for a next-action model.
+///
+/// Example `i` is the history window `histories[i*H*S .. (i+1)*H*S]` (oldest state
+/// first, `H = history_len`, `S = state_dim`) and the action taken at the last
+/// state of the window, `actions[i*A .. (i+1)*A]`. All values are physical units;
+/// normalisation is the model's business.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct WindowedDataset {
+    /// Number of state components `S`.
+    pub state_dim: usize,
+    /// Number of action components `A`.
+    pub action_dim: usize,
+    /// Window length `H` (states per example, the current one included).
+    pub history_len: usize,
+    /// `[N, H, S]` row-major.
+    pub histories: Vec<f32>,
+    /// `[N, A]` row-major.
+    pub actions: Vec<f32>,
+}
+
+impl WindowedDataset {
+    /// An empty dataset with the given sizes.
+    pub fn new(state_dim: usize, action_dim: usize, history_len: usize) -> Self {
+        Self {
+            state_dim,
+            action_dim,
+            history_len,
+            histories: Vec::new(),
+            actions: Vec::new(),
+        }
+    }
+
+    /// Number of examples.
+    pub fn len(&self) -> usize {
+        if self.action_dim == 0 {
+            0
+        } else {
+            self.actions.len() / self.action_dim
+        }
+    }
+
+    /// True when there are no examples.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends one example. `history` has `H*S` values, `action` has `A`.
+    pub fn push(&mut self, history: &[f32], action: &[f32]) {
+        debug_assert_eq!(history.len(), self.history_len * self.state_dim);
+        debug_assert_eq!(action.len(), self.action_dim);
+        self.histories.extend_from_slice(history);
+        self.actions.extend_from_slice(action);
+    }
+
+    /// The history window of example `i`.
+    pub fn history(&self, i: usize) -> &[f32] {
+        let n = self.history_len * self.state_dim;
+        &self.histories[i * n..(i + 1) * n]
+    }
+
+    /// The action of example `i`.
+    pub fn action(&self, i: usize) -> &[f32] {
+        &self.actions[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+}

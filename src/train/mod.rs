@@ -1,0 +1,3 @@
+//! Training: datasets, optimiser, GAN steps with consensus optimisation, checkpoints.
+
+pub mod dataset;
