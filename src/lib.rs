@@ -4,7 +4,9 @@
 //! See `ARCHITECTURE.md` for the bird's-eye view and the code map.
 
 pub mod baselines;
+pub mod config;
 pub mod eval;
+pub mod nn;
 pub mod plot;
 pub mod systems;
 pub mod tracking;

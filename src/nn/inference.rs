@@ -1,0 +1,382 @@
+//! Graph-free generator inference on plain `f32` buffers.
+//!
+//! Rollouts and particle-filter updates call the generator thousands of times
+//! without needing gradients. Going through candle tensors there costs an
+//! allocation and a dispatch per op; this path keeps reusable buffers, calls
+//! `gemm` directly (the same kernel candle uses) and runs the fused cell kernel
+//! in place. It computes exactly the function of [`super::gan::generator`]
+//! (checked in the tests), split into pieces so callers can cache the input
+//! projection of a window position across rollout steps.
+
+use candle_core::{DType, Tensor};
+
+use super::kernels::cell_forward_in_place;
+use crate::config::ModelConfig;
+
+/// Errors of the inference path (all are caller bugs or corrupt weights).
+#[derive(Debug, thiserror::Error)]
+pub enum InferenceError {
+    /// A buffer does not have the length its dimensions need.
+    #[error("buffer {what} has {got} values, expected {expected}")]
+    BadLength {
+        /// Which buffer.
+        what: &'static str,
+        /// Its length.
+        got: usize,
+        /// The length the dimensions imply.
+        expected: usize,
+    },
+    /// Reading the weights out of candle tensors failed.
+    #[error("reading weights: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+fn check(what: &'static str, got: usize, expected: usize) -> Result<(), InferenceError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(InferenceError::BadLength {
+            what,
+            got,
+            expected,
+        })
+    }
+}
+
+/// `c = a·b` (or `c += a·b` with `accumulate`) for row-major `a [m, k]`, `b [k, n]`, `c [m, n]`.
+pub fn matmul(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) -> Result<(), InferenceError> {
+    check("lhs", a.len(), m * k)?;
+    check("rhs", b.len(), k * n)?;
+    check("dst", c.len(), m * n)?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(0.0);
+        }
+        return Ok(());
+    }
+    // SAFETY: the three slices were checked above to hold exactly the row-major
+    // m×k, k×n and m×n matrices the strides describe, and `c` is exclusively borrowed.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    Ok(())
+}
+
+/// One dense layer in inference layout.
+#[derive(Debug, Clone)]
+struct Dense {
+    /// `[in, out]` (transposed PyTorch weight).
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    inputs: usize,
+    outputs: usize,
+}
+
+/// The generator's weights laid out for [`matmul`].
+#[derive(Debug, Clone)]
+pub struct GeneratorWeights {
+    input_dim: usize,
+    hidden: usize,
+    action_dim: usize,
+    /// `[input_dim, 4H]`.
+    w_input: Vec<f32>,
+    /// `b_ih + b_hh`, `[4H]`.
+    bias: Vec<f32>,
+    /// `[H, 4H]`.
+    w_recurrent: Vec<f32>,
+    head: Vec<Dense>,
+}
+
+fn transposed(t: &Tensor) -> Result<(Vec<f32>, usize, usize), InferenceError> {
+    let (rows, cols) = t.dims2()?;
+    let v = t
+        .to_dtype(DType::F32)?
+        .t()?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok((v, cols, rows))
+}
+
+impl GeneratorWeights {
+    /// Copies the generator's parameters (in [`super::params::param_specs`] order).
+    pub fn from_tensors(config: &ModelConfig, params: &[Tensor]) -> Result<Self, InferenceError> {
+        check(
+            "generator parameter count",
+            params.len(),
+            4 + 2 * config.fc_layers,
+        )?;
+        let h = config.lstm_hidden;
+        let (w_input, input_dim, four_h) = transposed(&params[0])?;
+        check("weight_ih columns", input_dim, config.generator_input_dim())?;
+        check("weight_ih rows", four_h, 4 * h)?;
+        let (w_recurrent, rec_in, _) = transposed(&params[1])?;
+        check("weight_hh columns", rec_in, h)?;
+        let b_ih = params[2].to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        let b_hh = params[3].to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        check("bias_ih", b_ih.len(), 4 * h)?;
+        check("bias_hh", b_hh.len(), 4 * h)?;
+        let bias = b_ih.iter().zip(&b_hh).map(|(a, b)| a + b).collect();
+        let mut head = Vec::with_capacity(config.fc_layers);
+        for k in 0..config.fc_layers {
+            let (weight, inputs, outputs) = transposed(&params[4 + 2 * k])?;
+            let bias = params[5 + 2 * k].to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            check("fc bias", bias.len(), outputs)?;
+            head.push(Dense {
+                weight,
+                bias,
+                inputs,
+                outputs,
+            });
+        }
+        Ok(Self {
+            input_dim,
+            hidden: h,
+            action_dim: config.action_dim,
+            w_input,
+            bias,
+            w_recurrent,
+            head,
+        })
+    }
+
+    /// Width of one LSTM input row (normalised state plus noise).
+    pub fn input_dim(&self) -> usize {
+        self.input_dim
+    }
+
+    /// LSTM units.
+    pub fn hidden(&self) -> usize {
+        self.hidden
+    }
+
+    /// Action width.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Input projection `x·W_ih^T + b` of `rows` input rows `[rows, input_dim]`
+    /// into `out` `[rows, 4H]`.
+    pub fn project_inputs(
+        &self,
+        x: &[f32],
+        rows: usize,
+        out: &mut [f32],
+    ) -> Result<(), InferenceError> {
+        let g = 4 * self.hidden;
+        check("projection output", out.len(), rows * g)?;
+        for row in out.chunks_exact_mut(g) {
+            row.copy_from_slice(&self.bias);
+        }
+        matmul((rows, self.input_dim, g), x, &self.w_input, out, true)
+    }
+
+    /// Runs the recurrence over already projected steps (oldest first, each
+    /// `[rows, 4H]`) from a zero state and writes the last hidden output into
+    /// `h` `[rows, H]`. `scratch` is resized as needed and can be reused.
+    pub fn recur<'a>(
+        &self,
+        projections: impl IntoIterator<Item = &'a [f32]>,
+        rows: usize,
+        h: &mut [f32],
+        scratch: &mut RecurScratch,
+    ) -> Result<(), InferenceError> {
+        let n = self.hidden;
+        check("hidden output", h.len(), rows * n)?;
+        scratch.gates.resize(rows * 4 * n, 0.0);
+        scratch.cell.clear();
+        scratch.cell.resize(rows * n, 0.0);
+        h.fill(0.0);
+        for (t, proj) in projections.into_iter().enumerate() {
+            check("projected step", proj.len(), rows * 4 * n)?;
+            scratch.gates.copy_from_slice(proj);
+            if t > 0 {
+                matmul(
+                    (rows, n, 4 * n),
+                    h,
+                    &self.w_recurrent,
+                    &mut scratch.gates,
+                    true,
+                )?;
+            }
+            cell_forward_in_place(&scratch.gates, &mut scratch.cell, h, n);
+        }
+        Ok(())
+    }
+
+    /// One carried-state LSTM step: `state.cell`/`h` hold the previous state
+    /// and are advanced by one projected input `[rows, 4H]`.
+    pub fn step(
+        &self,
+        proj: &[f32],
+        rows: usize,
+        h: &mut [f32],
+        scratch: &mut RecurScratch,
+    ) -> Result<(), InferenceError> {
+        let n = self.hidden;
+        check("projected step", proj.len(), rows * 4 * n)?;
+        check("hidden state", h.len(), rows * n)?;
+        check("cell state", scratch.cell.len(), rows * n)?;
+        scratch.gates.resize(rows * 4 * n, 0.0);
+        scratch.gates.copy_from_slice(proj);
+        matmul(
+            (rows, n, 4 * n),
+            h,
+            &self.w_recurrent,
+            &mut scratch.gates,
+            true,
+        )?;
+        cell_forward_in_place(&scratch.gates, &mut scratch.cell, h, n);
+        Ok(())
+    }
+
+    /// The fully connected head: hidden outputs `[rows, H]` to normalised actions `[rows, A]`.
+    pub fn head(
+        &self,
+        h: &[f32],
+        rows: usize,
+        out: &mut [f32],
+        scratch: &mut RecurScratch,
+    ) -> Result<(), InferenceError> {
+        check("head output", out.len(), rows * self.action_dim)?;
+        scratch.layer_in.clear();
+        scratch.layer_in.extend_from_slice(h);
+        let last = self.head.len().saturating_sub(1);
+        for (k, layer) in self.head.iter().enumerate() {
+            scratch.layer_out.resize(rows * layer.outputs, 0.0);
+            for row in scratch.layer_out.chunks_exact_mut(layer.outputs) {
+                row.copy_from_slice(&layer.bias);
+            }
+            matmul(
+                (rows, layer.inputs, layer.outputs),
+                &scratch.layer_in,
+                &layer.weight,
+                &mut scratch.layer_out,
+                true,
+            )?;
+            if k < last {
+                for v in scratch.layer_out.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+            std::mem::swap(&mut scratch.layer_in, &mut scratch.layer_out);
+        }
+        out.copy_from_slice(&scratch.layer_in);
+        Ok(())
+    }
+
+    /// Full generator on `rows` windows of `steps` input rows each, time-major
+    /// `inputs [steps, rows, input_dim]`, writing normalised actions `[rows, A]`.
+    pub fn forward(
+        &self,
+        inputs: &[f32],
+        steps: usize,
+        rows: usize,
+        out: &mut [f32],
+    ) -> Result<(), InferenceError> {
+        let g = 4 * self.hidden;
+        check("inputs", inputs.len(), steps * rows * self.input_dim)?;
+        let mut proj = vec![0.0f32; steps * rows * g];
+        self.project_inputs(inputs, steps * rows, &mut proj)?;
+        let mut h = vec![0.0f32; rows * self.hidden];
+        let mut scratch = RecurScratch::default();
+        self.recur(proj.chunks_exact(rows * g), rows, &mut h, &mut scratch)?;
+        self.head(&h, rows, out, &mut scratch)
+    }
+}
+
+/// Reusable work buffers of [`GeneratorWeights`].
+#[derive(Debug, Default, Clone)]
+pub struct RecurScratch {
+    gates: Vec<f32>,
+    /// The LSTM cell state (public to callers of [`GeneratorWeights::step`] through
+    /// [`RecurScratch::reset_cell`]).
+    cell: Vec<f32>,
+    layer_in: Vec<f32>,
+    layer_out: Vec<f32>,
+}
+
+impl RecurScratch {
+    /// Sets the carried cell state to zeros for `rows` rows of `hidden` units.
+    pub fn reset_cell(&mut self, rows: usize, hidden: usize) {
+        self.cell.clear();
+        self.cell.resize(rows * hidden, 0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::gan;
+    use crate::nn::params::{Network, ParamSet};
+    use candle_core::Device;
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    #[test]
+    fn matches_the_autograd_generator() -> Result<(), Box<dyn std::error::Error>> {
+        let config = ModelConfig {
+            state_dim: 3,
+            action_dim: 2,
+            noise_dim: 5,
+            history_len: 4,
+            ..ModelConfig::toy()
+        };
+        let mut rng = StdRng::seed_from_u64(3);
+        let params = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
+        let (steps, rows, width) = (config.history_len, 7, config.generator_input_dim());
+        let x: Vec<f32> = (0..steps * rows * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let mut augmented = Vec::new();
+        for row in x.chunks_exact(width) {
+            augmented.extend_from_slice(row);
+            augmented.push(1.0);
+        }
+        let input = Tensor::from_vec(augmented, (steps, rows, width + 1), &Device::Cpu)?;
+        let reference = gan::generator(&params.detached(), &input, config.lstm_hidden)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let weights = GeneratorWeights::from_tensors(&config, &params.detached())?;
+        let mut out = vec![0.0f32; rows * config.action_dim];
+        weights.forward(&x, steps, rows, &mut out)?;
+        for (a, b) in out.iter().zip(&reference) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn wrong_lengths_are_errors_not_panics() {
+        let mut c = vec![0.0f32; 4];
+        assert!(matmul((2, 2, 2), &[0.0; 3], &[0.0; 4], &mut c, false).is_err());
+    }
+}
