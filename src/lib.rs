@@ -6,6 +6,7 @@
 pub mod baselines;
 pub mod config;
 pub mod eval;
+pub mod model;
 pub mod nn;
 pub mod plot;
 pub mod systems;

@@ -1,3 +1,7 @@
-//! Training: datasets, optimiser, GAN steps with consensus optimisation, checkpoints.
+//! Training: datasets, RMSProp, GAN update directions with consensus
+//! optimisation, the start-up self-test, checkpoints and the training loop.
 
 pub mod dataset;
+pub mod gan_step;
+pub mod rmsprop;
+pub mod selftest;

@@ -1,0 +1,3 @@
+//! Trained models on disk: safetensors weights plus a JSON model card.
+
+pub mod normaliser;

@@ -1,0 +1,171 @@
+//! Per-component affine normalisation of states and actions.
+//!
+//! The networks see `(value - mean) / std`. Statistics come from the training
+//! set and are stored in the model card, so a loaded model normalises exactly
+//! as it was trained. Components with (near) zero spread, such as presence
+//! flags that never change, get `std = 1` so they pass through unscaled.
+
+use serde::{Deserialize, Serialize};
+
+use crate::train::dataset::WindowedDataset;
+
+/// Smallest standard deviation treated as a real spread.
+const MIN_STD: f32 = 1e-6;
+
+/// Mean and standard deviation per state and action component.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normaliser {
+    /// Mean of each state component.
+    pub state_mean: Vec<f32>,
+    /// Standard deviation of each state component.
+    pub state_std: Vec<f32>,
+    /// Mean of each action component.
+    pub action_mean: Vec<f32>,
+    /// Standard deviation of each action component.
+    pub action_std: Vec<f32>,
+}
+
+fn mean_std(values: impl Iterator<Item = f32> + Clone, dim: usize, index: usize) -> (f32, f32) {
+    let mut n = 0f64;
+    let mut sum = 0f64;
+    let mut sum_sq = 0f64;
+    for v in values.skip(index).step_by(dim) {
+        let v = v as f64;
+        n += 1.0;
+        sum += v;
+        sum_sq += v * v;
+    }
+    if n == 0.0 {
+        return (0.0, 1.0);
+    }
+    let mean = sum / n;
+    let var = (sum_sq / n - mean * mean).max(0.0);
+    let std = var.sqrt() as f32;
+    (mean as f32, if std < MIN_STD { 1.0 } else { std })
+}
+
+impl Normaliser {
+    /// The identity map for the given sizes.
+    pub fn identity(state_dim: usize, action_dim: usize) -> Self {
+        Self {
+            state_mean: vec![0.0; state_dim],
+            state_std: vec![1.0; state_dim],
+            action_mean: vec![0.0; action_dim],
+            action_std: vec![1.0; action_dim],
+        }
+    }
+
+    /// Statistics of a training set (states over every window position).
+    pub fn fit(data: &WindowedDataset) -> Self {
+        let (s, a) = (data.state_dim, data.action_dim);
+        let (state_mean, state_std) = (0..s)
+            .map(|i| mean_std(data.histories.iter().copied(), s, i))
+            .unzip();
+        let (action_mean, action_std) = (0..a)
+            .map(|i| mean_std(data.actions.iter().copied(), a, i))
+            .unzip();
+        Self {
+            state_mean,
+            state_std,
+            action_mean,
+            action_std,
+        }
+    }
+
+    /// Number of state components.
+    pub fn state_dim(&self) -> usize {
+        self.state_mean.len()
+    }
+
+    /// Number of action components.
+    pub fn action_dim(&self) -> usize {
+        self.action_mean.len()
+    }
+
+    /// Checks sizes and that every value is finite and every std positive.
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), String> {
+        if self.state_mean.len() != state_dim || self.state_std.len() != state_dim {
+            return Err(format!(
+                "state normalisation has {} components, model expects {state_dim}",
+                self.state_mean.len()
+            ));
+        }
+        if self.action_mean.len() != action_dim || self.action_std.len() != action_dim {
+            return Err(format!(
+                "action normalisation has {} components, model expects {action_dim}",
+                self.action_mean.len()
+            ));
+        }
+        let all = self
+            .state_mean
+            .iter()
+            .chain(&self.state_std)
+            .chain(&self.action_mean)
+            .chain(&self.action_std);
+        if all.clone().any(|v| !v.is_finite()) {
+            return Err("normalisation contains a non-finite value".into());
+        }
+        if self
+            .state_std
+            .iter()
+            .chain(&self.action_std)
+            .any(|&v| v <= 0.0)
+        {
+            return Err("normalisation has a non-positive standard deviation".into());
+        }
+        Ok(())
+    }
+
+    /// Normalises one state in place.
+    pub fn normalise_state(&self, state: &mut [f32]) {
+        for ((v, m), s) in state.iter_mut().zip(&self.state_mean).zip(&self.state_std) {
+            *v = (*v - m) / s;
+        }
+    }
+
+    /// Normalises one action in place.
+    pub fn normalise_action(&self, action: &mut [f32]) {
+        for ((v, m), s) in action
+            .iter_mut()
+            .zip(&self.action_mean)
+            .zip(&self.action_std)
+        {
+            *v = (*v - m) / s;
+        }
+    }
+
+    /// Maps one normalised action back to physical units in place.
+    pub fn denormalise_action(&self, action: &mut [f32]) {
+        for ((v, m), s) in action
+            .iter_mut()
+            .zip(&self.action_mean)
+            .zip(&self.action_std)
+        {
+            *v = *v * s + m;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fit_normalises_to_zero_mean_unit_std_and_round_trips() {
+        let mut data = WindowedDataset::new(2, 1, 2);
+        data.push(&[1.0, 5.0, 3.0, 5.0], &[10.0]);
+        data.push(&[5.0, 5.0, 7.0, 5.0], &[20.0]);
+        let n = Normaliser::fit(&data);
+        assert!((n.state_mean[0] - 4.0).abs() < 1e-6);
+        assert!((n.state_std[0] - 5f32.sqrt()).abs() < 1e-5);
+        // The constant component passes through with std 1.
+        assert_eq!(n.state_std[1], 1.0);
+        let mut a = [20.0f32];
+        n.normalise_action(&mut a);
+        assert!((a[0] - 1.0).abs() < 1e-6);
+        n.denormalise_action(&mut a);
+        assert!((a[0] - 20.0).abs() < 1e-5);
+        assert!(n.validate(2, 1).is_ok());
+        assert!(n.validate(3, 1).is_err());
+    }
+}
