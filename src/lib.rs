@@ -9,6 +9,7 @@ pub mod eval;
 pub mod model;
 pub mod nn;
 pub mod plot;
+pub mod rollout;
 pub mod systems;
 pub mod tracking;
 pub mod train;
