@@ -24,3 +24,57 @@ pub trait DynamicSystem: Send + Sync {
     /// documented lengths; callers check them.
     fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]);
 }
+
+/// Which system a model was trained on and with what constants: stored in
+/// model cards and checkpoints, and turned back into a system by [`build_system`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SystemSpec {
+    /// System kind, e.g. `"lotka-volterra"` or `"highway"`.
+    pub kind: String,
+    /// The system's settings as JSON (its own settings struct).
+    pub settings: serde_json::Value,
+}
+
+/// The system kind could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum SystemError {
+    /// No such kind.
+    #[error("unknown system kind '{0}' (known: lotka-volterra)")]
+    UnknownKind(String),
+    /// The settings do not parse or are invalid.
+    #[error("invalid settings for system '{kind}': {reason}")]
+    InvalidSettings {
+        /// The kind.
+        kind: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+impl SystemSpec {
+    /// The spec of a Lotka-Volterra system.
+    pub fn lotka_volterra(settings: &lotka_volterra::LvSettings) -> Self {
+        Self {
+            kind: "lotka-volterra".into(),
+            settings: serde_json::to_value(settings).unwrap_or_default(),
+        }
+    }
+}
+
+/// Builds the system a spec describes.
+pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemError> {
+    let invalid = |reason: String| SystemError::InvalidSettings {
+        kind: spec.kind.clone(),
+        reason,
+    };
+    match spec.kind.as_str() {
+        "lotka-volterra" => {
+            let settings: lotka_volterra::LvSettings =
+                serde_json::from_value(spec.settings.clone())
+                    .map_err(|e| invalid(e.to_string()))?;
+            settings.validate().map_err(invalid)?;
+            Ok(Box::new(lotka_volterra::LotkaVolterra { settings }))
+        }
+        other => Err(SystemError::UnknownKind(other.to_string())),
+    }
+}

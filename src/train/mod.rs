@@ -5,3 +5,4 @@ pub mod dataset;
 pub mod gan_step;
 pub mod rmsprop;
 pub mod selftest;
+pub mod trainer;

@@ -1,0 +1,944 @@
+//! The training loop: batches from a seeded RNG, simultaneous RMSProp updates of
+//! both players, held-out MAE every N iterations, atomic checkpoints, resume.
+//!
+//! Reproducibility: iteration `k` draws its batch and noise from an RNG seeded
+//! by `(seed, k)` alone, so a run resumed from a checkpoint at iteration `k`
+//! continues with exactly the draws an uninterrupted run would make, and (one
+//! thread, same binary) reaches bit-identical weights. A checkpoint holds the
+//! weights, both optimisers' slots, the evaluation history and the settings.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::dataset::WindowedDataset;
+use super::gan_step::{GanBatch, directions};
+use super::rmsprop::{RmsProp, RmsPropConfig};
+use super::selftest;
+use crate::config::ModelConfig;
+use crate::model::normaliser::Normaliser;
+use crate::model::tensor_file::{self, NamedTensor, TensorFileError};
+use crate::nn::inference::GeneratorWeights;
+use crate::nn::params::{Network, ParamSet, param_specs};
+use crate::rollout::{ActionSampler, Predictor, RolloutError, fill_noise};
+use crate::systems::SystemSpec;
+
+/// File name of the checkpoint inside a run directory.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// File name of the evaluation log (JSON lines) inside a run directory.
+pub const EVAL_LOG_FILE: &str = "eval.jsonl";
+const CHECKPOINT_META_KEY: &str = "gantrack.checkpoint";
+
+/// Settings of one training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainSettings {
+    /// Total iterations of the run.
+    pub iterations: u64,
+    /// Examples per batch.
+    pub batch_size: usize,
+    /// Optimiser of both players.
+    pub optimizer: RmsPropConfig,
+    /// Consensus coefficient γ (0 = plain simultaneous gradient descent).
+    pub gamma: f64,
+    /// Seed of every random draw of the run.
+    pub seed: u64,
+    /// Held-out evaluation period in iterations.
+    pub eval_every: u64,
+    /// Checkpoint period in iterations.
+    pub checkpoint_every: u64,
+    /// Noise draws per held-out example for the mean-of-draws MAE and the spread.
+    pub eval_draws: usize,
+}
+
+impl TrainSettings {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |m: &str| Err(TrainError::InvalidSettings(m.to_string()));
+        if self.batch_size == 0 || self.batch_size > 65_536 {
+            return bad("batch size must be between 1 and 65536");
+        }
+        if !(self.optimizer.learning_rate > 0.0 && self.optimizer.learning_rate.is_finite()) {
+            return bad("learning rate must be positive and finite");
+        }
+        if !(self.gamma >= 0.0 && self.gamma.is_finite()) {
+            return bad("gamma must be non-negative and finite");
+        }
+        if self.eval_every == 0 || self.checkpoint_every == 0 {
+            return bad("eval and checkpoint periods must be at least 1");
+        }
+        if self.eval_draws == 0 || self.eval_draws > 1024 {
+            return bad("eval draws must be between 1 and 1024");
+        }
+        Ok(())
+    }
+}
+
+/// One held-out evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// Iterations completed.
+    pub iteration: u64,
+    /// Discriminator loss of the last step (none before the first step).
+    pub loss_d: Option<f64>,
+    /// Generator loss of the last step.
+    pub loss_g: Option<f64>,
+    /// `‖v‖²` of the last step.
+    pub grad_norm_sq: Option<f64>,
+    /// Mean |G(window, z) − a| over held-out examples and components, one draw each.
+    pub heldout_mae: f64,
+    /// The same for the mean of `eval_draws` draws.
+    pub heldout_mae_of_mean: f64,
+    /// Mean standard deviation of the draws (0 means G ignores its noise).
+    pub sample_std: f64,
+    /// Wall-clock seconds of training so far (across resumes).
+    pub elapsed_s: f64,
+}
+
+/// What one iteration measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    /// Iterations completed after this step.
+    pub iteration: u64,
+    /// Discriminator loss.
+    pub loss_d: f64,
+    /// Generator loss.
+    pub loss_g: f64,
+    /// `‖v‖²`.
+    pub grad_norm_sq: f64,
+}
+
+/// Callbacks for progress reporting.
+pub trait TrainObserver {
+    /// After every iteration.
+    fn on_step(&mut self, _stats: &StepStats) {}
+    /// After every evaluation.
+    fn on_eval(&mut self, _record: &EvalRecord) {}
+}
+
+/// An observer that does nothing.
+pub struct Silent;
+impl TrainObserver for Silent {}
+
+/// Errors of training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// Settings that cannot run.
+    #[error("invalid training settings: {0}")]
+    InvalidSettings(String),
+    /// The data does not fit the model.
+    #[error("invalid training data: {0}")]
+    InvalidData(String),
+    /// The second-derivative self-test failed, so consensus cannot run.
+    #[error(transparent)]
+    SelfTest(#[from] selftest::SelfTestError),
+    /// A loss or gradient became NaN or infinite.
+    #[error(
+        "non-finite {what} at iteration {iteration}; training stopped, the last good checkpoint is kept (iteration {last_checkpoint})"
+    )]
+    NonFinite {
+        /// What was not finite.
+        what: &'static str,
+        /// The iteration.
+        iteration: u64,
+        /// Iteration of the checkpoint on disk (0 if none).
+        last_checkpoint: u64,
+    },
+    /// The checkpoint does not belong to this run.
+    #[error("checkpoint {path} does not match this run: {reason}")]
+    CheckpointMismatch {
+        /// The file.
+        path: String,
+        /// What differs.
+        reason: String,
+    },
+    /// Reading or writing files.
+    #[error(transparent)]
+    File(#[from] TensorFileError),
+    /// I/O on logs.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// candle failed.
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// Evaluation failed.
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+}
+
+/// Everything of a run that is not tensors, stored in the checkpoint header.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct CheckpointMeta {
+    config: ModelConfig,
+    settings: TrainSettings,
+    normaliser: Normaliser,
+    system: SystemSpec,
+    iteration: u64,
+    elapsed_s: f64,
+    history: Vec<EvalRecord>,
+    crate_version: String,
+}
+
+/// A training run in memory.
+pub struct Trainer {
+    config: ModelConfig,
+    settings: TrainSettings,
+    normaliser: Normaliser,
+    system: SystemSpec,
+    generator: ParamSet,
+    discriminator: ParamSet,
+    gen_values: Vec<Vec<f32>>,
+    disc_values: Vec<Vec<f32>>,
+    opt_gen: RmsProp,
+    opt_disc: RmsProp,
+    iteration: u64,
+    elapsed_before: f64,
+    history: Vec<EvalRecord>,
+    last_stats: Option<StepStats>,
+    last_checkpoint: u64,
+}
+
+/// Mixes a seed and a counter into an independent RNG seed (SplitMix64).
+pub fn mix_seed(seed: u64, counter: u64) -> u64 {
+    let mut z = seed
+        ^ counter
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(0x632B_E59B_D9B4_E019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn check_data(config: &ModelConfig, data: &WindowedDataset, what: &str) -> Result<(), TrainError> {
+    let bad = |m: String| Err(TrainError::InvalidData(format!("{what}: {m}")));
+    if data.state_dim != config.state_dim
+        || data.action_dim != config.action_dim
+        || data.history_len != config.history_len
+    {
+        return bad(format!(
+            "sizes state/action/history {}/{}/{} do not match the model's {}/{}/{}",
+            data.state_dim,
+            data.action_dim,
+            data.history_len,
+            config.state_dim,
+            config.action_dim,
+            config.history_len
+        ));
+    }
+    if data.is_empty() {
+        return bad("no examples".into());
+    }
+    if data.histories.len() != data.len() * data.history_len * data.state_dim {
+        return bad("history buffer length does not match the action count".into());
+    }
+    if data
+        .histories
+        .iter()
+        .chain(&data.actions)
+        .any(|v| !v.is_finite())
+    {
+        return bad("contains non-finite values".into());
+    }
+    Ok(())
+}
+
+impl Trainer {
+    /// A fresh run: weights from the seeded RNG, normalisation from `train`.
+    pub fn new(
+        config: ModelConfig,
+        settings: TrainSettings,
+        system: SystemSpec,
+        train: &WindowedDataset,
+    ) -> Result<Self, TrainError> {
+        config
+            .validate()
+            .map_err(|e| TrainError::InvalidSettings(e.to_string()))?;
+        settings.validate()?;
+        check_data(&config, train, "training set")?;
+        if settings.gamma > 0.0 {
+            selftest::check_double_backprop()?;
+        }
+        let normaliser = Normaliser::fit(train);
+        let mut rng = StdRng::seed_from_u64(mix_seed(settings.seed, u64::MAX));
+        let generator = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
+        let discriminator = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng)?;
+        Self::assemble(
+            config,
+            settings,
+            normaliser,
+            system,
+            generator,
+            discriminator,
+            None,
+        )
+    }
+
+    fn assemble(
+        config: ModelConfig,
+        settings: TrainSettings,
+        normaliser: Normaliser,
+        system: SystemSpec,
+        generator: ParamSet,
+        discriminator: ParamSet,
+        slots: Option<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+    ) -> Result<Self, TrainError> {
+        let gen_values = generator.to_f32_vecs()?;
+        let disc_values = discriminator.to_f32_vecs()?;
+        let sizes = |v: &[Vec<f32>]| v.iter().map(Vec::len).collect::<Vec<_>>();
+        let mut opt_gen = RmsProp::new(settings.optimizer, &sizes(&gen_values));
+        let mut opt_disc = RmsProp::new(settings.optimizer, &sizes(&disc_values));
+        if let Some((g, d)) = slots {
+            opt_gen.slots = g;
+            opt_disc.slots = d;
+        }
+        Ok(Self {
+            config,
+            settings,
+            normaliser,
+            system,
+            generator,
+            discriminator,
+            gen_values,
+            disc_values,
+            opt_gen,
+            opt_disc,
+            iteration: 0,
+            elapsed_before: 0.0,
+            history: Vec::new(),
+            last_stats: None,
+            last_checkpoint: 0,
+        })
+    }
+
+    /// Resumes from `run_dir`'s checkpoint. The model configuration, system and
+    /// all settings except the iteration count must equal the checkpoint's.
+    pub fn resume(
+        run_dir: &Path,
+        config: &ModelConfig,
+        settings: &TrainSettings,
+        system: &SystemSpec,
+    ) -> Result<Self, TrainError> {
+        settings.validate()?;
+        let path = run_dir.join(CHECKPOINT_FILE);
+        let file = tensor_file::read(&path)?;
+        let mismatch = |reason: String| TrainError::CheckpointMismatch {
+            path: path.display().to_string(),
+            reason,
+        };
+        let meta_text = file
+            .metadata
+            .get(CHECKPOINT_META_KEY)
+            .ok_or_else(|| mismatch("no gantrack metadata".into()))?;
+        let meta: CheckpointMeta = serde_json::from_str(meta_text)
+            .map_err(|e| mismatch(format!("unreadable metadata: {e}")))?;
+        if &meta.config != config {
+            return Err(mismatch("model configuration differs".into()));
+        }
+        if &meta.system != system {
+            return Err(mismatch(format!(
+                "system differs ({} vs {})",
+                meta.system.kind, system.kind
+            )));
+        }
+        let same_except_iterations = TrainSettings {
+            iterations: settings.iterations,
+            ..meta.settings.clone()
+        } == *settings;
+        if !same_except_iterations {
+            return Err(mismatch(
+                "training settings differ (only --iterations may change on resume)".into(),
+            ));
+        }
+        if settings.gamma > 0.0 {
+            selftest::check_double_backprop()?;
+        }
+        let take =
+            |network: Network, prefix: &str| -> Result<(ParamSet, Vec<Vec<f32>>), TrainError> {
+                let specs = param_specs(config, network);
+                let mut tensors = Vec::new();
+                let mut slots = Vec::new();
+                for spec in &specs {
+                    for (name, out) in [
+                        (spec.name.clone(), &mut tensors),
+                        (format!("{prefix}{}", spec.name), &mut slots),
+                    ] {
+                        let t = file
+                            .tensors
+                            .get(&name)
+                            .ok_or_else(|| mismatch(format!("missing tensor '{name}'")))?;
+                        if t.shape != spec.shape {
+                            return Err(mismatch(format!(
+                                "tensor '{name}' has shape {:?}, expected {:?}",
+                                t.shape, spec.shape
+                            )));
+                        }
+                        out.push(t.values.clone());
+                    }
+                }
+                let ts = tensors
+                    .into_iter()
+                    .zip(&specs)
+                    .map(|(v, s)| Tensor::from_vec(v, s.shape.as_slice(), &Device::Cpu))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                Ok((ParamSet::from_tensors(specs, &ts)?, slots))
+            };
+        let (generator, gen_slots) = take(Network::Generator, "opt.")?;
+        let (discriminator, disc_slots) = take(Network::Discriminator, "opt.")?;
+        let mut trainer = Self::assemble(
+            config.clone(),
+            settings.clone(),
+            meta.normaliser,
+            system.clone(),
+            generator,
+            discriminator,
+            Some((gen_slots, disc_slots)),
+        )?;
+        trainer.iteration = meta.iteration;
+        trainer.elapsed_before = meta.elapsed_s;
+        trainer.history = meta.history;
+        trainer.last_checkpoint = meta.iteration;
+        Ok(trainer)
+    }
+
+    /// Iterations completed.
+    pub fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    /// The evaluation history.
+    pub fn history(&self) -> &[EvalRecord] {
+        &self.history
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &TrainSettings {
+        &self.settings
+    }
+
+    /// The normalisation fitted on the training set.
+    pub fn normaliser(&self) -> &Normaliser {
+        &self.normaliser
+    }
+
+    /// The generator's parameters.
+    pub fn generator(&self) -> &ParamSet {
+        &self.generator
+    }
+
+    /// The discriminator's parameters.
+    pub fn discriminator(&self) -> &ParamSet {
+        &self.discriminator
+    }
+
+    /// Current generator as an inference predictor.
+    pub fn predictor(&self) -> Result<Predictor, TrainError> {
+        let weights = GeneratorWeights::from_tensors(&self.config, &self.generator.detached())
+            .map_err(|e| TrainError::InvalidData(e.to_string()))?;
+        Ok(Predictor::new(
+            self.config.clone(),
+            weights,
+            self.normaliser.clone(),
+        )?)
+    }
+
+    /// Builds the batch of iteration `iteration` from its own RNG.
+    fn batch(&self, train: &WindowedDataset, iteration: u64) -> candle_core::Result<GanBatch> {
+        let mut rng = StdRng::seed_from_u64(mix_seed(self.settings.seed, iteration));
+        let c = &self.config;
+        let (b, t, s, z, a) = (
+            self.settings.batch_size,
+            c.history_len,
+            c.state_dim,
+            c.noise_dim,
+            c.action_dim,
+        );
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..train.len())).collect();
+        let mut gen_inputs = Vec::with_capacity(t * b * (s + z + 1));
+        let mut disc_inputs = Vec::with_capacity(t * b * (s + 1));
+        let mut noise = vec![0.0f32; z];
+        for k in 0..t {
+            for &i in &picks {
+                let mut state = train.history(i)[k * s..(k + 1) * s].to_vec();
+                self.normaliser.normalise_state(&mut state);
+                fill_noise(c.noise, &mut rng, &mut noise);
+                gen_inputs.extend_from_slice(&state);
+                gen_inputs.extend_from_slice(&noise);
+                gen_inputs.push(1.0);
+                disc_inputs.extend_from_slice(&state);
+                disc_inputs.push(1.0);
+            }
+        }
+        let mut actions = Vec::with_capacity(b * a);
+        for &i in &picks {
+            let mut act = train.action(i).to_vec();
+            self.normaliser.normalise_action(&mut act);
+            actions.extend_from_slice(&act);
+        }
+        let dev = Device::Cpu;
+        Ok(GanBatch {
+            gen_inputs: Tensor::from_vec(gen_inputs, (t, b, s + z + 1), &dev)?,
+            disc_inputs: Tensor::from_vec(disc_inputs, (t, b, s + 1), &dev)?,
+            real_actions: Tensor::from_vec(actions, (b, a), &dev)?,
+        })
+    }
+
+    /// One simultaneous update of both players.
+    pub fn step(&mut self, train: &WindowedDataset) -> Result<StepStats, TrainError> {
+        let batch = self.batch(train, self.iteration)?;
+        let dirs = directions(
+            &self.generator,
+            &self.discriminator,
+            &batch,
+            self.config.lstm_hidden,
+            self.settings.gamma,
+        )?;
+        let non_finite = |what| TrainError::NonFinite {
+            what,
+            iteration: self.iteration,
+            last_checkpoint: self.last_checkpoint,
+        };
+        if !(dirs.loss_d.is_finite() && dirs.loss_g.is_finite()) {
+            return Err(non_finite("loss"));
+        }
+        if !dirs.grad_norm_sq.is_finite() {
+            return Err(non_finite("gradient"));
+        }
+        let to_vecs = |ts: &[Tensor]| -> candle_core::Result<Vec<Vec<f32>>> {
+            ts.iter()
+                .map(|t| t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>())
+                .collect()
+        };
+        let (dir_gen, dir_disc) = (to_vecs(&dirs.generator)?, to_vecs(&dirs.discriminator)?);
+        if dir_gen
+            .iter()
+            .chain(&dir_disc)
+            .flatten()
+            .any(|v| !v.is_finite())
+        {
+            return Err(non_finite("update direction"));
+        }
+        self.opt_gen.step(&mut self.gen_values, &dir_gen);
+        self.opt_disc.step(&mut self.disc_values, &dir_disc);
+        for (var, (values, spec)) in self
+            .generator
+            .vars
+            .iter()
+            .zip(self.gen_values.iter().zip(&self.generator.specs))
+        {
+            var.set(&Tensor::from_slice(
+                values,
+                spec.shape.as_slice(),
+                &Device::Cpu,
+            )?)?;
+        }
+        for (var, (values, spec)) in self
+            .discriminator
+            .vars
+            .iter()
+            .zip(self.disc_values.iter().zip(&self.discriminator.specs))
+        {
+            var.set(&Tensor::from_slice(
+                values,
+                spec.shape.as_slice(),
+                &Device::Cpu,
+            )?)?;
+        }
+        self.iteration += 1;
+        let stats = StepStats {
+            iteration: self.iteration,
+            loss_d: dirs.loss_d,
+            loss_g: dirs.loss_g,
+            grad_norm_sq: dirs.grad_norm_sq,
+        };
+        self.last_stats = Some(stats);
+        Ok(stats)
+    }
+
+    /// Held-out MAE of generated actions against the true ones (physical units).
+    pub fn evaluate(&self, held_out: &WindowedDataset) -> Result<(f64, f64, f64), TrainError> {
+        check_data(&self.config, held_out, "held-out set")?;
+        let predictor = self.predictor()?;
+        let n = held_out.len();
+        let a = self.config.action_dim;
+        let draws = self.settings.eval_draws;
+        // The same evaluation noise at every evaluation, so curves are comparable.
+        let mut rng = StdRng::seed_from_u64(mix_seed(self.settings.seed, u64::MAX - 1));
+        let mut samples = vec![0.0f32; draws * n * a];
+        for d in 0..draws {
+            predictor.sample_actions(
+                &held_out.histories,
+                n,
+                &mut rng,
+                &mut samples[d * n * a..(d + 1) * n * a],
+            )?;
+        }
+        let (mut mae, mut mae_mean, mut spread) = (0.0f64, 0.0f64, 0.0f64);
+        for i in 0..n * a {
+            let truth = held_out.actions[i] as f64;
+            let vals: Vec<f64> = (0..draws).map(|d| samples[d * n * a + i] as f64).collect();
+            let mean = vals.iter().sum::<f64>() / draws as f64;
+            mae += (vals[0] - truth).abs();
+            mae_mean += (mean - truth).abs();
+            if draws > 1 {
+                spread += (vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>()
+                    / (draws - 1) as f64)
+                    .sqrt();
+            }
+        }
+        let m = (n * a) as f64;
+        Ok((mae / m, mae_mean / m, spread / m))
+    }
+
+    fn record(
+        &mut self,
+        held_out: &WindowedDataset,
+        started: &Instant,
+    ) -> Result<EvalRecord, TrainError> {
+        let (heldout_mae, heldout_mae_of_mean, sample_std) = self.evaluate(held_out)?;
+        let s = self.last_stats;
+        let r = EvalRecord {
+            iteration: self.iteration,
+            loss_d: s.map(|s| s.loss_d),
+            loss_g: s.map(|s| s.loss_g),
+            grad_norm_sq: s.map(|s| s.grad_norm_sq),
+            heldout_mae,
+            heldout_mae_of_mean,
+            sample_std,
+            elapsed_s: self.elapsed_before + started.elapsed().as_secs_f64(),
+        };
+        self.history.push(r.clone());
+        Ok(r)
+    }
+
+    /// Writes the checkpoint atomically.
+    pub fn save_checkpoint(
+        &mut self,
+        run_dir: &Path,
+        elapsed_s: f64,
+    ) -> Result<PathBuf, TrainError> {
+        let mut tensors = BTreeMap::new();
+        for (set, values, opt) in [
+            (&self.generator, &self.gen_values, &self.opt_gen),
+            (&self.discriminator, &self.disc_values, &self.opt_disc),
+        ] {
+            for ((spec, v), slot) in set.specs.iter().zip(values).zip(&opt.slots) {
+                tensors.insert(
+                    spec.name.clone(),
+                    NamedTensor {
+                        shape: spec.shape.clone(),
+                        values: v.clone(),
+                    },
+                );
+                tensors.insert(
+                    format!("opt.{}", spec.name),
+                    NamedTensor {
+                        shape: spec.shape.clone(),
+                        values: slot.clone(),
+                    },
+                );
+            }
+        }
+        let meta = CheckpointMeta {
+            config: self.config.clone(),
+            settings: self.settings.clone(),
+            normaliser: self.normaliser.clone(),
+            system: self.system.clone(),
+            iteration: self.iteration,
+            elapsed_s,
+            history: self.history.clone(),
+            crate_version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        let text =
+            serde_json::to_string(&meta).map_err(|e| TrainError::InvalidData(e.to_string()))?;
+        let path = run_dir.join(CHECKPOINT_FILE);
+        tensor_file::write(
+            &path,
+            &tensors,
+            HashMap::from([(CHECKPOINT_META_KEY.to_string(), text)]),
+        )?;
+        self.last_checkpoint = self.iteration;
+        Ok(path)
+    }
+
+    fn write_log(&self, run_dir: &Path) -> Result<(), TrainError> {
+        let mut text = String::new();
+        for r in &self.history {
+            text.push_str(
+                &serde_json::to_string(r).map_err(|e| TrainError::InvalidData(e.to_string()))?,
+            );
+            text.push('\n');
+        }
+        tensor_file::write_atomically(&run_dir.join(EVAL_LOG_FILE), text.as_bytes())?;
+        Ok(())
+    }
+
+    /// Runs until `settings.iterations`, evaluating and checkpointing on schedule.
+    /// The evaluation log is rewritten from the in-memory history at every
+    /// evaluation, so after a resume it never holds entries past the checkpoint.
+    pub fn run(
+        &mut self,
+        train: &WindowedDataset,
+        held_out: &WindowedDataset,
+        run_dir: &Path,
+        observer: &mut dyn TrainObserver,
+    ) -> Result<(), TrainError> {
+        check_data(&self.config, train, "training set")?;
+        check_data(&self.config, held_out, "held-out set")?;
+        std::fs::create_dir_all(run_dir).map_err(|source| TrainError::Io {
+            path: run_dir.display().to_string(),
+            source,
+        })?;
+        let started = Instant::now();
+        if self.history.is_empty() {
+            let r = self.record(held_out, &started)?;
+            observer.on_eval(&r);
+            self.write_log(run_dir)?;
+        }
+        while self.iteration < self.settings.iterations {
+            let stats = self.step(train)?;
+            observer.on_step(&stats);
+            let k = self.iteration;
+            if k % self.settings.eval_every == 0 || k == self.settings.iterations {
+                let r = self.record(held_out, &started)?;
+                observer.on_eval(&r);
+                self.write_log(run_dir)?;
+            }
+            if k % self.settings.checkpoint_every == 0 || k == self.settings.iterations {
+                let elapsed = self.elapsed_before + started.elapsed().as_secs_f64();
+                self.save_checkpoint(run_dir, elapsed)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Total wall-clock seconds of training (across resumes) at the last evaluation.
+    pub fn elapsed_s(&self) -> f64 {
+        self.history
+            .last()
+            .map_or(self.elapsed_before, |r| r.elapsed_s)
+    }
+
+    /// The model configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The system the run trains on.
+    pub fn system(&self) -> &SystemSpec {
+        &self.system
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::systems::lotka_volterra::{LvSettings, held_out_set, training_set};
+    use crate::train::rmsprop::RmsPropKind;
+
+    fn tiny_config() -> ModelConfig {
+        ModelConfig {
+            noise_dim: 4,
+            lstm_hidden: 16,
+            fc_width: 16,
+            ..ModelConfig::toy()
+        }
+    }
+
+    fn settings(iterations: u64, gamma: f64) -> TrainSettings {
+        TrainSettings {
+            iterations,
+            batch_size: 16,
+            optimizer: RmsPropConfig::new(RmsPropKind::Tf1, 0.005),
+            gamma,
+            seed: 42,
+            eval_every: 5,
+            checkpoint_every: 5,
+            eval_draws: 2,
+        }
+    }
+
+    fn data() -> (WindowedDataset, WindowedDataset, SystemSpec) {
+        let lv = LvSettings::default();
+        let train = training_set(&lv, 300, &mut StdRng::seed_from_u64(1));
+        let held = held_out_set(&lv, 50, 1, &mut StdRng::seed_from_u64(2)).data;
+        (train, held, SystemSpec::lotka_volterra(&lv))
+    }
+
+    fn temp_run(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("gantrack-train-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    fn weights(t: &Trainer) -> Vec<Vec<f32>> {
+        t.gen_values.iter().chain(&t.disc_values).cloned().collect()
+    }
+
+    /// A run killed after its checkpoint at iteration 10 and resumed reaches the
+    /// same weights, optimiser slots and log as an uninterrupted run.
+    #[test]
+    fn resume_reaches_the_same_weights_as_an_uninterrupted_run() {
+        for gamma in [0.0, 0.5] {
+            let (train, held, system) = data();
+            let full_dir = temp_run(&format!("full{gamma}"));
+            let mut full =
+                Trainer::new(tiny_config(), settings(20, gamma), system.clone(), &train).unwrap();
+            full.run(&train, &held, &full_dir, &mut Silent).unwrap();
+
+            let part_dir = temp_run(&format!("part{gamma}"));
+            let mut first =
+                Trainer::new(tiny_config(), settings(10, gamma), system.clone(), &train).unwrap();
+            first.run(&train, &held, &part_dir, &mut Silent).unwrap();
+            // Simulate a crash after more steps than the checkpoint holds.
+            first.step(&train).unwrap();
+            drop(first);
+            let mut resumed =
+                Trainer::resume(&part_dir, &tiny_config(), &settings(20, gamma), &system).unwrap();
+            assert_eq!(resumed.iteration(), 10);
+            resumed.run(&train, &held, &part_dir, &mut Silent).unwrap();
+
+            assert_eq!(
+                weights(&full),
+                weights(&resumed),
+                "gamma {gamma}: weights differ"
+            );
+            assert_eq!(full.opt_gen.slots, resumed.opt_gen.slots);
+            let strip = |h: &[EvalRecord]| {
+                h.iter()
+                    .map(|r| (r.iteration, r.heldout_mae, r.loss_d))
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(strip(full.history()), strip(resumed.history()));
+            let log = std::fs::read_to_string(part_dir.join(EVAL_LOG_FILE)).unwrap();
+            assert_eq!(log.lines().count(), full.history().len());
+        }
+    }
+
+    #[test]
+    fn resume_rejects_a_different_run() {
+        let (train, held, system) = data();
+        let dir = temp_run("mismatch");
+        let mut t = Trainer::new(tiny_config(), settings(5, 0.0), system.clone(), &train).unwrap();
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let other = TrainSettings {
+            gamma: 1.0,
+            ..settings(10, 0.0)
+        };
+        assert!(matches!(
+            Trainer::resume(&dir, &tiny_config(), &other, &system),
+            Err(TrainError::CheckpointMismatch { .. })
+        ));
+        let bigger = ModelConfig {
+            lstm_hidden: 32,
+            ..tiny_config()
+        };
+        assert!(Trainer::resume(&dir, &bigger, &settings(10, 0.0), &system).is_err());
+    }
+
+    #[test]
+    fn training_reduces_the_held_out_error() {
+        let (train, held, system) = data();
+        let s = TrainSettings {
+            iterations: 600,
+            eval_every: 50,
+            optimizer: RmsPropConfig::new(RmsPropKind::Torch, 2e-3),
+            ..settings(600, 0.0)
+        };
+        let mut t = Trainer::new(
+            ModelConfig {
+                lstm_hidden: 32,
+                fc_width: 32,
+                ..tiny_config()
+            },
+            s,
+            system,
+            &train,
+        )
+        .unwrap();
+        let dir = temp_run("learn");
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let first = t.history().first().unwrap().heldout_mae;
+        let best = t
+            .history()
+            .iter()
+            .map(|r| r.heldout_mae)
+            .fold(f64::INFINITY, f64::min);
+        assert!(best < 0.6 * first, "held-out MAE {first} -> best {best}");
+        let p = t.predictor().unwrap();
+        assert_eq!(p.action_dim(), 2);
+    }
+
+    #[test]
+    fn non_finite_data_and_bad_settings_are_rejected() {
+        let (mut train, _, system) = data();
+        assert!(
+            Trainer::new(
+                tiny_config(),
+                TrainSettings {
+                    batch_size: 0,
+                    ..settings(5, 0.0)
+                },
+                system.clone(),
+                &train
+            )
+            .is_err()
+        );
+        assert!(
+            Trainer::new(
+                tiny_config(),
+                TrainSettings {
+                    gamma: -1.0,
+                    ..settings(5, 0.0)
+                },
+                system.clone(),
+                &train
+            )
+            .is_err()
+        );
+        train.actions[3] = f32::NAN;
+        assert!(matches!(
+            Trainer::new(tiny_config(), settings(5, 0.0), system, &train),
+            Err(TrainError::InvalidData(_))
+        ));
+    }
+
+    #[test]
+    fn a_diverging_run_stops_with_the_iteration_and_keeps_the_checkpoint() {
+        let (train, held, system) = data();
+        let dir = temp_run("nan");
+        let mut t = Trainer::new(tiny_config(), settings(5, 0.0), system.clone(), &train).unwrap();
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let before = std::fs::read(dir.join(CHECKPOINT_FILE)).unwrap();
+        // Poison the generator: the next losses are NaN.
+        for (v, spec) in t.generator.vars.iter().zip(&t.generator.specs) {
+            let n: usize = spec.shape.iter().product();
+            v.set(
+                &Tensor::from_vec(vec![f32::NAN; n], spec.shape.as_slice(), &Device::Cpu).unwrap(),
+            )
+            .unwrap();
+        }
+        t.settings.iterations = 10;
+        let err = t.run(&train, &held, &dir, &mut Silent).unwrap_err();
+        match err {
+            TrainError::NonFinite {
+                iteration,
+                last_checkpoint,
+                ..
+            } => {
+                assert_eq!(iteration, 5);
+                assert_eq!(last_checkpoint, 5);
+            }
+            other => panic!("unexpected error {other}"),
+        }
+        assert_eq!(std::fs::read(dir.join(CHECKPOINT_FILE)).unwrap(), before);
+    }
+}
