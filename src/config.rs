@@ -62,12 +62,7 @@ impl ModelConfig {
 
     /// The paper's vehicle sizes with the given state and action dimensions (noise 128).
     pub fn vehicle(state_dim: usize, action_dim: usize) -> Self {
-        Self {
-            state_dim,
-            action_dim,
-            noise_dim: 128,
-            ..Self::toy()
-        }
+        Self { state_dim, action_dim, noise_dim: 128, ..Self::toy() }
     }
 
     /// Checks that every size is usable; the largest accepted sizes keep a model
@@ -87,9 +82,7 @@ impl ModelConfig {
                 return Err(ConfigError(format!("{name} must be at least 1")));
             }
             if value > max {
-                return Err(ConfigError(format!(
-                    "{name} = {value} exceeds the limit {max}"
-                )));
+                return Err(ConfigError(format!("{name} = {value} exceeds the limit {max}")));
             }
         }
         Ok(())
@@ -128,10 +121,7 @@ mod tests {
 
     #[test]
     fn round_trips_through_json() {
-        let c = ModelConfig {
-            noise: NoiseKind::Uniform,
-            ..ModelConfig::toy()
-        };
+        let c = ModelConfig { noise: NoiseKind::Uniform, ..ModelConfig::toy() };
         let text = serde_json::to_string(&c).unwrap();
         assert!(text.contains("\"uniform\""));
         let back: ModelConfig = serde_json::from_str(&text).unwrap();

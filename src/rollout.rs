@@ -118,11 +118,7 @@ pub fn generic_sliding_rollout<S: ActionSampler + ?Sized>(
     horizon: usize,
     rng: &mut StdRng,
 ) -> Result<Vec<f32>, RolloutError> {
-    let (h, s, a) = (
-        sampler.history_len(),
-        sampler.state_dim(),
-        sampler.action_dim(),
-    );
+    let (h, s, a) = (sampler.history_len(), sampler.state_dim(), sampler.action_dim());
     check_histories(histories, rows, h, s)?;
     check_system(system, s, a)?;
     let mut windows = histories.to_vec();
@@ -133,11 +129,7 @@ pub fn generic_sliding_rollout<S: ActionSampler + ?Sized>(
         sampler.sample_actions(&windows, rows, rng, &mut actions)?;
         for r in 0..rows {
             let window = &mut windows[r * h * s..(r + 1) * h * s];
-            system.apply_action(
-                &window[(h - 1) * s..],
-                &actions[r * a..(r + 1) * a],
-                &mut next,
-            );
+            system.apply_action(&window[(h - 1) * s..], &actions[r * a..(r + 1) * a], &mut next);
             window.copy_within(s.., 0);
             window[(h - 1) * s..].copy_from_slice(&next);
             out[(r * horizon + t) * s..(r * horizon + t + 1) * s].copy_from_slice(&next);
@@ -146,11 +138,7 @@ pub fn generic_sliding_rollout<S: ActionSampler + ?Sized>(
     Ok(out)
 }
 
-fn check_system(
-    system: &dyn DynamicSystem,
-    state_dim: usize,
-    action_dim: usize,
-) -> Result<(), RolloutError> {
+fn check_system(system: &dyn DynamicSystem, state_dim: usize, action_dim: usize) -> Result<(), RolloutError> {
     if system.state_dim() != state_dim || system.action_dim() != action_dim {
         return Err(RolloutError::InvalidInput(format!(
             "system '{}' has state/action {}/{}, the model {state_dim}/{action_dim}",
@@ -181,26 +169,12 @@ pub struct Predictor {
 
 impl Predictor {
     /// Combines weights and normalisation; checks that their sizes agree.
-    pub fn new(
-        config: ModelConfig,
-        weights: GeneratorWeights,
-        normaliser: Normaliser,
-    ) -> Result<Self, RolloutError> {
-        normaliser
-            .validate(config.state_dim, config.action_dim)
-            .map_err(RolloutError::InvalidInput)?;
-        if weights.input_dim() != config.generator_input_dim()
-            || weights.action_dim() != config.action_dim
-        {
-            return Err(RolloutError::InvalidInput(
-                "generator weights do not match the model configuration".into(),
-            ));
+    pub fn new(config: ModelConfig, weights: GeneratorWeights, normaliser: Normaliser) -> Result<Self, RolloutError> {
+        normaliser.validate(config.state_dim, config.action_dim).map_err(RolloutError::InvalidInput)?;
+        if weights.input_dim() != config.generator_input_dim() || weights.action_dim() != config.action_dim {
+            return Err(RolloutError::InvalidInput("generator weights do not match the model configuration".into()));
         }
-        Ok(Self {
-            config,
-            weights,
-            normaliser,
-        })
+        Ok(Self { config, weights, normaliser })
     }
 
     /// The model configuration.
@@ -214,12 +188,7 @@ impl Predictor {
     }
 
     /// Writes `[norm(state), noise]` rows for one window position of `rows` rows.
-    fn input_rows<'a>(
-        &self,
-        states: impl Iterator<Item = &'a [f32]>,
-        rng: &mut StdRng,
-        out: &mut Vec<f32>,
-    ) {
+    fn input_rows<'a>(&self, states: impl Iterator<Item = &'a [f32]>, rng: &mut StdRng, out: &mut Vec<f32>) {
         let (s, z) = (self.config.state_dim, self.config.noise_dim);
         out.clear();
         for state in states {
@@ -273,32 +242,19 @@ impl Predictor {
         rng: &mut StdRng,
         out: &mut [f32],
     ) -> Result<(), RolloutError> {
-        let (h, s, a) = (
-            self.config.history_len,
-            self.config.state_dim,
-            self.config.action_dim,
-        );
+        let (h, s, a) = (self.config.history_len, self.config.state_dim, self.config.action_dim);
         let (hidden, g) = (self.config.lstm_hidden, 4 * self.config.lstm_hidden);
         let step_len = rows * g;
         // Projection ring: slot (oldest + k) % h holds window position k.
         let mut ring = vec![0.0f32; h * step_len];
         let mut inputs = Vec::new();
         for k in 0..h {
-            self.input_rows(
-                (0..rows).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]),
-                rng,
-                &mut inputs,
-            );
-            self.weights.project_inputs(
-                &inputs,
-                rows,
-                &mut ring[k * step_len..(k + 1) * step_len],
-            )?;
+            self.input_rows((0..rows).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]), rng, &mut inputs);
+            self.weights.project_inputs(&inputs, rows, &mut ring[k * step_len..(k + 1) * step_len])?;
         }
         let mut oldest = 0;
-        let mut current: Vec<f32> = (0..rows)
-            .flat_map(|r| histories[(r * h + h - 1) * s..(r * h + h) * s].to_vec())
-            .collect();
+        let mut current: Vec<f32> =
+            (0..rows).flat_map(|r| histories[(r * h + h - 1) * s..(r * h + h) * s].to_vec()).collect();
         let mut hidden_out = vec![0.0f32; rows * hidden];
         let mut actions = vec![0.0f32; rows * a];
         let mut scratch = RecurScratch::default();
@@ -307,27 +263,15 @@ impl Predictor {
         for t in 0..horizon {
             match mode {
                 RolloutMode::SlidingWindow => {
-                    let order = (0..h).map(|k| {
-                        &ring[((oldest + k) % h) * step_len..((oldest + k) % h + 1) * step_len]
-                    });
-                    self.weights
-                        .recur(order, rows, &mut hidden_out, &mut scratch)?;
+                    let order = (0..h).map(|k| &ring[((oldest + k) % h) * step_len..((oldest + k) % h + 1) * step_len]);
+                    self.weights.recur(order, rows, &mut hidden_out, &mut scratch)?;
                 }
                 RolloutMode::Carried if t == 0 => {
-                    self.weights.recur(
-                        ring.chunks_exact(step_len),
-                        rows,
-                        &mut hidden_out,
-                        &mut scratch,
-                    )?;
+                    self.weights.recur(ring.chunks_exact(step_len), rows, &mut hidden_out, &mut scratch)?;
                 }
-                RolloutMode::Carried => {
-                    self.weights
-                        .step(&proj, rows, &mut hidden_out, &mut scratch)?
-                }
+                RolloutMode::Carried => self.weights.step(&proj, rows, &mut hidden_out, &mut scratch)?,
             }
-            self.weights
-                .head(&hidden_out, rows, &mut actions, &mut scratch)?;
+            self.weights.head(&hidden_out, rows, &mut actions, &mut scratch)?;
             self.denormalise_rows(&mut actions);
             for r in 0..rows {
                 system.apply_action(
@@ -335,8 +279,7 @@ impl Predictor {
                     &actions[r * a..(r + 1) * a],
                     &mut next[r * s..(r + 1) * s],
                 );
-                out[(r * horizon + t) * s..(r * horizon + t + 1) * s]
-                    .copy_from_slice(&next[r * s..(r + 1) * s]);
+                out[(r * horizon + t) * s..(r * horizon + t + 1) * s].copy_from_slice(&next[r * s..(r + 1) * s]);
             }
             std::mem::swap(&mut current, &mut next);
             if t + 1 < horizon {
@@ -372,11 +315,7 @@ impl ActionSampler for Predictor {
         rng: &mut StdRng,
         out: &mut [f32],
     ) -> Result<(), RolloutError> {
-        let (h, s, a) = (
-            self.config.history_len,
-            self.config.state_dim,
-            self.config.action_dim,
-        );
+        let (h, s, a) = (self.config.history_len, self.config.state_dim, self.config.action_dim);
         check_histories(histories, rows, h, s)?;
         if out.len() != rows * a {
             return Err(RolloutError::InvalidInput(format!(
@@ -395,16 +334,14 @@ impl ActionSampler for Predictor {
             // Time-major inputs of this chunk, projected in one call.
             all_inputs.clear();
             for k in 0..h {
-                let states =
-                    (first..first + n).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]);
+                let states = (first..first + n).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]);
                 self.input_rows(states, rng, &mut inputs);
                 all_inputs.extend_from_slice(&inputs);
             }
             let mut proj = vec![0.0f32; h * n * g];
             self.weights.project_inputs(&all_inputs, h * n, &mut proj)?;
             let mut hidden_out = vec![0.0f32; n * self.config.lstm_hidden];
-            self.weights
-                .recur(proj.chunks_exact(n * g), n, &mut hidden_out, &mut scratch)?;
+            self.weights.recur(proj.chunks_exact(n * g), n, &mut hidden_out, &mut scratch)?;
             let dest = &mut out[first * a..(first + n) * a];
             self.weights.head(&hidden_out, n, dest, &mut scratch)?;
             self.denormalise_rows(dest);
@@ -421,14 +358,7 @@ impl ActionSampler for Predictor {
         horizon: usize,
         rng: &mut StdRng,
     ) -> Result<Vec<f32>, RolloutError> {
-        self.rollout_with_mode(
-            system,
-            histories,
-            rows,
-            horizon,
-            RolloutMode::SlidingWindow,
-            rng,
-        )
+        self.rollout_with_mode(system, histories, rows, horizon, RolloutMode::SlidingWindow, rng)
     }
 }
 
@@ -462,13 +392,7 @@ mod tests {
     }
 
     fn predictor(seed: u64) -> Predictor {
-        let config = ModelConfig {
-            noise_dim: 4,
-            history_len: 5,
-            lstm_hidden: 16,
-            fc_width: 8,
-            ..ModelConfig::toy()
-        };
+        let config = ModelConfig { noise_dim: 4, history_len: 5, lstm_hidden: 16, fc_width: 8, ..ModelConfig::toy() };
         let mut rng = StdRng::seed_from_u64(seed);
         let params = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng).unwrap();
         let weights = GeneratorWeights::from_tensors(&config, &params.detached()).unwrap();
@@ -482,9 +406,7 @@ mod tests {
     }
 
     fn histories(rows: usize, h: usize) -> Vec<f32> {
-        (0..rows * h * 2)
-            .map(|i| 1.0 + ((i as f32) * 0.37).sin())
-            .collect()
+        (0..rows * h * 2).map(|i| 1.0 + ((i as f32) * 0.37).sin()).collect()
     }
 
     /// The cached sliding-window rollout equals re-sampling every window from
@@ -536,11 +458,8 @@ mod tests {
             let mut new_noise = vec![0.0f32; rows * z];
             for r in 0..rows {
                 let w = &mut windows[r * h * s..(r + 1) * h * s];
-                let next: Vec<f32> = w[(h - 1) * s..]
-                    .iter()
-                    .zip(&actions[r * 2..r * 2 + 2])
-                    .map(|(a, b)| a + b)
-                    .collect();
+                let next: Vec<f32> =
+                    w[(h - 1) * s..].iter().zip(&actions[r * 2..r * 2 + 2]).map(|(a, b)| a + b).collect();
                 for (k, v) in next.iter().enumerate() {
                     let got = fast[(r * horizon + t) * s + k];
                     assert!((got - v).abs() < 1e-4, "row {r} step {t}: {got} vs {v}");
@@ -558,8 +477,7 @@ mod tests {
             // Keep the reference windows on the fast trajectory to avoid drift from rounding.
             for r in 0..rows {
                 let w = &mut windows[r * h * s..(r + 1) * h * s];
-                w[(h - 1) * s..]
-                    .copy_from_slice(&fast[(r * horizon + t) * s..(r * horizon + t + 1) * s]);
+                w[(h - 1) * s..].copy_from_slice(&fast[(r * horizon + t) * s..(r * horizon + t + 1) * s]);
             }
         }
     }
@@ -569,17 +487,8 @@ mod tests {
         let p = predictor(2);
         let (rows, h) = (4, p.config.history_len);
         let hist = histories(rows, h);
-        let run = |mode| {
-            p.rollout_with_mode(
-                &Additive(2),
-                &hist,
-                rows,
-                3,
-                mode,
-                &mut StdRng::seed_from_u64(5),
-            )
-            .unwrap()
-        };
+        let run =
+            |mode| p.rollout_with_mode(&Additive(2), &hist, rows, 3, mode, &mut StdRng::seed_from_u64(5)).unwrap();
         let (a, b) = (run(RolloutMode::SlidingWindow), run(RolloutMode::Carried));
         for r in 0..rows {
             assert!((a[r * 6] - b[r * 6]).abs() < 1e-6);
@@ -595,30 +504,18 @@ mod tests {
         assert!(p.rollout(&Additive(2), &[0.0; 3], 1, 2, &mut rng).is_err());
         let mut hist = histories(1, h);
         hist[3] = f32::NAN;
-        let err = p
-            .rollout(&Additive(2), &hist, 1, 2, &mut rng)
-            .unwrap_err()
-            .to_string();
+        let err = p.rollout(&Additive(2), &hist, 1, 2, &mut rng).unwrap_err().to_string();
         assert!(err.contains("step 1 component 1"), "{err}");
-        assert!(
-            p.rollout(&Additive(3), &histories(1, h), 1, 2, &mut rng)
-                .is_err()
-        );
+        assert!(p.rollout(&Additive(3), &histories(1, h), 1, 2, &mut rng).is_err());
     }
 
     #[test]
     fn generic_rollout_equals_generator_rollout_in_distribution_shape() {
         let p = predictor(4);
         let (rows, h) = (2, p.config.history_len);
-        let out = generic_sliding_rollout(
-            &p,
-            &Additive(2),
-            &histories(rows, h),
-            rows,
-            4,
-            &mut StdRng::seed_from_u64(1),
-        )
-        .unwrap();
+        let out =
+            generic_sliding_rollout(&p, &Additive(2), &histories(rows, h), rows, 4, &mut StdRng::seed_from_u64(1))
+                .unwrap();
         assert_eq!(out.len(), rows * 4 * 2);
         assert!(out.iter().all(|v| v.is_finite()));
     }

@@ -58,18 +58,9 @@ impl Normaliser {
     /// Statistics of a training set (states over every window position).
     pub fn fit(data: &WindowedDataset) -> Self {
         let (s, a) = (data.state_dim, data.action_dim);
-        let (state_mean, state_std) = (0..s)
-            .map(|i| mean_std(data.histories.iter().copied(), s, i))
-            .unzip();
-        let (action_mean, action_std) = (0..a)
-            .map(|i| mean_std(data.actions.iter().copied(), a, i))
-            .unzip();
-        Self {
-            state_mean,
-            state_std,
-            action_mean,
-            action_std,
-        }
+        let (state_mean, state_std) = (0..s).map(|i| mean_std(data.histories.iter().copied(), s, i)).unzip();
+        let (action_mean, action_std) = (0..a).map(|i| mean_std(data.actions.iter().copied(), a, i)).unzip();
+        Self { state_mean, state_std, action_mean, action_std }
     }
 
     /// Number of state components.
@@ -96,21 +87,11 @@ impl Normaliser {
                 self.action_mean.len()
             ));
         }
-        let all = self
-            .state_mean
-            .iter()
-            .chain(&self.state_std)
-            .chain(&self.action_mean)
-            .chain(&self.action_std);
+        let all = self.state_mean.iter().chain(&self.state_std).chain(&self.action_mean).chain(&self.action_std);
         if all.clone().any(|v| !v.is_finite()) {
             return Err("normalisation contains a non-finite value".into());
         }
-        if self
-            .state_std
-            .iter()
-            .chain(&self.action_std)
-            .any(|&v| v <= 0.0)
-        {
+        if self.state_std.iter().chain(&self.action_std).any(|&v| v <= 0.0) {
             return Err("normalisation has a non-positive standard deviation".into());
         }
         Ok(())
@@ -125,22 +106,14 @@ impl Normaliser {
 
     /// Normalises one action in place.
     pub fn normalise_action(&self, action: &mut [f32]) {
-        for ((v, m), s) in action
-            .iter_mut()
-            .zip(&self.action_mean)
-            .zip(&self.action_std)
-        {
+        for ((v, m), s) in action.iter_mut().zip(&self.action_mean).zip(&self.action_std) {
             *v = (*v - m) / s;
         }
     }
 
     /// Maps one normalised action back to physical units in place.
     pub fn denormalise_action(&self, action: &mut [f32]) {
-        for ((v, m), s) in action
-            .iter_mut()
-            .zip(&self.action_mean)
-            .zip(&self.action_std)
-        {
+        for ((v, m), s) in action.iter_mut().zip(&self.action_mean).zip(&self.action_std) {
             *v = *v * s + m;
         }
     }

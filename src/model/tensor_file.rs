@@ -63,10 +63,7 @@ pub enum TensorFileError {
 }
 
 fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> TensorFileError + '_ {
-    move |source| TensorFileError::Io {
-        path: path.display().to_string(),
-        source,
-    }
+    move |source| TensorFileError::Io { path: path.display().to_string(), source }
 }
 
 /// Writes `tensors` and string `metadata` to `path` atomically.
@@ -79,51 +76,25 @@ pub fn write(
     for (name, t) in tensors {
         let n: usize = t.shape.iter().product();
         if n != t.values.len() {
-            return Err(TensorFileError::BadShape {
-                name: name.clone(),
-                got: t.values.len(),
-                shape: t.shape.clone(),
-            });
+            return Err(TensorFileError::BadShape { name: name.clone(), got: t.values.len(), shape: t.shape.clone() });
         }
-        bytes.push((
-            name.clone(),
-            t.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            t.shape.clone(),
-        ));
+        bytes.push((name.clone(), t.values.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()));
     }
     let views = bytes
         .iter()
-        .map(|(name, data, shape)| {
-            Ok((
-                name.as_str(),
-                TensorView::new(Dtype::F32, shape.clone(), data)?,
-            ))
-        })
+        .map(|(name, data, shape)| Ok((name.as_str(), TensorView::new(Dtype::F32, shape.clone(), data)?)))
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()
-        .map_err(|e| TensorFileError::Corrupt {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
-    let serialised = safetensors::tensor::serialize(views, Some(metadata)).map_err(|e| {
-        TensorFileError::Corrupt {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        }
-    })?;
+        .map_err(|e| TensorFileError::Corrupt { path: path.display().to_string(), reason: e.to_string() })?;
+    let serialised = safetensors::tensor::serialize(views, Some(metadata))
+        .map_err(|e| TensorFileError::Corrupt { path: path.display().to_string(), reason: e.to_string() })?;
     write_atomically(path, &serialised)
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), TensorFileError> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io_error(dir))?;
-    let file_name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "file".into());
+    let file_name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "file".into());
     let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
     {
         let mut f = std::fs::File::create(&tmp).map_err(io_error(&tmp))?;
@@ -145,10 +116,8 @@ pub struct TensorFile {
 /// Parses safetensors bytes (all tensors must be f32).
 pub fn parse(path_for_messages: &Path, bytes: &[u8]) -> Result<TensorFile, TensorFileError> {
     let shown = path_for_messages.display().to_string();
-    let corrupt = |e: safetensors::SafeTensorError| TensorFileError::Corrupt {
-        path: shown.clone(),
-        reason: e.to_string(),
-    };
+    let corrupt =
+        |e: safetensors::SafeTensorError| TensorFileError::Corrupt { path: shown.clone(), reason: e.to_string() };
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
     let metadata = meta.metadata().clone().unwrap_or_default();
     let parsed = SafeTensors::deserialize(bytes).map_err(corrupt)?;
@@ -161,18 +130,9 @@ pub fn parse(path_for_messages: &Path, bytes: &[u8]) -> Result<TensorFile, Tenso
                 dtype: format!("{:?}", view.dtype()),
             });
         }
-        let values: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        tensors.insert(
-            name,
-            NamedTensor {
-                shape: view.shape().to_vec(),
-                values,
-            },
-        );
+        let values: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        tensors.insert(name, NamedTensor { shape: view.shape().to_vec(), values });
     }
     Ok(TensorFile { tensors, metadata })
 }
@@ -189,20 +149,8 @@ mod tests {
 
     fn sample() -> BTreeMap<String, NamedTensor> {
         let mut m = BTreeMap::new();
-        m.insert(
-            "a.weight".into(),
-            NamedTensor {
-                shape: vec![2, 3],
-                values: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5],
-            },
-        );
-        m.insert(
-            "a.bias".into(),
-            NamedTensor {
-                shape: vec![2],
-                values: vec![-1.0, 0.25],
-            },
-        );
+        m.insert("a.weight".into(), NamedTensor { shape: vec![2, 3], values: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5] });
+        m.insert("a.bias".into(), NamedTensor { shape: vec![2], values: vec![-1.0, 0.25] });
         m
     }
 
@@ -235,22 +183,13 @@ mod tests {
             assert!(parse(&path, &bytes[..cut]).is_err(), "cut at {cut} parsed");
         }
         assert!(parse(&path, b"not a tensor file at all, really not").is_err());
-        assert!(matches!(
-            read(&dir.join("missing")),
-            Err(TensorFileError::Io { .. })
-        ));
+        assert!(matches!(read(&dir.join("missing")), Err(TensorFileError::Io { .. })));
     }
 
     #[test]
     fn shape_mismatch_is_rejected_on_write() {
         let mut m = sample();
-        m.insert(
-            "bad".into(),
-            NamedTensor {
-                shape: vec![3],
-                values: vec![1.0],
-            },
-        );
+        m.insert("bad".into(), NamedTensor { shape: vec![3], values: vec![1.0] });
         assert!(matches!(
             write(&temp_dir("shape").join("x"), &m, HashMap::new()),
             Err(TensorFileError::BadShape { .. })

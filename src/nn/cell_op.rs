@@ -25,9 +25,7 @@ fn contiguous_slice<'a, T: candle_core::WithDType>(
 fn rows_cols(layout: &Layout, width: usize, op: &'static str) -> candle_core::Result<usize> {
     let (rows, cols) = layout.shape().dims2()?;
     if cols != width {
-        return Err(candle_core::Error::Msg(format!(
-            "{op}: expected {width} columns, got {cols}"
-        )));
+        return Err(candle_core::Error::Msg(format!("{op}: expected {width} columns, got {cols}")));
     }
     Ok(rows)
 }
@@ -78,25 +76,13 @@ impl CustomOp1 for LstmCell {
                 let (y, rows) = run1::<f64>(s, l, h)?;
                 Ok((CpuStorage::F64(y), Shape::from((rows, 2 * h))))
             }
-            _ => Err(candle_core::Error::Msg(
-                "lstm_cell supports f32 and f64 only".into(),
-            )),
+            _ => Err(candle_core::Error::Msg("lstm_cell supports f32 and f64 only".into())),
         }
     }
 
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad_res: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let grad = grad_res.contiguous()?;
-        Ok(Some(arg.apply_op2(
-            &grad,
-            LstmCellBackward {
-                hidden: self.hidden,
-            },
-        )?))
+        Ok(Some(arg.apply_op2(&grad, LstmCellBackward { hidden: self.hidden })?))
     }
 }
 
@@ -109,9 +95,7 @@ fn run2<T: Real + candle_core::WithDType>(
 ) -> candle_core::Result<(Vec<T>, usize)> {
     let rows = rows_cols(l1, 5 * h, "lstm_cell_backward")?;
     if rows_cols(l2, 2 * h, "lstm_cell_backward")? != rows {
-        return Err(candle_core::Error::Msg(
-            "lstm_cell_backward: row mismatch".into(),
-        ));
+        return Err(candle_core::Error::Msg("lstm_cell_backward: row mismatch".into()));
     }
     let p = contiguous_slice::<T>(s1, l1, "lstm_cell_backward")?;
     let gy = contiguous_slice::<T>(s2, l2, "lstm_cell_backward")?;
@@ -142,9 +126,7 @@ impl CustomOp2 for LstmCellBackward {
                 let (gp, rows) = run2::<f64>(s1, l1, s2, l2, h)?;
                 Ok((CpuStorage::F64(gp), Shape::from((rows, 5 * h))))
             }
-            _ => Err(candle_core::Error::Msg(
-                "lstm_cell_backward: f32 or f64, same dtype".into(),
-            )),
+            _ => Err(candle_core::Error::Msg("lstm_cell_backward: f32 or f64, same dtype".into())),
         }
     }
 
@@ -158,10 +140,7 @@ impl CustomOp2 for LstmCellBackward {
         let h = self.hidden;
         let grad = grad_res.contiguous()?;
         let out = arg1.apply_op3_no_bwd(arg2, &grad, &LstmCellBackwardVjp { hidden: h })?;
-        Ok((
-            Some(out.narrow(1, 0, 5 * h)?),
-            Some(out.narrow(1, 5 * h, 2 * h)?),
-        ))
+        Ok((Some(out.narrow(1, 0, 5 * h)?), Some(out.narrow(1, 5 * h, 2 * h)?)))
     }
 }
 
@@ -210,9 +189,7 @@ impl CustomOp3 for LstmCellBackwardVjp {
                 let (out, rows) = run3::<f64>((s1, l1), (s2, l2), (s3, l3), h)?;
                 Ok((CpuStorage::F64(out), Shape::from((rows, 7 * h))))
             }
-            _ => Err(candle_core::Error::Msg(
-                "lstm_cell_backward_vjp: f32 or f64, same dtype".into(),
-            )),
+            _ => Err(candle_core::Error::Msg("lstm_cell_backward_vjp: f32 or f64, same dtype".into())),
         }
     }
 }
@@ -248,21 +225,13 @@ mod tests {
     fn fused_cell_matches_composed_cell_to_second_order() -> candle_core::Result<()> {
         let mut rng = StdRng::seed_from_u64(7);
         let (rows, h) = (3, 4);
-        let data: Vec<f64> = (0..rows * 5 * h)
-            .map(|_| rng.random_range(-2.0..2.0))
-            .collect();
-        let weights: Vec<f64> = (0..rows * 2 * h)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
+        let data: Vec<f64> = (0..rows * 5 * h).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let weights: Vec<f64> = (0..rows * 2 * h).map(|_| rng.random_range(-1.0..1.0)).collect();
         let dev = Device::Cpu;
         let w = Tensor::from_vec(weights, (rows, 2 * h), &dev)?;
         let run = |fused: bool| -> candle_core::Result<(Vec<f64>, Vec<f64>)> {
             let p = Var::from_tensor(&Tensor::from_vec(data.clone(), (rows, 5 * h), &dev)?)?;
-            let y = if fused {
-                lstm_cell(p.as_tensor(), h)?
-            } else {
-                composed_cell(p.as_tensor(), h)?
-            };
+            let y = if fused { lstm_cell(p.as_tensor(), h)? } else { composed_cell(p.as_tensor(), h)? };
             let loss = (y * &w)?.sum_all()?;
             let g = loss
                 .backward()?
@@ -270,11 +239,8 @@ mod tests {
                 .cloned()
                 .ok_or_else(|| candle_core::Error::Msg("no grad".into()))?;
             let r = (g.sqr()?.sum_all()? * 0.5)?;
-            let gg = r
-                .backward()?
-                .get(p.as_tensor())
-                .cloned()
-                .ok_or_else(|| candle_core::Error::Msg("no grad".into()))?;
+            let gg =
+                r.backward()?.get(p.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no grad".into()))?;
             Ok((g.flatten_all()?.to_vec1()?, gg.flatten_all()?.to_vec1()?))
         };
         let (g_fused, gg_fused) = run(true)?;

@@ -17,11 +17,7 @@ const LSTM_TENSORS: usize = 4;
 /// Runs the LSTM over `inputs` (`[T, B, in + 1]`, last column ones) and returns
 /// the last hidden output `[B, H]`. `params` starts with
 /// `weight_ih [4H, in], weight_hh [4H, H], bias_ih [4H], bias_hh [4H]`.
-pub fn lstm_last_output(
-    params: &[Tensor],
-    inputs: &Tensor,
-    hidden: usize,
-) -> candle_core::Result<Tensor> {
+pub fn lstm_last_output(params: &[Tensor], inputs: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
     let (w_ih, w_hh, b_ih, b_hh) = (&params[0], &params[1], &params[2], &params[3]);
     let (steps, batch, width) = inputs.dims3()?;
     let bias = (b_ih + b_hh)?.unsqueeze(1)?;
@@ -66,20 +62,12 @@ pub fn generator(params: &[Tensor], inputs: &Tensor, hidden: usize) -> candle_co
 }
 
 /// Discriminator encoding of the condition: `inputs` are `[T, B, S + 1]`.
-pub fn discriminator_encode(
-    params: &[Tensor],
-    inputs: &Tensor,
-    hidden: usize,
-) -> candle_core::Result<Tensor> {
+pub fn discriminator_encode(params: &[Tensor], inputs: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
     lstm_last_output(&params[..LSTM_TENSORS], inputs, hidden)
 }
 
 /// Discriminator head: logit `[N]` for encodings `[N, H]` and actions `[N, A]`.
-pub fn discriminator_head(
-    params: &[Tensor],
-    encoding: &Tensor,
-    actions: &Tensor,
-) -> candle_core::Result<Tensor> {
+pub fn discriminator_head(params: &[Tensor], encoding: &Tensor, actions: &Tensor) -> candle_core::Result<Tensor> {
     let x = Tensor::cat(&[encoding, actions], D::Minus1)?;
     mlp(&params[LSTM_TENSORS..], &x)?.squeeze(1)
 }
@@ -101,12 +89,7 @@ mod tests {
             let v: Vec<f64> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
             Tensor::from_vec(v, shape, &Device::Cpu)
         };
-        let params = vec![
-            rand_t(&[4 * h, inp])?,
-            rand_t(&[4 * h, h])?,
-            rand_t(&[4 * h])?,
-            rand_t(&[4 * h])?,
-        ];
+        let params = vec![rand_t(&[4 * h, inp])?, rand_t(&[4 * h, h])?, rand_t(&[4 * h])?, rand_t(&[4 * h])?];
         let x = rand_t(&[t, b, inp])?;
         let ones = Tensor::ones((t, b, 1), DType::F64, &Device::Cpu)?;
         let ours = lstm_last_output(&params, &Tensor::cat(&[&x, &ones], 2)?, h)?;
@@ -115,24 +98,13 @@ mod tests {
         let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
         let lstm = candle_nn::rnn::lstm(inp, h, LSTMConfig::default(), vb.pp("lstm"))?;
         {
-            let data = vm
-                .data()
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("lock".into()))?;
-            for (name, p) in ["weight_ih_l0", "weight_hh_l0", "bias_ih_l0", "bias_hh_l0"]
-                .iter()
-                .zip(&params)
-            {
-                data.get(&format!("lstm.{name}"))
-                    .ok_or_else(|| candle_core::Error::Msg("missing".into()))?
-                    .set(p)?;
+            let data = vm.data().lock().map_err(|_| candle_core::Error::Msg("lock".into()))?;
+            for (name, p) in ["weight_ih_l0", "weight_hh_l0", "bias_ih_l0", "bias_hh_l0"].iter().zip(&params) {
+                data.get(&format!("lstm.{name}")).ok_or_else(|| candle_core::Error::Msg("missing".into()))?.set(p)?;
             }
         }
         let states = lstm.seq(&x.transpose(0, 1)?.contiguous()?)?;
-        let theirs = &states
-            .last()
-            .ok_or_else(|| candle_core::Error::Msg("empty".into()))?
-            .h;
+        let theirs = &states.last().ok_or_else(|| candle_core::Error::Msg("empty".into()))?.h;
         let diff = (ours - theirs)?.abs()?.max_all()?.to_scalar::<f64>()?;
         assert!(diff < 1e-12, "max diff {diff}");
         Ok(())

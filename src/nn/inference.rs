@@ -32,15 +32,7 @@ pub enum InferenceError {
 }
 
 fn check(what: &'static str, got: usize, expected: usize) -> Result<(), InferenceError> {
-    if got == expected {
-        Ok(())
-    } else {
-        Err(InferenceError::BadLength {
-            what,
-            got,
-            expected,
-        })
-    }
+    if got == expected { Ok(()) } else { Err(InferenceError::BadLength { what, got, expected }) }
 }
 
 /// `c = a·b` (or `c += a·b` with `accumulate`) for row-major `a [m, k]`, `b [k, n]`, `c [m, n]`.
@@ -118,23 +110,14 @@ pub struct GeneratorWeights {
 
 fn transposed(t: &Tensor) -> Result<(Vec<f32>, usize, usize), InferenceError> {
     let (rows, cols) = t.dims2()?;
-    let v = t
-        .to_dtype(DType::F32)?
-        .t()?
-        .contiguous()?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
+    let v = t.to_dtype(DType::F32)?.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
     Ok((v, cols, rows))
 }
 
 impl GeneratorWeights {
     /// Copies the generator's parameters (in [`super::params::param_specs`] order).
     pub fn from_tensors(config: &ModelConfig, params: &[Tensor]) -> Result<Self, InferenceError> {
-        check(
-            "generator parameter count",
-            params.len(),
-            4 + 2 * config.fc_layers,
-        )?;
+        check("generator parameter count", params.len(), 4 + 2 * config.fc_layers)?;
         let h = config.lstm_hidden;
         let (w_input, input_dim, four_h) = transposed(&params[0])?;
         check("weight_ih columns", input_dim, config.generator_input_dim())?;
@@ -151,22 +134,9 @@ impl GeneratorWeights {
             let (weight, inputs, outputs) = transposed(&params[4 + 2 * k])?;
             let bias = params[5 + 2 * k].to_dtype(DType::F32)?.to_vec1::<f32>()?;
             check("fc bias", bias.len(), outputs)?;
-            head.push(Dense {
-                weight,
-                bias,
-                inputs,
-                outputs,
-            });
+            head.push(Dense { weight, bias, inputs, outputs });
         }
-        Ok(Self {
-            input_dim,
-            hidden: h,
-            action_dim: config.action_dim,
-            w_input,
-            bias,
-            w_recurrent,
-            head,
-        })
+        Ok(Self { input_dim, hidden: h, action_dim: config.action_dim, w_input, bias, w_recurrent, head })
     }
 
     /// Width of one LSTM input row (normalised state plus noise).
@@ -186,12 +156,7 @@ impl GeneratorWeights {
 
     /// Input projection `x·W_ih^T + b` of `rows` input rows `[rows, input_dim]`
     /// into `out` `[rows, 4H]`.
-    pub fn project_inputs(
-        &self,
-        x: &[f32],
-        rows: usize,
-        out: &mut [f32],
-    ) -> Result<(), InferenceError> {
+    pub fn project_inputs(&self, x: &[f32], rows: usize, out: &mut [f32]) -> Result<(), InferenceError> {
         let g = 4 * self.hidden;
         check("projection output", out.len(), rows * g)?;
         for row in out.chunks_exact_mut(g) {
@@ -220,13 +185,7 @@ impl GeneratorWeights {
             check("projected step", proj.len(), rows * 4 * n)?;
             scratch.gates.copy_from_slice(proj);
             if t > 0 {
-                matmul(
-                    (rows, n, 4 * n),
-                    h,
-                    &self.w_recurrent,
-                    &mut scratch.gates,
-                    true,
-                )?;
+                matmul((rows, n, 4 * n), h, &self.w_recurrent, &mut scratch.gates, true)?;
             }
             cell_forward_in_place(&scratch.gates, &mut scratch.cell, h, n);
         }
@@ -248,13 +207,7 @@ impl GeneratorWeights {
         check("cell state", scratch.cell.len(), rows * n)?;
         scratch.gates.resize(rows * 4 * n, 0.0);
         scratch.gates.copy_from_slice(proj);
-        matmul(
-            (rows, n, 4 * n),
-            h,
-            &self.w_recurrent,
-            &mut scratch.gates,
-            true,
-        )?;
+        matmul((rows, n, 4 * n), h, &self.w_recurrent, &mut scratch.gates, true)?;
         cell_forward_in_place(&scratch.gates, &mut scratch.cell, h, n);
         Ok(())
     }
@@ -296,13 +249,7 @@ impl GeneratorWeights {
 
     /// Full generator on `rows` windows of `steps` input rows each, time-major
     /// `inputs [steps, rows, input_dim]`, writing normalised actions `[rows, A]`.
-    pub fn forward(
-        &self,
-        inputs: &[f32],
-        steps: usize,
-        rows: usize,
-        out: &mut [f32],
-    ) -> Result<(), InferenceError> {
+    pub fn forward(&self, inputs: &[f32], steps: usize, rows: usize, out: &mut [f32]) -> Result<(), InferenceError> {
         let g = 4 * self.hidden;
         check("inputs", inputs.len(), steps * rows * self.input_dim)?;
         let mut proj = vec![0.0f32; steps * rows * g];
@@ -343,28 +290,19 @@ mod tests {
 
     #[test]
     fn matches_the_autograd_generator() -> Result<(), Box<dyn std::error::Error>> {
-        let config = ModelConfig {
-            state_dim: 3,
-            action_dim: 2,
-            noise_dim: 5,
-            history_len: 4,
-            ..ModelConfig::toy()
-        };
+        let config = ModelConfig { state_dim: 3, action_dim: 2, noise_dim: 5, history_len: 4, ..ModelConfig::toy() };
         let mut rng = StdRng::seed_from_u64(3);
         let params = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
         let (steps, rows, width) = (config.history_len, 7, config.generator_input_dim());
-        let x: Vec<f32> = (0..steps * rows * width)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
+        let x: Vec<f32> = (0..steps * rows * width).map(|_| rng.random_range(-1.0..1.0)).collect();
         let mut augmented = Vec::new();
         for row in x.chunks_exact(width) {
             augmented.extend_from_slice(row);
             augmented.push(1.0);
         }
         let input = Tensor::from_vec(augmented, (steps, rows, width + 1), &Device::Cpu)?;
-        let reference = gan::generator(&params.detached(), &input, config.lstm_hidden)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let reference =
+            gan::generator(&params.detached(), &input, config.lstm_hidden)?.flatten_all()?.to_vec1::<f32>()?;
         let weights = GeneratorWeights::from_tensors(&config, &params.detached())?;
         let mut out = vec![0.0f32; rows * config.action_dim];
         weights.forward(&x, steps, rows, &mut out)?;

@@ -83,8 +83,7 @@ pub fn exp_f32(x: f32) -> f32 {
     let t = x * LOG2E + ROUND;
     let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
         * r
         + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
@@ -120,11 +119,7 @@ pub fn cell_forward<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
 /// new one) and `h` `[rows, H]` receives the new hidden state.
 pub fn cell_forward_in_place<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hidden: usize) {
     let n = hidden;
-    for ((gr, cr), hr) in gates
-        .chunks_exact(4 * n)
-        .zip(c.chunks_exact_mut(n))
-        .zip(h.chunks_exact_mut(n))
-    {
+    for ((gr, cr), hr) in gates.chunks_exact(4 * n).zip(c.chunks_exact_mut(n)).zip(h.chunks_exact_mut(n)) {
         let (a_i, rest) = gr.split_at(n);
         let (a_f, rest) = rest.split_at(n);
         let (a_g, a_o) = rest.split_at(n);
@@ -145,11 +140,7 @@ pub fn cell_forward_in_place<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hid
 pub fn cell_backward<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
     let h = hidden;
     let one = T::ONE;
-    for ((pr, gyr), gpr) in p
-        .chunks_exact(5 * h)
-        .zip(gy.chunks_exact(2 * h))
-        .zip(gp.chunks_exact_mut(5 * h))
-    {
+    for ((pr, gyr), gpr) in p.chunks_exact(5 * h).zip(gy.chunks_exact(2 * h)).zip(gp.chunks_exact_mut(5 * h)) {
         let (a_i, rest) = pr.split_at(h);
         let (a_f, rest) = rest.split_at(h);
         let (a_g, rest) = rest.split_at(h);
@@ -182,10 +173,7 @@ pub fn cell_backward_vjp<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hid
     let h = hidden;
     let one = T::ONE;
     let two = T::TWO;
-    let rows = p
-        .chunks_exact(5 * h)
-        .zip(gy.chunks_exact(2 * h))
-        .zip(w.chunks_exact(5 * h));
+    let rows = p.chunks_exact(5 * h).zip(gy.chunks_exact(2 * h)).zip(w.chunks_exact(5 * h));
     for (((pr, gyr), wr), outr) in rows.zip(out.chunks_exact_mut(7 * h)) {
         let (a_i, rest) = pr.split_at(h);
         let (a_f, rest) = rest.split_at(h);
@@ -307,10 +295,7 @@ mod tests {
         let minus: Vec<f64> = p.iter().zip(&dir).map(|(a, d)| a - eps * d).collect();
         let fd = (f(&plus) - f(&minus)) / (2.0 * eps);
         let analytic = dot(&gp, &dir);
-        assert!(
-            (fd - analytic).abs() < 1e-8 * (1.0 + analytic.abs()),
-            "fd {fd} vs {analytic}"
-        );
+        assert!((fd - analytic).abs() < 1e-8 * (1.0 + analytic.abs()), "fd {fd} vs {analytic}");
     }
 
     #[test]
@@ -331,11 +316,8 @@ mod tests {
             dot(&gp, &w)
         };
         let eps = 1e-6;
-        let shift = |v: &[f64], d: &[f64], s: f64| -> Vec<f64> {
-            v.iter().zip(d).map(|(a, b)| a + s * b).collect()
-        };
-        let fd = (f(&shift(&p, &dp, eps), &shift(&gy, &dgy, eps))
-            - f(&shift(&p, &dp, -eps), &shift(&gy, &dgy, -eps)))
+        let shift = |v: &[f64], d: &[f64], s: f64| -> Vec<f64> { v.iter().zip(d).map(|(a, b)| a + s * b).collect() };
+        let fd = (f(&shift(&p, &dp, eps), &shift(&gy, &dgy, eps)) - f(&shift(&p, &dp, -eps), &shift(&gy, &dgy, -eps)))
             / (2.0 * eps);
         let mut analytic = 0.0;
         for r in 0..rows {
@@ -343,10 +325,7 @@ mod tests {
             analytic += dot(&o[..5 * h], &dp[r * 5 * h..(r + 1) * 5 * h]);
             analytic += dot(&o[5 * h..], &dgy[r * 2 * h..(r + 1) * 2 * h]);
         }
-        assert!(
-            (fd - analytic).abs() < 1e-8 * (1.0 + analytic.abs()),
-            "fd {fd} vs {analytic}"
-        );
+        assert!((fd - analytic).abs() < 1e-8 * (1.0 + analytic.abs()), "fd {fd} vs {analytic}");
     }
 
     #[test]

@@ -51,44 +51,16 @@ pub fn param_specs(config: &ModelConfig, network: Network) -> Vec<ParamSpec> {
     };
     let p = network.prefix();
     let mut specs = vec![
-        ParamSpec {
-            name: format!("{p}.lstm.weight_ih_l0"),
-            shape: vec![4 * h, lstm_in],
-            fan_in: h,
-        },
-        ParamSpec {
-            name: format!("{p}.lstm.weight_hh_l0"),
-            shape: vec![4 * h, h],
-            fan_in: h,
-        },
-        ParamSpec {
-            name: format!("{p}.lstm.bias_ih_l0"),
-            shape: vec![4 * h],
-            fan_in: h,
-        },
-        ParamSpec {
-            name: format!("{p}.lstm.bias_hh_l0"),
-            shape: vec![4 * h],
-            fan_in: h,
-        },
+        ParamSpec { name: format!("{p}.lstm.weight_ih_l0"), shape: vec![4 * h, lstm_in], fan_in: h },
+        ParamSpec { name: format!("{p}.lstm.weight_hh_l0"), shape: vec![4 * h, h], fan_in: h },
+        ParamSpec { name: format!("{p}.lstm.bias_ih_l0"), shape: vec![4 * h], fan_in: h },
+        ParamSpec { name: format!("{p}.lstm.bias_hh_l0"), shape: vec![4 * h], fan_in: h },
     ];
     let mut d_in = head_in;
     for k in 0..config.fc_layers {
-        let d_out = if k + 1 == config.fc_layers {
-            out
-        } else {
-            config.fc_width
-        };
-        specs.push(ParamSpec {
-            name: format!("{p}.fc{k}.weight"),
-            shape: vec![d_out, d_in],
-            fan_in: d_in,
-        });
-        specs.push(ParamSpec {
-            name: format!("{p}.fc{k}.bias"),
-            shape: vec![d_out],
-            fan_in: d_in,
-        });
+        let d_out = if k + 1 == config.fc_layers { out } else { config.fc_width };
+        specs.push(ParamSpec { name: format!("{p}.fc{k}.weight"), shape: vec![d_out, d_in], fan_in: d_in });
+        specs.push(ParamSpec { name: format!("{p}.fc{k}.bias"), shape: vec![d_out], fan_in: d_in });
         d_in = d_out;
     }
     specs
@@ -105,20 +77,14 @@ pub struct ParamSet {
 
 impl ParamSet {
     /// Draws PyTorch-style initial values `U(-1/sqrt(fan_in), 1/sqrt(fan_in))` from `rng`.
-    pub fn init(
-        config: &ModelConfig,
-        network: Network,
-        dtype: DType,
-        rng: &mut StdRng,
-    ) -> candle_core::Result<Self> {
+    pub fn init(config: &ModelConfig, network: Network, dtype: DType, rng: &mut StdRng) -> candle_core::Result<Self> {
         let specs = param_specs(config, network);
         let mut vars = Vec::with_capacity(specs.len());
         for spec in &specs {
             let bound = 1.0 / (spec.fan_in as f64).sqrt();
             let n: usize = spec.shape.iter().product();
             let values: Vec<f64> = (0..n).map(|_| rng.random_range(-bound..bound)).collect();
-            let t =
-                Tensor::from_vec(values, spec.shape.as_slice(), &Device::Cpu)?.to_dtype(dtype)?;
+            let t = Tensor::from_vec(values, spec.shape.as_slice(), &Device::Cpu)?.to_dtype(dtype)?;
             vars.push(Var::from_tensor(&t)?);
         }
         Ok(Self { specs, vars })
@@ -126,10 +92,7 @@ impl ParamSet {
 
     /// Wraps existing tensors (checked against the specification by the caller).
     pub fn from_tensors(specs: Vec<ParamSpec>, tensors: &[Tensor]) -> candle_core::Result<Self> {
-        let vars = tensors
-            .iter()
-            .map(Var::from_tensor)
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        let vars = tensors.iter().map(Var::from_tensor).collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self { specs, vars })
     }
 
@@ -145,23 +108,12 @@ impl ParamSet {
 
     /// Total number of scalar parameters.
     pub fn num_scalars(&self) -> usize {
-        self.specs
-            .iter()
-            .map(|s| s.shape.iter().product::<usize>())
-            .sum()
+        self.specs.iter().map(|s| s.shape.iter().product::<usize>()).sum()
     }
 
     /// Copies all values out as f32 vectors, in order.
     pub fn to_f32_vecs(&self) -> candle_core::Result<Vec<Vec<f32>>> {
-        self.vars
-            .iter()
-            .map(|v| {
-                v.as_tensor()
-                    .flatten_all()?
-                    .to_dtype(DType::F32)?
-                    .to_vec1::<f32>()
-            })
-            .collect()
+        self.vars.iter().map(|v| v.as_tensor().flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()).collect()
     }
 }
 
@@ -186,20 +138,8 @@ mod tests {
     #[test]
     fn init_is_seeded() {
         let c = ModelConfig::toy();
-        let a = ParamSet::init(
-            &c,
-            Network::Generator,
-            DType::F32,
-            &mut StdRng::seed_from_u64(5),
-        )
-        .unwrap();
-        let b = ParamSet::init(
-            &c,
-            Network::Generator,
-            DType::F32,
-            &mut StdRng::seed_from_u64(5),
-        )
-        .unwrap();
+        let a = ParamSet::init(&c, Network::Generator, DType::F32, &mut StdRng::seed_from_u64(5)).unwrap();
+        let b = ParamSet::init(&c, Network::Generator, DType::F32, &mut StdRng::seed_from_u64(5)).unwrap();
         assert_eq!(a.to_f32_vecs().unwrap(), b.to_f32_vecs().unwrap());
         let bound = 1.0 / (128f32).sqrt();
         assert!(a.to_f32_vecs().unwrap()[0].iter().all(|v| v.abs() <= bound));

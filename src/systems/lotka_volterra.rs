@@ -68,10 +68,7 @@ impl Default for LvSettings {
 impl LvSettings {
     /// The stochastic variant with noise intensity `sigma`.
     pub fn stochastic(sigma: f64) -> Self {
-        Self {
-            process_noise: sigma,
-            ..Self::default()
-        }
+        Self { process_noise: sigma, ..Self::default() }
     }
 
     /// Time between two stored samples.
@@ -81,14 +78,8 @@ impl LvSettings {
 
     /// Checks the settings for values that cannot generate data.
     pub fn validate(&self) -> Result<(), String> {
-        let finite = [
-            self.param_low,
-            self.param_high,
-            self.init_low,
-            self.init_high,
-            self.rk4_step,
-            self.process_noise,
-        ];
+        let finite =
+            [self.param_low, self.param_high, self.init_low, self.init_high, self.rk4_step, self.process_noise];
         if finite.iter().any(|v| !v.is_finite()) {
             return Err("Lotka-Volterra settings must be finite".into());
         }
@@ -125,12 +116,7 @@ impl LvParams {
     /// Draws `a, b, c, d` uniformly from the settings' range.
     pub fn sample(settings: &LvSettings, rng: &mut StdRng) -> Self {
         let mut u = || rng.random_range(settings.param_low..=settings.param_high);
-        Self {
-            a: u(),
-            b: u(),
-            c: u(),
-            d: u(),
-        }
+        Self { a: u(), b: u(), c: u(), d: u() }
     }
 
     /// Right-hand side of the ODE.
@@ -158,21 +144,12 @@ impl LvParams {
 
     /// Advances one stored sample (forward or backward) without noise.
     pub fn advance(&self, settings: &LvSettings, s: [f64; 2], backward: bool) -> [f64; 2] {
-        let h = if backward {
-            -settings.rk4_step
-        } else {
-            settings.rk4_step
-        };
+        let h = if backward { -settings.rk4_step } else { settings.rk4_step };
         (0..settings.subsample).fold(s, |s, _| self.rk4_step(s, h))
     }
 
     /// Advances one stored sample forward with the settings' process noise.
-    pub fn advance_noisy(
-        &self,
-        settings: &LvSettings,
-        mut s: [f64; 2],
-        rng: &mut StdRng,
-    ) -> [f64; 2] {
+    pub fn advance_noisy(&self, settings: &LvSettings, mut s: [f64; 2], rng: &mut StdRng) -> [f64; 2] {
         let h = settings.rk4_step;
         let sigma = settings.process_noise;
         for _ in 0..settings.subsample {
@@ -212,13 +189,7 @@ impl LvTrajectory {
     }
 
     /// As [`Self::sample`] for given parameters and drawn state.
-    pub fn from_state(
-        settings: &LvSettings,
-        params: LvParams,
-        s0: [f64; 2],
-        horizon: usize,
-        rng: &mut StdRng,
-    ) -> Self {
+    pub fn from_state(settings: &LvSettings, params: LvParams, s0: [f64; 2], horizon: usize, rng: &mut StdRng) -> Self {
         let h = settings.history_len;
         let mut back = vec![s0];
         for _ in 1..h {
@@ -237,18 +208,8 @@ impl LvTrajectory {
         } else {
             back
         };
-        let future = Self::continue_from(
-            settings,
-            &params,
-            *history.last().unwrap_or(&s0),
-            horizon,
-            rng,
-        );
-        Self {
-            params,
-            history,
-            future,
-        }
+        let future = Self::continue_from(settings, &params, *history.last().unwrap_or(&s0), horizon, rng);
+        Self { params, history, future }
     }
 
     /// Integrates `horizon` samples forward from `s`.
@@ -273,10 +234,7 @@ impl LvTrajectory {
 
     /// The history as a flat `f32` window `[H, 2]`.
     pub fn history_f32(&self) -> Vec<f32> {
-        self.history
-            .iter()
-            .flat_map(|s| [s[0] as f32, s[1] as f32])
-            .collect()
+        self.history.iter().flat_map(|s| [s[0] as f32, s[1] as f32]).collect()
     }
 }
 
@@ -290,15 +248,9 @@ pub struct LvHeldOut {
 }
 
 fn push_window(data: &mut WindowedDataset, states: &[[f64; 2]], end: usize, h: usize) {
-    let window: Vec<f32> = states[end + 1 - h..=end]
-        .iter()
-        .flat_map(|s| [s[0] as f32, s[1] as f32])
-        .collect();
+    let window: Vec<f32> = states[end + 1 - h..=end].iter().flat_map(|s| [s[0] as f32, s[1] as f32]).collect();
     let (cur, next) = (states[end], states[end + 1]);
-    data.push(
-        &window,
-        &[(next[0] - cur[0]) as f32, (next[1] - cur[1]) as f32],
-    );
+    data.push(&window, &[(next[0] - cur[0]) as f32, (next[1] - cur[1]) as f32]);
 }
 
 /// Training set: `n` drawn systems, one window each, cut at a uniformly drawn
@@ -317,12 +269,7 @@ pub fn training_set(settings: &LvSettings, n: usize, rng: &mut StdRng) -> Window
 
 /// Held-out set: `n` drawn systems with windows ending at the drawn state and
 /// `horizon` future samples (as the PyTorch reference's held-out set).
-pub fn held_out_set(
-    settings: &LvSettings,
-    n: usize,
-    horizon: usize,
-    rng: &mut StdRng,
-) -> LvHeldOut {
+pub fn held_out_set(settings: &LvSettings, n: usize, horizon: usize, rng: &mut StdRng) -> LvHeldOut {
     let h = settings.history_len;
     let mut data = WindowedDataset::new(2, 2, h);
     let mut trajectories = Vec::with_capacity(n);
@@ -418,16 +365,8 @@ mod tests {
             }
         }
         let n = (2 * d.len()) as f64;
-        assert!(
-            (zero / n - 0.38).abs() < 0.03,
-            "zero-action MAE {}",
-            zero / n
-        );
-        assert!(
-            (repeat / n - 0.11).abs() < 0.02,
-            "repeat MAE {}",
-            repeat / n
-        );
+        assert!((zero / n - 0.38).abs() < 0.03, "zero-action MAE {}", zero / n);
+        assert!((repeat / n - 0.11).abs() < 0.02, "repeat MAE {}", repeat / n);
     }
 
     #[test]
@@ -446,48 +385,20 @@ mod tests {
     fn stochastic_variant_spreads_the_next_state() {
         let settings = LvSettings::stochastic(0.2);
         let mut rng = StdRng::seed_from_u64(4);
-        let p = LvParams {
-            a: 4.0,
-            b: 4.0,
-            c: 4.0,
-            d: 4.0,
-        };
-        let next: Vec<f64> = (0..500)
-            .map(|_| p.advance_noisy(&settings, [2.0, 1.0], &mut rng)[0])
-            .collect();
+        let p = LvParams { a: 4.0, b: 4.0, c: 4.0, d: 4.0 };
+        let next: Vec<f64> = (0..500).map(|_| p.advance_noisy(&settings, [2.0, 1.0], &mut rng)[0]).collect();
         let mean = next.iter().sum::<f64>() / 500.0;
         let std = (next.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 499.0).sqrt();
         let det = p.advance(&settings, [2.0, 1.0], false)[0];
         // Relative spread about sigma * sqrt(period) = 0.2 * sqrt(0.05) ~ 4.5 %.
-        assert!(
-            std / det > 0.03 && std / det < 0.06,
-            "relative std {}",
-            std / det
-        );
-        assert!(
-            (mean - det).abs() / det < 0.01,
-            "mean {mean} vs deterministic {det}"
-        );
+        assert!(std / det > 0.03 && std / det < 0.06, "relative std {}", std / det);
+        assert!((mean - det).abs() / det < 0.01, "mean {mean} vs deterministic {det}");
     }
 
     #[test]
     fn settings_validation() {
         assert!(LvSettings::default().validate().is_ok());
-        assert!(
-            LvSettings {
-                rk4_step: -0.1,
-                ..LvSettings::default()
-            }
-            .validate()
-            .is_err()
-        );
-        assert!(
-            LvSettings {
-                param_low: 6.0,
-                ..LvSettings::default()
-            }
-            .validate()
-            .is_err()
-        );
+        assert!(LvSettings { rk4_step: -0.1, ..LvSettings::default() }.validate().is_err());
+        assert!(LvSettings { param_low: 6.0, ..LvSettings::default() }.validate().is_err());
     }
 }

@@ -54,24 +54,17 @@ pub enum SystemError {
 impl SystemSpec {
     /// The spec of a Lotka-Volterra system.
     pub fn lotka_volterra(settings: &lotka_volterra::LvSettings) -> Self {
-        Self {
-            kind: "lotka-volterra".into(),
-            settings: serde_json::to_value(settings).unwrap_or_default(),
-        }
+        Self { kind: "lotka-volterra".into(), settings: serde_json::to_value(settings).unwrap_or_default() }
     }
 }
 
 /// Builds the system a spec describes.
 pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemError> {
-    let invalid = |reason: String| SystemError::InvalidSettings {
-        kind: spec.kind.clone(),
-        reason,
-    };
+    let invalid = |reason: String| SystemError::InvalidSettings { kind: spec.kind.clone(), reason };
     match spec.kind.as_str() {
         "lotka-volterra" => {
             let settings: lotka_volterra::LvSettings =
-                serde_json::from_value(spec.settings.clone())
-                    .map_err(|e| invalid(e.to_string()))?;
+                serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
             settings.validate().map_err(invalid)?;
             Ok(Box::new(lotka_volterra::LotkaVolterra { settings }))
         }

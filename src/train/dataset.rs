@@ -25,22 +25,12 @@ pub struct WindowedDataset {
 impl WindowedDataset {
     /// An empty dataset with the given sizes.
     pub fn new(state_dim: usize, action_dim: usize, history_len: usize) -> Self {
-        Self {
-            state_dim,
-            action_dim,
-            history_len,
-            histories: Vec::new(),
-            actions: Vec::new(),
-        }
+        Self { state_dim, action_dim, history_len, histories: Vec::new(), actions: Vec::new() }
     }
 
     /// Number of examples.
     pub fn len(&self) -> usize {
-        if self.action_dim == 0 {
-            0
-        } else {
-            self.actions.len() / self.action_dim
-        }
+        if self.action_dim == 0 { 0 } else { self.actions.len() / self.action_dim }
     }
 
     /// True when there are no examples.

@@ -64,20 +64,13 @@ pub fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
-fn losses(
-    d_real: &Tensor,
-    d_fake_for_d: &Tensor,
-    d_fake_for_g: &Tensor,
-) -> candle_core::Result<(Tensor, Tensor)> {
+fn losses(d_real: &Tensor, d_fake_for_d: &Tensor, d_fake_for_g: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
     let loss_d = (softplus(&d_real.neg()?)?.mean_all()? + softplus(d_fake_for_d)?.mean_all()?)?;
     let loss_g = softplus(&d_fake_for_g.neg()?)?.mean_all()?;
     Ok((loss_d, loss_g))
 }
 
-fn grads_of(
-    store: &candle_core::backprop::GradStore,
-    vars: &[Var],
-) -> candle_core::Result<Vec<Tensor>> {
+fn grads_of(store: &candle_core::backprop::GradStore, vars: &[Var]) -> candle_core::Result<Vec<Tensor>> {
     vars.iter()
         .map(|v| match store.get(v.as_tensor()) {
             Some(g) => Ok(g.clone()),
@@ -88,10 +81,7 @@ fn grads_of(
 }
 
 fn sum_sq(ts: &[Tensor]) -> candle_core::Result<Tensor> {
-    let parts = ts
-        .iter()
-        .map(|t| t.sqr()?.sum_all())
-        .collect::<candle_core::Result<Vec<_>>>()?;
+    let parts = ts.iter().map(|t| t.sqr()?.sum_all()).collect::<candle_core::Result<Vec<_>>>()?;
     Tensor::stack(&parts, 0)?.sum_all()
 }
 
@@ -122,11 +112,7 @@ pub fn simultaneous_gradients(
         &Tensor::cat(&[&batch.real_actions, &fake.detach()], 0)?,
     )?;
     let logits_g = gan::discriminator_head(&discriminator.detached(), &enc.detach(), &fake)?;
-    let (loss_d, loss_g) = losses(
-        &logits_d.narrow(0, 0, b)?,
-        &logits_d.narrow(0, b, b)?,
-        &logits_g,
-    )?;
+    let (loss_d, loss_g) = losses(&logits_d.narrow(0, 0, b)?, &logits_d.narrow(0, b, b)?, &logits_g)?;
     let store = (&loss_d + &loss_g)?.backward()?;
     let v_disc = detach_all(&grads_of(&store, &discriminator.vars)?);
     let v_gen = detach_all(&grads_of(&store, &generator.vars)?);
@@ -206,10 +192,7 @@ pub(crate) mod tests {
     use rand::{Rng, SeedableRng, rngs::StdRng};
 
     /// A small random G/D pair and batch in the given dtype.
-    pub(crate) fn tiny_problem(
-        dtype: DType,
-        seed: u64,
-    ) -> (ModelConfig, ParamSet, ParamSet, GanBatch) {
+    pub(crate) fn tiny_problem(dtype: DType, seed: u64) -> (ModelConfig, ParamSet, ParamSet, GanBatch) {
         let config = ModelConfig {
             state_dim: 2,
             action_dim: 2,
@@ -222,80 +205,34 @@ pub(crate) mod tests {
         };
         let mut rng = StdRng::seed_from_u64(seed);
         let generator = ParamSet::init(&config, Network::Generator, dtype, &mut rng).unwrap();
-        let discriminator =
-            ParamSet::init(&config, Network::Discriminator, dtype, &mut rng).unwrap();
+        let discriminator = ParamSet::init(&config, Network::Discriminator, dtype, &mut rng).unwrap();
         let (t, b) = (config.history_len, 5);
         let mut data = |width: usize| {
             let v: Vec<f64> = (0..t * b * width)
-                .map(|i| {
-                    if i % width == width - 1 {
-                        1.0
-                    } else {
-                        rng.random_range(-1.5..1.5)
-                    }
-                })
+                .map(|i| if i % width == width - 1 { 1.0 } else { rng.random_range(-1.5..1.5) })
                 .collect();
-            Tensor::from_vec(v, (t, b, width), &Device::Cpu)
-                .unwrap()
-                .to_dtype(dtype)
-                .unwrap()
+            Tensor::from_vec(v, (t, b, width), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
         };
         let gen_inputs = data(config.generator_input_dim() + 1);
         let disc_inputs = data(config.state_dim + 1);
-        let real: Vec<f64> = (0..b * config.action_dim)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let real_actions = Tensor::from_vec(real, (b, config.action_dim), &Device::Cpu)
-            .unwrap()
-            .to_dtype(dtype)
-            .unwrap();
-        (
-            config,
-            generator,
-            discriminator,
-            GanBatch {
-                gen_inputs,
-                disc_inputs,
-                real_actions,
-            },
-        )
+        let real: Vec<f64> = (0..b * config.action_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let real_actions =
+            Tensor::from_vec(real, (b, config.action_dim), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+        (config, generator, discriminator, GanBatch { gen_inputs, disc_inputs, real_actions })
     }
 
     /// `R(x) = ½‖v(x)‖²` from first-order gradients only.
-    fn reg_value(
-        generator: &ParamSet,
-        discriminator: &ParamSet,
-        batch: &GanBatch,
-        hidden: usize,
-    ) -> f64 {
-        simultaneous_gradients(generator, discriminator, batch, hidden)
-            .unwrap()
-            .grad_norm_sq
-            * 0.5
+    fn reg_value(generator: &ParamSet, discriminator: &ParamSet, batch: &GanBatch, hidden: usize) -> f64 {
+        simultaneous_gradients(generator, discriminator, batch, hidden).unwrap().grad_norm_sq * 0.5
     }
 
     fn shifted(set: &ParamSet, dir: &[Tensor], eps: f64) -> ParamSet {
-        let ts: Vec<Tensor> = set
-            .tensors()
-            .iter()
-            .zip(dir)
-            .map(|(p, d)| (p + (d * eps).unwrap()).unwrap())
-            .collect();
+        let ts: Vec<Tensor> = set.tensors().iter().zip(dir).map(|(p, d)| (p + (d * eps).unwrap()).unwrap()).collect();
         ParamSet::from_tensors(set.specs.clone(), &ts).unwrap()
     }
 
     fn dot(a: &[Tensor], b: &[Tensor]) -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| {
-                (x * y)
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f64>()
-                    .unwrap()
-            })
-            .sum()
+        a.iter().zip(b).map(|(x, y)| (x * y).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()).sum()
     }
 
     /// Relative error of the double-backprop `∇R` against an f64 central finite
@@ -318,18 +255,8 @@ pub(crate) mod tests {
         let u_gen = random_like(&generator.tensors());
         let u_disc = random_like(&discriminator.tensors());
         let eps = 1e-7;
-        let plus = reg_value(
-            &shifted(&generator, &u_gen, eps),
-            &shifted(&discriminator, &u_disc, eps),
-            &batch,
-            h,
-        );
-        let minus = reg_value(
-            &shifted(&generator, &u_gen, -eps),
-            &shifted(&discriminator, &u_disc, -eps),
-            &batch,
-            h,
-        );
+        let plus = reg_value(&shifted(&generator, &u_gen, eps), &shifted(&discriminator, &u_disc, eps), &batch, h);
+        let minus = reg_value(&shifted(&generator, &u_gen, -eps), &shifted(&discriminator, &u_disc, -eps), &batch, h);
         let fd = (plus - minus) / (2.0 * eps);
         let analytic = dot(&terms.h_gen, &u_gen) + dot(&terms.h_disc, &u_disc);
         ((fd - analytic) / analytic).abs()
@@ -346,25 +273,11 @@ pub(crate) mod tests {
     #[test]
     fn plain_and_consensus_agree_on_first_order_terms() {
         let (config, generator, discriminator, batch) = tiny_problem(DType::F64, 9);
-        let plain =
-            simultaneous_gradients(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
-        let terms =
-            consensus_terms(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
+        let plain = simultaneous_gradients(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
+        let terms = consensus_terms(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
         assert!((plain.loss_d - terms.losses.0).abs() < 1e-12);
-        for (a, b) in plain
-            .generator
-            .iter()
-            .chain(&plain.discriminator)
-            .zip(terms.v_gen.iter().chain(&terms.v_disc))
-        {
-            let diff = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f64>()
-                .unwrap();
+        for (a, b) in plain.generator.iter().chain(&plain.discriminator).zip(terms.v_gen.iter().chain(&terms.v_disc)) {
+            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
             assert!(diff < 1e-12, "first-order gradients differ by {diff}");
         }
     }
@@ -377,29 +290,13 @@ pub(crate) mod tests {
         let t32 = consensus_terms(&gen32, &disc32, &batch32, config.lstm_hidden).unwrap();
         let flat = |ts: &[Tensor]| -> Vec<f64> {
             ts.iter()
-                .flat_map(|t| {
-                    t.to_dtype(DType::F64)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f64>()
-                        .unwrap()
-                })
+                .flat_map(|t| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap())
                 .collect()
         };
         let (a, b) = (flat(&t64.h_gen), flat(&t32.h_gen));
-        let num: f64 = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let num: f64 = a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
         let den: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
-        assert!(
-            num / den < 1e-4,
-            "f32 vs f64 relative difference {}",
-            num / den
-        );
+        assert!(num / den < 1e-4, "f32 vs f64 relative difference {}", num / den);
     }
 
     #[test]

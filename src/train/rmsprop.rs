@@ -28,9 +28,7 @@ impl std::str::FromStr for RmsPropKind {
         match s {
             "tf1" => Ok(Self::Tf1),
             "torch" => Ok(Self::Torch),
-            other => Err(format!(
-                "unknown optimiser '{other}' (expected tf1 or torch)"
-            )),
+            other => Err(format!("unknown optimiser '{other}' (expected tf1 or torch)")),
         }
     }
 }
@@ -52,18 +50,8 @@ impl RmsPropConfig {
     /// The defaults of the given semantics with learning rate `lr`.
     pub fn new(kind: RmsPropKind, learning_rate: f32) -> Self {
         match kind {
-            RmsPropKind::Tf1 => Self {
-                kind,
-                learning_rate,
-                decay: 0.9,
-                epsilon: 1e-10,
-            },
-            RmsPropKind::Torch => Self {
-                kind,
-                learning_rate,
-                decay: 0.99,
-                epsilon: 1e-8,
-            },
+            RmsPropKind::Tf1 => Self { kind, learning_rate, decay: 0.9, epsilon: 1e-10 },
+            RmsPropKind::Torch => Self { kind, learning_rate, decay: 0.99, epsilon: 1e-8 },
         }
     }
 
@@ -88,20 +76,12 @@ impl RmsProp {
     /// Fresh state for parameters of the given sizes.
     pub fn new(config: RmsPropConfig, sizes: &[usize]) -> Self {
         let init = config.initial_mean_square();
-        Self {
-            config,
-            slots: sizes.iter().map(|&n| vec![init; n]).collect(),
-        }
+        Self { config, slots: sizes.iter().map(|&n| vec![init; n]).collect() }
     }
 
     /// Descends along `directions` (same layout as `params`), updating `params` in place.
     pub fn step(&mut self, params: &mut [Vec<f32>], directions: &[Vec<f32>]) {
-        let RmsPropConfig {
-            kind,
-            learning_rate: lr,
-            decay,
-            epsilon,
-        } = self.config;
+        let RmsPropConfig { kind, learning_rate: lr, decay, epsilon } = self.config;
         for ((p, g), ms) in params.iter_mut().zip(directions).zip(self.slots.iter_mut()) {
             for ((p, &g), ms) in p.iter_mut().zip(g).zip(ms.iter_mut()) {
                 *ms = decay * *ms + (1.0 - decay) * g * g;

@@ -42,17 +42,9 @@ pub fn check_double_backprop() -> Result<(), SelfTestError> {
     let x = Var::from_tensor(&Tensor::new(&values, &dev)?)?;
     let xt = x.as_tensor();
     let f = ((xt * xt)?.mul(xt)?.sum_all()? / 3.0)?;
-    let g = f
-        .backward()?
-        .get(x.as_tensor())
-        .cloned()
-        .ok_or(candle_core::Error::Msg("no gradient".into()))?;
+    let g = f.backward()?.get(x.as_tensor()).cloned().ok_or(candle_core::Error::Msg("no gradient".into()))?;
     let reg = (g.sqr()?.sum_all()? * 0.5)?;
-    let h = reg
-        .backward()?
-        .get(x.as_tensor())
-        .cloned()
-        .ok_or(candle_core::Error::Msg("no gradient".into()))?;
+    let h = reg.backward()?.get(x.as_tensor()).cloned().ok_or(candle_core::Error::Msg("no gradient".into()))?;
     let h = h.to_dtype(DType::F64)?.to_vec1::<f64>()?;
     let mut worst: f64 = 0.0;
     for (hv, xv) in h.iter().zip(values) {
@@ -60,17 +52,11 @@ pub fn check_double_backprop() -> Result<(), SelfTestError> {
         worst = worst.max((hv - exact).abs() / exact.abs().max(1e-12));
     }
     if worst > 1e-9 {
-        return Err(SelfTestError::WrongSecondDerivative {
-            case: "polynomial",
-            relative_error: worst,
-        });
+        return Err(SelfTestError::WrongSecondDerivative { case: "polynomial", relative_error: worst });
     }
     let cell_error = cell_second_derivative_error()?;
     if cell_error > 1e-6 {
-        return Err(SelfTestError::WrongSecondDerivative {
-            case: "fused LSTM cell",
-            relative_error: cell_error,
-        });
+        return Err(SelfTestError::WrongSecondDerivative { case: "fused LSTM cell", relative_error: cell_error });
     }
     Ok(())
 }
@@ -88,31 +74,18 @@ fn cell_second_derivative_error() -> candle_core::Result<f64> {
         let var = Var::from_tensor(&Tensor::from_vec(p.to_vec(), (1, 10), &dev)?)?;
         let y = lstm_cell(var.as_tensor(), hidden)?;
         let f = ((&y * &y)? * &w)?.sum_all()?;
-        let g = f
-            .backward()?
-            .get(var.as_tensor())
-            .cloned()
-            .ok_or(candle_core::Error::Msg("no gradient".into()))?;
+        let g = f.backward()?.get(var.as_tensor()).cloned().ok_or(candle_core::Error::Msg("no gradient".into()))?;
         let reg = (g.sqr()?.sum_all()? * 0.5)?;
         let value = reg.to_scalar::<f64>()?;
         if !second {
             return Ok((value, Vec::new()));
         }
-        let h = reg
-            .backward()?
-            .get(var.as_tensor())
-            .cloned()
-            .ok_or(candle_core::Error::Msg("no gradient".into()))?;
+        let h = reg.backward()?.get(var.as_tensor()).cloned().ok_or(candle_core::Error::Msg("no gradient".into()))?;
         Ok((value, h.flatten_all()?.to_vec1::<f64>()?))
     };
     let (_, h) = reg_and_grad(&p0, true)?;
     let eps = 1e-6;
-    let at = |s: f64| {
-        p0.iter()
-            .zip(&dir)
-            .map(|(p, d)| p + s * d)
-            .collect::<Vec<_>>()
-    };
+    let at = |s: f64| p0.iter().zip(&dir).map(|(p, d)| p + s * d).collect::<Vec<_>>();
     let fd = (reg_and_grad(&at(eps), false)?.0 - reg_and_grad(&at(-eps), false)?.0) / (2.0 * eps);
     let analytic: f64 = h.iter().zip(&dir).map(|(a, b)| a * b).sum();
     Ok(((fd - analytic) / analytic.abs().max(1e-12)).abs())
@@ -135,31 +108,20 @@ mod tests {
         const CHILD: &str = "GANTRACK_SELFTEST_CHILD";
         if std::env::var_os(CHILD).is_some() {
             let selftest_failed = check_double_backprop().is_err();
-            let consensus_error =
-                crate::train::gan_step::tests::consensus_gradient_relative_error(1);
-            println!(
-                "child: selftest_failed={selftest_failed} consensus_relative_error={consensus_error:e}"
-            );
+            let consensus_error = crate::train::gan_step::tests::consensus_gradient_relative_error(1);
+            println!("child: selftest_failed={selftest_failed} consensus_relative_error={consensus_error:e}");
             let detected = selftest_failed && consensus_error > 1e-3;
             std::process::exit(if detected { 0 } else { 3 });
         }
         let exe = std::env::current_exe().unwrap();
         let out = std::process::Command::new(exe)
-            .args([
-                "--exact",
-                "train::selftest::tests::fails_without_the_flag",
-                "--nocapture",
-                "--test-threads=1",
-            ])
+            .args(["--exact", "train::selftest::tests::fails_without_the_flag", "--nocapture", "--test-threads=1"])
             .env(CHILD, "1")
             .env_remove(DOUBLE_BACKPROP_FLAG)
             .output()
             .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "without the flag the wrong derivative went undetected:\n{stdout}"
-        );
+        assert!(out.status.success(), "without the flag the wrong derivative went undetected:\n{stdout}");
         assert!(stdout.contains("selftest_failed=true"), "{stdout}");
     }
 }
