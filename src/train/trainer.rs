@@ -186,6 +186,23 @@ struct CheckpointMeta {
     elapsed_s: f64,
     history: Vec<EvalRecord>,
     crate_version: String,
+    /// Iteration and held-out MAE of the best snapshot (its tensors are `best.*`).
+    #[serde(default)]
+    best: Option<(u64, f64)>,
+}
+
+/// The weights with the lowest held-out MAE seen so far (model selection on the
+/// validation set; report test numbers on a separate set).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BestSnapshot {
+    /// Iteration of the snapshot.
+    pub iteration: u64,
+    /// Its held-out MAE.
+    pub heldout_mae: f64,
+    /// Generator values, parameter order.
+    pub generator: Vec<Vec<f32>>,
+    /// Discriminator values.
+    pub discriminator: Vec<Vec<f32>>,
 }
 
 /// A training run in memory.
@@ -205,6 +222,7 @@ pub struct Trainer {
     history: Vec<EvalRecord>,
     last_stats: Option<StepStats>,
     last_checkpoint: u64,
+    best: Option<BestSnapshot>,
 }
 
 /// Mixes a seed and a counter into an independent RNG seed (SplitMix64).
@@ -293,6 +311,7 @@ impl Trainer {
             history: Vec::new(),
             last_stats: None,
             last_checkpoint: 0,
+            best: None,
         })
     }
 
@@ -360,6 +379,24 @@ impl Trainer {
             discriminator,
             Some((gen_slots, disc_slots)),
         )?;
+        if let Some((iteration, heldout_mae)) = meta.best {
+            let load = |network: Network| -> Result<Vec<Vec<f32>>, TrainError> {
+                param_specs(config, network)
+                    .iter()
+                    .map(|spec| {
+                        let name = format!("best.{}", spec.name);
+                        let t = file.tensors.get(&name).ok_or_else(|| mismatch(format!("missing tensor '{name}'")))?;
+                        Ok(t.values.clone())
+                    })
+                    .collect()
+            };
+            trainer.best = Some(BestSnapshot {
+                iteration,
+                heldout_mae,
+                generator: load(Network::Generator)?,
+                discriminator: load(Network::Discriminator)?,
+            });
+        }
         trainer.iteration = meta.iteration;
         trainer.elapsed_before = meta.elapsed_s;
         trainer.history = meta.history;
@@ -522,6 +559,14 @@ impl Trainer {
             elapsed_s: self.elapsed_before + started.elapsed().as_secs_f64(),
         };
         self.history.push(r.clone());
+        if self.best.as_ref().is_none_or(|b| heldout_mae < b.heldout_mae) {
+            self.best = Some(BestSnapshot {
+                iteration: self.iteration,
+                heldout_mae,
+                generator: self.gen_values.clone(),
+                discriminator: self.disc_values.clone(),
+            });
+        }
         Ok(r)
     }
 
@@ -540,6 +585,16 @@ impl Trainer {
                 );
             }
         }
+        if let Some(best) = &self.best {
+            for (set, values) in [(&self.generator, &best.generator), (&self.discriminator, &best.discriminator)] {
+                for (spec, v) in set.specs.iter().zip(values) {
+                    tensors.insert(
+                        format!("best.{}", spec.name),
+                        NamedTensor { shape: spec.shape.clone(), values: v.clone() },
+                    );
+                }
+            }
+        }
         let meta = CheckpointMeta {
             config: self.config.clone(),
             settings: self.settings.clone(),
@@ -549,6 +604,7 @@ impl Trainer {
             elapsed_s,
             history: self.history.clone(),
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
+            best: self.best.as_ref().map(|b| (b.iteration, b.heldout_mae)),
         };
         let text = serde_json::to_string(&meta).map_err(|e| TrainError::InvalidData(e.to_string()))?;
         let path = run_dir.join(CHECKPOINT_FILE);
@@ -607,6 +663,29 @@ impl Trainer {
     /// Total wall-clock seconds of training (across resumes) at the last evaluation.
     pub fn elapsed_s(&self) -> f64 {
         self.history.last().map_or(self.elapsed_before, |r| r.elapsed_s)
+    }
+
+    /// The best snapshot by held-out MAE, if any evaluation ran.
+    pub fn best(&self) -> Option<&BestSnapshot> {
+        self.best.as_ref()
+    }
+
+    /// Parameter sets holding the given values (e.g. of [`Self::best`]).
+    pub fn param_sets_from(
+        &self,
+        generator: &[Vec<f32>],
+        discriminator: &[Vec<f32>],
+    ) -> Result<(ParamSet, ParamSet), TrainError> {
+        let build = |set: &ParamSet, values: &[Vec<f32>]| -> Result<ParamSet, TrainError> {
+            let ts = set
+                .specs
+                .iter()
+                .zip(values)
+                .map(|(s, v)| Tensor::from_slice(v, s.shape.as_slice(), &Device::Cpu))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(ParamSet::from_tensors(set.specs.clone(), &ts)?)
+        };
+        Ok((build(&self.generator, generator)?, build(&self.discriminator, discriminator)?))
     }
 
     /// The model configuration.
@@ -682,6 +761,8 @@ mod tests {
 
             assert_eq!(weights(&full), weights(&resumed), "gamma {gamma}: weights differ");
             assert_eq!(full.opt_gen.slots, resumed.opt_gen.slots);
+            let best = |t: &Trainer| t.best().map(|b| (b.iteration, b.generator.clone(), b.discriminator.clone()));
+            assert!(best(&full) == best(&resumed), "best snapshots differ");
             // The history before the checkpoint went through JSON, whose float
             // parsing may differ in the last bit; the weights above are exact.
             assert_eq!(full.history().len(), resumed.history().len());
