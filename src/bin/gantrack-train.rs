@@ -1,1 +1,291 @@
-fn main() {}
+//! `gantrack-train`: the offline trainer. Parses arguments and calls the library.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use gantrack::config::{ModelConfig, NoiseKind};
+use gantrack::systems::SystemSpec;
+use gantrack::systems::lotka_volterra::LvSettings;
+use gantrack::train::job::{JobData, LvDataSizes, Snapshot, export, lotka_volterra_data};
+use gantrack::train::rmsprop::{RmsPropConfig, RmsPropKind};
+use gantrack::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
+use gantrack::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
+
+#[derive(Parser)]
+#[command(
+    name = "gantrack-train",
+    version,
+    about = "Train gantrack's conditional GAN and reproduce the paper's studies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train (or resume) a model and optionally export it as a model directory.
+    Train(TrainArgs),
+    /// Export a run's checkpoint as a model directory.
+    Export(ExportArgs),
+    /// Check that candle's second derivatives are exact in this process.
+    Selftest,
+}
+
+#[derive(Args)]
+struct DataArgs {
+    /// System to train on.
+    #[arg(long, default_value = "lotka-volterra", value_parser = ["lotka-volterra"])]
+    system: String,
+    /// Multiplicative process noise σ of the Lotka-Volterra system (0 = deterministic).
+    #[arg(long, default_value_t = 0.0)]
+    process_noise: f64,
+    /// Training examples.
+    #[arg(long, default_value_t = 50_000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    train_examples: u64,
+    /// Validation examples (model selection).
+    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    validation_examples: u64,
+    /// Test examples (reported metrics).
+    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    test_examples: u64,
+    /// Seed of data, initial weights, batches and noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Run directory (checkpoint and evaluation log).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Continue the run in --run-dir from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Total iterations.
+    #[arg(long, default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    iterations: u64,
+    /// Consensus coefficient γ (0 = plain simultaneous gradient descent).
+    #[arg(long, default_value_t = 0.33)]
+    gamma: f64,
+    /// RMSProp learning rate.
+    #[arg(long, default_value_t = 0.01)]
+    lr: f32,
+    /// RMSProp semantics: tf1 (default) or torch.
+    #[arg(long, default_value = "tf1")]
+    optimizer: RmsPropKind,
+    /// Batch size.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=65_536))]
+    batch_size: u64,
+    /// Noise dimension per step.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    noise_dim: u64,
+    /// Noise distribution: normal or uniform.
+    #[arg(long, default_value = "normal", value_parser = ["normal", "uniform"])]
+    noise: String,
+    /// Evaluate on the validation set every N iterations.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+    eval_every: u64,
+    /// Write a checkpoint every N iterations.
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
+    /// After training, export the model directory here.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// Which weights to export.
+    #[arg(long, default_value = "best", value_parser = ["best", "last"])]
+    snapshot: String,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// Data options of the run (only the test set is rebuilt, for the card's metrics).
+    #[command(flatten)]
+    data: DataArgs,
+    /// Run directory to export from.
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Output model directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Which weights to export.
+    #[arg(long, default_value = "best", value_parser = ["best", "last"])]
+    snapshot: String,
+}
+
+/// A progress bar with iteration, losses, validation MAE and ETA.
+struct Progress {
+    bar: ProgressBar,
+    last_mae: Option<f64>,
+}
+
+impl Progress {
+    fn new(total: u64, done: u64, quiet: bool) -> Self {
+        let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+        let style = ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
+        bar.set_style(style);
+        bar.set_position(done);
+        Self { bar, last_mae: None }
+    }
+}
+
+impl TrainObserver for Progress {
+    fn on_step(&mut self, s: &StepStats) {
+        self.bar.set_position(s.iteration);
+        if s.iteration.is_multiple_of(10) {
+            let mae = self.last_mae.map_or("-".to_string(), |m| format!("{m:.4}"));
+            self.bar.set_message(format!(
+                "L_D {:.3}  L_G {:.3}  |v|² {:.2e}  val MAE {mae}",
+                s.loss_d, s.loss_g, s.grad_norm_sq
+            ));
+        }
+    }
+
+    fn on_eval(&mut self, r: &EvalRecord) {
+        self.last_mae = Some(r.heldout_mae);
+        if self.bar.is_hidden() {
+            println!(
+                "it {:>7}  val MAE {:.4}  mean-of-draws {:.4}  spread {:.4}  L_D {}  L_G {}  {:.0}s",
+                r.iteration,
+                r.heldout_mae,
+                r.heldout_mae_of_mean,
+                r.sample_std,
+                r.loss_d.map_or("-".into(), |v| format!("{v:.3}")),
+                r.loss_g.map_or("-".into(), |v| format!("{v:.3}")),
+                r.elapsed_s
+            );
+        }
+    }
+}
+
+fn job_data(d: &DataArgs) -> Result<(JobData, SystemSpec)> {
+    if !(d.process_noise >= 0.0 && d.process_noise.is_finite()) {
+        bail!("--process-noise must be a non-negative number, got {}", d.process_noise);
+    }
+    let lv = LvSettings { process_noise: d.process_noise, ..LvSettings::default() };
+    lv.validate().map_err(anyhow::Error::msg)?;
+    let sizes = LvDataSizes {
+        train: d.train_examples as usize,
+        validation: d.validation_examples as usize,
+        test: d.test_examples as usize,
+    };
+    Ok((lotka_volterra_data(&lv, sizes, d.seed), SystemSpec::lotka_volterra(&lv)))
+}
+
+fn model_config(noise_dim: u64, noise: &str) -> ModelConfig {
+    let kind = if noise == "uniform" { NoiseKind::Uniform } else { NoiseKind::Normal };
+    ModelConfig { noise_dim: noise_dim as usize, noise: kind, ..ModelConfig::toy() }
+}
+
+fn ensure_writable_dir(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create directory {}", dir.display()))?;
+    let probe = dir.join(".gantrack-write-probe");
+    std::fs::write(&probe, b"").with_context(|| format!("directory {} is not writable", dir.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
+fn snapshot(s: &str) -> Snapshot {
+    if s == "last" { Snapshot::Last } else { Snapshot::Best }
+}
+
+fn check_training_numbers(gamma: f64, lr: f32) -> Result<()> {
+    if !(gamma >= 0.0 && gamma.is_finite()) {
+        bail!("--gamma must be a non-negative number, got {gamma}");
+    }
+    if !(lr > 0.0 && lr.is_finite()) {
+        bail!("--lr must be a positive number, got {lr}");
+    }
+    Ok(())
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    check_training_numbers(args.gamma, args.lr)?;
+    ensure_writable_dir(&args.run_dir)?;
+    if let Some(out) = &args.export {
+        ensure_writable_dir(out)?;
+    }
+    let (data, system) = job_data(&args.data)?;
+    let config = model_config(args.noise_dim, &args.noise);
+    let settings = TrainSettings {
+        iterations: args.iterations,
+        batch_size: args.batch_size as usize,
+        optimizer: RmsPropConfig::new(args.optimizer, args.lr),
+        gamma: args.gamma,
+        seed: args.data.seed,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        eval_draws: 8,
+    };
+    let mut trainer = if args.resume {
+        Trainer::resume(&args.run_dir, &config, &settings, &system)
+            .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    } else {
+        Trainer::new(config, settings, system, &data.train)?
+    };
+    tracing::info!(iteration = trainer.iteration(), run_dir = %args.run_dir.display(), "training");
+    let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
+    let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);
+    progress.bar.finish();
+    result?;
+    if let Some(out) = &args.export {
+        let card = export(&trainer, snapshot(&args.snapshot), &data, "lotka-volterra", Vec::new(), out)?;
+        println!(
+            "exported {} (test MAE {:.4})",
+            out.display(),
+            card.metrics.get("test_mae").copied().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
+
+fn export_cmd(args: ExportArgs) -> Result<()> {
+    ensure_writable_dir(&args.out)?;
+    let (data, system) = job_data(&args.data)?;
+    let trainer =
+        Trainer::open(&args.run_dir).with_context(|| format!("cannot read the run in {}", args.run_dir.display()))?;
+    if trainer.system() != &system {
+        bail!(
+            "the run in {} was trained on {} with other settings than the data options given here",
+            args.run_dir.display(),
+            trainer.system().kind
+        );
+    }
+    let card = export(&trainer, snapshot(&args.snapshot), &data, "lotka-volterra", Vec::new(), &args.out)?;
+    println!(
+        "exported {} (test MAE {:.4})",
+        args.out.display(),
+        card.metrics.get("test_mae").copied().unwrap_or(f64::NAN)
+    );
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    // SAFETY: called first thing in main, before any other thread exists, so no
+    // concurrent reader of the environment can observe the change.
+    unsafe {
+        std::env::set_var(DOUBLE_BACKPROP_FLAG, "1");
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            std::env::set_var("RAYON_NUM_THREADS", "1");
+        }
+    }
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).init();
+    match Cli::parse().command {
+        Command::Train(args) => train(args),
+        Command::Export(args) => export_cmd(args),
+        Command::Selftest => {
+            selftest::check_double_backprop()?;
+            println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");
+            Ok(())
+        }
+    }
+}

@@ -30,7 +30,7 @@ impl WindowedDataset {
 
     /// Number of examples.
     pub fn len(&self) -> usize {
-        if self.action_dim == 0 { 0 } else { self.actions.len() / self.action_dim }
+        self.actions.len().checked_div(self.action_dim).unwrap_or(0)
     }
 
     /// True when there are no examples.

@@ -205,6 +205,9 @@ pub struct BestSnapshot {
     pub discriminator: Vec<Vec<f32>>,
 }
 
+/// Mean-square slots of the generator's and the discriminator's optimiser.
+type OptimizerSlots = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+
 /// A training run in memory.
 pub struct Trainer {
     config: ModelConfig,
@@ -256,6 +259,42 @@ fn check_data(config: &ModelConfig, data: &WindowedDataset, what: &str) -> Resul
     Ok(())
 }
 
+/// Held-out error of a predictor: `(MAE of one draw, MAE of the mean of
+/// `draws` draws, mean standard deviation of the draws)`, averaged over examples
+/// and action components, in physical units. The noise comes from a fixed seed,
+/// so successive evaluations of a run are comparable.
+pub fn evaluate_predictor(
+    predictor: &Predictor,
+    held_out: &WindowedDataset,
+    draws: usize,
+    seed: u64,
+) -> Result<(f64, f64, f64), TrainError> {
+    let n = held_out.len();
+    let a = held_out.action_dim;
+    let draws = draws.max(1);
+    let mut rng = StdRng::seed_from_u64(mix_seed(seed, u64::MAX - 1));
+    let mut samples = vec![0.0f32; draws * n * a];
+    for d in 0..draws {
+        predictor.sample_actions(&held_out.histories, n, &mut rng, &mut samples[d * n * a..(d + 1) * n * a])?;
+    }
+    let (mut mae, mut mae_mean, mut spread) = (0.0f64, 0.0f64, 0.0f64);
+    let mut vals = vec![0.0f64; draws];
+    for i in 0..n * a {
+        let truth = held_out.actions[i] as f64;
+        for (d, v) in vals.iter_mut().enumerate() {
+            *v = samples[d * n * a + i] as f64;
+        }
+        let mean = vals.iter().sum::<f64>() / draws as f64;
+        mae += (vals[0] - truth).abs();
+        mae_mean += (mean - truth).abs();
+        if draws > 1 {
+            spread += (vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (draws - 1) as f64).sqrt();
+        }
+    }
+    let m = (n * a).max(1) as f64;
+    Ok((mae / m, mae_mean / m, spread / m))
+}
+
 impl Trainer {
     /// A fresh run: weights from the seeded RNG, normalisation from `train`.
     pub fn new(
@@ -284,7 +323,7 @@ impl Trainer {
         system: SystemSpec,
         generator: ParamSet,
         discriminator: ParamSet,
-        slots: Option<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+        slots: Option<OptimizerSlots>,
     ) -> Result<Self, TrainError> {
         let gen_values = generator.to_f32_vecs()?;
         let disc_values = discriminator.to_f32_vecs()?;
@@ -324,6 +363,32 @@ impl Trainer {
         system: &SystemSpec,
     ) -> Result<Self, TrainError> {
         settings.validate()?;
+        let mut trainer = Self::open(run_dir)?;
+        let mismatch = |reason: String| TrainError::CheckpointMismatch {
+            path: run_dir.join(CHECKPOINT_FILE).display().to_string(),
+            reason,
+        };
+        if &trainer.config != config {
+            return Err(mismatch("model configuration differs".into()));
+        }
+        if &trainer.system != system {
+            return Err(mismatch(format!("system differs ({} vs {})", trainer.system.kind, system.kind)));
+        }
+        let same_except_iterations =
+            TrainSettings { iterations: settings.iterations, ..trainer.settings.clone() } == *settings;
+        if !same_except_iterations {
+            return Err(mismatch("training settings differ (only --iterations may change on resume)".into()));
+        }
+        if settings.gamma > 0.0 {
+            selftest::check_double_backprop()?;
+        }
+        trainer.settings.iterations = settings.iterations;
+        Ok(trainer)
+    }
+
+    /// Opens `run_dir`'s checkpoint with the configuration, system and settings
+    /// stored in it (for export and inspection; use [`Self::resume`] to continue).
+    pub fn open(run_dir: &Path) -> Result<Self, TrainError> {
         let path = run_dir.join(CHECKPOINT_FILE);
         let file = tensor_file::read(&path)?;
         let mismatch = |reason: String| TrainError::CheckpointMismatch { path: path.display().to_string(), reason };
@@ -331,20 +396,8 @@ impl Trainer {
             file.metadata.get(CHECKPOINT_META_KEY).ok_or_else(|| mismatch("no gantrack metadata".into()))?;
         let meta: CheckpointMeta =
             serde_json::from_str(meta_text).map_err(|e| mismatch(format!("unreadable metadata: {e}")))?;
-        if &meta.config != config {
-            return Err(mismatch("model configuration differs".into()));
-        }
-        if &meta.system != system {
-            return Err(mismatch(format!("system differs ({} vs {})", meta.system.kind, system.kind)));
-        }
-        let same_except_iterations =
-            TrainSettings { iterations: settings.iterations, ..meta.settings.clone() } == *settings;
-        if !same_except_iterations {
-            return Err(mismatch("training settings differ (only --iterations may change on resume)".into()));
-        }
-        if settings.gamma > 0.0 {
-            selftest::check_double_backprop()?;
-        }
+        meta.config.validate().map_err(|e| mismatch(e.to_string()))?;
+        let config = &meta.config;
         let take = |network: Network, prefix: &str| -> Result<(ParamSet, Vec<Vec<f32>>), TrainError> {
             let specs = param_specs(config, network);
             let mut tensors = Vec::new();
@@ -371,10 +424,10 @@ impl Trainer {
         let (generator, gen_slots) = take(Network::Generator, "opt.")?;
         let (discriminator, disc_slots) = take(Network::Discriminator, "opt.")?;
         let mut trainer = Self::assemble(
-            config.clone(),
-            settings.clone(),
+            meta.config.clone(),
+            meta.settings.clone(),
             meta.normaliser,
-            system.clone(),
+            meta.system.clone(),
             generator,
             discriminator,
             Some((gen_slots, disc_slots)),
@@ -520,29 +573,7 @@ impl Trainer {
     /// Held-out MAE of generated actions against the true ones (physical units).
     pub fn evaluate(&self, held_out: &WindowedDataset) -> Result<(f64, f64, f64), TrainError> {
         check_data(&self.config, held_out, "held-out set")?;
-        let predictor = self.predictor()?;
-        let n = held_out.len();
-        let a = self.config.action_dim;
-        let draws = self.settings.eval_draws;
-        // The same evaluation noise at every evaluation, so curves are comparable.
-        let mut rng = StdRng::seed_from_u64(mix_seed(self.settings.seed, u64::MAX - 1));
-        let mut samples = vec![0.0f32; draws * n * a];
-        for d in 0..draws {
-            predictor.sample_actions(&held_out.histories, n, &mut rng, &mut samples[d * n * a..(d + 1) * n * a])?;
-        }
-        let (mut mae, mut mae_mean, mut spread) = (0.0f64, 0.0f64, 0.0f64);
-        for i in 0..n * a {
-            let truth = held_out.actions[i] as f64;
-            let vals: Vec<f64> = (0..draws).map(|d| samples[d * n * a + i] as f64).collect();
-            let mean = vals.iter().sum::<f64>() / draws as f64;
-            mae += (vals[0] - truth).abs();
-            mae_mean += (mean - truth).abs();
-            if draws > 1 {
-                spread += (vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (draws - 1) as f64).sqrt();
-            }
-        }
-        let m = (n * a) as f64;
-        Ok((mae / m, mae_mean / m, spread / m))
+        evaluate_predictor(&self.predictor()?, held_out, self.settings.eval_draws, self.settings.seed)
     }
 
     fn record(&mut self, held_out: &WindowedDataset, started: &Instant) -> Result<EvalRecord, TrainError> {
@@ -647,12 +678,12 @@ impl Trainer {
             let stats = self.step(train)?;
             observer.on_step(&stats);
             let k = self.iteration;
-            if k % self.settings.eval_every == 0 || k == self.settings.iterations {
+            if k.is_multiple_of(self.settings.eval_every) || k == self.settings.iterations {
                 let r = self.record(held_out, &started)?;
                 observer.on_eval(&r);
                 self.write_log(run_dir)?;
             }
-            if k % self.settings.checkpoint_every == 0 || k == self.settings.iterations {
+            if k.is_multiple_of(self.settings.checkpoint_every) || k == self.settings.iterations {
                 let elapsed = self.elapsed_before + started.elapsed().as_secs_f64();
                 self.save_checkpoint(run_dir, elapsed)?;
             }
