@@ -251,7 +251,7 @@ mod tests {
         // Saturation instead of inf/NaN.
         assert!(exp_f32(1e6).is_finite());
         assert!(exp_f32(-1e6) >= 0.0);
-        assert_eq!(1.0f32.sigmoid() > 0.73, true);
+        assert!((1.0f32.sigmoid() - 0.731_058_6).abs() < 1e-6);
         assert!((f32::tanh_fast(30.0) - 1.0).abs() < 1e-7);
         assert!((f32::tanh_fast(-30.0) + 1.0).abs() < 1e-7);
     }
