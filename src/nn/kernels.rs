@@ -94,7 +94,8 @@ pub fn exp_f32(x: f32) -> f32 {
 }
 
 /// Forward cell on `rows` packed rows: `p` is `[rows, 5H]`, `y` is `[rows, 2H]`.
-pub fn cell_forward<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
+#[inline(always)]
+fn cell_forward_body<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
     let h = hidden;
     for (pr, yr) in p.chunks_exact(5 * h).zip(y.chunks_exact_mut(2 * h)) {
         let (a_i, rest) = pr.split_at(h);
@@ -102,6 +103,7 @@ pub fn cell_forward<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
         let (a_g, rest) = rest.split_at(h);
         let (a_o, c_prev) = rest.split_at(h);
         let (y_h, y_c) = yr.split_at_mut(h);
+        let (c_prev, y_c) = (&c_prev[..h], &mut y_c[..h]);
         for j in 0..h {
             let i = a_i[j].sigmoid();
             let f = a_f[j].sigmoid();
@@ -117,12 +119,14 @@ pub fn cell_forward<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
 /// In-place forward cell for inference: `gates` `[rows, 4H]` hold the
 /// pre-activations, `c` `[rows, H]` the previous cell state (overwritten with the
 /// new one) and `h` `[rows, H]` receives the new hidden state.
-pub fn cell_forward_in_place<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hidden: usize) {
+#[inline(always)]
+fn cell_forward_in_place_body<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hidden: usize) {
     let n = hidden;
     for ((gr, cr), hr) in gates.chunks_exact(4 * n).zip(c.chunks_exact_mut(n)).zip(h.chunks_exact_mut(n)) {
         let (a_i, rest) = gr.split_at(n);
         let (a_f, rest) = rest.split_at(n);
         let (a_g, a_o) = rest.split_at(n);
+        let (a_o, cr, hr) = (&a_o[..n], &mut cr[..n], &mut hr[..n]);
         for j in 0..n {
             let i = a_i[j].sigmoid();
             let f = a_f[j].sigmoid();
@@ -137,7 +141,8 @@ pub fn cell_forward_in_place<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hid
 
 /// First-order backward: given `p` `[rows, 5H]` and the cotangent `gy = [gh | gc]`
 /// `[rows, 2H]` of the output, writes the cotangent of `p` into `gp` `[rows, 5H]`.
-pub fn cell_backward<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
+#[inline(always)]
+fn cell_backward_body<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
     let h = hidden;
     let one = T::ONE;
     for ((pr, gyr), gpr) in p.chunks_exact(5 * h).zip(gy.chunks_exact(2 * h)).zip(gp.chunks_exact_mut(5 * h)) {
@@ -146,10 +151,12 @@ pub fn cell_backward<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
         let (a_g, rest) = rest.split_at(h);
         let (a_o, c_prev) = rest.split_at(h);
         let (gh, gc) = gyr.split_at(h);
+        let (c_prev, gc) = (&c_prev[..h], &gc[..h]);
         let (g_ai, rest) = gpr.split_at_mut(h);
         let (g_af, rest) = rest.split_at_mut(h);
         let (g_ag, rest) = rest.split_at_mut(h);
         let (g_ao, g_cp) = rest.split_at_mut(h);
+        let g_cp = &mut g_cp[..h];
         for j in 0..h {
             let i = a_i[j].sigmoid();
             let f = a_f[j].sigmoid();
@@ -169,7 +176,8 @@ pub fn cell_backward<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
 
 /// Vector-Jacobian product of [`cell_backward`]: given `p`, `gy` and a cotangent
 /// `w` `[rows, 5H]` of `gp`, writes `[d p | d gy]` `[rows, 7H]` into `out`.
-pub fn cell_backward_vjp<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hidden: usize) {
+#[inline(always)]
+fn cell_backward_vjp_body<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hidden: usize) {
     let h = hidden;
     let one = T::ONE;
     let two = T::TWO;
@@ -184,12 +192,14 @@ pub fn cell_backward_vjp<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hid
         let (w_f, rest) = rest.split_at(h);
         let (w_g, rest) = rest.split_at(h);
         let (w_o, w_c) = rest.split_at(h);
+        let (c_prev, gc, w_c) = (&c_prev[..h], &gc[..h], &w_c[..h]);
         let (d_ai, rest) = outr.split_at_mut(h);
         let (d_af, rest) = rest.split_at_mut(h);
         let (d_ag, rest) = rest.split_at_mut(h);
         let (d_ao, rest) = rest.split_at_mut(h);
         let (d_cp, rest) = rest.split_at_mut(h);
         let (d_gh, d_gc) = rest.split_at_mut(h);
+        let d_gc = &mut d_gc[..h];
         for j in 0..h {
             let i = a_i[j].sigmoid();
             let f = a_f[j].sigmoid();
@@ -223,6 +233,86 @@ pub fn cell_backward_vjp<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hid
         }
     }
 }
+
+
+/// Which SIMD instruction set the f32 kernels were compiled for at run time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SimdLevel {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+fn simd_level() -> SimdLevel {
+    use std::sync::OnceLock;
+    static LEVEL: OnceLock<SimdLevel> = OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+                return SimdLevel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return SimdLevel::Avx2;
+            }
+        }
+        SimdLevel::Baseline
+    })
+}
+
+/// Generates a public kernel that runs its `#[inline(always)]` body compiled
+/// for AVX-512 or AVX2+FMA when the CPU has them: the default x86-64 target is
+/// SSE2 only, which left the cell's exp/sigmoid loops 4-wide.
+macro_rules! dispatched {
+    ($(#[$doc:meta])* $name:ident => $body:ident ( $($arg:ident : $ty:ty),* )) => {
+        $(#[$doc])*
+        pub fn $name<T: Real>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                fn avx512<T: Real>($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2<T: Real>($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                match simd_level() {
+                    // SAFETY: the CPU supports the enabled features (checked at run time).
+                    SimdLevel::Avx512 => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    SimdLevel::Avx2 => return unsafe { avx2($($arg),*) },
+                    SimdLevel::Baseline => {}
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatched!(
+    /// Forward cell on `rows` packed rows: `p` is `[rows, 5H]`, `y` is `[rows, 2H]`.
+    cell_forward => cell_forward_body(p: &[T], y: &mut [T], hidden: usize)
+);
+dispatched!(
+    /// In-place forward cell for inference: `gates` `[rows, 4H]` hold the
+    /// pre-activations, `c` `[rows, H]` the previous cell state (overwritten with
+    /// the new one) and `h` `[rows, H]` receives the new hidden state.
+    cell_forward_in_place => cell_forward_in_place_body(gates: &[T], c: &mut [T], h: &mut [T], hidden: usize)
+);
+dispatched!(
+    /// First-order backward: given `p` `[rows, 5H]` and the cotangent
+    /// `gy = [gh | gc]` `[rows, 2H]` of the output, writes the cotangent of `p`
+    /// into `gp` `[rows, 5H]`.
+    cell_backward => cell_backward_body(p: &[T], gy: &[T], gp: &mut [T], hidden: usize)
+);
+dispatched!(
+    /// Vector-Jacobian product of [`cell_backward`]: given `p`, `gy` and a
+    /// cotangent `w` `[rows, 5H]` of `gp`, writes `[d p | d gy]` `[rows, 7H]`.
+    cell_backward_vjp => cell_backward_vjp_body(p: &[T], gy: &[T], w: &[T], out: &mut [T], hidden: usize)
+);
 
 #[cfg(test)]
 mod tests {
