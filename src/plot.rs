@@ -1,1 +1,0 @@
-//! SVG figures (plotters, SVG backend only: no system fonts needed).
