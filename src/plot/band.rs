@@ -238,8 +238,8 @@ fn draw_panel(
         .chain(panel.measurements.iter().map(|m| m.1));
     let (v_lo, v_hi) =
         min_max(values).ok_or_else(|| PlotError::EmptyData("panel has no values".into()))?;
-    let (t_lo, t_hi) = padded_range(t_lo, t_hi, 0.01);
-    let (v_lo, v_hi) = padded_range(v_lo, v_hi, 0.06);
+    let (t_lo, t_hi) = padded_range(t_lo, t_hi, 0.01)?;
+    let (v_lo, v_hi) = padded_range(v_lo, v_hi, 0.06)?;
     let y_label = if panel.y_label.is_empty() {
         figure.y_label.as_str()
     } else {

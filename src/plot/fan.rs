@@ -312,8 +312,8 @@ fn draw_panel(
     } else {
         (d_lo, d_hi)
     };
-    let (s_lo, s_hi) = padded_range(s_lo, s_hi, 0.02);
-    let (d_lo, d_hi) = padded_range(d_lo, d_hi, 0.06);
+    let (s_lo, s_hi) = padded_range(s_lo, s_hi, 0.02)?;
+    let (d_lo, d_hi) = padded_range(d_lo, d_hi, 0.06)?;
     let to_plot = |&(s, d): &(f64, f64)| (s, sign * d);
 
     let mut chart = ChartBuilder::on(area)

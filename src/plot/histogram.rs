@@ -140,7 +140,7 @@ pub fn histogram_plot_svg(
             let (lo, hi) = min_max(samples.iter().flat_map(|s| s.values.iter().copied()))
                 .ok_or_else(|| PlotError::EmptyData("histogram has no values".into()))?;
             // A constant sample still needs a bin of positive width.
-            padded_range(lo, hi, 0.0)
+            padded_range(lo, hi, 0.0)?
         }
     };
     if samples.iter().all(|s| s.values.is_empty()) {
@@ -153,13 +153,18 @@ pub fn histogram_plot_svg(
         .collect();
     let top = heights.iter().flatten().copied().fold(0.0, f64::max);
     let top = if top > 0.0 { top * 1.08 } else { 1.0 };
+    if !top.is_finite() {
+        return Err(PlotError::InvalidData(
+            "histogram bins too narrow: bar heights overflow".into(),
+        ));
+    }
 
     let mut svg = String::new();
     {
         let root =
             SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
-        let (x_lo, x_hi) = padded_range(lo, hi, 0.02);
+        let (x_lo, x_hi) = padded_range(lo, hi, 0.02)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(&figure.title, (super::FONT, TITLE_SIZE))
             .margin(15)

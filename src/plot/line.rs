@@ -82,9 +82,10 @@ pub fn line_plot_svg(
             .flat_map(|s| s.points.iter().filter(|p| drawable(p)).map(|p| p.1)),
     )
     .ok_or_else(|| PlotError::EmptyData("line plot has no drawable points".into()))?;
-    let x_range = options
-        .x_range
-        .unwrap_or_else(|| padded_range(x_lo, x_hi, 0.02));
+    let x_range = match options.x_range {
+        Some(range) => range,
+        None => padded_range(x_lo, x_hi, 0.02)?,
+    };
 
     let mut svg = String::new();
     {
@@ -93,10 +94,14 @@ pub fn line_plot_svg(
         root.fill(&WHITE).map_err(drawing_error)?;
         if options.log_y {
             // A decade of margin is too much on a log axis; pad by ~5% of the log span.
-            let (lo, hi) = options.y_range.unwrap_or_else(|| {
-                let (llo, lhi) = padded_range(y_lo.log10(), y_hi.log10(), 0.05);
-                (10f64.powf(llo), 10f64.powf(lhi))
-            });
+            let (lo, hi) = match options.y_range {
+                Some(range) => range,
+                None => {
+                    let (llo, lhi) = padded_range(y_lo.log10(), y_hi.log10(), 0.05)?;
+                    (10f64.powf(llo), 10f64.powf(lhi))
+                }
+            };
+            check_range(Some((lo, hi)), "log y")?;
             let (bold, light) = log_ticks(lo, hi);
             let y_spec = (lo..hi)
                 .log_scale()
@@ -104,9 +109,10 @@ pub fn line_plot_svg(
                 .with_light_points(light);
             draw_lines(&root, figure, series, options, x_range, y_spec, &drawable)?;
         } else {
-            let (lo, hi) = options
-                .y_range
-                .unwrap_or_else(|| padded_range(y_lo, y_hi, 0.05));
+            let (lo, hi) = match options.y_range {
+                Some(range) => range,
+                None => padded_range(y_lo, y_hi, 0.05)?,
+            };
             draw_lines(&root, figure, series, options, x_range, lo..hi, &drawable)?;
         }
         root.present().map_err(drawing_error)?;
@@ -309,6 +315,20 @@ mod tests {
         };
         assert!(line_plot_svg(&fig, &curves(), &bad_log).is_err());
         assert!(line_plot_svg(&fig.clone().with_size(10, 10), &curves(), &options).is_err());
+        // Spans that overflow f64 are refused (plotters' tick search would never end), tiny
+        // magnitudes still plot.
+        let huge = [Series::new("huge", vec![(0.0, -1e308), (1.0, 1e308)])];
+        assert!(matches!(
+            line_plot_svg(&fig, &huge, &options),
+            Err(PlotError::InvalidData(_))
+        ));
+        let huge_range = LinePlotOptions {
+            x_range: Some((-1e308, 1e308)),
+            ..Default::default()
+        };
+        assert!(line_plot_svg(&fig, &curves(), &huge_range).is_err());
+        let tiny = [Series::new("tiny", vec![(0.0, 1e-300), (1.0, 3e-300)])];
+        assert!(line_plot_svg(&fig, &tiny, &options).is_ok());
         with_unwritable_path("line-bad", |bad| {
             assert!(matches!(
                 line_plot(bad, &fig, &curves(), &options),

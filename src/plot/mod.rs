@@ -209,13 +209,23 @@ fn min_max(values: impl IntoIterator<Item = f64>) -> Option<(f64, f64)> {
 
 /// Axis range around `[lo, hi]` with `fraction` of the span as margin on each side; a zero-width
 /// range gets a margin relative to its magnitude so that plotters has something to map onto.
-fn padded_range(lo: f64, hi: f64, fraction: f64) -> (f64, f64) {
+///
+/// Errors if the padded range is not finite (data near `f64::MAX`): plotters' tick search never
+/// terminates on an infinite span.
+fn padded_range(lo: f64, hi: f64, fraction: f64) -> Result<(f64, f64), PlotError> {
     let span = hi - lo;
-    if span > 1e-12 * lo.abs().max(hi.abs()).max(1e-300) {
+    let (a, b) = if span > 1e-12 * lo.abs().max(hi.abs()).max(1e-300) {
         (lo - fraction * span, hi + fraction * span)
     } else {
         let pad = if lo.abs() > 0.0 { 0.1 * lo.abs() } else { 1.0 };
         (lo - pad, hi + pad)
+    };
+    if a.is_finite() && b.is_finite() && (b - a).is_finite() && a < b {
+        Ok((a, b))
+    } else {
+        Err(PlotError::InvalidData(format!(
+            "data range [{lo}, {hi}] is too large to plot"
+        )))
     }
 }
 
@@ -229,10 +239,12 @@ fn check_finite(values: impl IntoIterator<Item = f64>, what: &str) -> Result<(),
     }
 }
 
-/// Checks a user-supplied axis range override.
+/// Checks a user-supplied axis range override (finite span too: see [`padded_range`]).
 fn check_range(range: Option<(f64, f64)>, what: &str) -> Result<(), PlotError> {
     match range {
-        Some((lo, hi)) if !(lo.is_finite() && hi.is_finite() && lo < hi) => {
+        Some((lo, hi))
+            if !(lo.is_finite() && hi.is_finite() && lo < hi && (hi - lo).is_finite()) =>
+        {
             Err(PlotError::InvalidData(format!(
                 "{what} range ({lo}, {hi}) must be finite with lo < hi"
             )))
@@ -517,9 +529,11 @@ mod tests {
 
     #[test]
     fn padded_range_handles_degenerate_input() {
-        assert_eq!(padded_range(0.0, 10.0, 0.1), (-1.0, 11.0));
-        assert_eq!(padded_range(5.0, 5.0, 0.1), (4.5, 5.5));
-        assert_eq!(padded_range(0.0, 0.0, 0.1), (-1.0, 1.0));
+        assert_eq!(padded_range(0.0, 10.0, 0.1).ok(), Some((-1.0, 11.0)));
+        assert_eq!(padded_range(5.0, 5.0, 0.1).ok(), Some((4.5, 5.5)));
+        assert_eq!(padded_range(0.0, 0.0, 0.1).ok(), Some((-1.0, 1.0)));
+        assert!(padded_range(-1e308, 1e308, 0.1).is_err());
+        assert!(padded_range(f64::MAX, f64::MAX, 0.1).is_err());
     }
 
     #[test]

@@ -75,12 +75,14 @@ pub fn scatter_plot_svg(
     let no_points = || PlotError::EmptyData("scatter plot has no points".into());
     let (x_lo, x_hi) = min_max(all().map(|p| p.0)).ok_or_else(no_points)?;
     let (y_lo, y_hi) = min_max(all().map(|p| p.1)).ok_or_else(no_points)?;
-    let (x_lo, x_hi) = options
-        .x_range
-        .unwrap_or_else(|| padded_range(x_lo, x_hi, 0.04));
-    let (y_lo, y_hi) = options
-        .y_range
-        .unwrap_or_else(|| padded_range(y_lo, y_hi, 0.06));
+    let (x_lo, x_hi) = match options.x_range {
+        Some(range) => range,
+        None => padded_range(x_lo, x_hi, 0.04)?,
+    };
+    let (y_lo, y_hi) = match options.y_range {
+        Some(range) => range,
+        None => padded_range(y_lo, y_hi, 0.06)?,
+    };
 
     let mut svg = String::new();
     {

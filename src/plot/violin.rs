@@ -210,7 +210,7 @@ pub fn violin_plot_svg(
             }),
     )
     .unwrap_or((data_lo, data_hi));
-    let (y_lo, y_hi) = padded_range(y_lo, y_hi, 0.03);
+    let (y_lo, y_hi) = padded_range(y_lo, y_hi, 0.03)?;
     let n = steps.len();
 
     let mut svg = String::new();
