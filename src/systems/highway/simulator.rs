@@ -10,16 +10,21 @@
 //!   bottleneck zone downstream (not recorded) whose speed limit oscillates in
 //!   time; when demand exceeds its capacity, congestion and stop-and-go waves
 //!   spill back through the recorded section, as on US-101 in the morning peak.
-//! - Per-lane Poisson arrivals at the upstream end; a vehicle enters when the
-//!   gap to the last vehicle of its lane allows, otherwise it waits (point
-//!   queue, bounded; overflow is counted and dropped).
+//! - Per-lane Poisson arrivals at the upstream end; a vehicle enters at its
+//!   leader's speed when the IDM equilibrium gap is free, otherwise it waits
+//!   (point queue, bounded; overflow is counted and dropped). The waiting
+//!   vehicle is drawn once, so entry does not select short-headway drivers.
 //! - Heterogeneous drivers: Intelligent Driver Model (IDM, with the IIDM free
 //!   term above the desired speed) for car following, MOBIL (incentive +
 //!   safety criterion, both directions, optional keep-right bias, off by
 //!   default) for lane changes.
+//!   Each lane's bottleneck limit has its own random phase, so lanes differ in
+//!   speed at any time and lane changes have an incentive.
 //! - A lane change lasts a sampled duration; the lateral position follows a
 //!   quintic (minimum-jerk) profile between lane centres. During the first half
 //!   the vehicle is seen by both lanes and follows the more restrictive leader.
+//!   Headway relaxation: the changer and its new follower temporarily accept a
+//!   shorter time headway (see [`LaneChangeConfig::relaxation_initial_factor`]).
 //! - Output at `sample_period_s` (10 Hz) with optional Gaussian sensor noise on
 //!   `s`, `d`, speed and acceleration. The lane written is the lane containing
 //!   the true centre.
@@ -113,7 +118,8 @@ pub struct DriverDistribution {
     /// IDM desired speed v0, m/s. Default N(29, 3) in [20, 38]: US-101 free flow
     /// is around 65 mph; congestion comes from the bottleneck, not from v0.
     pub desired_speed_mps: TruncatedNormal,
-    /// IDM desired time headway T, s. Default N(1.1, 0.3) in [0.6, 2.2].
+    /// IDM desired time headway T, s. Default N(1.2, 0.5) in [0.5, 3.0]
+    /// (calibrated: real bumper-to-bumper time headways have median 1.47 s).
     pub time_headway_s: TruncatedNormal,
     /// IDM minimum standstill gap s0, m. Default N(2.0, 0.5) in [1.0, 4.0].
     pub min_gap_m: TruncatedNormal,
@@ -123,7 +129,9 @@ pub struct DriverDistribution {
     pub comfortable_decel_mps2: TruncatedNormal,
     /// MOBIL politeness p. Default N(0.3, 0.2) in [0, 1].
     pub politeness: TruncatedNormal,
-    /// MOBIL switching threshold Δa_th, m/s². Default N(0.2, 0.1) in [0.05, 0.6].
+    /// MOBIL switching threshold Δa_th, m/s². Default N(1.2, 0.6) in [0.1, 3.6]:
+    /// high because the headway relaxation makes changes cheap; calibrated to
+    /// the real lane-change rate (about 30 per vehicle-hour).
     pub lane_change_threshold_mps2: TruncatedNormal,
 }
 
@@ -131,12 +139,12 @@ impl Default for DriverDistribution {
     fn default() -> Self {
         Self {
             desired_speed_mps: TruncatedNormal::new(29.0, 3.0, 20.0, 38.0),
-            time_headway_s: TruncatedNormal::new(1.1, 0.3, 0.6, 2.2),
+            time_headway_s: TruncatedNormal::new(1.2, 0.5, 0.5, 3.0),
             min_gap_m: TruncatedNormal::new(2.0, 0.5, 1.0, 4.0),
             max_accel_mps2: TruncatedNormal::new(1.4, 0.3, 0.7, 2.5),
             comfortable_decel_mps2: TruncatedNormal::new(2.0, 0.4, 1.2, 3.5),
             politeness: TruncatedNormal::new(0.3, 0.2, 0.0, 1.0),
-            lane_change_threshold_mps2: TruncatedNormal::new(0.2, 0.1, 0.05, 0.6),
+            lane_change_threshold_mps2: TruncatedNormal::new(1.2, 0.6, 0.1, 3.6),
         }
     }
 }
@@ -182,8 +190,17 @@ pub struct LaneChangeConfig {
     /// Minimum time between the end of a lane change and the next decision, s.
     /// Default 3.
     pub min_interval_s: f64,
-    /// Minimum bumper-to-bumper gap to both new neighbours at the start, m. Default 2.
+    /// Minimum bumper-to-bumper gap to both new neighbours at the start, m. Default 1.
     pub min_gap_m: f64,
+    /// Headway relaxation (as in Schakel et al.'s LMRS): right after a lane
+    /// change, the changer and its new follower accept a time headway of this
+    /// fraction of their own, growing linearly back to 1 over
+    /// `relaxation_s`. MOBIL judges safety and incentive with the relaxed
+    /// headway. Without it IDM forbids nearly every change in dense traffic,
+    /// where real drivers merge into short gaps. Default 0.5; 1 disables.
+    pub relaxation_initial_factor: f64,
+    /// Duration of the headway relaxation, s. Default 10.
+    pub relaxation_s: f64,
 }
 
 impl Default for LaneChangeConfig {
@@ -193,7 +210,9 @@ impl Default for LaneChangeConfig {
             safe_decel_mps2: 4.0,
             keep_right_bias_mps2: 0.0,
             min_interval_s: 3.0,
-            min_gap_m: 2.0,
+            min_gap_m: 1.0,
+            relaxation_initial_factor: 0.5,
+            relaxation_s: 10.0,
         }
     }
 }
@@ -203,22 +222,28 @@ impl Default for LaneChangeConfig {
 pub struct BottleneckConfig {
     /// Length of the zone, m. Default 300.
     pub length_m: f64,
-    /// Mean speed limit in the zone, m/s. Default 10.
+    /// Mean speed limit in the zone, m/s. Default 20 (calibrated: the congested
+    /// section upstream then runs at 12-13 m/s on average, as in the real windows).
     pub mean_speed_mps: f64,
     /// Amplitude of the sinusoidal oscillation of the limit, m/s (limit is
     /// floored at 1 m/s). Default 5.
     pub amplitude_mps: f64,
     /// Period of the oscillation, s. Default 90.
     pub period_s: f64,
+    /// Give each lane its own random phase of the oscillation (default `true`):
+    /// lanes then run at different speeds at a given time, as on US-101 where
+    /// merges disturb the right lanes first, which gives lane-change incentives.
+    pub independent_lane_phases: bool,
 }
 
 impl Default for BottleneckConfig {
     fn default() -> Self {
         Self {
             length_m: 300.0,
-            mean_speed_mps: 10.0,
+            mean_speed_mps: 20.0,
             amplitude_mps: 5.0,
             period_s: 90.0,
+            independent_lane_phases: true,
         }
     }
 }
@@ -276,7 +301,8 @@ pub struct SimulatorConfig {
     pub sample_period_s: f64,
     /// Integration sub-steps per output sample. Default 1.
     pub substeps: u32,
-    /// Total demand over all lanes, vehicles per hour. Default 9000.
+    /// Total demand over all lanes, vehicles per hour. Default 10000: slightly
+    /// above the bottleneck capacity, so the section is congested with waves.
     pub demand_veh_per_hour: f64,
     /// Maximum vehicles waiting to enter per lane; more arrivals are dropped. Default 20.
     pub max_entry_queue: usize,
@@ -306,7 +332,7 @@ impl Default for SimulatorConfig {
             lead_in_m: 100.0,
             sample_period_s: 0.1,
             substeps: 1,
-            demand_veh_per_hour: 9000.0,
+            demand_veh_per_hour: 10000.0,
             max_entry_queue: 20,
             warmup_s: 240.0,
             duration_s: 600.0,
@@ -405,6 +431,13 @@ impl SimulatorConfig {
         }
         non_negative("lane_change.min_interval_s", l.min_interval_s)?;
         non_negative("lane_change.min_gap_m", l.min_gap_m)?;
+        if !(l.relaxation_initial_factor > 0.0 && l.relaxation_initial_factor <= 1.0) {
+            return bad(format!(
+                "lane_change.relaxation_initial_factor must be in (0, 1], got {}",
+                l.relaxation_initial_factor
+            ));
+        }
+        non_negative("lane_change.relaxation_s", l.relaxation_s)?;
         if let Some(b) = &self.bottleneck {
             positive("bottleneck.length_m", b.length_m)?;
             positive("bottleneck.mean_speed_mps", b.mean_speed_mps)?;
@@ -464,6 +497,18 @@ impl DriverParams {
     /// a zone) and an optional leader `(gap_m, leader_speed_mps)`. Above `v0`
     /// the IIDM free term (a bounded deceleration) replaces `1 - (v/v0)^4`.
     pub fn idm_accel(&self, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
+        self.idm_accel_with_headway_factor(v, v0, leader, 1.0)
+    }
+
+    /// [`DriverParams::idm_accel`] with the desired time headway scaled by
+    /// `headway_factor` (headway relaxation after lane changes).
+    pub fn idm_accel_with_headway_factor(
+        &self,
+        v: f64,
+        v0: f64,
+        leader: Option<(f64, f64)>,
+        headway_factor: f64,
+    ) -> f64 {
         let a = self.max_accel_mps2;
         let b = self.comfortable_decel_mps2;
         let free = if v <= v0 {
@@ -475,7 +520,8 @@ impl DriverParams {
             Some((gap, leader_speed)) => {
                 let dv = v - leader_speed;
                 let desired = self.min_gap_m
-                    + (v * self.time_headway_s + v * dv / (2.0 * (a * b).sqrt())).max(0.0);
+                    + (v * self.time_headway_s * headway_factor + v * dv / (2.0 * (a * b).sqrt()))
+                        .max(0.0);
                 a * (desired / gap.max(MIN_GAP_FLOOR_M)).powi(2)
             }
             None => 0.0,
@@ -506,6 +552,8 @@ struct Vehicle {
     d_m: f64,
     change: Option<LaneChange>,
     last_change_end_s: f64,
+    /// Start of the current headway relaxation, s.
+    relax_start_s: f64,
     /// Index into the output tracks once recorded.
     track: Option<usize>,
 }
@@ -566,6 +614,10 @@ pub struct Simulator {
     frame: i64,
     arrival_gap: Option<Exp<f64>>,
     accel_buffer: Vec<f64>,
+    /// Phase of the bottleneck oscillation per lane, radians.
+    lane_phases: Vec<f64>,
+    /// Per lane, the drawn vehicle at the head of the entry queue.
+    entry_candidates: Vec<Option<Vehicle>>,
 }
 
 impl Simulator {
@@ -582,6 +634,19 @@ impl Simulator {
         };
         let next_arrival_s = (0..lanes)
             .map(|_| arrival_gap.map_or(f64::INFINITY, |e| e.sample(&mut rng)))
+            .collect();
+        let independent = config
+            .bottleneck
+            .as_ref()
+            .is_some_and(|b| b.independent_lane_phases);
+        let lane_phases = (0..lanes)
+            .map(|_| {
+                if independent {
+                    rng.random::<f64>() * std::f64::consts::TAU
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let recording = Recording::new(format!("sim-seed{}", config.seed), config.sample_period_s);
         Ok(Self {
@@ -601,6 +666,8 @@ impl Simulator {
             frame: 0,
             arrival_gap,
             accel_buffer: Vec::new(),
+            lane_phases,
+            entry_candidates: vec![None; lanes],
             config,
         })
     }
@@ -636,12 +703,13 @@ impl Simulator {
         SimulationOutput { recording, stats }
     }
 
-    fn speed_limit(&self, s_m: f64) -> Option<f64> {
+    fn speed_limit(&self, s_m: f64, lane: u8) -> Option<f64> {
         let b = self.config.bottleneck.as_ref()?;
         if s_m < self.config.section_length_m {
             return None;
         }
-        let phase = 2.0 * std::f64::consts::PI * self.time_s / b.period_s;
+        let phase = 2.0 * std::f64::consts::PI * self.time_s / b.period_s
+            + self.lane_phases[usize::from(lane - 1)];
         Some((b.mean_speed_mps + b.amplitude_mps * phase.sin()).max(1.0))
     }
 
@@ -652,7 +720,7 @@ impl Simulator {
     fn desired_speed(&self, i: usize) -> f64 {
         let v = &self.vehicles[i];
         // Drivers react to the zone limit when their front enters it.
-        match self.speed_limit(v.front()) {
+        match self.speed_limit(v.front(), v.lane) {
             Some(limit) => v.driver.desired_speed_mps.min(limit),
             None => v.driver.desired_speed_mps,
         }
@@ -707,14 +775,32 @@ impl Simulator {
         end.checked_sub(1).map(|k| list[k])
     }
 
-    /// IDM acceleration of `i` behind `leader` (or on a free road).
-    fn accel_behind(&self, i: usize, leader: Option<usize>) -> f64 {
+    /// Current headway factor of `i` (1 outside a relaxation).
+    fn headway_factor(&self, i: usize) -> f64 {
+        let lc = &self.config.lane_change;
+        let elapsed = self.time_s - self.vehicles[i].relax_start_s;
+        if lc.relaxation_s <= 0.0 || elapsed >= lc.relaxation_s {
+            return 1.0;
+        }
+        let f0 = lc.relaxation_initial_factor;
+        f0 + (1.0 - f0) * (elapsed / lc.relaxation_s).max(0.0)
+    }
+
+    /// IDM acceleration of `i` behind `leader` (or on a free road), with a
+    /// given headway factor.
+    fn accel_behind_with(&self, i: usize, leader: Option<usize>, headway_factor: f64) -> f64 {
         let v = &self.vehicles[i];
         let lead = leader.map(|j| {
             let l = &self.vehicles[j];
             (l.rear() - v.front(), l.v_mps)
         });
-        v.driver.idm_accel(v.v_mps, self.desired_speed(i), lead)
+        v.driver
+            .idm_accel_with_headway_factor(v.v_mps, self.desired_speed(i), lead, headway_factor)
+    }
+
+    /// IDM acceleration of `i` behind `leader` with its current headway factor.
+    fn accel_behind(&self, i: usize, leader: Option<usize>) -> f64 {
+        self.accel_behind_with(i, leader, self.headway_factor(i))
     }
 
     fn current_accel(&self, i: usize) -> f64 {
@@ -743,17 +829,19 @@ impl Simulator {
         {
             return None;
         }
-        let my_new = self.accel_behind(i, new_leader);
+        let relaxed = lc.relaxation_initial_factor;
+        let my_new = self.accel_behind_with(i, new_leader, relaxed);
         if my_new < -lc.safe_decel_mps2 {
             return None;
         }
         let mut others = 0.0;
         if let Some(f) = new_follower {
             let follower = &self.vehicles[f];
-            let with_me = follower.driver.idm_accel(
+            let with_me = follower.driver.idm_accel_with_headway_factor(
                 follower.v_mps,
                 self.desired_speed(f),
                 Some((me.rear() - follower.front(), me.v_mps)),
+                relaxed,
             );
             if with_me < -lc.safe_decel_mps2 {
                 return None;
@@ -803,6 +891,10 @@ impl Simulator {
             }
             if let Some((_, target)) = best {
                 let duration_s = self.config.lane_change.duration_s.sample(&mut self.rng);
+                if let Some(f) = self.follower_in(i, target) {
+                    self.vehicles[f].relax_start_s = self.time_s;
+                }
+                self.vehicles[i].relax_start_s = self.time_s;
                 let vehicle = &mut self.vehicles[i];
                 vehicle.change = Some(LaneChange {
                     from_lane: vehicle.lane,
@@ -905,6 +997,7 @@ impl Simulator {
             d_m: self.config.lane_centre_m(lane),
             change: None,
             last_change_end_s: f64::NEG_INFINITY,
+            relax_start_s: f64::NEG_INFINITY,
             track: None,
         }
     }
@@ -926,25 +1019,32 @@ impl Simulator {
                 continue;
             }
             let lane = lane_index as u8 + 1;
-            let entry_s = -self.config.lead_in_m;
-            let mut candidate = self.new_vehicle(lane, entry_s);
-            candidate.s_m = entry_s + 0.5 * candidate.length_m;
+            // The head of the queue is drawn once and waits for its gap: redrawing
+            // at every attempt would favour drivers with short headways.
+            let mut candidate = match self.entry_candidates[lane_index].take() {
+                Some(c) => c,
+                None => {
+                    let entry_s = -self.config.lead_in_m;
+                    let mut c = self.new_vehicle(lane, entry_s);
+                    c.s_m = entry_s + 0.5 * c.length_m;
+                    c
+                }
+            };
             let last = self.lanes[lane_index].first().map(|&j| &self.vehicles[j]);
             let driver = candidate.driver;
             let speed = match last {
                 None => driver.desired_speed_mps,
                 Some(l) => {
+                    // Enter at the leader's speed (as if arriving in the upstream
+                    // flow) once the IDM equilibrium gap for that speed is free.
+                    // Entering earlier at a lower speed would throttle the inflow.
+                    let speed = driver.desired_speed_mps.min(l.v_mps);
                     let gap = l.rear() - candidate.front();
-                    if gap < driver.min_gap_m + 1.0 {
-                        // No room: the candidate is discarded unseen (its id is reused).
-                        self.next_id -= 1;
+                    if gap < driver.min_gap_m + speed * driver.time_headway_s {
+                        self.entry_candidates[lane_index] = Some(candidate);
                         continue;
                     }
-                    let gap_limited = (gap - driver.min_gap_m) / driver.time_headway_s;
-                    gap_limited
-                        .min(driver.desired_speed_mps)
-                        .min(l.v_mps + 2.0)
-                        .max(0.0)
+                    speed
                 }
             };
             candidate.v_mps = speed;
@@ -1120,6 +1220,39 @@ mod tests {
         let mut c = SimulatorConfig::default();
         c.noise.d_std_m = -1.0;
         assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn entry_does_not_select_short_headway_drivers() {
+        // Dense demand: many entry attempts fail. The drivers on the road must
+        // still follow the configured headway distribution.
+        let config = SimulatorConfig {
+            demand_veh_per_hour: 14_000.0,
+            ..short_config(8)
+        };
+        let mut reference_rng = StdRng::seed_from_u64(99);
+        let dist = config.drivers.time_headway_s;
+        let expected = (0..20_000)
+            .map(|_| dist.sample(&mut reference_rng))
+            .sum::<f64>()
+            / 20_000.0;
+        let mut sim = Simulator::new(config).expect("valid");
+        let mut headways = Vec::new();
+        for step in 0..1200 {
+            sim.step();
+            if step % 100 == 99 {
+                headways.extend(sim.vehicles.iter().map(|v| v.driver.time_headway_s));
+            }
+        }
+        let mean = headways.iter().sum::<f64>() / headways.len() as f64;
+        assert!(
+            sim.stats().arrivals_dropped > 0,
+            "demand was meant to exceed entry capacity"
+        );
+        assert!(
+            (mean - expected).abs() < 0.1,
+            "mean T on road {mean:.3}, distribution {expected:.3}"
+        );
     }
 
     #[test]
