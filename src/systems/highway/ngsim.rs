@@ -761,4 +761,62 @@ mod tests {
             }
         }
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// Any valid recording survives write -> read within the format's
+        /// precision (3 decimals in feet), whatever the ids, frames and lanes.
+        #[test]
+        fn round_trip_property(
+            tracks in proptest::collection::vec(
+                (
+                    1u64..100_000,
+                    3.0f64..20.0,
+                    1.5f64..2.6,
+                    -1000i64..100_000,
+                    proptest::collection::vec(
+                        (1i64..4, -50.0f64..800.0, 0.0f64..25.0, proptest::option::of(1u8..9), 0.0f64..40.0, -8.0f64..3.0),
+                        1..20,
+                    ),
+                ),
+                1..6,
+            )
+        ) {
+            let mut seen = std::collections::BTreeSet::new();
+            let mut rec = Recording::new("prop", 0.1);
+            for (id, length_m, width_m, first_frame, samples) in tracks {
+                if !seen.insert(id) {
+                    continue;
+                }
+                let mut frame = first_frame;
+                let points = samples
+                    .into_iter()
+                    .map(|(step, s_m, d_m, lane, speed_mps, accel_mps2)| {
+                        frame += step;
+                        TrackPoint { frame, s_m, d_m, lane, speed_mps, accel_mps2 }
+                    })
+                    .collect();
+                rec.tracks.push(VehicleTrack { vehicle_id: id, length_m, width_m, points });
+            }
+            let mut bytes = Vec::new();
+            write_ngsim_to(&rec, &mut bytes, &WriteOptions::default()).map_err(|e| proptest::test_runner::TestCaseError::fail(e.to_string()))?;
+            let (back, warnings) = read(std::str::from_utf8(&bytes).unwrap_or(""), false)
+                .map_err(|e| proptest::test_runner::TestCaseError::fail(e.to_string()))?;
+            proptest::prop_assert!(warnings.is_empty());
+            rec.sort();
+            proptest::prop_assert_eq!(back.tracks.len(), rec.tracks.len());
+            for (a, b) in rec.tracks.iter().zip(&back.tracks) {
+                proptest::prop_assert_eq!(a.vehicle_id, b.vehicle_id);
+                proptest::prop_assert!((a.length_m - b.length_m).abs() < 2e-4);
+                proptest::prop_assert_eq!(a.points.len(), b.points.len());
+                for (p, q) in a.points.iter().zip(&b.points) {
+                    proptest::prop_assert_eq!((p.frame, p.lane), (q.frame, q.lane));
+                    proptest::prop_assert!((p.s_m - q.s_m).abs() < 4e-4);
+                    proptest::prop_assert!((p.d_m - q.d_m).abs() < 2e-4);
+                    proptest::prop_assert!((p.speed_mps - q.speed_mps).abs() < 2e-4);
+                    proptest::prop_assert!((p.accel_mps2 - q.accel_mps2).abs() < 2e-4);
+                }
+            }
+        }
+    }
 }

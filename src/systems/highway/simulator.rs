@@ -308,7 +308,11 @@ pub struct SimulatorConfig {
     pub max_entry_queue: usize,
     /// Simulated time before recording starts, s. Default 240.
     pub warmup_s: f64,
-    /// Recorded duration, s. Default 600.
+    /// Recorded duration, s. Default 600. The calibration holds for runs of
+    /// this length after the default warm-up: demand exceeds the bottleneck
+    /// capacity, so the queue keeps growing and a 1-hour run drifts towards
+    /// denser, slower traffic (mean speed 10.6 m/s, half the lane-change rate).
+    /// For more data, run more seeds rather than longer runs.
     pub duration_s: f64,
     /// Driver parameter distributions.
     pub drivers: DriverDistribution,
