@@ -31,6 +31,8 @@
 use nalgebra::{RowSVector, SMatrix, SVector};
 use thiserror::Error;
 
+use super::track::{Recording, VehicleTrack};
+
 /// Number of EKF state components.
 pub const EKF_STATE_DIM: usize = 6;
 /// Index of the longitudinal position `s` (m) in the EKF state.
@@ -88,6 +90,15 @@ pub enum SmoothingError {
     /// A predicted covariance could not be inverted in the backward pass.
     #[error("singular predicted covariance in the smoother at observation {0}")]
     SingularCovariance(usize),
+    /// Smoothing one track of a recording failed.
+    #[error("vehicle {vehicle_id}: {source}")]
+    Vehicle {
+        /// The track's vehicle id.
+        vehicle_id: u64,
+        /// What went wrong.
+        #[source]
+        source: Box<SmoothingError>,
+    },
 }
 
 /// Noise parameters and limits of the EKF. All standard deviations are one sigma.
@@ -678,6 +689,82 @@ pub fn smoothing_figure_data(
     })
 }
 
+/// Observations of a track: positions and its speed column as speed measurement.
+pub fn track_observations(track: &VehicleTrack) -> Vec<Observation> {
+    track
+        .points
+        .iter()
+        .map(|p| Observation {
+            frame: p.frame,
+            s_m: p.s_m,
+            d_m: p.d_m,
+            speed_mps: Some(p.speed_mps),
+        })
+        .collect()
+}
+
+/// A copy of `track` with smoothed positions, longitudinal velocity `v cos ψ` as
+/// `speed_mps` and its rate `a cos ψ - v ω sin ψ` as `accel_mps2`. Lanes, frames
+/// and sizes are unchanged.
+pub fn smooth_vehicle_track(
+    track: &VehicleTrack,
+    sample_period_s: f64,
+    config: &EkfConfig,
+) -> Result<VehicleTrack, SmoothingError> {
+    let smoothed =
+        smooth_track(&track_observations(track), sample_period_s, config).map_err(|source| {
+            SmoothingError::Vehicle {
+                vehicle_id: track.vehicle_id,
+                source: Box::new(source),
+            }
+        })?;
+    let mut out = track.clone();
+    for (point, estimate) in out.points.iter_mut().zip(&smoothed) {
+        let (sin_h, cos_h) = estimate.heading_rad.sin_cos();
+        point.s_m = estimate.s_m;
+        point.d_m = estimate.d_m;
+        point.speed_mps = estimate.longitudinal_velocity_mps;
+        point.accel_mps2 =
+            estimate.accel_mps2 * cos_h - estimate.speed_mps * estimate.yaw_rate_radps * sin_h;
+    }
+    Ok(out)
+}
+
+/// A copy of `recording` with every track smoothed by [`smooth_vehicle_track`]
+/// (the data pipeline's EKF step before scene extraction).
+pub fn smooth_recording(
+    recording: &Recording,
+    config: &EkfConfig,
+) -> Result<Recording, SmoothingError> {
+    let tracks = recording
+        .tracks
+        .iter()
+        .map(|t| smooth_vehicle_track(t, recording.sample_period_s, config))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Recording {
+        name: recording.name.clone(),
+        sample_period_s: recording.sample_period_s,
+        tracks,
+    })
+}
+
+/// [`smoothing_figure_data`] for one track of a recording (its speed column is
+/// the speed measurement, its acceleration column the raw acceleration).
+pub fn track_figure_data(
+    track: &VehicleTrack,
+    sample_period_s: f64,
+    config: &EkfConfig,
+) -> Result<SmoothingFigureData, SmoothingError> {
+    let accel: Vec<Option<f64>> = track.points.iter().map(|p| Some(p.accel_mps2)).collect();
+    smoothing_figure_data(
+        track.vehicle_id.to_string(),
+        &track_observations(track),
+        &accel,
+        sample_period_s,
+        config,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -916,6 +1003,59 @@ mod tests {
             assert_eq!(len, obs.len());
         }
         assert!((fig.time_s[10] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn smooth_recording_keeps_structure_and_reduces_noise() {
+        use crate::systems::highway::track::TrackPoint;
+        let frames: Vec<i64> = (0..200).collect();
+        let obs = noisy_track(&frames, true, 5);
+        let track = VehicleTrack {
+            vehicle_id: 42,
+            length_m: 4.5,
+            width_m: 1.8,
+            points: obs
+                .iter()
+                .map(|o| TrackPoint {
+                    frame: o.frame,
+                    s_m: o.s_m,
+                    d_m: o.d_m,
+                    lane: Some(if o.frame < 120 { 2 } else { 3 }),
+                    speed_mps: o.speed_mps.unwrap_or(0.0),
+                    accel_mps2: 0.0,
+                })
+                .collect(),
+        };
+        let recording = Recording {
+            name: "synthetic".into(),
+            sample_period_s: PERIOD_S,
+            tracks: vec![track.clone()],
+        };
+        let smoothed = smooth_recording(&recording, &EkfConfig::default()).unwrap();
+        assert_eq!(smoothed.name, "synthetic");
+        let out = &smoothed.tracks[0];
+        assert_eq!(out.points.len(), track.points.len());
+        let raw_speed_err = rmse(
+            track
+                .points
+                .iter()
+                .map(|p| p.speed_mps - truth(p.frame as f64 * PERIOD_S).speed),
+        );
+        let speed_err = rmse(out.points.iter().map(|p| {
+            let tr = truth(p.frame as f64 * PERIOD_S);
+            // Longitudinal velocity is the truth's s rate.
+            p.speed_mps - (tr.speed * tr.speed - tr.lateral_velocity * tr.lateral_velocity).sqrt()
+        }));
+        assert!(
+            speed_err < 0.3 * raw_speed_err,
+            "{speed_err} vs {raw_speed_err}"
+        );
+        for (a, b) in out.points.iter().zip(&track.points) {
+            assert_eq!((a.frame, a.lane), (b.frame, b.lane));
+        }
+        let fig = track_figure_data(&track, PERIOD_S, &EkfConfig::default()).unwrap();
+        assert_eq!(fig.vehicle_id, "42");
+        assert_eq!(fig.smoothed_s_m.len(), track.points.len());
     }
 
     fn state_strategy() -> impl Strategy<Value = EkfState> {
