@@ -1058,6 +1058,42 @@ mod tests {
         assert_eq!(fig.smoothed_s_m.len(), track.points.len());
     }
 
+    /// On the real CommonRoad windows (already processed upstream) the smoother
+    /// must not distort the tracks: report how far it moves them and how long it takes.
+    #[test]
+    fn real_commonroad_tracks_are_smoothed_without_distortion() {
+        let path = "/work/shared/data/ngsim/us101_commonroad_tracks.csv";
+        if !std::path::Path::new(path).exists() {
+            eprintln!("skipping real-data smoothing test: {path} not found");
+            return;
+        }
+        let recordings = crate::systems::highway::commonroad::load_commonroad_csv(path).unwrap();
+        let config = EkfConfig::default();
+        let started = std::time::Instant::now();
+        let smoothed: Vec<Recording> = recordings
+            .iter()
+            .map(|r| smooth_recording(r, &config).unwrap())
+            .collect();
+        let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+        let mut diffs = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+        for (raw, sm) in recordings.iter().zip(&smoothed) {
+            for (rt, st) in raw.tracks.iter().zip(&sm.tracks) {
+                for (rp, sp) in rt.points.iter().zip(&st.points) {
+                    diffs[0].push(sp.s_m - rp.s_m);
+                    diffs[1].push(sp.d_m - rp.d_m);
+                    diffs[2].push(sp.speed_mps - rp.speed_mps);
+                    diffs[3].push(sp.accel_mps2 - rp.accel_mps2);
+                }
+            }
+        }
+        let [ds, dd, dv, da] = diffs.map(|v| rmse(v.into_iter()));
+        eprintln!(
+            "real tracks: smoothed - raw rms: s {ds:.3} m, d {dd:.3} m, speed {dv:.3} m/s, \
+             accel {da:.3} m/s²; {elapsed_ms:.1} ms for 22 windows"
+        );
+        assert!(ds < 0.3 && dd < 0.2 && dv < 0.5, "{ds} {dd} {dv}");
+    }
+
     fn state_strategy() -> impl Strategy<Value = EkfState> {
         (
             -100.0..100.0f64,
