@@ -88,9 +88,12 @@ fn cases_for(size: &Size) -> Vec<Case> {
     for (label, gamma) in [("train_step_plain", 0.0), ("train_step_consensus", 0.33)] {
         let mut trainer = Trainer::new(config.clone(), settings(gamma), spec.clone(), &data).expect("trainer");
         let d = data.clone();
-        cases.push((format!("{label}/{}", size.name), Box::new(move || {
-            trainer.step(&d).expect("step");
-        })));
+        cases.push((
+            format!("{label}/{}", size.name),
+            Box::new(move || {
+                trainer.step(&d).expect("step");
+            }),
+        ));
     }
     let trainer = Trainer::new(config.clone(), settings(0.0), spec, &data).expect("trainer");
     let predictor: Predictor = trainer.predictor().expect("predictor");
@@ -106,10 +109,13 @@ fn cases_for(size: &Size) -> Vec<Case> {
         let p = predictor.clone();
         let sys = AddToFirst { state_dim: system.state_dim, action_dim: system.action_dim };
         let mut rng = StdRng::seed_from_u64(1);
-        cases.push((format!("{label}/{}", size.name), Box::new(move || {
-            let out = p.rollout_with_mode(&sys, &histories, rows, 50, mode, &mut rng).expect("rollout");
-            std::hint::black_box(out);
-        })));
+        cases.push((
+            format!("{label}/{}", size.name),
+            Box::new(move || {
+                let out = p.rollout_with_mode(&sys, &histories, rows, 50, mode, &mut rng).expect("rollout");
+                std::hint::black_box(out);
+            }),
+        ));
     }
     cases
 }
@@ -153,7 +159,10 @@ fn main() {
         t.sort_by(f64::total_cmp);
         let (med, p25, p75, min) = (quantile(t, 0.5), quantile(t, 0.25), quantile(t, 0.75), t[0]);
         println!("{name:<32} {med:>10.2} {p25:>10.2} {p75:>10.2} {min:>10.2}");
-        out.insert(name.clone(), serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "reps": t.len()}));
+        out.insert(
+            name.clone(),
+            serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "reps": t.len()}),
+        );
     }
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&out).unwrap_or_default();

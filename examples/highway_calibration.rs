@@ -11,18 +11,13 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use gantrack::systems::highway::calibration::{
-    CalibrationOptions, comparison_table, traffic_statistics,
-};
+use gantrack::systems::highway::calibration::{CalibrationOptions, comparison_table, traffic_statistics};
 use gantrack::systems::highway::commonroad::load_commonroad_csv;
 use gantrack::systems::highway::simulator::{SimulatorConfig, simulate};
 
 fn main() -> anyhow::Result<()> {
     if std::env::args().any(|a| a == "--print-config") {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&SimulatorConfig::default())?
-        );
+        println!("{}", serde_json::to_string_pretty(&SimulatorConfig::default())?);
         return Ok(());
     }
     let base = match std::env::var("SIM_CONFIG_JSON") {
@@ -30,13 +25,8 @@ fn main() -> anyhow::Result<()> {
         Err(_) => SimulatorConfig::default(),
     };
     let mut args = std::env::args().skip(1);
-    let csv = args
-        .next()
-        .unwrap_or_else(|| "/work/shared/data/ngsim/us101_commonroad_tracks.csv".into());
-    let duration_s: f64 = args
-        .next()
-        .map_or(Ok(600.0), |a| a.parse())
-        .context("DURATION_S")?;
+    let csv = args.next().unwrap_or_else(|| "/work/shared/data/ngsim/us101_commonroad_tracks.csv".into());
+    let duration_s: f64 = args.next().map_or(Ok(600.0), |a| a.parse()).context("DURATION_S")?;
     let seeds: u64 = args.next().map_or(Ok(3), |a| a.parse()).context("SEEDS")?;
 
     let real = load_commonroad_csv(&csv).with_context(|| format!("loading {csv}"))?;
@@ -47,11 +37,7 @@ fn main() -> anyhow::Result<()> {
     let mut cpu_s = 0.0;
     let mut vehicle_hours = 0.0;
     for seed in 0..seeds {
-        let config = SimulatorConfig {
-            seed,
-            duration_s,
-            ..base.clone()
-        };
+        let config = SimulatorConfig { seed, duration_s, ..base.clone() };
         let start = Instant::now();
         let output = simulate(&config)?;
         cpu_s += start.elapsed().as_secs_f64();

@@ -153,11 +153,7 @@ pub fn kolmogorov_survival(lambda: f64) -> f64 {
     if lambda <= 0.0 {
         return 1.0;
     }
-    let q = if lambda >= 1.0 {
-        kolmogorov_survival_alternating(lambda)
-    } else {
-        kolmogorov_survival_theta(lambda)
-    };
+    let q = if lambda >= 1.0 { kolmogorov_survival_alternating(lambda) } else { kolmogorov_survival_theta(lambda) };
     q.clamp(0.0, 1.0)
 }
 
@@ -248,15 +244,10 @@ pub fn summarize(values: &[f64]) -> Result<Summary, StatsError> {
 pub fn quantile(sorted: &[f64], p: f64) -> Result<f64, StatsError> {
     check_finite(sorted, "sorted")?;
     if !(0.0..=1.0).contains(&p) {
-        return Err(StatsError::InvalidArgument(format!(
-            "quantile probability {p} outside [0, 1]"
-        )));
+        return Err(StatsError::InvalidArgument(format!("quantile probability {p} outside [0, 1]")));
     }
     if let Some(i) = sorted.windows(2).position(|w| w[1] < w[0]) {
-        return Err(StatsError::InvalidArgument(format!(
-            "quantile input not sorted ascending at index {}",
-            i + 1
-        )));
+        return Err(StatsError::InvalidArgument(format!("quantile input not sorted ascending at index {}", i + 1)));
     }
     Ok(quantile_unchecked(sorted, p))
 }
@@ -312,15 +303,9 @@ impl GaussianKde {
 
     /// Fits a KDE on rows of equal length (each row one point).
     pub fn fit_rows(rows: &[Vec<f64>], rule: BandwidthRule) -> Result<Self, StatsError> {
-        let dim = rows
-            .first()
-            .map(Vec::len)
-            .ok_or(StatsError::Empty("rows"))?;
+        let dim = rows.first().map(Vec::len).ok_or(StatsError::Empty("rows"))?;
         if let Some(bad) = rows.iter().position(|r| r.len() != dim) {
-            return Err(StatsError::Shape(format!(
-                "row {bad} has length {} but row 0 has {dim}",
-                rows[bad].len()
-            )));
+            return Err(StatsError::Shape(format!("row {bad} has length {} but row 0 has {dim}", rows[bad].len())));
         }
         let flat: Vec<f64> = rows.iter().flatten().copied().collect();
         Self::fit(&flat, dim, rule)
@@ -328,28 +313,16 @@ impl GaussianKde {
 
     /// Fits a KDE on a flat `[n, dim]` point set; rule-based bandwidths are raised to at least
     /// `floor` (which must be > 0). Fixed bandwidths are used as given.
-    pub fn fit_with_floor(
-        points: &[f64],
-        dim: usize,
-        rule: BandwidthRule,
-        floor: f64,
-    ) -> Result<Self, StatsError> {
+    pub fn fit_with_floor(points: &[f64], dim: usize, rule: BandwidthRule, floor: f64) -> Result<Self, StatsError> {
         if dim == 0 {
-            return Err(StatsError::InvalidArgument(
-                "KDE dimension must be > 0".into(),
-            ));
+            return Err(StatsError::InvalidArgument("KDE dimension must be > 0".into()));
         }
         check_finite(points, "points")?;
         if !points.len().is_multiple_of(dim) {
-            return Err(StatsError::Shape(format!(
-                "{} values are not a whole number of {dim}-D points",
-                points.len()
-            )));
+            return Err(StatsError::Shape(format!("{} values are not a whole number of {dim}-D points", points.len())));
         }
         if !(floor.is_finite() && floor > 0.0) {
-            return Err(StatsError::InvalidArgument(format!(
-                "bandwidth floor must be finite and > 0, got {floor}"
-            )));
+            return Err(StatsError::InvalidArgument(format!("bandwidth floor must be finite and > 0, got {floor}")));
         }
         let n = points.len() / dim;
         let bandwidth = match rule {
@@ -361,36 +334,23 @@ impl GaussianKde {
                 } else {
                     (nf * (df + 2.0) / 4.0).powf(-1.0 / (df + 4.0))
                 };
-                per_dimension_std(points, dim)
-                    .into_iter()
-                    .map(|s| (s * factor).max(floor))
-                    .collect()
+                per_dimension_std(points, dim).into_iter().map(|s| (s * factor).max(floor)).collect()
             }
             BandwidthRule::Fixed(h) => vec![h; dim],
             BandwidthRule::PerDimension(h) => {
                 if h.len() != dim {
-                    return Err(StatsError::Shape(format!(
-                        "{} bandwidths for {dim} dimensions",
-                        h.len()
-                    )));
+                    return Err(StatsError::Shape(format!("{} bandwidths for {dim} dimensions", h.len())));
                 }
                 h
             }
         };
         if let Some(bad) = bandwidth.iter().find(|h| !(h.is_finite() && **h > 0.0)) {
-            return Err(StatsError::InvalidArgument(format!(
-                "bandwidth must be finite and > 0, got {bad}"
-            )));
+            return Err(StatsError::InvalidArgument(format!("bandwidth must be finite and > 0, got {bad}")));
         }
         let log_normaliser = -(n as f64).ln()
             - bandwidth.iter().map(|h| h.ln()).sum::<f64>()
             - 0.5 * dim as f64 * (2.0 * std::f64::consts::PI).ln();
-        Ok(Self {
-            dim,
-            points: points.to_vec(),
-            bandwidth,
-            log_normaliser,
-        })
+        Ok(Self { dim, points: points.to_vec(), bandwidth, log_normaliser })
     }
 
     /// Dimension of the points.
@@ -416,11 +376,7 @@ impl GaussianKde {
     /// Log density at `x` (length `dim`, finite). Never `-inf` or NaN for finite input.
     pub fn log_density(&self, x: &[f64]) -> Result<f64, StatsError> {
         if x.len() != self.dim {
-            return Err(StatsError::Shape(format!(
-                "query has {} components, KDE has {}",
-                x.len(),
-                self.dim
-            )));
+            return Err(StatsError::Shape(format!("query has {} components, KDE has {}", x.len(), self.dim)));
         }
         check_finite(x, "x")?;
         let exponents: Vec<f64> = self
@@ -457,41 +413,22 @@ fn per_dimension_std(points: &[f64], dim: usize) -> Vec<f64> {
                 return 0.0;
             }
             let mean = points.iter().skip(j).step_by(dim).sum::<f64>() / n as f64;
-            let ss: f64 = points
-                .iter()
-                .skip(j)
-                .step_by(dim)
-                .map(|v| (v - mean) * (v - mean))
-                .sum();
+            let ss: f64 = points.iter().skip(j).step_by(dim).map(|v| (v - mean) * (v - mean)).sum();
             (ss / (n - 1) as f64).sqrt()
         })
         .collect()
 }
 
 /// Checks that `samples` is `[k, t, d]` and `truth` is `[t, d]`, all finite and non-empty.
-fn check_trajectory_shapes(
-    samples: &[f64],
-    truth: &[f64],
-    k: usize,
-    t: usize,
-    d: usize,
-) -> Result<(), StatsError> {
+fn check_trajectory_shapes(samples: &[f64], truth: &[f64], k: usize, t: usize, d: usize) -> Result<(), StatsError> {
     if k == 0 || t == 0 || d == 0 {
-        return Err(StatsError::InvalidArgument(format!(
-            "k, t, d must all be > 0, got k={k} t={t} d={d}"
-        )));
+        return Err(StatsError::InvalidArgument(format!("k, t, d must all be > 0, got k={k} t={t} d={d}")));
     }
     if samples.len() != k * t * d {
-        return Err(StatsError::Shape(format!(
-            "samples has {} values, expected k*t*d = {k}*{t}*{d}",
-            samples.len()
-        )));
+        return Err(StatsError::Shape(format!("samples has {} values, expected k*t*d = {k}*{t}*{d}", samples.len())));
     }
     if truth.len() != t * d {
-        return Err(StatsError::Shape(format!(
-            "truth has {} values, expected t*d = {t}*{d}",
-            truth.len()
-        )));
+        return Err(StatsError::Shape(format!("truth has {} values, expected t*d = {t}*{d}", truth.len())));
     }
     check_finite(samples, "samples")?;
     check_finite(truth, "truth")
@@ -511,13 +448,7 @@ fn check_trajectory_shapes(
 /// Euclidean norm, not a mean over agents).
 ///
 /// Returns `(min_ade, min_fde)`.
-pub fn min_ade_fde(
-    samples: &[f64],
-    truth: &[f64],
-    k: usize,
-    t: usize,
-    d: usize,
-) -> Result<(f64, f64), StatsError> {
+pub fn min_ade_fde(samples: &[f64], truth: &[f64], k: usize, t: usize, d: usize) -> Result<(f64, f64), StatsError> {
     check_trajectory_shapes(samples, truth, k, t, d)?;
     let mut min_ade = f64::INFINITY;
     let mut min_fde = f64::INFINITY;
@@ -525,13 +456,7 @@ pub fn min_ade_fde(
         let displacements: Vec<f64> = sample
             .chunks_exact(d)
             .zip(truth.chunks_exact(d))
-            .map(|(p, q)| {
-                p.iter()
-                    .zip(q)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum::<f64>()
-                    .sqrt()
-            })
+            .map(|(p, q)| p.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt())
             .collect();
         let ade = displacements.iter().sum::<f64>() / t as f64;
         min_ade = min_ade.min(ade);
@@ -592,20 +517,12 @@ pub fn normalize_log_weights(log_weights: &[f64]) -> Result<Vec<f64>, StatsError
     if log_weights.is_empty() {
         return Err(StatsError::Empty("log_weights"));
     }
-    if let Some(index) = log_weights
-        .iter()
-        .position(|l| l.is_nan() || *l == f64::INFINITY)
-    {
-        return Err(StatsError::NonFinite {
-            what: "log_weights",
-            index,
-        });
+    if let Some(index) = log_weights.iter().position(|l| l.is_nan() || *l == f64::INFINITY) {
+        return Err(StatsError::NonFinite { what: "log_weights", index });
     }
     let total = log_sum_exp(log_weights);
     if total == f64::NEG_INFINITY {
-        return Err(StatsError::InvalidArgument(
-            "all log weights are -inf (no probability mass)".into(),
-        ));
+        return Err(StatsError::InvalidArgument("all log weights are -inf (no probability mass)".into()));
     }
     Ok(log_weights.iter().map(|l| (l - total).exp()).collect())
 }
@@ -621,11 +538,7 @@ pub fn effective_sample_size(log_weights: &[f64]) -> Result<f64, StatsError> {
 /// Weights are normalised with log-sum-exp; the covariance is the weighted population
 /// covariance `Σ_i w_i (x_i - μ)(x_i - μ)ᵀ` (no bias correction: particle weights are not
 /// frequency counts). Returns `(mean [dim], cov [dim, dim] row-major)`.
-pub fn weighted_mean_cov(
-    points: &[f64],
-    dim: usize,
-    log_weights: &[f64],
-) -> Result<(Vec<f64>, Vec<f64>), StatsError> {
+pub fn weighted_mean_cov(points: &[f64], dim: usize, log_weights: &[f64]) -> Result<(Vec<f64>, Vec<f64>), StatsError> {
     if dim == 0 {
         return Err(StatsError::InvalidArgument("dimension must be > 0".into()));
     }
@@ -662,23 +575,12 @@ pub fn weighted_mean_cov(
 pub fn weighted_circular_mean(angles: &[f64], log_weights: &[f64]) -> Result<f64, StatsError> {
     check_finite(angles, "angles")?;
     if angles.len() != log_weights.len() {
-        return Err(StatsError::Shape(format!(
-            "{} angles for {} weights",
-            angles.len(),
-            log_weights.len()
-        )));
+        return Err(StatsError::Shape(format!("{} angles for {} weights", angles.len(), log_weights.len())));
     }
     let weights = normalize_log_weights(log_weights)?;
-    let (sin, cos) = angles
-        .iter()
-        .zip(&weights)
-        .fold((0.0, 0.0), |(s, c), (a, w)| {
-            (s + w * a.sin(), c + w * a.cos())
-        });
+    let (sin, cos) = angles.iter().zip(&weights).fold((0.0, 0.0), |(s, c), (a, w)| (s + w * a.sin(), c + w * a.cos()));
     if sin.hypot(cos) < 1e-12 {
-        return Err(StatsError::InvalidArgument(
-            "circular mean undefined: weighted resultant length is zero".into(),
-        ));
+        return Err(StatsError::InvalidArgument("circular mean undefined: weighted resultant length is zero".into()));
     }
     Ok(sin.atan2(cos))
 }
@@ -695,35 +597,21 @@ pub fn weighted_quantile(values: &[f64], weights: &[f64], p: f64) -> Result<f64,
 }
 
 /// Several weighted quantiles at once (one sort); see [`weighted_quantile`] for the definition.
-pub fn weighted_quantiles(
-    values: &[f64],
-    weights: &[f64],
-    probabilities: &[f64],
-) -> Result<Vec<f64>, StatsError> {
+pub fn weighted_quantiles(values: &[f64], weights: &[f64], probabilities: &[f64]) -> Result<Vec<f64>, StatsError> {
     check_finite(values, "values")?;
     check_finite(weights, "weights")?;
     if values.len() != weights.len() {
-        return Err(StatsError::Shape(format!(
-            "{} values for {} weights",
-            values.len(),
-            weights.len()
-        )));
+        return Err(StatsError::Shape(format!("{} values for {} weights", values.len(), weights.len())));
     }
     if let Some(w) = weights.iter().find(|w| **w < 0.0) {
         return Err(StatsError::InvalidArgument(format!("negative weight {w}")));
     }
     if let Some(p) = probabilities.iter().find(|p| !(0.0..=1.0).contains(*p)) {
-        return Err(StatsError::InvalidArgument(format!(
-            "quantile probability {p} outside [0, 1]"
-        )));
+        return Err(StatsError::InvalidArgument(format!("quantile probability {p} outside [0, 1]")));
     }
     // Zero-weight values can never be a quantile, drop them before sorting.
-    let mut pairs: Vec<(f64, f64)> = values
-        .iter()
-        .zip(weights)
-        .filter(|(_, w)| **w > 0.0)
-        .map(|(v, w)| (*v, *w))
-        .collect();
+    let mut pairs: Vec<(f64, f64)> =
+        values.iter().zip(weights).filter(|(_, w)| **w > 0.0).map(|(v, w)| (*v, *w)).collect();
     if pairs.is_empty() {
         return Err(StatsError::InvalidArgument("total weight is zero".into()));
     }
@@ -769,11 +657,7 @@ mod tests {
     fn w1_of_point_masses_is_their_distance() {
         assert!(close(wasserstein1(&[1.5], &[-2.0]).unwrap(), 3.5, TOL));
         // Repeated point masses: still a point mass.
-        assert!(close(
-            wasserstein1(&[2.0, 2.0, 2.0], &[7.0]).unwrap(),
-            5.0,
-            TOL
-        ));
+        assert!(close(wasserstein1(&[2.0, 2.0, 2.0], &[7.0]).unwrap(), 5.0, TOL));
     }
 
     #[test]
@@ -790,11 +674,7 @@ mod tests {
         assert!(close(wasserstein1(&[0.0, 1.0], &[0.5]).unwrap(), 0.5, TOL));
         // a = {0, 0, 3}, b = {1, 2}: |F_a - F_b| = 2/3 on [0,1), 1/6 on [1,2), 1/3 on [2,3).
         let expected = 2.0 / 3.0 + 1.0 / 6.0 + 1.0 / 3.0;
-        assert!(close(
-            wasserstein1(&[0.0, 3.0, 0.0], &[2.0, 1.0]).unwrap(),
-            expected,
-            TOL
-        ));
+        assert!(close(wasserstein1(&[0.0, 3.0, 0.0], &[2.0, 1.0]).unwrap(), expected, TOL));
     }
 
     #[test]
@@ -810,13 +690,7 @@ mod tests {
     #[test]
     fn w1_and_ks_reject_bad_input() {
         assert_eq!(wasserstein1(&[], &[1.0]), Err(StatsError::Empty("a")));
-        assert_eq!(
-            wasserstein1(&[1.0], &[0.0, f64::NAN]),
-            Err(StatsError::NonFinite {
-                what: "b",
-                index: 1
-            })
-        );
+        assert_eq!(wasserstein1(&[1.0], &[0.0, f64::NAN]), Err(StatsError::NonFinite { what: "b", index: 1 }));
         assert!(ks_statistic(&[1.0], &[]).is_err());
         assert!(ks_statistic(&[f64::INFINITY], &[1.0]).is_err());
     }
@@ -862,11 +736,7 @@ mod tests {
         let c: Vec<f64> = (0..300).map(|_| rng.random::<f64>() + 0.3).collect();
         let same = ks_test(&a, &b).unwrap();
         let shifted = ks_test(&a, &c).unwrap();
-        assert!(
-            same.p_value > 0.01,
-            "same-distribution p = {}",
-            same.p_value
-        );
+        assert!(same.p_value > 0.01, "same-distribution p = {}", same.p_value);
         assert!(shifted.p_value < 1e-6, "shifted p = {}", shifted.p_value);
         assert!(shifted.statistic > 0.2);
     }
@@ -893,11 +763,7 @@ mod tests {
     #[test]
     fn quantile_type7_interpolates_and_validates() {
         // numpy.quantile([10, 20, 30, 40], 0.1) = 13.0 (h = 0.3).
-        assert!(close(
-            quantile(&[10.0, 20.0, 30.0, 40.0], 0.1).unwrap(),
-            13.0,
-            TOL
-        ));
+        assert!(close(quantile(&[10.0, 20.0, 30.0, 40.0], 0.1).unwrap(), 13.0, TOL));
         assert_eq!(quantile(&[10.0, 20.0], 1.0).unwrap(), 20.0);
         assert_eq!(quantile(&[10.0, 20.0], 0.0).unwrap(), 10.0);
         assert!(quantile(&[1.0, 2.0], 1.5).is_err());
@@ -931,11 +797,7 @@ mod tests {
         let sd = (35.0f64 / 12.0).sqrt() * 4f64.powf(-0.2);
         assert!(close(kde.bandwidth()[0], sd, 1e-12));
         let x = 1.3;
-        let direct: f64 = pts
-            .iter()
-            .map(|p| normal_log_pdf(x, *p, sd).exp())
-            .sum::<f64>()
-            / 4.0;
+        let direct: f64 = pts.iter().map(|p| normal_log_pdf(x, *p, sd).exp()).sum::<f64>() / 4.0;
         assert!(close(kde.log_density(&[x]).unwrap(), direct.ln(), 1e-12));
         let silverman = GaussianKde::fit(&pts, 1, BandwidthRule::Silverman).unwrap();
         let sd_s = (35.0f64 / 12.0).sqrt() * (4.0f64 * 3.0 / 4.0).powf(-0.2);
@@ -945,16 +807,11 @@ mod tests {
     #[test]
     fn kde_2d_is_product_of_1d_kernels() {
         let rows = vec![vec![0.0, 10.0], vec![1.0, 12.0]];
-        let kde =
-            GaussianKde::fit_rows(&rows, BandwidthRule::PerDimension(vec![0.5, 2.0])).unwrap();
+        let kde = GaussianKde::fit_rows(&rows, BandwidthRule::PerDimension(vec![0.5, 2.0])).unwrap();
         let x = [0.3, 11.0];
         let direct = (normal_log_pdf(0.3, 0.0, 0.5) + normal_log_pdf(11.0, 10.0, 2.0)).exp()
             + (normal_log_pdf(0.3, 1.0, 0.5) + normal_log_pdf(11.0, 12.0, 2.0)).exp();
-        assert!(close(
-            kde.log_density(&x).unwrap(),
-            (direct / 2.0).ln(),
-            1e-12
-        ));
+        assert!(close(kde.log_density(&x).unwrap(), (direct / 2.0).ln(), 1e-12));
         assert!(kde.log_density(&[0.0]).is_err());
     }
 
@@ -1017,16 +874,8 @@ mod tests {
         assert!(close(log_sum_exp(&[ninf, 0.0]), 0.0, TOL));
         assert!(close(log_sum_exp(&[2f64.ln(), 3f64.ln()]), 5f64.ln(), TOL));
         // Would overflow / underflow naively.
-        assert!(close(
-            log_sum_exp(&[1000.0, 1000.0]),
-            1000.0 + 2f64.ln(),
-            TOL
-        ));
-        assert!(close(
-            log_sum_exp(&[-1000.0, -1000.0]),
-            -1000.0 + 2f64.ln(),
-            TOL
-        ));
+        assert!(close(log_sum_exp(&[1000.0, 1000.0]), 1000.0 + 2f64.ln(), TOL));
+        assert!(close(log_sum_exp(&[-1000.0, -1000.0]), -1000.0 + 2f64.ln(), TOL));
         assert_eq!(log_sum_exp(&[f64::INFINITY, 1.0]), f64::INFINITY);
         assert!(log_sum_exp(&[f64::NAN, 1.0]).is_nan());
     }
@@ -1071,11 +920,7 @@ mod tests {
     fn effective_sample_size_extremes() {
         assert!(close(effective_sample_size(&[0.5; 8]).unwrap(), 8.0, 1e-12));
         let degenerate = [0.0, f64::NEG_INFINITY, f64::NEG_INFINITY];
-        assert!(close(
-            effective_sample_size(&degenerate).unwrap(),
-            1.0,
-            1e-12
-        ));
+        assert!(close(effective_sample_size(&degenerate).unwrap(), 1.0, 1e-12));
     }
 
     #[test]
@@ -1101,10 +946,7 @@ mod tests {
         assert_eq!(weighted_quantile(&v, &w, 0.9).unwrap(), 3.0);
         // The zero-weight 10 is never returned, even at p = 1.
         assert_eq!(weighted_quantile(&v, &w, 1.0).unwrap(), 3.0);
-        assert_eq!(
-            weighted_quantiles(&v, &w, &[0.1, 0.5, 0.95]).unwrap(),
-            vec![1.0, 2.0, 3.0]
-        );
+        assert_eq!(weighted_quantiles(&v, &w, &[0.1, 0.5, 0.95]).unwrap(), vec![1.0, 2.0, 3.0]);
         assert!(weighted_quantile(&v, &[1.0, -1.0, 1.0, 1.0], 0.5).is_err());
         assert!(weighted_quantile(&v, &[0.0; 4], 0.5).is_err());
         assert!(weighted_quantile(&v, &w[..3], 0.5).is_err());
@@ -1120,11 +962,7 @@ mod tests {
         for &p in &[0.01, 0.1, 0.5, 0.9, 0.99] {
             let k = (p * 37.0f64).ceil() as usize;
             let expected = sorted[k.max(1) - 1];
-            assert_eq!(
-                weighted_quantile(&v, &[2.5; 37], p).unwrap(),
-                expected,
-                "p={p}"
-            );
+            assert_eq!(weighted_quantile(&v, &[2.5; 37], p).unwrap(), expected, "p={p}");
         }
     }
 

@@ -234,7 +234,6 @@ fn cell_backward_vjp_body<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hi
     }
 }
 
-
 /// Which SIMD instruction set the f32 kernels were compiled for at run time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SimdLevel {

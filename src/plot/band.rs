@@ -6,9 +6,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LEGEND_STRIP_HEIGHT, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite,
-    draw_legend_strip, drawing_error, format_tick, min_max, padded_range, palette_color,
-    style_mesh, write_svg,
+    Figure, LEGEND_STRIP_HEIGHT, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite, draw_legend_strip, drawing_error,
+    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
 };
 
 /// One panel: the time series of one state component.
@@ -68,17 +67,11 @@ impl BandPanel {
         let what = |field: &str| format!("panel {index} {field}");
         let n = self.time.len();
         if n == 0 {
-            return Err(PlotError::EmptyData(format!(
-                "panel {index} has no time steps"
-            )));
+            return Err(PlotError::EmptyData(format!("panel {index} has no time steps")));
         }
-        for (field, values) in [
-            ("mean", &self.mean),
-            ("lower", &self.lower),
-            ("upper", &self.upper),
-        ]
-        .into_iter()
-        .chain(self.truth.as_ref().map(|t| ("truth", t)))
+        for (field, values) in [("mean", &self.mean), ("lower", &self.lower), ("upper", &self.upper)]
+            .into_iter()
+            .chain(self.truth.as_ref().map(|t| ("truth", t)))
         {
             if values.len() != n {
                 return Err(PlotError::InvalidData(format!(
@@ -90,15 +83,9 @@ impl BandPanel {
             check_finite(values.iter().copied(), &what(field))?;
         }
         check_finite(self.time.iter().copied(), &what("time"))?;
-        check_finite(
-            self.measurements.iter().flat_map(|&(t, v)| [t, v]),
-            &what("measurements"),
-        )?;
+        check_finite(self.measurements.iter().flat_map(|&(t, v)| [t, v]), &what("measurements"))?;
         if let Some(i) = self.lower.iter().zip(&self.upper).position(|(l, u)| l > u) {
-            return Err(PlotError::InvalidData(format!(
-                "{}: lower > upper at step {i}",
-                what("band")
-            )));
+            return Err(PlotError::InvalidData(format!("{}: lower > upper at step {i}", what("band"))));
         }
         Ok(())
     }
@@ -120,11 +107,7 @@ pub fn band_plot(
 }
 
 /// [`band_plot`] returning the SVG text instead of writing a file.
-pub fn band_plot_svg(
-    figure: &Figure,
-    panels: &[BandPanel],
-    options: &BandOptions,
-) -> Result<String, PlotError> {
+pub fn band_plot_svg(figure: &Figure, panels: &[BandPanel], options: &BandOptions) -> Result<String, PlotError> {
     figure.check_size()?;
     if panels.is_empty() {
         return Err(PlotError::EmptyData("band plot has no panels".into()));
@@ -134,12 +117,9 @@ pub fn band_plot_svg(
     }
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
-        let body = root
-            .titled(&figure.title, (super::FONT, TITLE_SIZE))
-            .map_err(drawing_error)?;
+        let body = root.titled(&figure.title, (super::FONT, TITLE_SIZE)).map_err(drawing_error)?;
         let (strip, grid) = body.split_vertically(LEGEND_STRIP_HEIGHT);
         draw_legend_strip(&strip, &legend_entries(panels, options))?;
         let areas = grid.split_evenly((panels.len(), 1));
@@ -170,43 +150,18 @@ fn band_fill(options: &BandOptions) -> ShapeStyle {
 }
 
 fn measurement_style(options: &BandOptions) -> ShapeStyle {
-    options
-        .measurement_color
-        .alpha(0.8)
-        .filled()
-        .stroke_width(2)
+    options.measurement_color.alpha(0.8).filled().stroke_width(2)
 }
 
 /// Legend entries for what any panel actually shows.
 fn legend_entries(panels: &[BandPanel], options: &BandOptions) -> Vec<(String, Swatch)> {
-    let mut entries = vec![(
-        options.band_name.clone(),
-        Swatch::Fill {
-            fill: band_fill(options),
-            outline: None,
-        },
-    )];
+    let mut entries = vec![(options.band_name.clone(), Swatch::Fill { fill: band_fill(options), outline: None })];
     if panels.iter().any(|p| p.truth.is_some()) {
-        entries.push((
-            options.truth_name.clone(),
-            Swatch::Line {
-                style: truth_style(options),
-                dashed: false,
-            },
-        ));
+        entries.push((options.truth_name.clone(), Swatch::Line { style: truth_style(options), dashed: false }));
     }
-    entries.push((
-        options.estimate_name.clone(),
-        Swatch::Line {
-            style: mean_style(options),
-            dashed: true,
-        },
-    ));
+    entries.push((options.estimate_name.clone(), Swatch::Line { style: mean_style(options), dashed: true }));
     if panels.iter().any(|p| !p.measurements.is_empty()) {
-        entries.push((
-            options.measurement_name.clone(),
-            Swatch::Cross(measurement_style(options)),
-        ));
+        entries.push((options.measurement_name.clone(), Swatch::Cross(measurement_style(options))));
     }
     entries.retain(|(name, _)| !name.is_empty());
     entries
@@ -220,14 +175,8 @@ fn draw_panel(
     options: &BandOptions,
     with_x_label: bool,
 ) -> Result<(), PlotError> {
-    let (t_lo, t_hi) = min_max(
-        panel
-            .time
-            .iter()
-            .copied()
-            .chain(panel.measurements.iter().map(|m| m.0)),
-    )
-    .ok_or_else(|| PlotError::EmptyData("panel has no time steps".into()))?;
+    let (t_lo, t_hi) = min_max(panel.time.iter().copied().chain(panel.measurements.iter().map(|m| m.0)))
+        .ok_or_else(|| PlotError::EmptyData("panel has no time steps".into()))?;
     let values = panel
         .lower
         .iter()
@@ -236,15 +185,10 @@ fn draw_panel(
         .chain(panel.truth.iter().flatten())
         .copied()
         .chain(panel.measurements.iter().map(|m| m.1));
-    let (v_lo, v_hi) =
-        min_max(values).ok_or_else(|| PlotError::EmptyData("panel has no values".into()))?;
+    let (v_lo, v_hi) = min_max(values).ok_or_else(|| PlotError::EmptyData("panel has no values".into()))?;
     let (t_lo, t_hi) = padded_range(t_lo, t_hi, 0.01)?;
     let (v_lo, v_hi) = padded_range(v_lo, v_hi, 0.06)?;
-    let y_label = if panel.y_label.is_empty() {
-        figure.y_label.as_str()
-    } else {
-        panel.y_label.as_str()
-    };
+    let y_label = if panel.y_label.is_empty() { figure.y_label.as_str() } else { panel.y_label.as_str() };
 
     let mut chart = ChartBuilder::on(area)
         .margin(10)
@@ -270,24 +214,12 @@ fn draw_panel(
         .iter()
         .zip(&panel.upper)
         .map(|(t, u)| (*t, *u))
-        .chain(
-            panel
-                .time
-                .iter()
-                .zip(&panel.lower)
-                .rev()
-                .map(|(t, l)| (*t, *l)),
-        )
+        .chain(panel.time.iter().zip(&panel.lower).rev().map(|(t, l)| (*t, *l)))
         .collect();
-    chart
-        .draw_series(std::iter::once(Polygon::new(band, band_fill(options))))
-        .map_err(drawing_error)?;
+    chart.draw_series(std::iter::once(Polygon::new(band, band_fill(options)))).map_err(drawing_error)?;
     if let Some(truth) = &panel.truth {
         chart
-            .draw_series(LineSeries::new(
-                panel.time.iter().copied().zip(truth.iter().copied()),
-                truth_style(options),
-            ))
+            .draw_series(LineSeries::new(panel.time.iter().copied().zip(truth.iter().copied()), truth_style(options)))
             .map_err(drawing_error)?;
     }
     chart
@@ -299,9 +231,7 @@ fn draw_panel(
         ))
         .map_err(drawing_error)?;
     let marker = measurement_style(options);
-    chart
-        .draw_series(panel.measurements.iter().map(|&p| Cross::new(p, 4, marker)))
-        .map_err(drawing_error)?;
+    chart.draw_series(panel.measurements.iter().map(|&p| Cross::new(p, 4, marker))).map_err(drawing_error)?;
     Ok(())
 }
 
@@ -314,22 +244,13 @@ mod tests {
     fn panel(phase: f64, label: &str) -> BandPanel {
         let time: Vec<f64> = (0..80).map(|i| i as f64 * 0.05).collect();
         let truth: Vec<f64> = time.iter().map(|t| 2.0 + (2.0 * t + phase).sin()).collect();
-        let mean: Vec<f64> = truth
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v + 0.05 * (i as f64 * 0.7).sin())
-            .collect();
+        let mean: Vec<f64> = truth.iter().enumerate().map(|(i, v)| v + 0.05 * (i as f64 * 0.7).sin()).collect();
         let half: Vec<f64> = time.iter().map(|t| 0.1 + 0.05 * t).collect();
         BandPanel {
             y_label: label.into(),
             lower: mean.iter().zip(&half).map(|(m, h)| m - h).collect(),
             upper: mean.iter().zip(&half).map(|(m, h)| m + h).collect(),
-            measurements: time
-                .iter()
-                .zip(&truth)
-                .step_by(4)
-                .map(|(t, v)| (*t, v + 0.1 * (t * 13.0).sin()))
-                .collect(),
+            measurements: time.iter().zip(&truth).step_by(4).map(|(t, v)| (*t, v + 0.1 * (t * 13.0).sin())).collect(),
             truth: Some(truth),
             mean,
             time,
@@ -340,41 +261,18 @@ mod tests {
     fn two_stacked_panels_render() {
         let dir = temp_dir("band");
         let path = dir.join("fig2d.svg");
-        let fig =
-            Figure::new("Mixture tracking, 100 particles", "time", "state").with_size(900, 650);
-        let options = BandOptions {
-            band_name: "90% interval".into(),
-            ..Default::default()
-        };
-        band_plot(
-            &path,
-            &fig,
-            &[panel(0.0, "x (prey)"), panel(1.3, "y (predator)")],
-            &options,
-        )
-        .unwrap();
+        let fig = Figure::new("Mixture tracking, 100 particles", "time", "state").with_size(900, 650);
+        let options = BandOptions { band_name: "90% interval".into(), ..Default::default() };
+        band_plot(&path, &fig, &[panel(0.0, "x (prey)"), panel(1.3, "y (predator)")], &options).unwrap();
         let svg = read_svg(&path, "Mixture tracking, 100 particles");
-        assert!(
-            svg.contains("x (prey)")
-                && svg.contains("y (predator)")
-                && svg.contains("90% interval")
-        );
+        assert!(svg.contains("x (prey)") && svg.contains("y (predator)") && svg.contains("90% interval"));
         // One band polygon per panel.
         assert_eq!(count(&svg, "<polygon"), 2);
         // 20 measurements per panel (every 4th of 80), each a cross of two lines, + legend cross.
-        assert!(
-            count(&svg, "<line") >= 2 * 20 * 2,
-            "{}",
-            count(&svg, "<line")
-        );
+        assert!(count(&svg, "<line") >= 2 * 20 * 2, "{}", count(&svg, "<line"));
         // One legend for the figure, listing all four entries.
         let labels = texts(&svg);
-        for name in [
-            "90% interval",
-            "ground truth",
-            "estimate (mean)",
-            "measurements",
-        ] {
+        for name in ["90% interval", "ground truth", "estimate (mean)", "measurements"] {
             assert_eq!(labels.iter().filter(|l| *l == name).count(), 1, "{name}");
         }
         let _ = std::fs::remove_dir_all(dir);
@@ -384,16 +282,10 @@ mod tests {
     fn band_errors() {
         let fig = Figure::new("b", "t", "v");
         let options = BandOptions::default();
-        assert!(matches!(
-            band_plot_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(band_plot_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
         let mut short = panel(0.0, "x");
         short.mean.pop();
-        assert!(matches!(
-            band_plot_svg(&fig, &[short], &options),
-            Err(PlotError::InvalidData(_))
-        ));
+        assert!(matches!(band_plot_svg(&fig, &[short], &options), Err(PlotError::InvalidData(_))));
         let mut crossed = panel(0.0, "x");
         crossed.lower[3] = crossed.upper[3] + 1.0;
         assert!(band_plot_svg(&fig, &[crossed], &options).is_err());
@@ -402,10 +294,7 @@ mod tests {
         assert!(band_plot_svg(&fig, &[nan], &options).is_err());
         let mut empty = panel(0.0, "x");
         empty.time.clear();
-        assert!(matches!(
-            band_plot_svg(&fig, &[empty], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(band_plot_svg(&fig, &[empty], &options), Err(PlotError::EmptyData(_))));
         // No truth and no measurements is fine.
         let mut bare = panel(0.0, "x");
         bare.truth = None;
@@ -414,16 +303,9 @@ mod tests {
         // The legend lists only what is drawn.
         let labels = texts(&svg);
         assert!(labels.iter().any(|l| l == "estimate (mean)"));
-        assert!(
-            !labels
-                .iter()
-                .any(|l| l == "ground truth" || l == "measurements")
-        );
+        assert!(!labels.iter().any(|l| l == "ground truth" || l == "measurements"));
         with_unwritable_path("band-bad", |bad| {
-            assert!(matches!(
-                band_plot(bad, &fig, &[panel(0.0, "x")], &options),
-                Err(PlotError::Io { .. })
-            ));
+            assert!(matches!(band_plot(bad, &fig, &[panel(0.0, "x")], &options), Err(PlotError::Io { .. })));
         });
     }
 }

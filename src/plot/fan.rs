@@ -9,9 +9,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LEGEND_STRIP_HEIGHT, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, TITLE_SIZE,
-    check_finite, draw_legend_strip, drawing_error, format_tick, min_max, padded_range,
-    palette_color, write_svg,
+    Figure, LEGEND_STRIP_HEIGHT, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite, draw_legend_strip,
+    drawing_error, format_tick, min_max, padded_range, palette_color, write_svg,
 };
 
 /// A surrounding car drawn as a rectangle centred at `(s, d)`.
@@ -91,63 +90,39 @@ impl Default for FanOptions {
 impl FanPanel {
     fn validate(&self, index: usize) -> Result<(), PlotError> {
         let what = |field: &str| format!("panel {index} {field}");
-        let flat =
-            |points: &[(f64, f64)]| points.iter().flat_map(|&(s, d)| [s, d]).collect::<Vec<_>>();
+        let flat = |points: &[(f64, f64)]| points.iter().flat_map(|&(s, d)| [s, d]).collect::<Vec<_>>();
         check_finite(flat(&self.history), &what("history"))?;
         check_finite(flat(&self.truth), &what("truth"))?;
         for (k, sample) in self.samples.iter().enumerate() {
             check_finite(flat(sample), &what(&format!("sample {k}")))?;
         }
-        check_finite(
-            self.lane_boundaries.iter().copied(),
-            &what("lane boundaries"),
-        )?;
+        check_finite(self.lane_boundaries.iter().copied(), &what("lane boundaries"))?;
         for (k, car) in self.other_cars.iter().enumerate() {
-            check_finite(
-                [car.s, car.d, car.length, car.width],
-                &what(&format!("car {k}")),
-            )?;
+            check_finite([car.s, car.d, car.length, car.width], &what(&format!("car {k}")))?;
             if car.length <= 0.0 || car.width <= 0.0 {
-                return Err(PlotError::InvalidData(format!(
-                    "{} has a non-positive size",
-                    what(&format!("car {k}"))
-                )));
+                return Err(PlotError::InvalidData(format!("{} has a non-positive size", what(&format!("car {k}")))));
             }
         }
-        if self.history.is_empty()
-            && self.truth.is_empty()
-            && self.samples.iter().all(Vec::is_empty)
-        {
-            return Err(PlotError::EmptyData(format!(
-                "panel {index} has no trajectory to draw"
-            )));
+        if self.history.is_empty() && self.truth.is_empty() && self.samples.iter().all(Vec::is_empty) {
+            return Err(PlotError::EmptyData(format!("panel {index} has no trajectory to draw")));
         }
         Ok(())
     }
 
     /// Data extent `((s_lo, s_hi), (d_lo, d_hi))` including lanes and car outlines.
     fn extent(&self) -> Option<((f64, f64), (f64, f64))> {
-        let lines = self
-            .history
-            .iter()
-            .chain(&self.truth)
-            .chain(self.samples.iter().flatten());
+        let lines = self.history.iter().chain(&self.truth).chain(self.samples.iter().flatten());
         let s = min_max(
-            lines.clone().map(|p| p.0).chain(
-                self.other_cars
-                    .iter()
-                    .flat_map(|c| [c.s - c.length / 2.0, c.s + c.length / 2.0]),
-            ),
+            lines
+                .clone()
+                .map(|p| p.0)
+                .chain(self.other_cars.iter().flat_map(|c| [c.s - c.length / 2.0, c.s + c.length / 2.0])),
         )?;
         let d = min_max(
             lines
                 .map(|p| p.1)
                 .chain(self.lane_boundaries.iter().copied())
-                .chain(
-                    self.other_cars
-                        .iter()
-                        .flat_map(|c| [c.d - c.width / 2.0, c.d + c.width / 2.0]),
-                ),
+                .chain(self.other_cars.iter().flat_map(|c| [c.d - c.width / 2.0, c.d + c.width / 2.0])),
         )?;
         Some((s, d))
     }
@@ -170,11 +145,7 @@ pub fn trajectory_fan(
 }
 
 /// [`trajectory_fan`] returning the SVG text instead of writing a file.
-pub fn trajectory_fan_svg(
-    figure: &Figure,
-    panels: &[FanPanel],
-    options: &FanOptions,
-) -> Result<String, PlotError> {
+pub fn trajectory_fan_svg(figure: &Figure, panels: &[FanPanel], options: &FanOptions) -> Result<String, PlotError> {
     figure.check_size()?;
     if panels.is_empty() {
         return Err(PlotError::EmptyData("trajectory fan has no panels".into()));
@@ -183,10 +154,7 @@ pub fn trajectory_fan_svg(
         return Err(PlotError::InvalidData("columns must be > 0".into()));
     }
     if !(0.0..=1.0).contains(&options.sample_opacity) {
-        return Err(PlotError::InvalidData(format!(
-            "sample opacity {} outside [0, 1]",
-            options.sample_opacity
-        )));
+        return Err(PlotError::InvalidData(format!("sample opacity {} outside [0, 1]", options.sample_opacity)));
     }
     for (i, panel) in panels.iter().enumerate() {
         panel.validate(i)?;
@@ -196,12 +164,9 @@ pub fn trajectory_fan_svg(
 
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
-        let body = root
-            .titled(&figure.title, (super::FONT, TITLE_SIZE))
-            .map_err(drawing_error)?;
+        let body = root.titled(&figure.title, (super::FONT, TITLE_SIZE)).map_err(drawing_error)?;
         let (strip, grid) = body.split_vertically(LEGEND_STRIP_HEIGHT);
         draw_legend_strip(&strip, &legend_entries(panels, options))?;
         let areas = grid.split_evenly((rows, columns));
@@ -247,48 +212,21 @@ fn truth_style(options: &FanOptions) -> ShapeStyle {
 /// Legend entries for what any panel actually shows.
 fn legend_entries(panels: &[FanPanel], options: &FanOptions) -> Vec<(String, Swatch)> {
     let mut entries = Vec::new();
-    if panels
-        .iter()
-        .any(|p| p.samples.iter().any(|s| !s.is_empty()))
-    {
+    if panels.iter().any(|p| p.samples.iter().any(|s| !s.is_empty())) {
         // Swatch more opaque than a single sample line so that it can be seen.
         let style = ShapeStyle::from(options.sample_color.alpha(0.6)).stroke_width(LINE_WIDTH);
-        entries.push((
-            options.samples_name.clone(),
-            Swatch::Line {
-                style,
-                dashed: false,
-            },
-        ));
+        entries.push((options.samples_name.clone(), Swatch::Line { style, dashed: false }));
     }
     if panels.iter().any(|p| !p.history.is_empty()) {
         let style = history_style(options);
-        entries.push((
-            options.history_name.clone(),
-            Swatch::Line {
-                style,
-                dashed: false,
-            },
-        ));
+        entries.push((options.history_name.clone(), Swatch::Line { style, dashed: false }));
     }
     if panels.iter().any(|p| !p.truth.is_empty()) {
         let style = truth_style(options);
-        entries.push((
-            options.truth_name.clone(),
-            Swatch::Line {
-                style,
-                dashed: true,
-            },
-        ));
+        entries.push((options.truth_name.clone(), Swatch::Line { style, dashed: true }));
     }
     if panels.iter().any(|p| !p.other_cars.is_empty()) {
-        entries.push((
-            options.cars_name.clone(),
-            Swatch::Fill {
-                fill: car_fill(),
-                outline: Some(car_outline()),
-            },
-        ));
+        entries.push((options.cars_name.clone(), Swatch::Fill { fill: car_fill(), outline: Some(car_outline()) }));
     }
     entries.retain(|(name, _)| !name.is_empty());
     entries
@@ -302,16 +240,11 @@ fn draw_panel(
     options: &FanOptions,
     placement: Placement,
 ) -> Result<(), PlotError> {
-    let ((s_lo, s_hi), (d_lo, d_hi)) = panel
-        .extent()
-        .ok_or_else(|| PlotError::EmptyData(format!("panel {:?} is empty", panel.title)))?;
+    let ((s_lo, s_hi), (d_lo, d_hi)) =
+        panel.extent().ok_or_else(|| PlotError::EmptyData(format!("panel {:?} is empty", panel.title)))?;
     // Flipping maps d -> -d for drawing; tick labels undo it so they show the true d.
     let sign = if options.flip_lateral { -1.0 } else { 1.0 };
-    let (d_lo, d_hi) = if options.flip_lateral {
-        (-d_hi, -d_lo)
-    } else {
-        (d_lo, d_hi)
-    };
+    let (d_lo, d_hi) = if options.flip_lateral { (-d_hi, -d_lo) } else { (d_lo, d_hi) };
     let (s_lo, s_hi) = padded_range(s_lo, s_hi, 0.02)?;
     let (d_lo, d_hi) = padded_range(d_lo, d_hi, 0.06)?;
     let to_plot = |&(s, d): &(f64, f64)| (s, sign * d);
@@ -345,60 +278,32 @@ fn draw_panel(
         let is_edge = edges.is_some_and(|(lo, hi)| d == lo || d == hi);
         let style = ShapeStyle::from(BLACK.mix(0.45)).stroke_width(if is_edge { 2 } else { 1 });
         if is_edge {
-            chart
-                .draw_series(LineSeries::new(line, style))
-                .map_err(drawing_error)?;
+            chart.draw_series(LineSeries::new(line, style)).map_err(drawing_error)?;
         } else {
-            chart
-                .draw_series(DashedLineSeries::new(line, 10, 8, style))
-                .map_err(drawing_error)?;
+            chart.draw_series(DashedLineSeries::new(line, 10, 8, style)).map_err(drawing_error)?;
         }
     }
 
     let corners = |c: &CarMarker| {
-        [
-            to_plot(&(c.s - c.length / 2.0, c.d - c.width / 2.0)),
-            to_plot(&(c.s + c.length / 2.0, c.d + c.width / 2.0)),
-        ]
+        [to_plot(&(c.s - c.length / 2.0, c.d - c.width / 2.0)), to_plot(&(c.s + c.length / 2.0, c.d + c.width / 2.0))]
     };
     chart
-        .draw_series(
-            panel
-                .other_cars
-                .iter()
-                .map(|c| Rectangle::new(corners(c), car_fill())),
-        )
+        .draw_series(panel.other_cars.iter().map(|c| Rectangle::new(corners(c), car_fill())))
         .map_err(drawing_error)?;
     chart
-        .draw_series(
-            panel
-                .other_cars
-                .iter()
-                .map(|c| Rectangle::new(corners(c), car_outline())),
-        )
+        .draw_series(panel.other_cars.iter().map(|c| Rectangle::new(corners(c), car_outline())))
         .map_err(drawing_error)?;
 
-    let sample_style =
-        ShapeStyle::from(options.sample_color.alpha(options.sample_opacity)).stroke_width(1);
+    let sample_style = ShapeStyle::from(options.sample_color.alpha(options.sample_opacity)).stroke_width(1);
     for sample in panel.samples.iter().filter(|s| !s.is_empty()) {
-        chart
-            .draw_series(LineSeries::new(sample.iter().map(to_plot), sample_style))
-            .map_err(drawing_error)?;
+        chart.draw_series(LineSeries::new(sample.iter().map(to_plot), sample_style)).map_err(drawing_error)?;
     }
 
     if let Some(last) = panel.history.last() {
         let style = history_style(options);
-        chart
-            .draw_series(LineSeries::new(panel.history.iter().map(to_plot), style))
-            .map_err(drawing_error)?;
+        chart.draw_series(LineSeries::new(panel.history.iter().map(to_plot), style)).map_err(drawing_error)?;
         // Mark the prediction start (last observed position).
-        chart
-            .draw_series(std::iter::once(Circle::new(
-                to_plot(last),
-                4,
-                style.filled(),
-            )))
-            .map_err(drawing_error)?;
+        chart.draw_series(std::iter::once(Circle::new(to_plot(last), 4, style.filled()))).map_err(drawing_error)?;
     }
 
     if !panel.truth.is_empty() {
@@ -416,9 +321,7 @@ fn draw_panel(
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::{
-        count, keep_svg_for_gallery, read_svg, temp_dir, texts, with_unwritable_path,
-    };
+    use super::super::test_support::{count, keep_svg_for_gallery, read_svg, temp_dir, texts, with_unwritable_path};
     use super::*;
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
@@ -432,24 +335,15 @@ mod tests {
             (0..=25)
                 .map(|i| {
                     let t = i as f64 * 0.2;
-                    (
-                        speed * t,
-                        goal * smooth((t / 4.0).min(1.0)) + jitter * t / 5.0,
-                    )
+                    (speed * t, goal * smooth((t / 4.0).min(1.0)) + jitter * t / 5.0)
                 })
                 .collect()
         };
-        let history = (0..=15)
-            .map(|i| (-20.0 * (15 - i) as f64 * 0.2, -0.02 * (15 - i) as f64))
-            .collect();
+        let history = (0..=15).map(|i| (-20.0 * (15 - i) as f64 * 0.2, -0.02 * (15 - i) as f64)).collect();
         let samples = (0..k)
             .map(|_| {
                 let goal = if rng.random_bool(0.75) { target } else { 0.0 };
-                future(
-                    goal + rng.random_range(-0.4..0.4),
-                    rng.random_range(18.0..22.0),
-                    rng.random_range(-0.3..0.3),
-                )
+                future(goal + rng.random_range(-0.4..0.4), rng.random_range(18.0..22.0), rng.random_range(-0.3..0.3))
             })
             .collect();
         FanPanel {
@@ -459,24 +353,9 @@ mod tests {
             samples,
             lane_boundaries: vec![-5.55, -1.85, 1.85, 5.55],
             other_cars: vec![
-                CarMarker {
-                    s: 30.0,
-                    d: 0.0,
-                    length: 4.8,
-                    width: 1.9,
-                },
-                CarMarker {
-                    s: 12.0,
-                    d: 3.7,
-                    length: 4.5,
-                    width: 1.8,
-                },
-                CarMarker {
-                    s: -15.0,
-                    d: -3.7,
-                    length: 5.0,
-                    width: 2.0,
-                },
+                CarMarker { s: 30.0, d: 0.0, length: 4.8, width: 1.9 },
+                CarMarker { s: 12.0, d: 3.7, length: 4.5, width: 1.8 },
+                CarMarker { s: -15.0, d: -3.7, length: 5.0, width: 2.0 },
             ],
         }
     }
@@ -509,10 +388,7 @@ mod tests {
     fn flipped_lateral_axis_keeps_true_tick_labels() {
         let fig = Figure::new("flip", "s", "d");
         let panel = case("one", 3.7, 5, 9);
-        let options = FanOptions {
-            flip_lateral: true,
-            ..Default::default()
-        };
+        let options = FanOptions { flip_lateral: true, ..Default::default() };
         let flipped = trajectory_fan_svg(&fig, std::slice::from_ref(&panel), &options).unwrap();
         let plain = trajectory_fan_svg(&fig, &[panel], &FanOptions::default()).unwrap();
         keep_svg_for_gallery("fan-flipped.svg", &flipped);
@@ -530,38 +406,19 @@ mod tests {
     fn fan_errors() {
         let fig = Figure::new("f", "s", "d");
         let options = FanOptions::default();
-        assert!(matches!(
-            trajectory_fan_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
-        let empty = FanPanel {
-            title: "empty".into(),
-            lane_boundaries: vec![0.0],
-            ..Default::default()
-        };
-        assert!(matches!(
-            trajectory_fan_svg(&fig, &[empty], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(trajectory_fan_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
+        let empty = FanPanel { title: "empty".into(), lane_boundaries: vec![0.0], ..Default::default() };
+        assert!(matches!(trajectory_fan_svg(&fig, &[empty], &options), Err(PlotError::EmptyData(_))));
         let mut nan = case("nan", 3.7, 3, 1);
         nan.samples[1][4].1 = f64::INFINITY;
-        assert!(matches!(
-            trajectory_fan_svg(&fig, &[nan], &options),
-            Err(PlotError::InvalidData(_))
-        ));
+        assert!(matches!(trajectory_fan_svg(&fig, &[nan], &options), Err(PlotError::InvalidData(_))));
         let mut car = case("car", 3.7, 3, 1);
         car.other_cars[0].length = 0.0;
         assert!(trajectory_fan_svg(&fig, &[car], &options).is_err());
-        let zero_columns = FanOptions {
-            columns: 0,
-            ..Default::default()
-        };
+        let zero_columns = FanOptions { columns: 0, ..Default::default() };
         assert!(trajectory_fan_svg(&fig, &[case("c", 3.7, 3, 1)], &zero_columns).is_err());
         with_unwritable_path("fan-bad", |bad| {
-            assert!(matches!(
-                trajectory_fan(bad, &fig, &[case("c", 3.7, 3, 1)], &options),
-                Err(PlotError::Io { .. })
-            ));
+            assert!(matches!(trajectory_fan(bad, &fig, &[case("c", 3.7, 3, 1)], &options), Err(PlotError::Io { .. })));
         });
     }
 }

@@ -5,8 +5,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, check_range, draw_legend,
-    drawing_error, format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, check_range, draw_legend, drawing_error,
+    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
 };
 
 /// A named sample to histogram.
@@ -23,11 +23,7 @@ pub struct Sample {
 impl Sample {
     /// A sample with the palette colour.
     pub fn new(name: impl Into<String>, values: Vec<f64>) -> Self {
-        Self {
-            name: name.into(),
-            values,
-            color: None,
-        }
+        Self { name: name.into(), values, color: None }
     }
 }
 
@@ -72,13 +68,7 @@ impl Default for HistogramOptions {
 }
 
 /// Bar heights of `values` on `bins` equal bins over `[lo, hi]` (the last bin is closed).
-fn bin_heights(
-    values: &[f64],
-    lo: f64,
-    hi: f64,
-    bins: usize,
-    normalization: Normalization,
-) -> Vec<f64> {
+fn bin_heights(values: &[f64], lo: f64, hi: f64, bins: usize, normalization: Normalization) -> Vec<f64> {
     let width = (hi - lo) / bins as f64;
     let mut counts = vec![0usize; bins];
     for &v in values.iter().filter(|v| (lo..=hi).contains(*v)) {
@@ -120,16 +110,10 @@ pub fn histogram_plot_svg(
     figure.check_size()?;
     check_range(options.range, "histogram")?;
     if options.bins == 0 || options.bins > 10_000 {
-        return Err(PlotError::InvalidData(format!(
-            "bins must be in 1..=10000, got {}",
-            options.bins
-        )));
+        return Err(PlotError::InvalidData(format!("bins must be in 1..=10000, got {}", options.bins)));
     }
     if !(0.0..=1.0).contains(&options.opacity) {
-        return Err(PlotError::InvalidData(format!(
-            "opacity {} outside [0, 1]",
-            options.opacity
-        )));
+        return Err(PlotError::InvalidData(format!("opacity {} outside [0, 1]", options.opacity)));
     }
     for s in samples {
         check_finite(s.values.iter().copied(), &format!("sample {:?}", s.name))?;
@@ -147,22 +131,17 @@ pub fn histogram_plot_svg(
         return Err(PlotError::EmptyData("histogram has no values".into()));
     }
     let width = (hi - lo) / options.bins as f64;
-    let heights: Vec<Vec<f64>> = samples
-        .iter()
-        .map(|s| bin_heights(&s.values, lo, hi, options.bins, options.normalization))
-        .collect();
+    let heights: Vec<Vec<f64>> =
+        samples.iter().map(|s| bin_heights(&s.values, lo, hi, options.bins, options.normalization)).collect();
     let top = heights.iter().flatten().copied().fold(0.0, f64::max);
     let top = if top > 0.0 { top * 1.08 } else { 1.0 };
     if !top.is_finite() {
-        return Err(PlotError::InvalidData(
-            "histogram bins too narrow: bar heights overflow".into(),
-        ));
+        return Err(PlotError::InvalidData("histogram bins too narrow: bar heights overflow".into()));
     }
 
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
         let (x_lo, x_hi) = padded_range(lo, hi, 0.02)?;
         let mut chart = ChartBuilder::on(&root)
@@ -185,18 +164,9 @@ pub fn histogram_plot_svg(
         let edge = |i: usize| lo + i as f64 * width;
         let styles = |index: usize, sample: &Sample| {
             let color = sample.color.unwrap_or_else(|| palette_color(index));
-            (
-                color.alpha(options.opacity).filled(),
-                ShapeStyle::from(color.plotters()).stroke_width(2),
-            )
+            (color.alpha(options.opacity).filled(), ShapeStyle::from(color.plotters()).stroke_width(2))
         };
-        let drawn_samples = || {
-            samples
-                .iter()
-                .zip(&heights)
-                .enumerate()
-                .filter(|(_, (s, _))| !s.values.is_empty())
-        };
+        let drawn_samples = || samples.iter().zip(&heights).enumerate().filter(|(_, (s, _))| !s.values.is_empty());
         // All fills first, then all outlines: later fills must not hide earlier outlines.
         for (index, (sample, bars)) in drawn_samples() {
             let (fill, _) = styles(index, sample);
@@ -219,9 +189,7 @@ pub fn histogram_plot_svg(
                 outline.push((edge(i + 1), *h));
             }
             outline.push((hi, 0.0));
-            let drawn = chart
-                .draw_series(LineSeries::new(outline, line))
-                .map_err(drawing_error)?;
+            let drawn = chart.draw_series(LineSeries::new(outline, line)).map_err(drawing_error)?;
             if !sample.name.is_empty() {
                 drawn.label(sample.name.as_str()).legend(move |(x, y)| {
                     EmptyElement::at((x, y))
@@ -254,10 +222,7 @@ mod tests {
         let area: f64 = h.iter().map(|x| x * 0.25).sum();
         assert!((area - 1.0).abs() < 1e-12);
         // Bins [0,.25) {0, .1}, [.25,.5) {}, [.5,.75) {.5}, [.75,1] {.9, 1, 1}.
-        assert_eq!(
-            bin_heights(&values, 0.0, 1.0, 4, Normalization::Count),
-            vec![2.0, 0.0, 1.0, 3.0]
-        );
+        assert_eq!(bin_heights(&values, 0.0, 1.0, 4, Normalization::Count), vec![2.0, 0.0, 1.0, 3.0]);
         // Outside-range values are dropped but still count in the normaliser.
         let p = bin_heights(&[0.5, 7.0], 0.0, 1.0, 2, Normalization::Probability);
         assert_eq!(p, vec![0.0, 0.5]);
@@ -271,10 +236,7 @@ mod tests {
         let sim = Normal::new(25.0, 3.0).unwrap();
         let real = Normal::new(24.0, 4.0).unwrap();
         let samples = [
-            Sample::new(
-                "simulated",
-                (0..2000).map(|_| sim.sample(&mut rng)).collect(),
-            ),
+            Sample::new("simulated", (0..2000).map(|_| sim.sample(&mut rng)).collect()),
             Sample::new("NGSIM", (0..1500).map(|_| real.sample(&mut rng)).collect()),
         ];
         let fig = Figure::new("Speed distribution", "speed (m/s)", "density");
@@ -291,28 +253,15 @@ mod tests {
     fn histogram_errors_and_degenerate_input() {
         let fig = Figure::new("h", "x", "y");
         let options = HistogramOptions::default();
-        assert!(matches!(
-            histogram_plot_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(histogram_plot_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
         let empty = [Sample::new("e", vec![])];
-        assert!(matches!(
-            histogram_plot_svg(&fig, &empty, &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(histogram_plot_svg(&fig, &empty, &options), Err(PlotError::EmptyData(_))));
         let nan = [Sample::new("n", vec![f64::NAN])];
-        assert!(matches!(
-            histogram_plot_svg(&fig, &nan, &options),
-            Err(PlotError::InvalidData(_))
-        ));
-        let zero_bins = HistogramOptions {
-            bins: 0,
-            ..Default::default()
-        };
+        assert!(matches!(histogram_plot_svg(&fig, &nan, &options), Err(PlotError::InvalidData(_))));
+        let zero_bins = HistogramOptions { bins: 0, ..Default::default() };
         assert!(histogram_plot_svg(&fig, &[Sample::new("a", vec![1.0])], &zero_bins).is_err());
         // A constant sample still renders one visible bar.
-        let constant =
-            histogram_plot_svg(&fig, &[Sample::new("c", vec![3.0; 10])], &options).unwrap();
+        let constant = histogram_plot_svg(&fig, &[Sample::new("c", vec![3.0; 10])], &options).unwrap();
         assert!(!constant.contains("NaN"));
         with_unwritable_path("hist-bad", |bad| {
             assert!(matches!(

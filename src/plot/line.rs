@@ -6,8 +6,8 @@ use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_range, draw_legend, drawing_error,
-    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_range, draw_legend, drawing_error, format_tick,
+    min_max, padded_range, palette_color, style_mesh, write_svg,
 };
 
 /// Options of [`line_plot`].
@@ -55,33 +55,18 @@ pub fn line_plot(
 }
 
 /// [`line_plot`] returning the SVG text instead of writing a file.
-pub fn line_plot_svg(
-    figure: &Figure,
-    series: &[Series],
-    options: &LinePlotOptions,
-) -> Result<String, PlotError> {
+pub fn line_plot_svg(figure: &Figure, series: &[Series], options: &LinePlotOptions) -> Result<String, PlotError> {
     figure.check_size()?;
     check_range(options.x_range, "x")?;
     check_range(options.y_range, "y")?;
     if options.log_y && options.y_range.is_some_and(|(lo, _)| lo <= 0.0) {
-        return Err(PlotError::InvalidData(
-            "log-scale y range must be positive".into(),
-        ));
+        return Err(PlotError::InvalidData("log-scale y range must be positive".into()));
     }
-    let drawable =
-        |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!options.log_y || y > 0.0);
-    let (x_lo, x_hi) = min_max(
-        series
-            .iter()
-            .flat_map(|s| s.points.iter().filter(|p| drawable(p)).map(|p| p.0)),
-    )
-    .ok_or_else(|| PlotError::EmptyData("line plot has no drawable points".into()))?;
-    let (y_lo, y_hi) = min_max(
-        series
-            .iter()
-            .flat_map(|s| s.points.iter().filter(|p| drawable(p)).map(|p| p.1)),
-    )
-    .ok_or_else(|| PlotError::EmptyData("line plot has no drawable points".into()))?;
+    let drawable = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!options.log_y || y > 0.0);
+    let (x_lo, x_hi) = min_max(series.iter().flat_map(|s| s.points.iter().filter(|p| drawable(p)).map(|p| p.0)))
+        .ok_or_else(|| PlotError::EmptyData("line plot has no drawable points".into()))?;
+    let (y_lo, y_hi) = min_max(series.iter().flat_map(|s| s.points.iter().filter(|p| drawable(p)).map(|p| p.1)))
+        .ok_or_else(|| PlotError::EmptyData("line plot has no drawable points".into()))?;
     let x_range = match options.x_range {
         Some(range) => range,
         None => padded_range(x_lo, x_hi, 0.02)?,
@@ -89,8 +74,7 @@ pub fn line_plot_svg(
 
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
         if options.log_y {
             // A decade of margin is too much on a log axis; pad by ~5% of the log span.
@@ -103,10 +87,7 @@ pub fn line_plot_svg(
             };
             check_range(Some((lo, hi)), "log y")?;
             let (bold, light) = log_ticks(lo, hi);
-            let y_spec = (lo..hi)
-                .log_scale()
-                .with_key_points(bold)
-                .with_light_points(light);
+            let y_spec = (lo..hi).log_scale().with_key_points(bold).with_light_points(light);
             draw_lines(&root, figure, series, options, x_range, y_spec, &drawable)?;
         } else {
             let (lo, hi) = match options.y_range {
@@ -129,10 +110,7 @@ fn log_ticks(lo: f64, hi: f64) -> (Vec<f64>, Vec<f64>) {
     let last = hi.log10().ceil() as i32;
     let within = |v: &f64| *v >= lo * (1.0 - 1e-9) && *v <= hi * (1.0 + 1e-9);
     let with_mantissas = |mantissas: &[f64]| -> Vec<f64> {
-        (first..=last)
-            .flat_map(|e| mantissas.iter().map(move |m| m * 10f64.powi(e)))
-            .filter(within)
-            .collect()
+        (first..=last).flat_map(|e| mantissas.iter().map(move |m| m * 10f64.powi(e))).filter(within).collect()
     };
     let light = with_mantissas(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]);
     let one_two_five = with_mantissas(&[1.0, 2.0, 5.0]);
@@ -184,22 +162,15 @@ where
         let mut labelled = false;
         // Split at undrawable points so that gaps show instead of bridging lines.
         for run in s.points.split(|p| !drawable(p)).filter(|r| !r.is_empty()) {
-            let drawn = chart
-                .draw_series(LineSeries::new(run.iter().copied(), style))
-                .map_err(drawing_error)?;
+            let drawn = chart.draw_series(LineSeries::new(run.iter().copied(), style)).map_err(drawing_error)?;
             if !labelled && !s.name.is_empty() {
-                drawn
-                    .label(s.name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], style));
+                drawn.label(s.name.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], style));
                 labelled = true;
                 any_labelled = true;
             }
             if options.markers {
                 chart
-                    .draw_series(
-                        run.iter()
-                            .map(|&p| Circle::new(p, 3, ShapeStyle::from(color).filled())),
-                    )
+                    .draw_series(run.iter().map(|&p| Circle::new(p, 3, ShapeStyle::from(color).filled())))
                     .map_err(drawing_error)?;
             }
         }
@@ -240,11 +211,7 @@ mod tests {
         let svg = read_svg(&path, "MAE during training");
         assert!(svg.contains("iteration") && svg.contains("gamma = 0.33"));
         // 3 data lines + 3 legend swatches, plus axis/grid lines (also polylines).
-        assert!(
-            count(&svg, "<polyline") >= 6,
-            "{}",
-            count(&svg, "<polyline")
-        );
+        assert!(count(&svg, "<polyline") >= 6, "{}", count(&svg, "<polyline"));
         assert!(svg.contains(r#"width="900""#) && svg.contains(r#"height="500""#));
         let _ = std::fs::remove_dir_all(dir);
     }
@@ -258,11 +225,7 @@ mod tests {
         // A NaN and a non-positive value split the first series into three runs.
         series[0].points[10].1 = f64::NAN;
         series[0].points[20].1 = 0.0;
-        let options = LinePlotOptions {
-            log_y: true,
-            markers: true,
-            ..Default::default()
-        };
+        let options = LinePlotOptions { log_y: true, markers: true, ..Default::default() };
         line_plot(&path, &fig, &series, &options).unwrap();
         let svg = read_svg(&path, "log curve");
         // 61 + 61 + 59 points get a marker each.
@@ -275,12 +238,8 @@ mod tests {
 
     #[test]
     fn log_ticks_use_1_2_5_or_decades() {
-        let close = |a: &[f64], b: &[f64]| {
-            a.len() == b.len()
-                && a.iter()
-                    .zip(b)
-                    .all(|(x, y)| (x - y).abs() <= 1e-12 * y.abs())
-        };
+        let close =
+            |a: &[f64], b: &[f64]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-12 * y.abs());
         let (bold, light) = log_ticks(0.04, 2.2);
         assert!(close(&bold, &[0.05, 0.1, 0.2, 0.5, 1.0, 2.0]), "{bold:?}");
         // 0.04..0.09 (6), 0.1..0.9 (9), 1 and 2.
@@ -294,46 +253,24 @@ mod tests {
     fn line_plot_errors() {
         let fig = Figure::new("t", "x", "y");
         let options = LinePlotOptions::default();
-        assert!(matches!(
-            line_plot_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(line_plot_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
         let nan_only = [Series::new("nan", vec![(f64::NAN, 1.0)])];
-        assert!(matches!(
-            line_plot_svg(&fig, &nan_only, &options),
-            Err(PlotError::EmptyData(_))
-        ));
-        let bad_range = LinePlotOptions {
-            y_range: Some((1.0, 1.0)),
-            ..Default::default()
-        };
+        assert!(matches!(line_plot_svg(&fig, &nan_only, &options), Err(PlotError::EmptyData(_))));
+        let bad_range = LinePlotOptions { y_range: Some((1.0, 1.0)), ..Default::default() };
         assert!(line_plot_svg(&fig, &curves(), &bad_range).is_err());
-        let bad_log = LinePlotOptions {
-            log_y: true,
-            y_range: Some((0.0, 1.0)),
-            ..Default::default()
-        };
+        let bad_log = LinePlotOptions { log_y: true, y_range: Some((0.0, 1.0)), ..Default::default() };
         assert!(line_plot_svg(&fig, &curves(), &bad_log).is_err());
         assert!(line_plot_svg(&fig.clone().with_size(10, 10), &curves(), &options).is_err());
         // Spans that overflow f64 are refused (plotters' tick search would never end), tiny
         // magnitudes still plot.
         let huge = [Series::new("huge", vec![(0.0, -1e308), (1.0, 1e308)])];
-        assert!(matches!(
-            line_plot_svg(&fig, &huge, &options),
-            Err(PlotError::InvalidData(_))
-        ));
-        let huge_range = LinePlotOptions {
-            x_range: Some((-1e308, 1e308)),
-            ..Default::default()
-        };
+        assert!(matches!(line_plot_svg(&fig, &huge, &options), Err(PlotError::InvalidData(_))));
+        let huge_range = LinePlotOptions { x_range: Some((-1e308, 1e308)), ..Default::default() };
         assert!(line_plot_svg(&fig, &curves(), &huge_range).is_err());
         let tiny = [Series::new("tiny", vec![(0.0, 1e-300), (1.0, 3e-300)])];
         assert!(line_plot_svg(&fig, &tiny, &options).is_ok());
         with_unwritable_path("line-bad", |bad| {
-            assert!(matches!(
-                line_plot(bad, &fig, &curves(), &options),
-                Err(PlotError::Io { .. })
-            ));
+            assert!(matches!(line_plot(bad, &fig, &curves(), &options), Err(PlotError::Io { .. })));
         });
     }
 }

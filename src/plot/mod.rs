@@ -86,11 +86,7 @@ pub const DEFAULT_HEIGHT: u32 = 500;
 
 impl Figure {
     /// A figure of the default size (900 x 500 px).
-    pub fn new(
-        title: impl Into<String>,
-        x_label: impl Into<String>,
-        y_label: impl Into<String>,
-    ) -> Self {
+    pub fn new(title: impl Into<String>, x_label: impl Into<String>, y_label: impl Into<String>) -> Self {
         Self {
             title: title.into(),
             x_label: x_label.into(),
@@ -166,11 +162,7 @@ pub struct Series {
 impl Series {
     /// A series with the palette colour.
     pub fn new(name: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
-        Self {
-            name: name.into(),
-            points,
-            color: None,
-        }
+        Self { name: name.into(), points, color: None }
     }
 
     /// The same series with a fixed colour.
@@ -189,10 +181,7 @@ const LEGEND_SIZE: u32 = 15;
 
 /// Writes `svg` to `path`, creating missing parent directories.
 fn write_svg(path: &Path, svg: &str) -> Result<(), PlotError> {
-    let io_error = |source| PlotError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io_error = |source| PlotError::Io { path: path.to_path_buf(), source };
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io_error)?;
     }
@@ -223,18 +212,14 @@ fn padded_range(lo: f64, hi: f64, fraction: f64) -> Result<(f64, f64), PlotError
     if a.is_finite() && b.is_finite() && (b - a).is_finite() && a < b {
         Ok((a, b))
     } else {
-        Err(PlotError::InvalidData(format!(
-            "data range [{lo}, {hi}] is too large to plot"
-        )))
+        Err(PlotError::InvalidData(format!("data range [{lo}, {hi}] is too large to plot")))
     }
 }
 
 /// Rejects non-finite values; `what` names the data in the error.
 fn check_finite(values: impl IntoIterator<Item = f64>, what: &str) -> Result<(), PlotError> {
     match values.into_iter().position(|v| !v.is_finite()) {
-        Some(i) => Err(PlotError::InvalidData(format!(
-            "{what} has a non-finite value at index {i}"
-        ))),
+        Some(i) => Err(PlotError::InvalidData(format!("{what} has a non-finite value at index {i}"))),
         None => Ok(()),
     }
 }
@@ -242,12 +227,8 @@ fn check_finite(values: impl IntoIterator<Item = f64>, what: &str) -> Result<(),
 /// Checks a user-supplied axis range override (finite span too: see [`padded_range`]).
 fn check_range(range: Option<(f64, f64)>, what: &str) -> Result<(), PlotError> {
     match range {
-        Some((lo, hi))
-            if !(lo.is_finite() && hi.is_finite() && lo < hi && (hi - lo).is_finite()) =>
-        {
-            Err(PlotError::InvalidData(format!(
-                "{what} range ({lo}, {hi}) must be finite with lo < hi"
-            )))
+        Some((lo, hi)) if !(lo.is_finite() && hi.is_finite() && lo < hi && (hi - lo).is_finite()) => {
+            Err(PlotError::InvalidData(format!("{what} range ({lo}, {hi}) must be finite with lo < hi")))
         }
         _ => Ok(()),
     }
@@ -257,11 +238,7 @@ fn check_range(range: Option<(f64, f64)>, what: &str) -> Result<(), PlotError> {
 /// magnitudes (plotters' default prints up to five decimals).
 fn format_tick(value: f64) -> String {
     if value == 0.0 || !value.is_finite() {
-        return if value.is_finite() {
-            "0".into()
-        } else {
-            format!("{value}")
-        };
+        return if value.is_finite() { "0".into() } else { format!("{value}") };
     }
     let magnitude = value.abs();
     if !(1e-3..1e5).contains(&magnitude) {
@@ -269,11 +246,7 @@ fn format_tick(value: f64) -> String {
     }
     let text = format!("{value:.4}");
     let text = text.trim_end_matches('0').trim_end_matches('.');
-    if text == "-0" {
-        "0".into()
-    } else {
-        text.into()
-    }
+    if text == "-0" { "0".into() } else { text.into() }
 }
 
 /// Font of the axis descriptions.
@@ -333,10 +306,7 @@ enum Swatch {
     /// A horizontal line, optionally dashed.
     Line { style: ShapeStyle, dashed: bool },
     /// A filled box with an optional outline.
-    Fill {
-        fill: ShapeStyle,
-        outline: Option<ShapeStyle>,
-    },
+    Fill { fill: ShapeStyle, outline: Option<ShapeStyle> },
     /// A cross marker.
     Cross(ShapeStyle),
 }
@@ -358,55 +328,29 @@ fn draw_legend_strip(
     // SVG text width is unknown here; ~0.6 em per character is close for sans-serif.
     let font_px = f64::from(LEGEND_SIZE) / 1.24;
     let text_width = |label: &str| (label.chars().count() as f64 * font_px * 0.6).ceil() as i32;
-    let total: i32 = entries
-        .iter()
-        .map(|(label, _)| SWATCH + GAP + text_width(label))
-        .sum::<i32>()
+    let total: i32 = entries.iter().map(|(label, _)| SWATCH + GAP + text_width(label)).sum::<i32>()
         + SPACING * (entries.len() as i32 - 1).max(0);
     let mut x = ((width as i32 - total) / 2).max(4);
     let y = height as i32 / 2;
-    let font = (FONT, LEGEND_SIZE)
-        .into_font()
-        .color(&BLACK)
-        .pos(Pos::new(HPos::Left, VPos::Center));
+    let font = (FONT, LEGEND_SIZE).into_font().color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
     for (label, swatch) in entries {
         match *swatch {
-            Swatch::Line {
-                style,
-                dashed: false,
-            } => area
-                .draw(&PathElement::new(vec![(x, y), (x + SWATCH, y)], style))
-                .map_err(drawing_error)?,
-            Swatch::Line {
-                style,
-                dashed: true,
-            } => area
-                .draw(&plotters::element::DashedPathElement::new(
-                    vec![(x, y), (x + SWATCH, y)],
-                    7,
-                    4,
-                    style,
-                ))
+            Swatch::Line { style, dashed: false } => {
+                area.draw(&PathElement::new(vec![(x, y), (x + SWATCH, y)], style)).map_err(drawing_error)?
+            }
+            Swatch::Line { style, dashed: true } => area
+                .draw(&plotters::element::DashedPathElement::new(vec![(x, y), (x + SWATCH, y)], 7, 4, style))
                 .map_err(drawing_error)?,
             Swatch::Fill { fill, outline } => {
                 let corners = [(x, y - 6), (x + SWATCH, y + 6)];
-                area.draw(&Rectangle::new(corners, fill))
-                    .map_err(drawing_error)?;
+                area.draw(&Rectangle::new(corners, fill)).map_err(drawing_error)?;
                 if let Some(outline) = outline {
-                    area.draw(&Rectangle::new(corners, outline))
-                        .map_err(drawing_error)?;
+                    area.draw(&Rectangle::new(corners, outline)).map_err(drawing_error)?;
                 }
             }
-            Swatch::Cross(style) => area
-                .draw(&Cross::new((x + SWATCH / 2, y), 4, style))
-                .map_err(drawing_error)?,
+            Swatch::Cross(style) => area.draw(&Cross::new((x + SWATCH / 2, y), 4, style)).map_err(drawing_error)?,
         }
-        area.draw(&Text::new(
-            label.clone(),
-            (x + SWATCH + GAP, y),
-            font.clone(),
-        ))
-        .map_err(drawing_error)?;
+        area.draw(&Text::new(label.clone(), (x + SWATCH + GAP, y), font.clone())).map_err(drawing_error)?;
         x += SWATCH + GAP + text_width(label) + SPACING;
     }
     Ok(())
@@ -440,10 +384,7 @@ pub(crate) mod test_support {
     /// A fresh directory under the system temp dir, unique per process and call.
     pub fn temp_dir(tag: &str) -> PathBuf {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let dir = std::env::temp_dir().join(format!(
-            "gantrack-plot-test-{}-{tag}-{n}",
-            std::process::id()
-        ));
+        let dir = std::env::temp_dir().join(format!("gantrack-plot-test-{}-{tag}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         dir
     }
@@ -477,11 +418,7 @@ pub(crate) mod test_support {
     /// Reads a written SVG and checks it is a complete SVG document containing `title`.
     pub fn read_svg(path: &std::path::Path, title: &str) -> String {
         let svg = std::fs::read_to_string(path).unwrap_or_default();
-        assert!(
-            svg.trim_start().starts_with("<svg"),
-            "not an SVG: {}",
-            &svg[..svg.len().min(80)]
-        );
+        assert!(svg.trim_start().starts_with("<svg"), "not an SVG: {}", &svg[..svg.len().min(80)]);
         assert!(svg.trim_end().ends_with("</svg>"), "SVG not closed");
         assert!(svg.contains(title), "title {title:?} missing");
         keep_for_gallery(path);
@@ -541,15 +478,9 @@ mod tests {
         let dir = test_support::temp_dir("write");
         let path = dir.join("a").join("b").join("x.svg");
         assert!(write_svg(&path, "<svg></svg>").is_ok());
-        assert_eq!(
-            std::fs::read_to_string(&path).unwrap_or_default(),
-            "<svg></svg>"
-        );
+        assert_eq!(std::fs::read_to_string(&path).unwrap_or_default(), "<svg></svg>");
         test_support::with_unwritable_path("write-bad", |bad| {
-            assert!(matches!(
-                write_svg(bad, "<svg/>"),
-                Err(PlotError::Io { .. })
-            ));
+            assert!(matches!(write_svg(bad, "<svg/>"), Err(PlotError::Io { .. })));
         });
         let _ = std::fs::remove_dir_all(dir);
     }

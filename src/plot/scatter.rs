@@ -5,8 +5,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_finite, check_range, draw_legend,
-    drawing_error, format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_finite, check_range, draw_legend, drawing_error,
+    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
 };
 
 /// Options of [`scatter_plot`].
@@ -26,13 +26,7 @@ pub struct ScatterOptions {
 
 impl Default for ScatterOptions {
     fn default() -> Self {
-        Self {
-            radius: 3,
-            opacity: 0.6,
-            x_range: None,
-            y_range: None,
-            legend: LegendPosition::UpperRight,
-        }
+        Self { radius: 3, opacity: 0.6, x_range: None, y_range: None, legend: LegendPosition::UpperRight }
     }
 }
 
@@ -52,24 +46,15 @@ pub fn scatter_plot(
 }
 
 /// [`scatter_plot`] returning the SVG text instead of writing a file.
-pub fn scatter_plot_svg(
-    figure: &Figure,
-    series: &[Series],
-    options: &ScatterOptions,
-) -> Result<String, PlotError> {
+pub fn scatter_plot_svg(figure: &Figure, series: &[Series], options: &ScatterOptions) -> Result<String, PlotError> {
     figure.check_size()?;
     check_range(options.x_range, "x")?;
     check_range(options.y_range, "y")?;
     if !(0.0..=1.0).contains(&options.opacity) || options.radius == 0 {
-        return Err(PlotError::InvalidData(
-            "scatter opacity must be in [0, 1] and radius > 0".into(),
-        ));
+        return Err(PlotError::InvalidData("scatter opacity must be in [0, 1] and radius > 0".into()));
     }
     for s in series {
-        check_finite(
-            s.points.iter().flat_map(|&(x, y)| [x, y]),
-            &format!("series {:?}", s.name),
-        )?;
+        check_finite(s.points.iter().flat_map(|&(x, y)| [x, y]), &format!("series {:?}", s.name))?;
     }
     let all = || series.iter().flat_map(|s| s.points.iter());
     let no_points = || PlotError::EmptyData("scatter plot has no points".into());
@@ -86,8 +71,7 @@ pub fn scatter_plot_svg(
 
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(&figure.title, (super::FONT, TITLE_SIZE))
@@ -106,23 +90,16 @@ pub fn scatter_plot_svg(
             .draw()
             .map_err(drawing_error)?;
         let mut any_labelled = false;
-        for (index, s) in series
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| !s.points.is_empty())
-        {
+        for (index, s) in series.iter().enumerate().filter(|(_, s)| !s.points.is_empty()) {
             let color = s.color.unwrap_or_else(|| palette_color(index));
             let style = color.alpha(options.opacity).filled();
             let radius = options.radius;
-            let drawn = chart
-                .draw_series(s.points.iter().map(|&p| Circle::new(p, radius, style)))
-                .map_err(drawing_error)?;
+            let drawn =
+                chart.draw_series(s.points.iter().map(|&p| Circle::new(p, radius, style))).map_err(drawing_error)?;
             if !s.name.is_empty() {
                 // Legend marker fully opaque so that light colours stay readable.
                 let legend = color.plotters().filled();
-                drawn
-                    .label(s.name.as_str())
-                    .legend(move |(x, y)| Circle::new((x + 10, y), radius.max(4), legend));
+                drawn.label(s.name.as_str()).legend(move |(x, y)| Circle::new((x + 10, y), radius.max(4), legend));
                 any_labelled = true;
             }
         }
@@ -146,14 +123,7 @@ mod tests {
     fn cluster(name: &str, centre: (f64, f64), n: usize, seed: u64) -> Series {
         let mut rng = StdRng::seed_from_u64(seed);
         let noise = Normal::new(0.0, 0.5).unwrap();
-        let points = (0..n)
-            .map(|_| {
-                (
-                    centre.0 + noise.sample(&mut rng),
-                    centre.1 + noise.sample(&mut rng),
-                )
-            })
-            .collect();
+        let points = (0..n).map(|_| (centre.0 + noise.sample(&mut rng), centre.1 + noise.sample(&mut rng))).collect();
         Series::new(name, points)
     }
 
@@ -179,20 +149,11 @@ mod tests {
     fn scatter_errors() {
         let fig = Figure::new("s", "x", "y");
         let options = ScatterOptions::default();
-        assert!(matches!(
-            scatter_plot_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(scatter_plot_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
         let empty = [Series::new("e", vec![])];
-        assert!(matches!(
-            scatter_plot_svg(&fig, &empty, &options),
-            Err(PlotError::EmptyData(_))
-        ));
+        assert!(matches!(scatter_plot_svg(&fig, &empty, &options), Err(PlotError::EmptyData(_))));
         let nan = [Series::new("n", vec![(0.0, f64::NAN)])];
-        assert!(matches!(
-            scatter_plot_svg(&fig, &nan, &options),
-            Err(PlotError::InvalidData(_))
-        ));
+        assert!(matches!(scatter_plot_svg(&fig, &nan, &options), Err(PlotError::InvalidData(_))));
         // A single point is a valid plot (degenerate range is padded).
         assert!(scatter_plot_svg(&fig, &[Series::new("p", vec![(1.0, 1.0)])], &options).is_ok());
         with_unwritable_path("scatter-bad", |bad| {

@@ -12,8 +12,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, draw_legend, drawing_error,
-    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, draw_legend, drawing_error, format_tick, min_max,
+    padded_range, palette_color, style_mesh, write_svg,
 };
 use crate::eval::stats::{BandwidthRule, GaussianKde, quantile};
 
@@ -102,24 +102,16 @@ impl Outline {
         let h = kde.bandwidth()[0];
         let mut sorted = sample.to_vec();
         sorted.sort_by(f64::total_cmp);
-        let (lo, hi) = (
-            sorted[0] - CUT_BANDWIDTHS * h,
-            sorted[sorted.len() - 1] + CUT_BANDWIDTHS * h,
-        );
-        let ys: Vec<f64> = (0..OUTLINE_POINTS)
-            .map(|i| lo + (hi - lo) * i as f64 / (OUTLINE_POINTS - 1) as f64)
-            .collect();
+        let (lo, hi) = (sorted[0] - CUT_BANDWIDTHS * h, sorted[sorted.len() - 1] + CUT_BANDWIDTHS * h);
+        let ys: Vec<f64> =
+            (0..OUTLINE_POINTS).map(|i| lo + (hi - lo) * i as f64 / (OUTLINE_POINTS - 1) as f64).collect();
         let densities = ys
             .iter()
             .map(|y| kde.log_density(&[*y]).map(f64::exp))
             .collect::<Result<Vec<f64>, _>>()
             .map_err(|e| PlotError::InvalidData(e.to_string()))?;
         let q = |p| quantile(&sorted, p).map_err(|e| PlotError::InvalidData(e.to_string()));
-        Ok(Some(Self {
-            ys,
-            densities,
-            quartiles: [q(0.25)?, q(0.5)?, q(0.75)?],
-        }))
+        Ok(Some(Self { ys, densities, quartiles: [q(0.25)?, q(0.5)?, q(0.75)?] }))
     }
 
     fn max_density(&self) -> f64 {
@@ -162,61 +154,35 @@ pub fn violin_plot(
 }
 
 /// [`violin_plot`] returning the SVG text instead of writing a file.
-pub fn violin_plot_svg(
-    figure: &Figure,
-    steps: &[ViolinStep],
-    options: &ViolinOptions,
-) -> Result<String, PlotError> {
+pub fn violin_plot_svg(figure: &Figure, steps: &[ViolinStep], options: &ViolinOptions) -> Result<String, PlotError> {
     figure.check_size()?;
     if !(0.0..=1.0).contains(&options.fill_opacity) {
-        return Err(PlotError::InvalidData(format!(
-            "fill opacity {} outside [0, 1]",
-            options.fill_opacity
-        )));
+        return Err(PlotError::InvalidData(format!("fill opacity {} outside [0, 1]", options.fill_opacity)));
     }
     for (i, step) in steps.iter().enumerate() {
         check_finite(step.left.iter().copied(), &format!("step {i} left sample"))?;
-        check_finite(
-            step.right.iter().copied(),
-            &format!("step {i} right sample"),
-        )?;
+        check_finite(step.right.iter().copied(), &format!("step {i} right sample"))?;
     }
-    let (data_lo, data_hi) = min_max(
-        steps
-            .iter()
-            .flat_map(|s| s.left.iter().chain(&s.right).copied()),
-    )
-    .ok_or_else(|| PlotError::EmptyData("violin plot has no values".into()))?;
+    let (data_lo, data_hi) = min_max(steps.iter().flat_map(|s| s.left.iter().chain(&s.right).copied()))
+        .ok_or_else(|| PlotError::EmptyData("violin plot has no values".into()))?;
     // Bandwidth floor relative to the plotted range: a constant sample becomes a thin visible
     // blob instead of a zero-width spike (or a NaN from a zero bandwidth).
     let floor = ((data_hi - data_lo) * 0.005).max(1e-9 * data_lo.abs().max(1.0));
     let outlines = steps
         .iter()
-        .map(|s| {
-            Ok((
-                Outline::fit(&s.left, floor)?,
-                Outline::fit(&s.right, floor)?,
-            ))
-        })
+        .map(|s| Ok((Outline::fit(&s.left, floor)?, Outline::fit(&s.right, floor)?)))
         .collect::<Result<Vec<_>, PlotError>>()?;
-    let (y_lo, y_hi) = min_max(
-        outlines
-            .iter()
-            .flat_map(|(l, r)| [l, r])
-            .flatten()
-            .flat_map(|o| {
-                let (a, b) = o.y_extent();
-                [a, b]
-            }),
-    )
+    let (y_lo, y_hi) = min_max(outlines.iter().flat_map(|(l, r)| [l, r]).flatten().flat_map(|o| {
+        let (a, b) = o.y_extent();
+        [a, b]
+    }))
     .unwrap_or((data_lo, data_hi));
     let (y_lo, y_hi) = padded_range(y_lo, y_hi, 0.03)?;
     let n = steps.len();
 
     let mut svg = String::new();
     {
-        let root =
-            SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
         root.fill(&WHITE).map_err(drawing_error)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(&figure.title, (super::FONT, TITLE_SIZE))
@@ -230,11 +196,7 @@ pub fn violin_plot_svg(
         let label_step = n.div_ceil(MAX_X_LABELS).max(1);
         let x_label_of = |v: &f64| {
             let i = v.round();
-            if (v - i).abs() > 1e-6
-                || i < 0.0
-                || i as usize >= n
-                || !(i as usize).is_multiple_of(label_step)
-            {
+            if (v - i).abs() > 1e-6 || i < 0.0 || i as usize >= n || !(i as usize).is_multiple_of(label_step) {
                 String::new()
             } else {
                 steps[i as usize].label.clone()
@@ -256,11 +218,7 @@ pub fn violin_plot_svg(
         let mut legend_done = [false, false];
         for (i, (left, right)) in outlines.iter().enumerate() {
             let centre = i as f64;
-            let peak = [left, right]
-                .into_iter()
-                .flatten()
-                .map(Outline::max_density)
-                .fold(0.0, f64::max);
+            let peak = [left, right].into_iter().flatten().map(Outline::max_density).fold(0.0, f64::max);
             if peak <= 0.0 {
                 continue;
             }
@@ -268,9 +226,7 @@ pub fn violin_plot_svg(
                 // Halves meet at the step centre and grow outwards.
                 ViolinLayout::Split => ((centre, -1.0), (centre, 1.0), MAX_HALF_WIDTH / peak),
                 // Two full violins at +-0.22; each half may be at most 0.2 wide.
-                ViolinLayout::SideBySide => {
-                    ((centre - 0.22, 0.0), (centre + 0.22, 0.0), 0.2 / peak)
-                }
+                ViolinLayout::SideBySide => ((centre - 0.22, 0.0), (centre + 0.22, 0.0), 0.2 / peak),
             };
             for (side_index, (outline, anchor, style, name)) in [
                 (left, left_anchor, &left_style, &options.left_name),
@@ -292,11 +248,7 @@ pub fn violin_plot_svg(
                 }
             }
         }
-        if let Some(position) = options
-            .legend
-            .plotters()
-            .filter(|_| legend_done.contains(&true))
-        {
+        if let Some(position) = options.legend.plotters().filter(|_| legend_done.contains(&true)) {
             draw_legend!(chart, position)?;
         }
         root.present().map_err(drawing_error)?;
@@ -343,13 +295,7 @@ fn draw_violin<'c, 'a, 'b>(
     let width = |d: f64| d * scale;
     // Outer edge bottom to top, then back down: the mirrored edge for a full violin, the
     // centre line for a half.
-    let edge = |sign: f64| {
-        outline
-            .ys
-            .iter()
-            .zip(&outline.densities)
-            .map(move |(y, d)| (x + sign * width(*d), *y))
-    };
+    let edge = |sign: f64| outline.ys.iter().zip(&outline.densities).map(move |(y, d)| (x + sign * width(*d), *y));
     let outer_sign = if direction == 0.0 { 1.0 } else { direction };
     let mut polygon: Vec<(f64, f64)> = edge(outer_sign).collect();
     if direction == 0.0 {
@@ -369,35 +315,21 @@ fn draw_violin<'c, 'a, 'b>(
         .enumerate()
         .map(|(k, &q)| {
             let w = width(outline.density_at(q));
-            let (a, b) = if direction == 0.0 {
-                (x - w, x + w)
-            } else {
-                (x, x + direction * w)
-            };
-            let mark = if k == 1 {
-                style.mark
-            } else {
-                style.line.stroke_width(1)
-            };
+            let (a, b) = if direction == 0.0 { (x - w, x + w) } else { (x, x + direction * w) };
+            let mark = if k == 1 { style.mark } else { style.line.stroke_width(1) };
             PathElement::new(vec![(a, q), (b, q)], mark)
         })
         .collect();
 
     // Fill first so that the outline and quartile marks stay crisp on top of it.
-    chart
-        .draw_series(std::iter::once(Polygon::new(polygon, style.fill)))
-        .map_err(drawing_error)?;
-    chart
-        .draw_series(std::iter::once(PathElement::new(closed, style.line)))
-        .map_err(drawing_error)?;
+    chart.draw_series(std::iter::once(Polygon::new(polygon, style.fill))).map_err(drawing_error)?;
+    chart.draw_series(std::iter::once(PathElement::new(closed, style.line))).map_err(drawing_error)?;
     chart.draw_series(marks).map_err(drawing_error)
 }
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::{
-        count, keep_svg_for_gallery, read_svg, temp_dir, texts, with_unwritable_path,
-    };
+    use super::super::test_support::{count, keep_svg_for_gallery, read_svg, temp_dir, texts, with_unwritable_path};
     use super::*;
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
@@ -413,19 +345,11 @@ mod tests {
                 let left = (0..200).map(|_| normal.sample(&mut rng)).collect();
                 let right = (0..200)
                     .map(|_| {
-                        let mode = if t >= 5 && rng.random_bool(0.5) {
-                            1.0
-                        } else {
-                            0.0
-                        };
+                        let mode = if t >= 5 && rng.random_bool(0.5) { 1.0 } else { 0.0 };
                         normal.sample(&mut rng) + mode
                     })
                     .collect();
-                ViolinStep {
-                    label: format!("{:.1}", 0.1 * (t + 1) as f64),
-                    left,
-                    right,
-                }
+                ViolinStep { label: format!("{:.1}", 0.1 * (t + 1) as f64), left, right }
             })
             .collect()
     }
@@ -434,11 +358,7 @@ mod tests {
     fn split_violins_render_two_bodies_per_step() {
         let dir = temp_dir("violin");
         let path = dir.join("fig2a.svg");
-        let fig = Figure::new(
-            "Distribution of x over the horizon",
-            "prediction time (s)",
-            "x",
-        );
+        let fig = Figure::new("Distribution of x over the horizon", "prediction time (s)", "x");
         violin_plot(&path, &fig, &steps(12, 1), &ViolinOptions::default()).unwrap();
         let svg = read_svg(&path, "Distribution of x over the horizon");
         // 12 steps x 2 halves filled bodies.
@@ -447,10 +367,7 @@ mod tests {
         // Step labels are drawn (first and last of 12, all labelled since 12 <= 15).
         let labels = texts(&svg);
         let expected: Vec<String> = (1..=12).map(|t| format!("{:.1}", 0.1 * t as f64)).collect();
-        assert!(
-            expected.iter().all(|l| labels.contains(l)),
-            "missing step labels: {labels:?}"
-        );
+        assert!(expected.iter().all(|l| labels.contains(l)), "missing step labels: {labels:?}");
         let _ = std::fs::remove_dir_all(dir);
     }
 
@@ -460,10 +377,7 @@ mod tests {
         // A constant sample and an empty side must not break the plot.
         data[0].left = vec![2.0; 50];
         data[1].right.clear();
-        let options = ViolinOptions {
-            layout: ViolinLayout::SideBySide,
-            ..Default::default()
-        };
+        let options = ViolinOptions { layout: ViolinLayout::SideBySide, ..Default::default() };
         let fig = Figure::new("side by side", "step", "y");
         let svg = violin_plot_svg(&fig, &data, &options).unwrap();
         keep_svg_for_gallery("violin-side-by-side.svg", &svg);
@@ -472,43 +386,20 @@ mod tests {
         // 25 steps > 15 labels: every second step labelled.
         let labels = texts(&svg);
         let has = |l: &str| labels.iter().any(|t| t == l);
-        assert!(
-            has("0.1") && !has("0.2") && has("0.3") && has("2.5") && !has("2.4"),
-            "{labels:?}"
-        );
+        assert!(has("0.1") && !has("0.2") && has("0.3") && has("2.5") && !has("2.4"), "{labels:?}");
     }
 
     #[test]
     fn violin_errors() {
         let fig = Figure::new("v", "x", "y");
         let options = ViolinOptions::default();
-        assert!(matches!(
-            violin_plot_svg(&fig, &[], &options),
-            Err(PlotError::EmptyData(_))
-        ));
-        let empty = [ViolinStep {
-            label: "a".into(),
-            left: vec![],
-            right: vec![],
-        }];
-        assert!(matches!(
-            violin_plot_svg(&fig, &empty, &options),
-            Err(PlotError::EmptyData(_))
-        ));
-        let nan = [ViolinStep {
-            label: "a".into(),
-            left: vec![1.0, f64::NAN],
-            right: vec![],
-        }];
-        assert!(matches!(
-            violin_plot_svg(&fig, &nan, &options),
-            Err(PlotError::InvalidData(_))
-        ));
+        assert!(matches!(violin_plot_svg(&fig, &[], &options), Err(PlotError::EmptyData(_))));
+        let empty = [ViolinStep { label: "a".into(), left: vec![], right: vec![] }];
+        assert!(matches!(violin_plot_svg(&fig, &empty, &options), Err(PlotError::EmptyData(_))));
+        let nan = [ViolinStep { label: "a".into(), left: vec![1.0, f64::NAN], right: vec![] }];
+        assert!(matches!(violin_plot_svg(&fig, &nan, &options), Err(PlotError::InvalidData(_))));
         with_unwritable_path("violin-bad", |bad| {
-            assert!(matches!(
-                violin_plot(bad, &fig, &steps(3, 3), &options),
-                Err(PlotError::Io { .. })
-            ));
+            assert!(matches!(violin_plot(bad, &fig, &steps(3, 3), &options), Err(PlotError::Io { .. })));
         });
     }
 }

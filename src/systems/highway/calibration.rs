@@ -67,14 +67,7 @@ impl Summary {
     /// Summarises `values` (sorted in place).
     pub fn of(values: &mut [f64]) -> Self {
         if values.is_empty() {
-            return Self {
-                count: 0,
-                mean: f64::NAN,
-                std: f64::NAN,
-                q10: f64::NAN,
-                q50: f64::NAN,
-                q90: f64::NAN,
-            };
+            return Self { count: 0, mean: f64::NAN, std: f64::NAN, q10: f64::NAN, q50: f64::NAN, q90: f64::NAN };
         }
         values.sort_by(f64::total_cmp);
         let n = values.len() as f64;
@@ -140,10 +133,7 @@ impl TrafficStatistics {
 }
 
 /// Computes [`TrafficStatistics`] over all recordings.
-pub fn traffic_statistics(
-    recordings: &[Recording],
-    options: &CalibrationOptions,
-) -> TrafficStatistics {
+pub fn traffic_statistics(recordings: &[Recording], options: &CalibrationOptions) -> TrafficStatistics {
     let in_lanes = |lane: Option<u8>| lane.is_some_and(|l| options.lanes.contains(&l));
     let mut speeds = Vec::new();
     let mut accels = Vec::new();
@@ -180,9 +170,7 @@ pub fn traffic_statistics(
                 speeds.push(p.speed_mps);
                 accels.push(p.accel_mps2);
             }
-            let changes = track
-                .lane_changes(options.min_lane_run_frames, options.lanes.clone())
-                .len();
+            let changes = track.lane_changes(options.min_lane_run_frames, options.lanes.clone()).len();
             stats.lane_changes += changes;
             stats.lane_changing_vehicles += usize::from(changes > 0);
         }
@@ -191,10 +179,7 @@ pub fn traffic_statistics(
             for (ti, pi) in members {
                 let p = &recording.tracks[ti].points[pi];
                 if let Some(lane) = p.lane.filter(|l| options.lanes.contains(l)) {
-                    by_lane
-                        .entry(lane)
-                        .or_default()
-                        .push((p.s_m, ti * 1_000_000_000 + pi));
+                    by_lane.entry(lane).or_default().push((p.s_m, ti * 1_000_000_000 + pi));
                 }
             }
             for list in by_lane.values_mut() {
@@ -205,8 +190,7 @@ pub fn traffic_statistics(
                     let follower = &recording.tracks[ft];
                     let leader = &recording.tracks[lt];
                     let f = &follower.points[fp];
-                    let gap = leader.points[lp].rear_s_m(leader.length_m)
-                        - f.front_s_m(follower.length_m);
+                    let gap = leader.points[lp].rear_s_m(leader.length_m) - f.front_s_m(follower.length_m);
                     if gap > 0.0 && gap <= options.max_leader_gap_m {
                         gaps.push(gap);
                         if f.speed_mps >= options.min_speed_for_headway_mps {
@@ -232,58 +216,20 @@ pub fn comparison_table(simulated: &TrafficStatistics, real: &TrafficStatistics)
         let _ = writeln!(out, "| {name} | {a} | {b} |");
     };
     let f = |v: f64, decimals: usize| format!("{v:.decimals$}");
-    row(
-        "vehicles",
-        simulated.vehicles.to_string(),
-        real.vehicles.to_string(),
-    );
-    row(
-        "vehicle-hours (mainline)",
-        f(simulated.vehicle_hours, 2),
-        f(real.vehicle_hours, 2),
-    );
-    row(
-        "vehicle-km (mainline)",
-        f(simulated.vehicle_km, 1),
-        f(real.vehicle_km, 1),
-    );
+    row("vehicles", simulated.vehicles.to_string(), real.vehicles.to_string());
+    row("vehicle-hours (mainline)", f(simulated.vehicle_hours, 2), f(real.vehicle_hours, 2));
+    row("vehicle-km (mainline)", f(simulated.vehicle_km, 1), f(real.vehicle_km, 1));
     for (label, a, b, decimals) in [
         ("speed m/s", simulated.speed_mps, real.speed_mps, 2),
-        (
-            "time headway s",
-            simulated.time_headway_s,
-            real.time_headway_s,
-            2,
-        ),
+        ("time headway s", simulated.time_headway_s, real.time_headway_s, 2),
         ("space gap m", simulated.space_gap_m, real.space_gap_m, 1),
-        (
-            "acceleration m/s²",
-            simulated.accel_mps2,
-            real.accel_mps2,
-            2,
-        ),
+        ("acceleration m/s²", simulated.accel_mps2, real.accel_mps2, 2),
     ] {
-        row(
-            &format!("{label}: mean"),
-            f(a.mean, decimals),
-            f(b.mean, decimals),
-        );
-        row(
-            &format!("{label}: std"),
-            f(a.std, decimals),
-            f(b.std, decimals),
-        );
-        row(
-            &format!("{label}: q10 / q50 / q90"),
-            quantiles(&a, decimals),
-            quantiles(&b, decimals),
-        );
+        row(&format!("{label}: mean"), f(a.mean, decimals), f(b.mean, decimals));
+        row(&format!("{label}: std"), f(a.std, decimals), f(b.std, decimals));
+        row(&format!("{label}: q10 / q50 / q90"), quantiles(&a, decimals), quantiles(&b, decimals));
     }
-    row(
-        "lane changes (debounced, lanes 1-5)",
-        simulated.lane_changes.to_string(),
-        real.lane_changes.to_string(),
-    );
+    row("lane changes (debounced, lanes 1-5)", simulated.lane_changes.to_string(), real.lane_changes.to_string());
     row(
         "lane changes per vehicle-hour",
         f(simulated.lane_changes_per_vehicle_hour(), 1),
@@ -298,13 +244,7 @@ pub fn comparison_table(simulated: &TrafficStatistics, real: &TrafficStatistics)
 }
 
 fn quantiles(s: &Summary, decimals: usize) -> String {
-    format!(
-        "{:.d$} / {:.d$} / {:.d$}",
-        s.q10,
-        s.q50,
-        s.q90,
-        d = decimals
-    )
+    format!("{:.d$} / {:.d$} / {:.d$}", s.q10, s.q50, s.q90, d = decimals)
 }
 
 #[cfg(test)]
@@ -359,10 +299,7 @@ mod tests {
                 track(4, 0.0, 30.0, &[6; 36]),
             ],
         };
-        let stats = traffic_statistics(
-            std::slice::from_ref(&recording),
-            &CalibrationOptions::default(),
-        );
+        let stats = traffic_statistics(std::slice::from_ref(&recording), &CalibrationOptions::default());
         assert_eq!(stats.vehicles, 3);
         assert_eq!(stats.time_headway_s.count, 36);
         assert!((stats.time_headway_s.q50 - 2.0).abs() < 1e-9);

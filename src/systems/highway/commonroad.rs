@@ -81,9 +81,7 @@ pub enum CommonRoadError {
         value: String,
     },
     /// The same (scenario, vehicle, time step) appears twice.
-    #[error(
-        "{path}:{line}: scenario {scenario}, vehicle {vehicle_id}: time step {time_step} repeated"
-    )]
+    #[error("{path}:{line}: scenario {scenario}, vehicle {vehicle_id}: time step {time_step} repeated")]
     DuplicateStep {
         /// File concerned.
         path: PathBuf,
@@ -139,10 +137,7 @@ pub struct LoadOptions {
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        Self {
-            xml: XmlSource::BesideCsv,
-            correct_ramp_lanes: true,
-        }
+        Self { xml: XmlSource::BesideCsv, correct_ramp_lanes: true }
     }
 }
 
@@ -216,11 +211,7 @@ impl RoadReference {
     /// Fits a reference to points in travel order. `None` if the points are
     /// fewer than two, not finite, or span less than 1 m.
     pub fn from_polyline(points: &[[f64; 2]]) -> Option<Self> {
-        if points.len() < 2
-            || points
-                .iter()
-                .any(|p| !(p[0].is_finite() && p[1].is_finite()))
-        {
+        if points.len() < 2 || points.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
             return None;
         }
         let first = points[0];
@@ -238,16 +229,11 @@ impl RoadReference {
             u_end_m: chord,
             max_residual_m: 0.0,
         };
-        let local: Vec<(f64, f64)> = points
-            .iter()
-            .map(|p| reference.to_chord_frame(p[0], p[1]))
-            .collect();
+        let local: Vec<(f64, f64)> = points.iter().map(|p| reference.to_chord_frame(p[0], p[1])).collect();
         // Fewer distinct points than coefficients: lower the degree.
         let degree = (points.len() - 1).min(3);
         let rows = local.len();
-        let design = nalgebra::DMatrix::from_fn(rows, degree + 1, |r, c| {
-            (local[r].0 / chord).powi(c as i32)
-        });
+        let design = nalgebra::DMatrix::from_fn(rows, degree + 1, |r, c| (local[r].0 / chord).powi(c as i32));
         let target = nalgebra::DVector::from_iterator(rows, local.iter().map(|p| p.1));
         let solution = design.svd(true, true).solve(&target, 1e-12).ok()?;
         for (k, c) in solution.iter().enumerate() {
@@ -256,10 +242,7 @@ impl RoadReference {
         if reference.coefficients.iter().any(|c| !c.is_finite()) {
             return None;
         }
-        reference.max_residual_m = local
-            .iter()
-            .map(|(u, w)| (w - reference.f(*u)).abs())
-            .fold(0.0, f64::max);
+        reference.max_residual_m = local.iter().map(|(u, w)| (w - reference.f(*u)).abs()).fold(0.0, f64::max);
         Some(reference)
     }
 
@@ -332,11 +315,7 @@ impl RoadReference {
         let norm = (1.0 + slope * slope).sqrt();
         // Right normal of the tangent (1, f') in a frame whose second axis already points right.
         let d_m = ((up - u) * -slope + (wp - self.f(u))) / norm;
-        Projection {
-            s_m: self.arc_length(u),
-            d_m,
-            heading_rad: self.chord_heading_rad - slope.atan(),
-        }
+        Projection { s_m: self.arc_length(u), d_m, heading_rad: self.chord_heading_rad - slope.atan() }
     }
 }
 
@@ -361,17 +340,9 @@ impl LaneletNetwork {
     pub fn from_xml_str(xml: &str) -> Result<Self, String> {
         let doc = roxmltree::Document::parse(xml).map_err(|e| e.to_string())?;
         let mut lanelets = BTreeMap::new();
-        for node in doc
-            .root_element()
-            .children()
-            .filter(|n| n.has_tag_name("lanelet"))
-        {
-            let id = parse_id(node.attribute("id")).ok_or_else(|| {
-                format!(
-                    "lanelet without a numeric id at byte {}",
-                    node.range().start
-                )
-            })?;
+        for node in doc.root_element().children().filter(|n| n.has_tag_name("lanelet")) {
+            let id = parse_id(node.attribute("id"))
+                .ok_or_else(|| format!("lanelet without a numeric id at byte {}", node.range().start))?;
             let left = node
                 .children()
                 .find(|n| n.has_tag_name("leftBound"))
@@ -384,10 +355,7 @@ impl LaneletNetwork {
                     .and_then(|n| parse_id(n.attribute("ref")))
             };
             let links = |tag: &str| -> Vec<u64> {
-                node.children()
-                    .filter(|n| n.has_tag_name(tag))
-                    .filter_map(|n| parse_id(n.attribute("ref")))
-                    .collect()
+                node.children().filter(|n| n.has_tag_name(tag)).filter_map(|n| parse_id(n.attribute("ref"))).collect()
             };
             lanelets.insert(
                 id,
@@ -442,9 +410,7 @@ impl LaneletNetwork {
 
     /// Whether a lanelet has no same-direction lateral neighbour.
     pub fn is_isolated(&self, id: u64) -> bool {
-        self.lanelets
-            .get(&id)
-            .is_some_and(|l| l.adjacent_left.is_none() && l.adjacent_right.is_none())
+        self.lanelets.get(&id).is_some_and(|l| l.adjacent_left.is_none() && l.adjacent_right.is_none())
     }
 
     /// The left road edge: the left bounds of the longest successor chain of
@@ -472,9 +438,7 @@ impl LaneletNetwork {
                 }
             }
             if let Some(reference) = RoadReference::from_polyline(&points)
-                && best
-                    .as_ref()
-                    .is_none_or(|b| reference.length_m() > b.length_m())
+                && best.as_ref().is_none_or(|b| reference.length_m() > b.length_m())
             {
                 best = Some(reference);
             }
@@ -505,25 +469,15 @@ fn parse_points(bound: roxmltree::Node<'_, '_>) -> Result<Vec<[f64; 2]>, String>
 
 /// Reads a scenario XML (gzip if the name ends in `.gz`).
 fn read_lanelet_network(path: &Path) -> Result<LaneletNetwork, CommonRoadError> {
-    let io = |source| CommonRoadError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| CommonRoadError::Io { path: path.to_path_buf(), source };
     let file = std::fs::File::open(path).map_err(io)?;
     let mut text = String::new();
     if path.extension().is_some_and(|e| e == "gz") {
-        flate2::read::GzDecoder::new(file)
-            .read_to_string(&mut text)
-            .map_err(io)?;
+        flate2::read::GzDecoder::new(file).read_to_string(&mut text).map_err(io)?;
     } else {
-        std::io::BufReader::new(file)
-            .read_to_string(&mut text)
-            .map_err(io)?;
+        std::io::BufReader::new(file).read_to_string(&mut text).map_err(io)?;
     }
-    LaneletNetwork::from_xml_str(&text).map_err(|message| CommonRoadError::Xml {
-        path: path.to_path_buf(),
-        message,
-    })
+    LaneletNetwork::from_xml_str(&text).map_err(|message| CommonRoadError::Xml { path: path.to_path_buf(), message })
 }
 
 fn find_xml(dir: &Path, scenario: &str) -> Option<PathBuf> {
@@ -568,10 +522,7 @@ const COLUMNS: [&str; 12] = [
 /// lanes corrected) and returns one recording per scenario, in order of first
 /// appearance.
 pub fn load_commonroad_csv(path: impl AsRef<Path>) -> Result<Vec<Recording>, CommonRoadError> {
-    Ok(load_commonroad_windows(path, &LoadOptions::default())?
-        .into_iter()
-        .map(|w| w.recording)
-        .collect())
+    Ok(load_commonroad_windows(path, &LoadOptions::default())?.into_iter().map(|w| w.recording).collect())
 }
 
 /// Loads the CSV and reports, per window, how its road frame was obtained.
@@ -582,10 +533,7 @@ pub fn load_commonroad_windows(
     let path = path.as_ref();
     let scenarios = read_rows(path)?;
     let xml_dir = match &options.xml {
-        XmlSource::BesideCsv => path
-            .parent()
-            .map(|p| p.join(DEFAULT_XML_DIR_NAME))
-            .filter(|p| p.is_dir()),
+        XmlSource::BesideCsv => path.parent().map(|p| p.join(DEFAULT_XML_DIR_NAME)).filter(|p| p.is_dir()),
         XmlSource::Dir(dir) => Some(dir.clone()),
         XmlSource::Disabled => None,
     };
@@ -603,10 +551,7 @@ pub fn load_commonroad_windows(
                 })?;
                 let ramp_lanes: HashMap<u64, u8> = if options.correct_ramp_lanes {
                     let lanes = network.lane_numbers();
-                    lanes
-                        .into_iter()
-                        .filter(|(id, _)| network.is_isolated(*id))
-                        .collect()
+                    lanes.into_iter().filter(|(id, _)| network.is_isolated(*id)).collect()
                 } else {
                     HashMap::new()
                 };
@@ -614,13 +559,7 @@ pub fn load_commonroad_windows(
             }
             None => convert_with_mean_heading(&scenario, rows),
         };
-        window
-            .recording
-            .validate()
-            .map_err(|source| CommonRoadError::Track {
-                scenario: scenario.clone(),
-                source,
-            })?;
+        window.recording.validate().map_err(|source| CommonRoadError::Track { scenario: scenario.clone(), source })?;
         windows.push(window);
     }
     Ok(windows)
@@ -628,27 +567,16 @@ pub fn load_commonroad_windows(
 
 /// Parses all rows, grouped by scenario in order of first appearance.
 fn read_rows(path: &Path) -> Result<Vec<(String, Vec<Row>)>, CommonRoadError> {
-    let file = std::fs::File::open(path).map_err(|source| CommonRoadError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let csv_error = |source| CommonRoadError::Csv {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(true)
-        .from_reader(std::io::BufReader::new(file));
+    let file = std::fs::File::open(path).map_err(|source| CommonRoadError::Io { path: path.to_path_buf(), source })?;
+    let csv_error = |source| CommonRoadError::Csv { path: path.to_path_buf(), source };
+    let mut reader = csv::ReaderBuilder::new().has_headers(true).from_reader(std::io::BufReader::new(file));
     let headers = reader.headers().map_err(csv_error)?.clone();
     let mut index = [0usize; COLUMNS.len()];
     for (slot, column) in index.iter_mut().zip(COLUMNS) {
         *slot = headers
             .iter()
             .position(|h| h.trim() == column)
-            .ok_or_else(|| CommonRoadError::MissingColumn {
-                path: path.to_path_buf(),
-                column,
-            })?;
+            .ok_or_else(|| CommonRoadError::MissingColumn { path: path.to_path_buf(), column })?;
     }
     let mut order: Vec<String> = Vec::new();
     // Per scenario: its rows and the (vehicle, step) pairs seen, to catch repeats.
@@ -665,15 +593,9 @@ fn read_rows(path: &Path) -> Result<Vec<(String, Vec<Row>)>, CommonRoadError> {
             value: field(k).to_string(),
         };
         let number = |k: usize| -> Result<f64, CommonRoadError> {
-            field(k)
-                .parse::<f64>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| bad(k))
+            field(k).parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(k))
         };
-        let integer = |k: usize| -> Result<i64, CommonRoadError> {
-            field(k).parse::<i64>().map_err(|_| bad(k))
-        };
+        let integer = |k: usize| -> Result<i64, CommonRoadError> { field(k).parse::<i64>().map_err(|_| bad(k)) };
         let optional = |k: usize| -> Result<Option<u64>, CommonRoadError> {
             // `lanelet_ids` may list several ids separated by ';' or spaces: keep the first.
             match field(k).split([';', ' ', '|']).find(|t| !t.is_empty()) {
@@ -728,31 +650,22 @@ fn read_rows(path: &Path) -> Result<Vec<(String, Vec<Row>)>, CommonRoadError> {
     }
     let mut result = Vec::with_capacity(order.len());
     for scenario in order {
-        let rows = groups
-            .remove(&scenario)
-            .map(|(rows, _)| rows)
-            .unwrap_or_default();
+        let rows = groups.remove(&scenario).map(|(rows, _)| rows).unwrap_or_default();
         result.push((scenario, rows));
     }
     Ok(result)
 }
 
 /// Groups rows into tracks given a function mapping a row to a point.
-fn build_recording(
-    scenario: &str,
-    rows: &[Row],
-    mut to_point: impl FnMut(&Row) -> TrackPoint,
-) -> Recording {
+fn build_recording(scenario: &str, rows: &[Row], mut to_point: impl FnMut(&Row) -> TrackPoint) -> Recording {
     let mut by_vehicle: BTreeMap<u64, VehicleTrack> = BTreeMap::new();
     for row in rows {
-        let track = by_vehicle
-            .entry(row.vehicle_id)
-            .or_insert_with(|| VehicleTrack {
-                vehicle_id: row.vehicle_id,
-                length_m: row.length,
-                width_m: row.width,
-                points: Vec::new(),
-            });
+        let track = by_vehicle.entry(row.vehicle_id).or_insert_with(|| VehicleTrack {
+            vehicle_id: row.vehicle_id,
+            length_m: row.length,
+            width_m: row.width,
+            points: Vec::new(),
+        });
         track.points.push(to_point(row));
     }
     let mut recording = Recording {
@@ -798,19 +711,14 @@ fn convert_with_reference(
 }
 
 fn convert_with_mean_heading(scenario: &str, rows: Vec<Row>) -> CommonRoadWindow {
-    let (sin_sum, cos_sum) = rows.iter().fold((0.0, 0.0), |(s, c), r| {
-        (s + r.heading.sin(), c + r.heading.cos())
-    });
+    let (sin_sum, cos_sum) = rows.iter().fold((0.0, 0.0), |(s, c), r| (s + r.heading.sin(), c + r.heading.cos()));
     let theta = sin_sum.atan2(cos_sum);
     let (sin_t, cos_t) = theta.sin_cos();
     // Lateral offset to the right of the travel direction, before shifting.
     let right = |r: &Row| r.x * sin_t - r.y * cos_t;
     let mut offsets: Vec<f64> = rows
         .iter()
-        .filter_map(|r| {
-            r.lane
-                .map(|lane| right(r) - (f64::from(lane) - 0.5) * FALLBACK_LANE_WIDTH_M)
-        })
+        .filter_map(|r| r.lane.map(|lane| right(r) - (f64::from(lane) - 0.5) * FALLBACK_LANE_WIDTH_M))
         .collect();
     let shift = median(&mut offsets).unwrap_or(0.0);
     let recording = build_recording(scenario, &rows, |row| TrackPoint {
@@ -897,20 +805,12 @@ mod tests {
         let mut text = HEADER.to_string();
         for step in 0..5 {
             let t = f64::from(step) * 0.1;
-            for (id, d, s0, lanelet, lane) in [
-                (1, 1.75, 0.0, "10", "1"),
-                (2, 5.25, 10.0, "20", "2"),
-                (3, 10.0, -20.0, "30", "1"),
-            ] {
+            for (id, d, s0, lanelet, lane) in
+                [(1, 1.75, 0.0, "10", "1"), (2, 5.25, 10.0, "20", "2"), (3, 10.0, -20.0, "30", "1")]
+            {
                 let (x, y) = to_local(s0 + 10.0 * t, d);
-                let (lanelet, lane) = if id == 2 && step == 4 {
-                    ("", "")
-                } else {
-                    (lanelet, lane)
-                };
-                text += &format!(
-                    "SYN-1,{id},{step},{t},{x},{y},{THETA},10.0,0.5,4.5,1.8,car,{lanelet},{lane}\n"
-                );
+                let (lanelet, lane) = if id == 2 && step == 4 { ("", "") } else { (lanelet, lane) };
+                text += &format!("SYN-1,{id},{step},{t},{x},{y},{THETA},10.0,0.5,4.5,1.8,car,{lanelet},{lane}\n");
             }
         }
         text
@@ -935,8 +835,7 @@ mod tests {
     }
 
     fn temp_dir(tag: &str) -> PathBuf {
-        let dir =
-            std::env::temp_dir().join(format!("gantrack-commonroad-{tag}-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("gantrack-commonroad-{tag}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).ok();
         dir
     }
@@ -987,17 +886,10 @@ mod tests {
             })
             .collect();
         let curved = RoadReference::from_polyline(&arc).expect("fits");
-        assert!(
-            (curved.length_m() - 300.0).abs() < 0.05,
-            "{}",
-            curved.length_m()
-        );
+        assert!((curved.length_m() - 300.0).abs() < 0.05, "{}", curved.length_m());
         // The curve bends left (towards +y); a point 10 m to its right at phi = 0.075.
         let phi: f64 = 0.075;
-        let (x, y) = (
-            (radius + 10.0) * phi.sin(),
-            radius - (radius + 10.0) * phi.cos(),
-        );
+        let (x, y) = ((radius + 10.0) * phi.sin(), radius - (radius + 10.0) * phi.cos());
         let p = curved.project(x, y);
         assert!((p.d_m - 10.0).abs() < 0.05, "d = {}", p.d_m);
         assert!((p.s_m - radius * phi).abs() < 0.05, "s = {}", p.s_m);
@@ -1015,11 +907,7 @@ mod tests {
         assert_eq!(w.recording.tracks.len(), 3);
         let v1 = w.recording.track(1).expect("vehicle 1");
         // Reference starts at s = -50 of the synthetic road.
-        assert!(
-            (v1.points[2].s_m - (50.0 + 2.0)).abs() < 1e-6,
-            "{:?}",
-            v1.points[2]
-        );
+        assert!((v1.points[2].s_m - (50.0 + 2.0)).abs() < 1e-6, "{:?}", v1.points[2]);
         assert!((v1.points[2].d_m - 1.75).abs() < 1e-6);
         assert!((v1.points[2].speed_mps - 10.0).abs() < 1e-9);
         let v2 = w.recording.track(2).expect("vehicle 2");
@@ -1027,10 +915,7 @@ mod tests {
         assert_eq!(v2.points[0].lane, Some(2));
         assert_eq!(v2.points[4].lane, None, "blank lane stays None");
         let v3 = w.recording.track(3).expect("vehicle 3");
-        assert!(
-            v3.points.iter().all(|p| p.lane == Some(3)),
-            "ramp rows relabelled"
-        );
+        assert!(v3.points.iter().all(|p| p.lane == Some(3)), "ramp rows relabelled");
         assert_eq!(w.ramp_lane_corrections, 5);
         std::fs::remove_dir_all(&dir).ok();
     }
@@ -1049,10 +934,7 @@ mod tests {
         assert!((v1.points[1].s_m - v1.points[0].s_m - 1.0).abs() < 1e-9);
         assert!(v1.points[0].d_m > 0.0 && v1.points[0].d_m < FALLBACK_LANE_WIDTH_M);
         // Ramp rows are not corrected without XML.
-        assert_eq!(
-            w.recording.track(3).map(|t| t.points[0].lane),
-            Some(Some(1))
-        );
+        assert_eq!(w.recording.track(3).map(|t| t.points[0].lane), Some(Some(1)));
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -1064,10 +946,7 @@ mod tests {
             "{HEADER}S,1,0,0.0,1.0,2.0,0.0,10.0,0.0,4.5,1.8,car,5,1\nS,1,1,0.1,abc,2.0,0.0,10.0,0.0,4.5,1.8,car,5,1\n"
         );
         std::fs::write(&path, text).ok();
-        let options = LoadOptions {
-            xml: XmlSource::Disabled,
-            ..LoadOptions::default()
-        };
+        let options = LoadOptions { xml: XmlSource::Disabled, ..LoadOptions::default() };
         match load_commonroad_windows(&path, &options) {
             Err(CommonRoadError::Field { line, column, .. }) => {
                 assert_eq!(line, 3);
@@ -1081,17 +960,10 @@ mod tests {
         std::fs::write(&path, text).ok();
         assert!(matches!(
             load_commonroad_windows(&path, &options),
-            Err(CommonRoadError::DuplicateStep {
-                line: 3,
-                time_step: 0,
-                ..
-            })
+            Err(CommonRoadError::DuplicateStep { line: 3, time_step: 0, .. })
         ));
         std::fs::write(&path, "scenario_id,vehicle_id\nS,1\n").ok();
-        assert!(matches!(
-            load_commonroad_windows(&path, &options),
-            Err(CommonRoadError::MissingColumn { .. })
-        ));
+        assert!(matches!(load_commonroad_windows(&path, &options), Err(CommonRoadError::MissingColumn { .. })));
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -1101,8 +973,7 @@ mod tests {
             println!("note: {REAL_CSV} absent, skipping the real-data test");
             return;
         }
-        let windows =
-            load_commonroad_windows(REAL_CSV, &LoadOptions::default()).expect("real CSV loads");
+        let windows = load_commonroad_windows(REAL_CSV, &LoadOptions::default()).expect("real CSV loads");
         assert_eq!(windows.len(), 22);
         let tracks: usize = windows.iter().map(|w| w.recording.tracks.len()).sum();
         let rows: usize = windows.iter().map(|w| w.recording.num_points()).sum();
@@ -1122,31 +993,17 @@ mod tests {
             let per_track: Vec<usize> = windows
                 .iter()
                 .flat_map(|w| &w.recording.tracks)
-                .map(|t| {
-                    t.lane_changes(DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES)
-                        .len()
-                })
+                .map(|t| t.lane_changes(DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES).len())
                 .collect();
-            (
-                per_track.iter().sum::<usize>(),
-                per_track.iter().filter(|&&n| n > 0).count(),
-            )
+            (per_track.iter().sum::<usize>(), per_track.iter().filter(|&&n| n > 0).count())
         };
         assert_eq!(count(&windows), (48, 40));
-        let uncorrected = LoadOptions {
-            correct_ramp_lanes: false,
-            ..LoadOptions::default()
-        };
+        let uncorrected = LoadOptions { correct_ramp_lanes: false, ..LoadOptions::default() };
         let raw_labels = load_commonroad_windows(REAL_CSV, &uncorrected).expect("loads");
         assert_eq!(count(&raw_labels), (50, 42));
         let (mut steps, mut off_by_3, mut off_by_1) = (0usize, 0usize, 0usize);
         for w in &windows {
-            assert_eq!(
-                w.method,
-                RoadFrameMethod::LaneletLeftBound,
-                "{}",
-                w.recording.name
-            );
+            assert_eq!(w.method, RoadFrameMethod::LaneletLeftBound, "{}", w.recording.name);
             assert!(w.reference_fit_residual_m.is_some_and(|r| r < 0.5));
             // Every lane's samples lie inside its band [(k-1) w, k w] for a width of 3.2-3.8 m.
             for t in &w.recording.tracks {
@@ -1182,9 +1039,6 @@ mod tests {
         // speed by more than 3 m/s (vehicles 488 of window 2 and 131 of window 11);
         // a kinked reference would add hundreds.
         assert!(off_by_3 <= 4, "{off_by_3} steps with |ds/dt - v| > 3 m/s");
-        assert!(
-            (off_by_1 as f64) < 0.01 * steps as f64,
-            "{off_by_1} of {steps} steps off by > 1 m/s"
-        );
+        assert!((off_by_1 as f64) < 0.01 * steps as f64, "{off_by_1} of {steps} steps off by > 1 m/s");
     }
 }

@@ -101,18 +101,11 @@ impl fmt::Display for LineProblem {
             Self::BadDimension { column, value } => {
                 write!(f, "column {column}: must be positive, got {value}")
             }
-            Self::FrameNotIncreasing {
-                vehicle_id,
-                previous,
-                frame,
-            } => {
+            Self::FrameNotIncreasing { vehicle_id, previous, frame } => {
                 if frame == previous {
                     write!(f, "vehicle {vehicle_id}: frame {frame} duplicated")
                 } else {
-                    write!(
-                        f,
-                        "vehicle {vehicle_id}: frame {frame} goes back from {previous}"
-                    )
+                    write!(f, "vehicle {vehicle_id}: frame {frame} goes back from {previous}")
                 }
             }
         }
@@ -170,10 +163,7 @@ pub struct ReadOptions {
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        Self {
-            skip_bad_lines: false,
-            sample_period_s: NGSIM_SAMPLE_PERIOD_S,
-        }
+        Self { skip_bad_lines: false, sample_period_s: NGSIM_SAMPLE_PERIOD_S }
     }
 }
 
@@ -201,24 +191,12 @@ impl Default for WriteOptions {
 }
 
 /// Reads an NGSIM trajectory file. The recording is named after the file stem.
-pub fn read_ngsim(
-    path: impl AsRef<Path>,
-    options: &ReadOptions,
-) -> Result<(Recording, Vec<Warning>), NgsimError> {
+pub fn read_ngsim(path: impl AsRef<Path>, options: &ReadOptions) -> Result<(Recording, Vec<Warning>), NgsimError> {
     let path = path.as_ref();
-    let file = std::fs::File::open(path).map_err(|source| NgsimError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let name = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let file = std::fs::File::open(path).map_err(|source| NgsimError::Io { path: path.to_path_buf(), source })?;
+    let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     read_ngsim_from(std::io::BufReader::new(file), &name, options).map_err(|e| match e {
-        NgsimError::Io { source, .. } => NgsimError::Io {
-            path: path.to_path_buf(),
-            source,
-        },
+        NgsimError::Io { source, .. } => NgsimError::Io { path: path.to_path_buf(), source },
         other => other,
     })
 }
@@ -239,44 +217,28 @@ struct ParsedLine {
 fn parse_line(text: &str) -> Result<ParsedLine, LineProblem> {
     let fields: Vec<&str> = text.split_whitespace().collect();
     if fields.len() != NGSIM_COLUMNS {
-        return Err(LineProblem::ColumnCount {
-            found: fields.len(),
-        });
+        return Err(LineProblem::ColumnCount { found: fields.len() });
     }
     let number = |k: usize| -> Result<f64, LineProblem> {
         fields[k]
             .parse::<f64>()
             .ok()
             .filter(|v| v.is_finite())
-            .ok_or_else(|| LineProblem::NotNumeric {
-                column: COLUMN_NAMES[k],
-                value: fields[k].to_string(),
-            })
+            .ok_or_else(|| LineProblem::NotNumeric { column: COLUMN_NAMES[k], value: fields[k].to_string() })
     };
     // Some exports write integer columns as "12.0": accept integral floats.
     let integer = |k: usize| -> Result<i64, LineProblem> {
         fields[k]
             .parse::<i64>()
             .ok()
-            .or_else(|| {
-                number(k)
-                    .ok()
-                    .filter(|v| v.fract() == 0.0 && v.abs() < 9.0e15)
-                    .map(|v| v as i64)
-            })
-            .ok_or_else(|| LineProblem::NotNumeric {
-                column: COLUMN_NAMES[k],
-                value: fields[k].to_string(),
-            })
+            .or_else(|| number(k).ok().filter(|v| v.fract() == 0.0 && v.abs() < 9.0e15).map(|v| v as i64))
+            .ok_or_else(|| LineProblem::NotNumeric { column: COLUMN_NAMES[k], value: fields[k].to_string() })
     };
     // Every column must be numeric even if unused, so corrupt lines are caught.
     for k in 0..NGSIM_COLUMNS {
         number(k)?;
     }
-    let not_numeric = |k: usize| LineProblem::NotNumeric {
-        column: COLUMN_NAMES[k],
-        value: fields[k].to_string(),
-    };
+    let not_numeric = |k: usize| LineProblem::NotNumeric { column: COLUMN_NAMES[k], value: fields[k].to_string() };
     let vehicle_id = u64::try_from(integer(0)?).map_err(|_| not_numeric(0))?;
     let lane = match integer(13)? {
         0 => None,
@@ -286,10 +248,7 @@ fn parse_line(text: &str) -> Result<ParsedLine, LineProblem> {
     let width_ft = number(9)?;
     for (k, v) in [(8, length_ft), (9, width_ft)] {
         if v <= 0.0 {
-            return Err(LineProblem::BadDimension {
-                column: COLUMN_NAMES[k],
-                value: v,
-            });
+            return Err(LineProblem::BadDimension { column: COLUMN_NAMES[k], value: v });
         }
     }
     Ok(ParsedLine {
@@ -317,47 +276,29 @@ pub fn read_ngsim_from(
     let mut seen_data = false;
     for (index, line) in reader.lines().enumerate() {
         let line_number = index as u64 + 1;
-        let text = line.map_err(|source| NgsimError::Io {
-            path: PathBuf::new(),
-            source,
-        })?;
+        let text = line.map_err(|source| NgsimError::Io { path: PathBuf::new(), source })?;
         let trimmed = text.trim();
         if trimmed.is_empty() {
             continue;
         }
-        if !seen_data
-            && trimmed
-                .split_whitespace()
-                .next()
-                .is_some_and(|f| f.eq_ignore_ascii_case("Vehicle_ID"))
-        {
+        if !seen_data && trimmed.split_whitespace().next().is_some_and(|f| f.eq_ignore_ascii_case("Vehicle_ID")) {
             continue;
         }
         seen_data = true;
-        let parsed = parse_line(trimmed).and_then(|p| {
-            match tracks.get(&p.vehicle_id).and_then(|t| t.last_frame()) {
-                Some(previous) if p.frame <= previous => Err(LineProblem::FrameNotIncreasing {
-                    vehicle_id: p.vehicle_id,
-                    previous,
-                    frame: p.frame,
-                }),
-                _ => Ok(p),
+        let parsed = parse_line(trimmed).and_then(|p| match tracks.get(&p.vehicle_id).and_then(|t| t.last_frame()) {
+            Some(previous) if p.frame <= previous => {
+                Err(LineProblem::FrameNotIncreasing { vehicle_id: p.vehicle_id, previous, frame: p.frame })
             }
+            _ => Ok(p),
         });
         let p = match parsed {
             Ok(p) => p,
             Err(problem) if options.skip_bad_lines => {
-                warnings.push(Warning {
-                    line: line_number,
-                    problem,
-                });
+                warnings.push(Warning { line: line_number, problem });
                 continue;
             }
             Err(problem) => {
-                return Err(NgsimError::Line {
-                    line: line_number,
-                    problem,
-                });
+                return Err(NgsimError::Line { line: line_number, problem });
             }
         };
         let length_m = p.length_ft * FT_TO_M;
@@ -400,22 +341,15 @@ pub struct Neighbours {
     pub time_headway_s: f64,
 }
 
-const NO_NEIGHBOURS: Neighbours = Neighbours {
-    preceding: 0,
-    following: 0,
-    space_headway_m: 0.0,
-    time_headway_s: NO_TIME_HEADWAY,
-};
+const NO_NEIGHBOURS: Neighbours =
+    Neighbours { preceding: 0, following: 0, space_headway_m: 0.0, time_headway_s: NO_TIME_HEADWAY };
 
 /// Computes NGSIM's Preceding/Following/Space_Headway/Time_Headway for every
 /// sample: neighbours are the nearest vehicles ahead/behind (by front position)
 /// in the same lane at the same frame. Result is indexed `[track][point]`.
 pub fn compute_neighbours(recording: &Recording) -> Vec<Vec<Neighbours>> {
-    let mut result: Vec<Vec<Neighbours>> = recording
-        .tracks
-        .iter()
-        .map(|t| vec![NO_NEIGHBOURS; t.points.len()])
-        .collect();
+    let mut result: Vec<Vec<Neighbours>> =
+        recording.tracks.iter().map(|t| vec![NO_NEIGHBOURS; t.points.len()]).collect();
     let front = |ti: usize, pi: usize| {
         let t = &recording.tracks[ti];
         t.points[pi].front_s_m(t.length_m)
@@ -438,11 +372,8 @@ pub fn compute_neighbours(recording: &Recording) -> Vec<Vec<Neighbours>> {
                     let speed = recording.tracks[ti].points[pi].speed_mps;
                     entry.preceding = recording.tracks[lt].vehicle_id;
                     entry.space_headway_m = gap;
-                    entry.time_headway_s = if speed > 1e-6 {
-                        (gap / speed).min(NO_TIME_HEADWAY)
-                    } else {
-                        NO_TIME_HEADWAY
-                    };
+                    entry.time_headway_s =
+                        if speed > 1e-6 { (gap / speed).min(NO_TIME_HEADWAY) } else { NO_TIME_HEADWAY };
                 }
                 if k > 0 {
                     let (ft, _) = lane_members[k - 1];
@@ -467,16 +398,9 @@ fn vehicle_class(length_m: f64) -> u8 {
 
 /// Writes a recording in the 18-column NGSIM format (vehicles by id, frames in
 /// order; positions in feet with 3 decimals).
-pub fn write_ngsim_to(
-    recording: &Recording,
-    writer: impl Write,
-    options: &WriteOptions,
-) -> Result<(), NgsimError> {
+pub fn write_ngsim_to(recording: &Recording, writer: impl Write, options: &WriteOptions) -> Result<(), NgsimError> {
     recording.validate()?;
-    let io = |source| NgsimError::Io {
-        path: PathBuf::new(),
-        source,
-    };
+    let io = |source| NgsimError::Io { path: PathBuf::new(), source };
     let neighbours = compute_neighbours(recording);
     let mut order: Vec<usize> = (0..recording.tracks.len()).collect();
     order.sort_by_key(|&i| recording.tracks[i].vehicle_id);
@@ -494,8 +418,7 @@ pub fn write_ngsim_to(
             // Local_X grows to the right of travel: right normal is (sin h, -cos h).
             let global_x = options.global_origin_ft[0] + local_y * cos_h + local_x * sin_h;
             let global_y = options.global_origin_ft[1] + local_y * sin_h - local_x * cos_h;
-            let global_time =
-                options.global_time_of_frame_zero_ms + (p.frame as f64 * period_ms).round() as i64;
+            let global_time = options.global_time_of_frame_zero_ms + (p.frame as f64 * period_ms).round() as i64;
             let n = neighbours[ti][pi];
             writeln!(
                 out,
@@ -527,16 +450,9 @@ pub fn write_ngsim_to(
 }
 
 /// Writes a recording to an NGSIM-format file.
-pub fn write_ngsim(
-    recording: &Recording,
-    path: impl AsRef<Path>,
-    options: &WriteOptions,
-) -> Result<(), NgsimError> {
+pub fn write_ngsim(recording: &Recording, path: impl AsRef<Path>, options: &WriteOptions) -> Result<(), NgsimError> {
     let path = path.as_ref();
-    let with_path = |source| NgsimError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let with_path = |source| NgsimError::Io { path: path.to_path_buf(), source };
     let file = std::fs::File::create(path).map_err(with_path)?;
     write_ngsim_to(recording, file, options).map_err(|e| match e {
         NgsimError::Io { source, .. } => with_path(source),
@@ -557,21 +473,13 @@ mod tests {
     }
 
     fn read(text: &str, skip: bool) -> Result<(Recording, Vec<Warning>), NgsimError> {
-        let options = ReadOptions {
-            skip_bad_lines: skip,
-            ..ReadOptions::default()
-        };
+        let options = ReadOptions { skip_bad_lines: skip, ..ReadOptions::default() };
         read_ngsim_from(text.as_bytes(), "t", &options)
     }
 
     #[test]
     fn reads_and_converts_units() {
-        let text = [
-            line(7, 10, 6.0, 100.0, 1),
-            line(7, 11, 6.5, 103.0, 2),
-            line(3, 10, 18.0, 80.0, 0),
-        ]
-        .join("\n");
+        let text = [line(7, 10, 6.0, 100.0, 1), line(7, 11, 6.5, 103.0, 2), line(3, 10, 18.0, 80.0, 0)].join("\n");
         let (rec, warnings) = read(&text, false).expect("valid file");
         assert!(warnings.is_empty());
         assert_eq!(rec.tracks.len(), 2);
@@ -593,61 +501,19 @@ mod tests {
         let good = line(1, 1, 6.0, 10.0, 1);
         type Check = fn(&LineProblem) -> bool;
         let cases: Vec<(String, u64, Check)> = vec![
-            (format!("{good}\n1 2 3"), 2, |p| {
-                matches!(p, LineProblem::ColumnCount { found: 3 })
+            (format!("{good}\n1 2 3"), 2, |p| matches!(p, LineProblem::ColumnCount { found: 3 })),
+            (format!("{good}\n\n{}", line(1, 2, 6.0, 10.0, 1).replace(" 30.0 ", " fast ")), 3, |p| {
+                matches!(p, LineProblem::NotNumeric { column: "v_Vel", .. })
             }),
-            (
-                format!(
-                    "{good}\n\n{}",
-                    line(1, 2, 6.0, 10.0, 1).replace(" 30.0 ", " fast ")
-                ),
-                3,
-                |p| {
-                    matches!(
-                        p,
-                        LineProblem::NotNumeric {
-                            column: "v_Vel",
-                            ..
-                        }
-                    )
-                },
-            ),
             (format!("{good}\n{}", line(1, 0, 6.0, 10.0, 1)), 2, |p| {
-                matches!(
-                    p,
-                    LineProblem::FrameNotIncreasing {
-                        previous: 1,
-                        frame: 0,
-                        ..
-                    }
-                )
+                matches!(p, LineProblem::FrameNotIncreasing { previous: 1, frame: 0, .. })
             }),
             (format!("{good}\n{good}"), 2, |p| {
-                matches!(
-                    p,
-                    LineProblem::FrameNotIncreasing {
-                        previous: 1,
-                        frame: 1,
-                        ..
-                    }
-                )
+                matches!(p, LineProblem::FrameNotIncreasing { previous: 1, frame: 1, .. })
             }),
-            (
-                format!(
-                    "{good}\n{}",
-                    line(2, 1, 6.0, 10.0, 1).replace(" 15.0 ", " -1 ")
-                ),
-                2,
-                |p| {
-                    matches!(
-                        p,
-                        LineProblem::BadDimension {
-                            column: "v_Length",
-                            ..
-                        }
-                    )
-                },
-            ),
+            (format!("{good}\n{}", line(2, 1, 6.0, 10.0, 1).replace(" 15.0 ", " -1 ")), 2, |p| {
+                matches!(p, LineProblem::BadDimension { column: "v_Length", .. })
+            }),
         ];
         for (text, expected_line, check) in cases {
             match read(&text, false) {
@@ -679,10 +545,7 @@ mod tests {
         assert_eq!(frames, vec![1, 2, 4]);
         assert!(warnings[1].to_string().contains("duplicated"));
         // Without skipping, the first bad line stops the reader.
-        assert!(matches!(
-            read(&text, false),
-            Err(NgsimError::Line { line: 3, .. })
-        ));
+        assert!(matches!(read(&text, false), Err(NgsimError::Line { line: 3, .. })));
     }
 
     fn three_car_recording() -> Recording {
@@ -704,11 +567,7 @@ mod tests {
         Recording {
             name: "three".into(),
             sample_period_s: 0.1,
-            tracks: vec![
-                mk(1, 50.0, 2, 10.0),
-                mk(2, 20.0, 2, 10.0),
-                mk(3, 35.0, 3, 12.0),
-            ],
+            tracks: vec![mk(1, 50.0, 2, 10.0), mk(2, 20.0, 2, 10.0), mk(3, 35.0, 3, 12.0)],
         }
     }
 
@@ -736,10 +595,7 @@ mod tests {
         let first = text.lines().next().expect("a line");
         assert_eq!(first.split_whitespace().count(), NGSIM_COLUMNS);
         // Vehicle 2's first line: preceding 1, following 0, headway 30 m in feet.
-        let v2 = text
-            .lines()
-            .find(|l| l.starts_with("2 100 "))
-            .expect("vehicle 2 line");
+        let v2 = text.lines().find(|l| l.starts_with("2 100 ")).expect("vehicle 2 line");
         let fields: Vec<&str> = v2.split_whitespace().collect();
         assert_eq!(fields[14], "1");
         assert_eq!(fields[15], "0");

@@ -116,13 +116,8 @@ pub const ABSENT_REL_S_M: f32 = 150.0;
 pub const NOMINAL_LANE_WIDTH_M: f32 = 3.66;
 /// Placeholder `d_j - d_c` of an absent neighbour per slot (m): the nominal
 /// centre of the lane the slot refers to.
-pub const ABSENT_REL_D_M: [f32; NUM_SURROUNDING] = [
-    0.0,
-    -NOMINAL_LANE_WIDTH_M,
-    -NOMINAL_LANE_WIDTH_M,
-    NOMINAL_LANE_WIDTH_M,
-    NOMINAL_LANE_WIDTH_M,
-];
+pub const ABSENT_REL_D_M: [f32; NUM_SURROUNDING] =
+    [0.0, -NOMINAL_LANE_WIDTH_M, -NOMINAL_LANE_WIDTH_M, NOMINAL_LANE_WIDTH_M, NOMINAL_LANE_WIDTH_M];
 
 /// The five surrounding-car slots, in state/action order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -187,9 +182,7 @@ pub enum SceneError {
         source: TrackError,
     },
     /// The recording's sample period does not divide the 0.2 s case step.
-    #[error(
-        "recording {recording}: sample period {period_s} s does not divide the {STEP_PERIOD_S} s case step"
-    )]
+    #[error("recording {recording}: sample period {period_s} s does not divide the {STEP_PERIOD_S} s case step")]
     IncompatibleSamplePeriod {
         /// Recording name.
         recording: String,
@@ -246,25 +239,17 @@ impl SceneConfig {
             return Err(SceneError::InvalidConfig("stride_s must be positive"));
         }
         if !(self.lane_change_margin_s.is_finite() && self.lane_change_margin_s >= 0.0) {
-            return Err(SceneError::InvalidConfig(
-                "lane_change_margin_s must be >= 0",
-            ));
+            return Err(SceneError::InvalidConfig("lane_change_margin_s must be >= 0"));
         }
         if self.min_lane_run_frames == 0 {
-            return Err(SceneError::InvalidConfig(
-                "min_lane_run_frames must be >= 1",
-            ));
+            return Err(SceneError::InvalidConfig("min_lane_run_frames must be >= 1"));
         }
         if !(self.max_neighbour_distance_m.is_finite() && self.max_neighbour_distance_m > 0.0) {
-            return Err(SceneError::InvalidConfig(
-                "max_neighbour_distance_m must be positive",
-            ));
+            return Err(SceneError::InvalidConfig("max_neighbour_distance_m must be positive"));
         }
         // The placeholder must stay distinguishable from every selectable car.
         if self.max_neighbour_distance_m >= f64::from(ABSENT_REL_S_M) {
-            return Err(SceneError::InvalidConfig(
-                "max_neighbour_distance_m must be below ABSENT_REL_S_M",
-            ));
+            return Err(SceneError::InvalidConfig("max_neighbour_distance_m must be below ABSENT_REL_S_M"));
         }
         Ok(())
     }
@@ -480,11 +465,7 @@ struct RecordingIndex<'a> {
 
 impl<'a> RecordingIndex<'a> {
     fn new(recording: &'a Recording, min_run: usize) -> Self {
-        let debounced = recording
-            .tracks
-            .iter()
-            .map(|t| debounced_lanes(&t.points, min_run))
-            .collect();
+        let debounced = recording.tracks.iter().map(|t| debounced_lanes(&t.points, min_run)).collect();
         let mut per_lane: BTreeMap<u8, Vec<f64>> = BTreeMap::new();
         for track in &recording.tracks {
             for p in &track.points {
@@ -500,12 +481,7 @@ impl<'a> RecordingIndex<'a> {
                 (lane, ds[ds.len() / 2])
             })
             .collect();
-        Self {
-            recording,
-            debounced,
-            by_frame: recording.frame_index(),
-            lane_centres,
-        }
+        Self { recording, debounced, by_frame: recording.frame_index(), lane_centres }
     }
 
     fn track(&self, ti: usize) -> &VehicleTrack {
@@ -515,10 +491,7 @@ impl<'a> RecordingIndex<'a> {
     /// Debounced lane of track `ti` at `frame`, if it has a sample there.
     fn lane_at(&self, ti: usize, frame: i64) -> Option<Option<u8>> {
         let track = self.track(ti);
-        let pi = track
-            .points
-            .binary_search_by_key(&frame, |p| p.frame)
-            .ok()?;
+        let pi = track.points.binary_search_by_key(&frame, |p| p.frame).ok()?;
         Some(self.debounced[ti][pi])
     }
 
@@ -563,36 +536,20 @@ fn select_neighbours(
     let in_range = |p: &TrackPoint| (p.s_m - centre.s_m).abs() <= max_distance;
     let mut slots = [None; NUM_SURROUNDING];
 
-    let own: Vec<_> = index
-        .in_lane(frame, lane)
-        .into_iter()
-        .filter(|&(ti, _)| ti != centre_ti)
-        .collect();
-    slots[Neighbour::Leader.index()] = pick_min(index, &own, |p| {
-        (p.s_m > centre.s_m && in_range(p)).then_some(p.s_m - centre.s_m)
-    })
-    .map(|(ti, _)| ti);
+    let own: Vec<_> = index.in_lane(frame, lane).into_iter().filter(|&(ti, _)| ti != centre_ti).collect();
+    slots[Neighbour::Leader.index()] =
+        pick_min(index, &own, |p| (p.s_m > centre.s_m && in_range(p)).then_some(p.s_m - centre.s_m)).map(|(ti, _)| ti);
 
     let sides = [
-        (
-            lane.checked_sub(1),
-            Neighbour::LeftAlongside,
-            Neighbour::LeftAhead,
-        ),
-        (
-            lane.checked_add(1),
-            Neighbour::RightAlongside,
-            Neighbour::RightAhead,
-        ),
+        (lane.checked_sub(1), Neighbour::LeftAlongside, Neighbour::LeftAhead),
+        (lane.checked_add(1), Neighbour::RightAlongside, Neighbour::RightAhead),
     ];
     for (side_lane, alongside_slot, ahead_slot) in sides {
         let Some(side_lane) = side_lane.filter(|l| MAINLINE_LANES.contains(l)) else {
             continue;
         };
         let cars = index.in_lane(frame, side_lane);
-        let alongside = pick_min(index, &cars, |p| {
-            in_range(p).then_some((p.s_m - centre.s_m).abs())
-        });
+        let alongside = pick_min(index, &cars, |p| in_range(p).then_some((p.s_m - centre.s_m).abs()));
         let Some((alongside_ti, alongside_point)) = alongside else {
             continue;
         };
@@ -607,11 +564,7 @@ fn select_neighbours(
 
 /// Outcome of the centre car's lane checks.
 enum CentreLanes {
-    Valid {
-        start_lane: u8,
-        label: Manoeuvre,
-        lane_change_step: Option<usize>,
-    },
+    Valid { start_lane: u8, label: Manoeuvre, lane_change_step: Option<usize> },
     OutsideMainline,
     HistoryChange,
     MultipleChanges,
@@ -666,11 +619,7 @@ fn classify_centre(
             (label, Some(step as usize))
         }
     };
-    CentreLanes::Valid {
-        start_lane,
-        label,
-        lane_change_step,
-    }
+    CentreLanes::Valid { start_lane, label, lane_change_step }
 }
 
 /// Downsampling factor from the recording's frames to 5 Hz case steps.
@@ -679,10 +628,7 @@ fn frames_per_step(recording: &Recording) -> Result<i64, SceneError> {
     let ratio = STEP_PERIOD_S / period;
     let factor = ratio.round();
     if !(ratio.is_finite() && factor >= 1.0 && (ratio - factor).abs() < 1e-6) {
-        return Err(SceneError::IncompatibleSamplePeriod {
-            recording: recording.name.clone(),
-            period_s: period,
-        });
+        return Err(SceneError::IncompatibleSamplePeriod { recording: recording.name.clone(), period_s: period });
     }
     Ok(factor as i64)
 }
@@ -695,10 +641,7 @@ pub fn extract_recording_cases(
     config.validate()?;
     recording
         .validate()
-        .map_err(|source| SceneError::InvalidRecording {
-            recording: recording.name.clone(),
-            source,
-        })?;
+        .map_err(|source| SceneError::InvalidRecording { recording: recording.name.clone(), source })?;
     let step = frames_per_step(recording)?;
     let stride = ((config.stride_s / recording.sample_period_s).round() as i64).max(1);
     let span = step * (CASE_STEPS as i64 - 1);
@@ -707,8 +650,7 @@ pub fn extract_recording_cases(
     let mut cases = Vec::new();
 
     for (centre_ti, centre_track) in recording.tracks.iter().enumerate() {
-        let (Some(first), Some(last)) = (centre_track.first_frame(), centre_track.last_frame())
-        else {
+        let (Some(first), Some(last)) = (centre_track.first_frame(), centre_track.last_frame()) else {
             continue;
         };
         let mut start = first;
@@ -752,22 +694,14 @@ fn build_case(
     let centre_track = index.track(centre_ti);
     let end_frame = start_frame + step * (CASE_STEPS as i64 - 1);
     let current_frame = start_frame + step * CURRENT_STEP as i64;
-    let first_pi = centre_track
-        .points
-        .partition_point(|p| p.frame < start_frame);
-    let last_pi = centre_track
-        .points
-        .partition_point(|p| p.frame <= end_frame);
+    let first_pi = centre_track.points.partition_point(|p| p.frame < start_frame);
+    let last_pi = centre_track.points.partition_point(|p| p.frame <= end_frame);
     let span_points = &centre_track.points[first_pi..last_pi];
     let span_lanes = &index.debounced[centre_ti][first_pi..last_pi];
 
     let (start_lane, label, lane_change_step) =
         match classify_centre(span_points, span_lanes, current_frame, start_frame, step) {
-            CentreLanes::Valid {
-                start_lane,
-                label,
-                lane_change_step,
-            } => (start_lane, label, lane_change_step),
+            CentreLanes::Valid { start_lane, label, lane_change_step } => (start_lane, label, lane_change_step),
             CentreLanes::OutsideMainline => {
                 stats.rejected_lane_outside_mainline += 1;
                 return None;
@@ -782,47 +716,28 @@ fn build_case(
             }
         };
     let margin = (config.lane_change_margin_s / index.recording.sample_period_s).round() as i64;
-    let before = centre_track
-        .points
-        .partition_point(|p| p.frame < start_frame - margin);
+    let before = centre_track.points.partition_point(|p| p.frame < start_frame - margin);
     let after = if label == Manoeuvre::LaneKeeping {
-        centre_track
-            .points
-            .partition_point(|p| p.frame <= end_frame + margin)
+        centre_track.points.partition_point(|p| p.frame <= end_frame + margin)
     } else {
         last_pi
     };
     // Raw lanes here: a crossing in the last frames of a track is a run too
     // short to survive debouncing, but it is still a crossing.
     let points = &centre_track.points;
-    if points[before..first_pi]
-        .iter()
-        .chain(&points[last_pi..after])
-        .any(|p| p.lane != Some(start_lane))
-    {
+    if points[before..first_pi].iter().chain(&points[last_pi..after]).any(|p| p.lane != Some(start_lane)) {
         stats.rejected_near_lane_change += 1;
         return None;
     }
 
-    let step_frames: Vec<i64> = (0..CASE_STEPS as i64)
-        .map(|k| start_frame + k * step)
-        .collect();
-    let centre_points: Vec<&TrackPoint> = step_frames
-        .iter()
-        .filter_map(|&f| centre_track.point_at(f))
-        .collect();
+    let step_frames: Vec<i64> = (0..CASE_STEPS as i64).map(|k| start_frame + k * step).collect();
+    let centre_points: Vec<&TrackPoint> = step_frames.iter().filter_map(|&f| centre_track.point_at(f)).collect();
     if centre_points.len() != CASE_STEPS {
         // Unreachable after `covers`, kept so a broken invariant cannot index out of bounds.
         return None;
     }
     let centre_now = centre_points[CURRENT_STEP];
-    let chosen = select_neighbours(
-        index,
-        centre_ti,
-        centre_now,
-        start_lane,
-        config.max_neighbour_distance_m,
-    );
+    let chosen = select_neighbours(index, centre_ti, centre_now, start_lane, config.max_neighbour_distance_m);
 
     // Samples of each chosen neighbour at every step, when it has all of them.
     let mut neighbour_points: [Option<Vec<&TrackPoint>>; NUM_SURROUNDING] = Default::default();
@@ -830,10 +745,7 @@ fn build_case(
     for (slot, ti) in chosen.iter().enumerate() {
         let Some(ti) = *ti else { continue };
         let track = index.track(ti);
-        let points: Vec<&TrackPoint> = step_frames
-            .iter()
-            .filter_map(|&f| track.point_at(f))
-            .collect();
+        let points: Vec<&TrackPoint> = step_frames.iter().filter_map(|&f| track.point_at(f)).collect();
         if points.len() == CASE_STEPS {
             neighbour_points[slot] = Some(points);
         } else {
@@ -863,10 +775,7 @@ fn build_case(
         let track = index.track(ti);
         let first = track.points.partition_point(|p| p.frame < start_frame);
         let last = track.points.partition_point(|p| p.frame <= end_frame);
-        if index.debounced[ti][first..last]
-            .iter()
-            .any(|&l| l != lane_now)
-        {
+        if index.debounced[ti][first..last].iter().any(|&l| l != lane_now) {
             surrounding_lane_change = true;
         }
     }
@@ -880,11 +789,7 @@ fn build_case(
         return None;
     }
 
-    let lane_centre_d_m = index
-        .lane_centres
-        .get(&start_lane)
-        .copied()
-        .unwrap_or(centre_points[0].d_m);
+    let lane_centre_d_m = index.lane_centres.get(&start_lane).copied().unwrap_or(centre_points[0].d_m);
     let mut states = Vec::with_capacity(CASE_STEPS * STATE_DIM);
     let mut positions = Vec::with_capacity(CASE_STEPS);
     for k in 0..CASE_STEPS {
@@ -901,22 +806,13 @@ fn build_case(
                     state[STATE_REL_D[slot]] = (p.d_m - c.d_m) as f32;
                     state[STATE_SURROUNDING_VELOCITY[slot]] = p.speed_mps as f32;
                     state[STATE_PRESENT[slot]] = 1.0;
-                    surrounding[slot] = Some(CarPosition {
-                        s_m: p.s_m,
-                        d_m: p.d_m,
-                    });
+                    surrounding[slot] = Some(CarPosition { s_m: p.s_m, d_m: p.d_m });
                 }
                 None => write_absent(&mut state, slot, c.speed_mps as f32),
             }
         }
         states.extend_from_slice(&state);
-        positions.push(ScenePositions {
-            centre: CarPosition {
-                s_m: c.s_m,
-                d_m: c.d_m,
-            },
-            surrounding,
-        });
+        positions.push(ScenePositions { centre: CarPosition { s_m: c.s_m, d_m: c.d_m }, surrounding });
     }
 
     stats.accepted += 1;
@@ -965,9 +861,7 @@ pub struct HighwayScene {
 
 impl Default for HighwayScene {
     fn default() -> Self {
-        Self {
-            step_period_s: STEP_PERIOD_S,
-        }
+        Self { step_period_s: STEP_PERIOD_S }
     }
 }
 
@@ -1007,8 +901,8 @@ impl DynamicSystem for HighwayScene {
             if state[STATE_PRESENT[slot]] > 0.5 {
                 let v = state[STATE_SURROUNDING_VELOCITY[slot]];
                 let v_next = action[ACTION_SURROUNDING_VELOCITY[slot]];
-                next[STATE_REL_S[slot]] = state[STATE_REL_S[slot]]
-                    + 0.5 * dt * ((v - centre_v) + (v_next - centre_v_next));
+                next[STATE_REL_S[slot]] =
+                    state[STATE_REL_S[slot]] + 0.5 * dt * ((v - centre_v) + (v_next - centre_v_next));
                 next[STATE_REL_D[slot]] = state[STATE_REL_D[slot]] - lateral_change;
                 next[STATE_SURROUNDING_VELOCITY[slot]] = v_next;
                 next[STATE_PRESENT[slot]] = 1.0;
@@ -1038,9 +932,7 @@ pub fn absolute_positions(
     let mut previous: Option<&[f32]> = None;
     for state in states.chunks_exact(STATE_DIM) {
         if let Some(prev) = previous {
-            centre_s += 0.5
-                * step_period_s
-                * f64::from(prev[STATE_CENTRE_VELOCITY] + state[STATE_CENTRE_VELOCITY]);
+            centre_s += 0.5 * step_period_s * f64::from(prev[STATE_CENTRE_VELOCITY] + state[STATE_CENTRE_VELOCITY]);
         }
         let centre = CarPosition {
             s_m: centre_s,
@@ -1052,10 +944,7 @@ pub fn absolute_positions(
                 d_m: centre.d_m + f64::from(state[STATE_REL_D[slot]]),
             })
         });
-        out.push(ScenePositions {
-            centre,
-            surrounding,
-        });
+        out.push(ScenePositions { centre, surrounding });
         previous = Some(state);
     }
     Ok(out)
@@ -1067,9 +956,7 @@ pub fn absolute_positions(
 /// one taken at `t`. `history_len` must be in `1..=HISTORY_STEPS`.
 pub fn to_windowed(cases: &[SceneCase], history_len: usize) -> Result<WindowedDataset, SceneError> {
     if !(1..=HISTORY_STEPS).contains(&history_len) {
-        return Err(SceneError::InvalidConfig(
-            "history_len must be in 1..=HISTORY_STEPS",
-        ));
+        return Err(SceneError::InvalidConfig("history_len must be in 1..=HISTORY_STEPS"));
     }
     let mut data = WindowedDataset::new(STATE_DIM, ACTION_DIM, history_len);
     for case in cases {
@@ -1117,27 +1004,17 @@ const SPLIT_TRIALS: usize = 64;
 /// the one whose test shares of all cases and of lane-change cases are jointly
 /// closest to `test_fraction` is kept, so rare lane changes are not all on one side.
 /// With two or more recordings both sides get at least one.
-pub fn split_by_recording(
-    cases: Vec<SceneCase>,
-    test_fraction: f64,
-    seed: u64,
-) -> Result<SceneSplit, SceneError> {
+pub fn split_by_recording(cases: Vec<SceneCase>, test_fraction: f64, seed: u64) -> Result<SceneSplit, SceneError> {
     if !(test_fraction.is_finite() && test_fraction > 0.0 && test_fraction < 1.0) {
         return Err(SceneError::InvalidConfig("test_fraction must be in (0, 1)"));
     }
     let mut per_recording: BTreeMap<String, LabelCounts> = BTreeMap::new();
     for case in &cases {
-        per_recording
-            .entry(case.recording.clone())
-            .or_default()
-            .add(case.label);
+        per_recording.entry(case.recording.clone()).or_default().add(case.label);
     }
     let names: Vec<String> = per_recording.keys().cloned().collect();
     let total = cases.len() as f64;
-    let total_lc = per_recording
-        .values()
-        .map(|c| c.lane_changes())
-        .sum::<usize>() as f64;
+    let total_lc = per_recording.values().map(|c| c.lane_changes()).sum::<usize>() as f64;
     let mut rng = StdRng::seed_from_u64(seed);
     let mut best: Option<(f64, Vec<String>)> = None;
     for _ in 0..SPLIT_TRIALS {
@@ -1167,33 +1044,19 @@ pub fn split_by_recording(
             continue;
         }
         let share = |part: f64, whole: f64| {
-            if whole > 0.0 {
-                part / whole
-            } else {
-                test_fraction
-            }
+            if whole > 0.0 { part / whole } else { test_fraction }
         };
-        let score = (share(test_cases, total) - test_fraction).abs()
-            + (share(test_lc, total_lc) - test_fraction).abs();
+        let score = (share(test_cases, total) - test_fraction).abs() + (share(test_lc, total_lc) - test_fraction).abs();
         if best.as_ref().is_none_or(|(b, _)| score < *b) {
             best = Some((score, test_names));
         }
     }
     let mut test_recordings = best.map(|(_, names)| names).unwrap_or_default();
     test_recordings.sort();
-    let (test, train): (Vec<_>, Vec<_>) = cases
-        .into_iter()
-        .partition(|c| test_recordings.binary_search(&c.recording).is_ok());
-    let train_recordings = names
-        .into_iter()
-        .filter(|n| test_recordings.binary_search(n).is_err())
-        .collect();
-    Ok(SceneSplit {
-        train,
-        test,
-        train_recordings,
-        test_recordings,
-    })
+    let (test, train): (Vec<_>, Vec<_>) =
+        cases.into_iter().partition(|c| test_recordings.binary_search(&c.recording).is_ok());
+    let train_recordings = names.into_iter().filter(|n| test_recordings.binary_search(n).is_err()).collect();
+    Ok(SceneSplit { train, test, train_recordings, test_recordings })
 }
 
 #[cfg(test)]
@@ -1266,51 +1129,26 @@ mod tests {
     }
 
     fn car(id: u64, lane: u8, s0: f64, v0: f64) -> Car {
-        Car {
-            id,
-            lane,
-            s0,
-            v0,
-            a: 0.0,
-            frames: (0, 100),
-            lane_change: None,
-        }
+        Car { id, lane, s0, v0, a: 0.0, frames: (0, 100), lane_change: None }
     }
 
     /// Centre car 1 in lane 2 changes to lane 1 over frames 60..80 (lane index
     /// switches at frame 71). Car 7 (right ahead) is only seen until frame 50.
     fn synthetic_cars() -> Vec<Car> {
         vec![
-            Car {
-                a: 0.5,
-                lane_change: Some((1, 60, 81)),
-                ..car(1, 2, 0.0, 20.0)
-            },
-            Car {
-                a: -0.3,
-                ..car(2, 2, 30.0, 19.0)
-            },
+            Car { a: 0.5, lane_change: Some((1, 60, 81)), ..car(1, 2, 0.0, 20.0) },
+            Car { a: -0.3, ..car(2, 2, 30.0, 19.0) },
             car(3, 1, -5.0, 21.0),
-            Car {
-                a: 0.2,
-                ..car(4, 1, 25.0, 20.5)
-            },
+            Car { a: 0.2, ..car(4, 1, 25.0, 20.5) },
             car(5, 3, 3.0, 18.0),
             car(6, 3, -20.0, 18.0),
-            Car {
-                frames: (0, 50),
-                ..car(7, 3, 40.0, 22.0)
-            },
+            Car { frames: (0, 50), ..car(7, 3, 40.0, 22.0) },
             car(8, 2, -15.0, 20.0),
         ]
     }
 
     fn recording(cars: &[Car]) -> Recording {
-        Recording {
-            name: "synthetic".into(),
-            sample_period_s: PERIOD_S,
-            tracks: cars.iter().map(Car::track).collect(),
-        }
+        Recording { name: "synthetic".into(), sample_period_s: PERIOD_S, tracks: cars.iter().map(Car::track).collect() }
     }
 
     fn cases_of(cars: &[Car], config: &SceneConfig) -> (Vec<SceneCase>, ExtractionStats) {
@@ -1323,26 +1161,13 @@ mod tests {
 
     #[test]
     fn debouncing_absorbs_short_runs() {
-        let lanes: Vec<Option<u8>> = [
-            vec![Some(2); 3],
-            vec![Some(1); 10],
-            vec![Some(2); 3],
-            vec![Some(1); 6],
-            vec![None; 2],
-            vec![Some(2); 5],
-        ]
-        .concat();
+        let lanes: Vec<Option<u8>> =
+            [vec![Some(2); 3], vec![Some(1); 10], vec![Some(2); 3], vec![Some(1); 6], vec![None; 2], vec![Some(2); 5]]
+                .concat();
         let points: Vec<TrackPoint> = lanes
             .iter()
             .enumerate()
-            .map(|(i, &lane)| TrackPoint {
-                frame: i as i64,
-                s_m: 0.0,
-                d_m: 0.0,
-                lane,
-                speed_mps: 0.0,
-                accel_mps2: 0.0,
-            })
+            .map(|(i, &lane)| TrackPoint { frame: i as i64, s_m: 0.0, d_m: 0.0, lane, speed_mps: 0.0, accel_mps2: 0.0 })
             .collect();
         let expected: Vec<Option<u8>> = [vec![Some(1); 24], vec![Some(2); 5]].concat();
         assert_eq!(debounced_lanes(&points, 5), expected);
@@ -1358,16 +1183,11 @@ mod tests {
         let starts: Vec<i64> = centre_cases(&cases).iter().map(|c| c.start_frame).collect();
         assert_eq!(starts, vec![10, 20, 30]);
         assert_eq!(stats.rejected_near_lane_change, 1);
-        let no_margin = SceneConfig {
-            lane_change_margin_s: 0.0,
-            ..SceneConfig::default()
-        };
+        let no_margin = SceneConfig { lane_change_margin_s: 0.0, ..SceneConfig::default() };
         let (cases, stats) = cases_of(&synthetic_cars(), &no_margin);
         let centre = centre_cases(&cases);
-        let starts: Vec<(i64, Manoeuvre, Option<usize>)> = centre
-            .iter()
-            .map(|c| (c.start_frame, c.label, c.lane_change_step))
-            .collect();
+        let starts: Vec<(i64, Manoeuvre, Option<usize>)> =
+            centre.iter().map(|c| (c.start_frame, c.label, c.lane_change_step)).collect();
         assert_eq!(
             starts,
             vec![
@@ -1379,12 +1199,7 @@ mod tests {
         );
         for case in &centre {
             assert_eq!(case.start_lane, 2);
-            assert_eq!(
-                case.neighbour_ids,
-                [Some(2), Some(3), Some(4), Some(5), Some(7)],
-                "start {}",
-                case.start_frame
-            );
+            assert_eq!(case.neighbour_ids, [Some(2), Some(3), Some(4), Some(5), Some(7)], "start {}", case.start_frame);
             assert_eq!(case.present, [true, true, true, true, false]);
             assert!(!case.surrounding_lane_change);
             assert!((case.lane_centre_d_m - lane_centre(2)).abs() < 1e-9);
@@ -1399,15 +1214,9 @@ mod tests {
             let x = case.state(k);
             let c = &cars[0];
             for (slot, other) in [(0, &cars[1]), (1, &cars[2]), (2, &cars[3]), (3, &cars[4])] {
-                assert!(
-                    (f64::from(x[STATE_REL_S[slot]]) - (other.s(frame) - c.s(frame))).abs() < 1e-4
-                );
-                assert!(
-                    (f64::from(x[STATE_REL_D[slot]]) - (other.d(frame) - c.d(frame))).abs() < 1e-4
-                );
-                assert!(
-                    (f64::from(x[STATE_SURROUNDING_VELOCITY[slot]]) - other.v(frame)).abs() < 1e-4
-                );
+                assert!((f64::from(x[STATE_REL_S[slot]]) - (other.s(frame) - c.s(frame))).abs() < 1e-4);
+                assert!((f64::from(x[STATE_REL_D[slot]]) - (other.d(frame) - c.d(frame))).abs() < 1e-4);
+                assert!((f64::from(x[STATE_SURROUNDING_VELOCITY[slot]]) - other.v(frame)).abs() < 1e-4);
                 assert_eq!(x[STATE_PRESENT[slot]], 1.0);
             }
             assert_eq!(x[STATE_PRESENT[4]], 0.0);
@@ -1445,15 +1254,8 @@ mod tests {
                 system.apply_action(&rolled, &case.action(k), &mut next_rolled);
                 for i in 0..STATE_DIM {
                     let truth = case.state(k + 1)[i];
-                    assert!(
-                        (next[i] - truth).abs() < 1e-3,
-                        "step {k} comp {i}: {} vs {truth}",
-                        next[i]
-                    );
-                    assert!(
-                        (next_rolled[i] - truth).abs() < 5e-3,
-                        "rollout step {k} comp {i}"
-                    );
+                    assert!((next[i] - truth).abs() < 1e-3, "step {k} comp {i}: {} vs {truth}", next[i]);
+                    assert!((next_rolled[i] - truth).abs() < 5e-3, "rollout step {k} comp {i}");
                 }
                 rolled = next_rolled;
             }
@@ -1464,8 +1266,7 @@ mod tests {
     fn absolute_positions_recover_road_coordinates() {
         let (cases, _) = cases_of(&synthetic_cars(), &SceneConfig::default());
         let case = centre_cases(&cases)[1];
-        let recovered =
-            absolute_positions(&case.states, case.positions[0].centre, STEP_PERIOD_S).unwrap();
+        let recovered = absolute_positions(&case.states, case.positions[0].centre, STEP_PERIOD_S).unwrap();
         assert_eq!(recovered.len(), CASE_STEPS);
         for (got, truth) in recovered.iter().zip(&case.positions) {
             assert!((got.centre.s_m - truth.centre.s_m).abs() < 1e-3);
@@ -1492,29 +1293,16 @@ mod tests {
         // behind the centre in its lane and car 4 becomes the left alongside car.
         let starts: Vec<i64> = centre_cases(&cases).iter().map(|c| c.start_frame).collect();
         assert_eq!(starts, vec![20, 30]);
-        assert!(
-            centre_cases(&cases)
-                .iter()
-                .all(|c| c.neighbour_ids[1] == Some(4))
-        );
+        assert!(centre_cases(&cases).iter().all(|c| c.neighbour_ids[1] == Some(4)));
         assert!(stats.rejected_surrounding_lane_change > 0);
-        let keep = SceneConfig {
-            drop_surrounding_lane_changes: false,
-            ..SceneConfig::default()
-        };
+        let keep = SceneConfig { drop_surrounding_lane_changes: false, ..SceneConfig::default() };
         let (kept, _) = cases_of(&cars, &keep);
         assert!(kept.iter().any(|c| c.surrounding_lane_change));
 
-        let drop_partial = SceneConfig {
-            partial_neighbour: PartialNeighbourPolicy::DropCase,
-            ..SceneConfig::default()
-        };
+        let drop_partial =
+            SceneConfig { partial_neighbour: PartialNeighbourPolicy::DropCase, ..SceneConfig::default() };
         let (cases, stats) = cases_of(&synthetic_cars(), &drop_partial);
-        assert!(
-            centre_cases(&cases)
-                .iter()
-                .all(|c| c.present.iter().all(|&p| p))
-        );
+        assert!(centre_cases(&cases).iter().all(|c| c.present.iter().all(|&p| p)));
         assert!(stats.rejected_partial_neighbour > 0);
     }
 
@@ -1558,19 +1346,10 @@ mod tests {
         assert_eq!((data.state_dim, data.action_dim), (STATE_DIM, ACTION_DIM));
         // Example 3 of case 1: window of states 3..=12, action = values of state 13.
         let ex = FUTURE_STEPS + 3;
-        assert_eq!(
-            data.history(ex),
-            &cases[1].states[3 * STATE_DIM..13 * STATE_DIM]
-        );
+        assert_eq!(data.history(ex), &cases[1].states[3 * STATE_DIM..13 * STATE_DIM]);
         let next = cases[1].state(13);
-        assert_eq!(
-            data.action(ex)[ACTION_CENTRE_VELOCITY],
-            next[STATE_CENTRE_VELOCITY]
-        );
-        assert_eq!(
-            data.action(ex)[ACTION_SURROUNDING_VELOCITY[2]],
-            next[STATE_SURROUNDING_VELOCITY[2]]
-        );
+        assert_eq!(data.action(ex)[ACTION_CENTRE_VELOCITY], next[STATE_CENTRE_VELOCITY]);
+        assert_eq!(data.action(ex)[ACTION_SURROUNDING_VELOCITY[2]], next[STATE_SURROUNDING_VELOCITY[2]]);
         let short = to_windowed(&cases, 3).unwrap();
         assert_eq!(short.len(), data.len());
         assert!(to_windowed(&cases, 0).is_err());
@@ -1622,17 +1401,9 @@ mod tests {
         assert!((0.15..0.25).contains(&share), "test share {share}");
         let lc_share = split.test_counts().lane_changes() as f64
             / (split.test_counts().lane_changes() + split.train_counts().lane_changes()) as f64;
-        assert!(
-            (0.1..0.3).contains(&lc_share),
-            "lane-change test share {lc_share}"
-        );
+        assert!((0.1..0.3).contains(&lc_share), "lane-change test share {lc_share}");
         assert_eq!(split, split_by_recording(cases.clone(), 0.2, 42).unwrap());
-        assert_ne!(
-            split.test_recordings,
-            split_by_recording(cases.clone(), 0.2, 7)
-                .unwrap()
-                .test_recordings
-        );
+        assert_ne!(split.test_recordings, split_by_recording(cases.clone(), 0.2, 7).unwrap().test_recordings);
         assert!(split_by_recording(cases, 1.0, 1).is_err());
     }
 
@@ -1668,32 +1439,22 @@ mod tests {
                     let truth = case.state(k + 1);
                     for slot in 0..NUM_SURROUNDING {
                         if case.present[slot] {
-                            out.one_step_rel_s.push(f64::from(
-                                next[STATE_REL_S[slot]] - truth[STATE_REL_S[slot]],
-                            ));
-                            out.one_step_rel_d.push(f64::from(
-                                next[STATE_REL_D[slot]] - truth[STATE_REL_D[slot]],
-                            ));
+                            out.one_step_rel_s.push(f64::from(next[STATE_REL_S[slot]] - truth[STATE_REL_S[slot]]));
+                            out.one_step_rel_d.push(f64::from(next[STATE_REL_D[slot]] - truth[STATE_REL_D[slot]]));
                         }
                     }
                 }
                 // Open loop over the 25 prediction steps with the true actions.
                 let mut rolled = case.states[..(CURRENT_STEP + 1) * STATE_DIM].to_vec();
                 for k in CURRENT_STEP..CASE_STEPS - 1 {
-                    system.apply_action(
-                        &rolled[k * STATE_DIM..(k + 1) * STATE_DIM],
-                        &case.action(k),
-                        &mut next,
-                    );
+                    system.apply_action(&rolled[k * STATE_DIM..(k + 1) * STATE_DIM], &case.action(k), &mut next);
                     rolled.extend_from_slice(&next);
                 }
                 let last = &rolled[(CASE_STEPS - 1) * STATE_DIM..];
                 let truth = case.state(CASE_STEPS - 1);
                 for slot in 0..NUM_SURROUNDING {
                     if case.present[slot] {
-                        out.rollout_rel_s.push(f64::from(
-                            last[STATE_REL_S[slot]] - truth[STATE_REL_S[slot]],
-                        ));
+                        out.rollout_rel_s.push(f64::from(last[STATE_REL_S[slot]] - truth[STATE_REL_S[slot]]));
                     }
                 }
                 let recovered = absolute_positions(
@@ -1702,9 +1463,8 @@ mod tests {
                     STEP_PERIOD_S,
                 )
                 .unwrap();
-                out.rollout_centre_s.push(
-                    recovered[FUTURE_STEPS].centre.s_m - case.positions[CASE_STEPS - 1].centre.s_m,
-                );
+                out.rollout_centre_s
+                    .push(recovered[FUTURE_STEPS].centre.s_m - case.positions[CASE_STEPS - 1].centre.s_m);
             }
             out
         }
@@ -1765,13 +1525,9 @@ mod tests {
         let mut worst_keeping = 0.0f32;
         for case in &cases {
             let last = case.state(CASE_STEPS - 1)[STATE_CENTRE_LATERAL_OFFSET];
-            let largest = (0..CASE_STEPS)
-                .map(|k| case.state(k)[STATE_CENTRE_LATERAL_OFFSET].abs())
-                .fold(0.0f32, f32::max);
-            let what = format!(
-                "{} vehicle {} start {}",
-                case.recording, case.centre_vehicle_id, case.start_frame
-            );
+            let largest =
+                (0..CASE_STEPS).map(|k| case.state(k)[STATE_CENTRE_LATERAL_OFFSET].abs()).fold(0.0f32, f32::max);
+            let what = format!("{} vehicle {} start {}", case.recording, case.centre_vehicle_id, case.start_frame);
             match case.label {
                 Manoeuvre::LaneChangeLeft => assert!(last < -1.0, "{what}: {last}"),
                 Manoeuvre::LaneChangeRight => assert!(last > 1.0, "{what}: {last}"),
@@ -1803,60 +1559,29 @@ mod tests {
         let smoothed_recordings: Vec<Recording> = recordings
             .iter()
             .map(|r| {
-                super::super::smoothing::smooth_recording(
-                    r,
-                    &super::super::smoothing::EkfConfig::default(),
-                )
-                .unwrap()
+                super::super::smoothing::smooth_recording(r, &super::super::smoothing::EkfConfig::default()).unwrap()
             })
             .collect();
         let (smoothed_cases, _) = extract_cases(&smoothed_recordings, &config).unwrap();
-        eprintln!(
-            "EKF-smoothed tracks: {:?}",
-            LabelCounts::of(&smoothed_cases)
-        );
+        eprintln!("EKF-smoothed tracks: {:?}", LabelCounts::of(&smoothed_cases));
         Consistency::measure(&smoothed_cases).report("EKF-smoothed tracks");
 
-        let non_overlapping = SceneConfig {
-            stride_s: 7.0,
-            ..config
-        };
+        let non_overlapping = SceneConfig { stride_s: 7.0, ..config };
         let (cases_7s, _) = extract_cases(&recordings, &non_overlapping).unwrap();
-        eprintln!(
-            "7-s stride (non-overlapping): {:?}",
-            LabelCounts::of(&cases_7s)
-        );
-        let full = SceneConfig {
-            require_all_neighbours: true,
-            ..config
-        };
+        eprintln!("7-s stride (non-overlapping): {:?}", LabelCounts::of(&cases_7s));
+        let full = SceneConfig { require_all_neighbours: true, ..config };
         let (full_cases, _) = extract_cases(&recordings, &full).unwrap();
-        eprintln!(
-            "1-s stride, all five neighbours present: {:?}",
-            LabelCounts::of(&full_cases)
-        );
-        let strict = SceneConfig {
-            partial_neighbour: PartialNeighbourPolicy::DropCase,
-            ..config
-        };
+        eprintln!("1-s stride, all five neighbours present: {:?}", LabelCounts::of(&full_cases));
+        let strict = SceneConfig { partial_neighbour: PartialNeighbourPolicy::DropCase, ..config };
         let (strict_cases, _) = extract_cases(&recordings, &strict).unwrap();
-        eprintln!(
-            "1-s stride, partly observed neighbours drop the case: {:?}",
-            LabelCounts::of(&strict_cases)
-        );
+        eprintln!("1-s stride, partly observed neighbours drop the case: {:?}", LabelCounts::of(&strict_cases));
 
-        let flagged = SceneConfig {
-            drop_surrounding_lane_changes: false,
-            ..config
-        };
+        let flagged = SceneConfig { drop_surrounding_lane_changes: false, ..config };
         let (flagged_cases, _) = extract_cases(&recordings, &flagged).unwrap();
         eprintln!(
             "1-s stride, surrounding lane changes kept and flagged: {:?} ({} flagged)",
             LabelCounts::of(&flagged_cases),
-            flagged_cases
-                .iter()
-                .filter(|c| c.surrounding_lane_change)
-                .count()
+            flagged_cases.iter().filter(|c| c.surrounding_lane_change).count()
         );
         let split = split_by_recording(cases.clone(), 0.2, 2019).unwrap();
         eprintln!(
@@ -1869,11 +1594,7 @@ mod tests {
         );
         let train = to_windowed(&split.train, HISTORY_STEPS).unwrap();
         let test = to_windowed(&split.test, HISTORY_STEPS).unwrap();
-        eprintln!(
-            "windowed examples: train {} test {}",
-            train.len(),
-            test.len()
-        );
+        eprintln!("windowed examples: train {} test {}", train.len(), test.len());
         assert_eq!(train.len() + test.len(), cases.len() * FUTURE_STEPS);
     }
 

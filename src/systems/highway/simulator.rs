@@ -69,24 +69,12 @@ pub struct TruncatedNormal {
 impl TruncatedNormal {
     /// Shorthand constructor.
     pub const fn new(mean: f64, std: f64, min: f64, max: f64) -> Self {
-        Self {
-            mean,
-            std,
-            min,
-            max,
-        }
+        Self { mean, std, min, max }
     }
 
     fn validate(&self, name: &str) -> Result<(), SimulatorError> {
-        let finite = [self.mean, self.std, self.min, self.max]
-            .iter()
-            .all(|v| v.is_finite());
-        if !finite
-            || self.std < 0.0
-            || self.min > self.max
-            || self.mean < self.min
-            || self.mean > self.max
-        {
+        let finite = [self.mean, self.std, self.min, self.max].iter().all(|v| v.is_finite());
+        if !finite || self.std < 0.0 || self.min > self.max || self.mean < self.min || self.mean > self.max {
             return Err(SimulatorError::InvalidConfig(format!(
                 "{name}: need finite values, std >= 0 and min <= mean <= max, got {self:?}"
             )));
@@ -263,24 +251,14 @@ pub struct NoiseConfig {
 
 impl NoiseConfig {
     /// No noise at all.
-    pub const NONE: Self = Self {
-        s_std_m: 0.0,
-        d_std_m: 0.0,
-        speed_std_mps: 0.0,
-        accel_std_mps2: 0.0,
-    };
+    pub const NONE: Self = Self { s_std_m: 0.0, d_std_m: 0.0, speed_std_mps: 0.0, accel_std_mps2: 0.0 };
 }
 
 impl Default for NoiseConfig {
     /// Values of the order of the NGSIM video-extraction noise after its own
     /// smoothing (raw NGSIM speed/acceleration noise is larger).
     fn default() -> Self {
-        Self {
-            s_std_m: 0.15,
-            d_std_m: 0.10,
-            speed_std_mps: 0.3,
-            accel_std_mps2: 0.5,
-        }
+        Self { s_std_m: 0.15, d_std_m: 0.10, speed_std_mps: 0.3, accel_std_mps2: 0.5 }
     }
 }
 
@@ -357,18 +335,14 @@ impl SimulatorConfig {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(SimulatorError::InvalidConfig(format!(
-                    "{name} must be positive and finite, got {v}"
-                )))
+                Err(SimulatorError::InvalidConfig(format!("{name} must be positive and finite, got {v}")))
             }
         };
         let non_negative = |name: &str, v: f64| -> Result<(), SimulatorError> {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(SimulatorError::InvalidConfig(format!(
-                    "{name} must be >= 0 and finite, got {v}"
-                )))
+                Err(SimulatorError::InvalidConfig(format!("{name} must be >= 0 and finite, got {v}")))
             }
         };
         if !(1..=12).contains(&self.num_lanes) {
@@ -392,11 +366,7 @@ impl SimulatorConfig {
             ("max_accel_mps2", d.max_accel_mps2, 0.1),
             ("comfortable_decel_mps2", d.comfortable_decel_mps2, 0.1),
             ("politeness", d.politeness, 0.0),
-            (
-                "lane_change_threshold_mps2",
-                d.lane_change_threshold_mps2,
-                0.0,
-            ),
+            ("lane_change_threshold_mps2", d.lane_change_threshold_mps2, 0.0),
         ] {
             dist.validate(name)?;
             if dist.min < floor {
@@ -405,10 +375,7 @@ impl SimulatorConfig {
         }
         let z = &self.sizes;
         if !(0.0..=1.0).contains(&z.truck_fraction) {
-            return bad(format!(
-                "truck_fraction must be in [0, 1], got {}",
-                z.truck_fraction
-            ));
+            return bad(format!("truck_fraction must be in [0, 1], got {}", z.truck_fraction));
         }
         for (name, dist) in [
             ("car_length_m", z.car_length_m),
@@ -515,17 +482,12 @@ impl DriverParams {
     ) -> f64 {
         let a = self.max_accel_mps2;
         let b = self.comfortable_decel_mps2;
-        let free = if v <= v0 {
-            a * (1.0 - (v / v0).powi(4))
-        } else {
-            -b * (1.0 - (v0 / v).powf(a * 4.0 / b))
-        };
+        let free = if v <= v0 { a * (1.0 - (v / v0).powi(4)) } else { -b * (1.0 - (v0 / v).powf(a * 4.0 / b)) };
         let interaction = match leader {
             Some((gap, leader_speed)) => {
                 let dv = v - leader_speed;
                 let desired = self.min_gap_m
-                    + (v * self.time_headway_s * headway_factor + v * dv / (2.0 * (a * b).sqrt()))
-                        .max(0.0);
+                    + (v * self.time_headway_s * headway_factor + v * dv / (2.0 * (a * b).sqrt())).max(0.0);
                 a * (desired / gap.max(MIN_GAP_FLOOR_M)).powi(2)
             }
             None => 0.0,
@@ -631,27 +593,11 @@ impl Simulator {
         let mut rng = StdRng::seed_from_u64(config.seed);
         let lanes = usize::from(config.num_lanes);
         let rate_per_lane_per_s = config.demand_veh_per_hour / 3600.0 / lanes as f64;
-        let arrival_gap = if rate_per_lane_per_s > 0.0 {
-            Exp::new(rate_per_lane_per_s).ok()
-        } else {
-            None
-        };
-        let next_arrival_s = (0..lanes)
-            .map(|_| arrival_gap.map_or(f64::INFINITY, |e| e.sample(&mut rng)))
-            .collect();
-        let independent = config
-            .bottleneck
-            .as_ref()
-            .is_some_and(|b| b.independent_lane_phases);
-        let lane_phases = (0..lanes)
-            .map(|_| {
-                if independent {
-                    rng.random::<f64>() * std::f64::consts::TAU
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let arrival_gap = if rate_per_lane_per_s > 0.0 { Exp::new(rate_per_lane_per_s).ok() } else { None };
+        let next_arrival_s = (0..lanes).map(|_| arrival_gap.map_or(f64::INFINITY, |e| e.sample(&mut rng))).collect();
+        let independent = config.bottleneck.as_ref().is_some_and(|b| b.independent_lane_phases);
+        let lane_phases =
+            (0..lanes).map(|_| if independent { rng.random::<f64>() * std::f64::consts::TAU } else { 0.0 }).collect();
         let recording = Recording::new(format!("sim-seed{}", config.seed), config.sample_period_s);
         Ok(Self {
             rng,
@@ -661,10 +607,7 @@ impl Simulator {
             entry_queue: vec![0; lanes],
             time_s: 0.0,
             next_id: 1,
-            stats: SimulationStats {
-                min_gap_m: f64::INFINITY,
-                ..SimulationStats::default()
-            },
+            stats: SimulationStats { min_gap_m: f64::INFINITY, ..SimulationStats::default() },
             recording,
             recording_enabled: false,
             frame: 0,
@@ -712,8 +655,7 @@ impl Simulator {
         if s_m < self.config.section_length_m {
             return None;
         }
-        let phase = 2.0 * std::f64::consts::PI * self.time_s / b.period_s
-            + self.lane_phases[usize::from(lane - 1)];
+        let phase = 2.0 * std::f64::consts::PI * self.time_s / b.period_s + self.lane_phases[usize::from(lane - 1)];
         Some((b.mean_speed_mps + b.amplitude_mps * phase.sin()).max(1.0))
     }
 
@@ -734,9 +676,7 @@ impl Simulator {
     fn occupied_lanes(&self, i: usize) -> (u8, Option<u8>) {
         let v = &self.vehicles[i];
         match v.change {
-            Some(c) if (self.time_s - c.start_s) < 0.5 * c.duration_s => {
-                (c.to_lane, Some(c.from_lane))
-            }
+            Some(c) if (self.time_s - c.start_s) < 0.5 * c.duration_s => (c.to_lane, Some(c.from_lane)),
             _ => (v.lane, None),
         }
     }
@@ -798,8 +738,7 @@ impl Simulator {
             let l = &self.vehicles[j];
             (l.rear() - v.front(), l.v_mps)
         });
-        v.driver
-            .idm_accel_with_headway_factor(v.v_mps, self.desired_speed(i), lead, headway_factor)
+        v.driver.idm_accel_with_headway_factor(v.v_mps, self.desired_speed(i), lead, headway_factor)
     }
 
     /// IDM acceleration of `i` behind `leader` with its current headway factor.
@@ -856,13 +795,9 @@ impl Simulator {
             let old_leader = self.leader_in(i, me.lane);
             others += self.accel_behind(o, old_leader) - self.accel_behind(o, Some(i));
         }
-        let bias = if target > me.lane {
-            lc.keep_right_bias_mps2
-        } else {
-            -lc.keep_right_bias_mps2
-        };
-        let incentive = my_new - own_accel + me.driver.politeness * others + bias
-            - me.driver.lane_change_threshold_mps2;
+        let bias = if target > me.lane { lc.keep_right_bias_mps2 } else { -lc.keep_right_bias_mps2 };
+        let incentive =
+            my_new - own_accel + me.driver.politeness * others + bias - me.driver.lane_change_threshold_mps2;
         (incentive > 0.0).then_some(incentive)
     }
 
@@ -880,10 +815,7 @@ impl Simulator {
             let own = self.accel_buffer[i];
             let lane = v.lane;
             let mut best: Option<(f64, u8)> = None;
-            for target in [lane.checked_sub(1), lane.checked_add(1)]
-                .into_iter()
-                .flatten()
-            {
+            for target in [lane.checked_sub(1), lane.checked_add(1)].into_iter().flatten() {
                 if !(1..=lanes).contains(&target) {
                     continue;
                 }
@@ -900,17 +832,12 @@ impl Simulator {
                 }
                 self.vehicles[i].relax_start_s = self.time_s;
                 let vehicle = &mut self.vehicles[i];
-                vehicle.change = Some(LaneChange {
-                    from_lane: vehicle.lane,
-                    to_lane: target,
-                    start_s: self.time_s,
-                    duration_s,
-                });
+                vehicle.change =
+                    Some(LaneChange { from_lane: vehicle.lane, to_lane: target, start_s: self.time_s, duration_s });
                 vehicle.lane = target;
                 self.stats.lane_changes_started += 1;
                 // Later deciders must see this vehicle in its target lane.
-                let at =
-                    self.lanes[usize::from(target - 1)].partition_point(|&j| self.is_behind(j, i));
+                let at = self.lanes[usize::from(target - 1)].partition_point(|&j| self.is_behind(j, i));
                 self.lanes[usize::from(target - 1)].insert(at, i);
             }
         }
@@ -922,11 +849,7 @@ impl Simulator {
             let new_v = v.v_mps + a * dt;
             if new_v < 0.0 {
                 // Stop within the step instead of rolling backwards.
-                v.s_m += if a < 0.0 {
-                    -0.5 * v.v_mps * v.v_mps / a
-                } else {
-                    0.0
-                };
+                v.s_m += if a < 0.0 { -0.5 * v.v_mps * v.v_mps / a } else { 0.0 };
                 v.v_mps = 0.0;
             } else {
                 v.s_m += v.v_mps * dt + 0.5 * a * dt * dt;
@@ -940,10 +863,7 @@ impl Simulator {
         for v in &mut self.vehicles {
             if let Some(c) = v.change {
                 let progress = ((self.time_s - c.start_s) / c.duration_s).clamp(0.0, 1.0);
-                let smooth = progress
-                    * progress
-                    * progress
-                    * (10.0 - 15.0 * progress + 6.0 * progress * progress);
+                let smooth = progress * progress * progress * (10.0 - 15.0 * progress + 6.0 * progress * progress);
                 v.d_m = centre(c.from_lane) + (centre(c.to_lane) - centre(c.from_lane)) * smooth;
                 if progress >= 1.0 {
                     v.change = None;
@@ -1014,9 +934,7 @@ impl Simulator {
                 } else {
                     self.stats.arrivals_dropped += 1;
                 }
-                let gap = self
-                    .arrival_gap
-                    .map_or(f64::INFINITY, |e| e.sample(&mut self.rng));
+                let gap = self.arrival_gap.map_or(f64::INFINITY, |e| e.sample(&mut self.rng));
                 self.next_arrival_s[lane_index] += gap;
             }
             if self.entry_queue[lane_index] == 0 {
@@ -1205,10 +1123,7 @@ mod tests {
     #[test]
     fn config_validation_rejects_bad_values() {
         assert!(SimulatorConfig::default().validate().is_ok());
-        let c = SimulatorConfig {
-            num_lanes: 0,
-            ..SimulatorConfig::default()
-        };
+        let c = SimulatorConfig { num_lanes: 0, ..SimulatorConfig::default() };
         assert!(c.validate().is_err());
         let mut c = SimulatorConfig::default();
         c.drivers.time_headway_s = TruncatedNormal::new(1.0, 0.2, 1.5, 2.0);
@@ -1216,10 +1131,7 @@ mod tests {
         let mut c = SimulatorConfig::default();
         c.sizes.car_width_m.max = 5.0;
         assert!(c.validate().is_err());
-        let c = SimulatorConfig {
-            sample_period_s: f64::NAN,
-            ..SimulatorConfig::default()
-        };
+        let c = SimulatorConfig { sample_period_s: f64::NAN, ..SimulatorConfig::default() };
         assert!(Simulator::new(c).is_err());
         let mut c = SimulatorConfig::default();
         c.noise.d_std_m = -1.0;
@@ -1230,16 +1142,10 @@ mod tests {
     fn entry_does_not_select_short_headway_drivers() {
         // Dense demand: many entry attempts fail. The drivers on the road must
         // still follow the configured headway distribution.
-        let config = SimulatorConfig {
-            demand_veh_per_hour: 14_000.0,
-            ..short_config(8)
-        };
+        let config = SimulatorConfig { demand_veh_per_hour: 14_000.0, ..short_config(8) };
         let mut reference_rng = StdRng::seed_from_u64(99);
         let dist = config.drivers.time_headway_s;
-        let expected = (0..20_000)
-            .map(|_| dist.sample(&mut reference_rng))
-            .sum::<f64>()
-            / 20_000.0;
+        let expected = (0..20_000).map(|_| dist.sample(&mut reference_rng)).sum::<f64>() / 20_000.0;
         let mut sim = Simulator::new(config).expect("valid");
         let mut headways = Vec::new();
         for step in 0..1200 {
@@ -1249,14 +1155,8 @@ mod tests {
             }
         }
         let mean = headways.iter().sum::<f64>() / headways.len() as f64;
-        assert!(
-            sim.stats().arrivals_dropped > 0,
-            "demand was meant to exceed entry capacity"
-        );
-        assert!(
-            (mean - expected).abs() < 0.1,
-            "mean T on road {mean:.3}, distribution {expected:.3}"
-        );
+        assert!(sim.stats().arrivals_dropped > 0, "demand was meant to exceed entry capacity");
+        assert!((mean - expected).abs() < 0.1, "mean T on road {mean:.3}, distribution {expected:.3}");
     }
 
     #[test]
@@ -1280,10 +1180,7 @@ mod tests {
 
     #[test]
     fn output_is_physically_plausible() {
-        let config = SimulatorConfig {
-            noise: NoiseConfig::NONE,
-            ..short_config(11)
-        };
+        let config = SimulatorConfig { noise: NoiseConfig::NONE, ..short_config(11) };
         let out = simulate(&config).expect("runs");
         let rec = &out.recording;
         rec.validate().expect("valid recording");
@@ -1298,11 +1195,7 @@ mod tests {
                 // Position advances by the mean of the speeds (ballistic update).
                 assert!((ds - 0.05 * (w[0].speed_mps + w[1].speed_mps)).abs() < 0.05);
                 // Lateral motion is continuous: at most ~ 3.7 m * 1.875 / 3 s * 0.1 s.
-                assert!(
-                    (w[1].d_m - w[0].d_m).abs() < 0.25,
-                    "lateral jump {}",
-                    w[1].d_m - w[0].d_m
-                );
+                assert!((w[1].d_m - w[0].d_m).abs() < 0.25, "lateral jump {}", w[1].d_m - w[0].d_m);
                 assert!(w[1].accel_mps2 >= -MAX_DECEL_MPS2 && w[1].accel_mps2 <= 2.5);
             }
             for p in &t.points {
@@ -1310,20 +1203,14 @@ mod tests {
                 let lane = p.lane.expect("lane always known");
                 assert_eq!(lane, config.lane_of(p.d_m));
             }
-            lane_changes += t
-                .lane_changes(DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES)
-                .len();
+            lane_changes += t.lane_changes(DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES).len();
         }
         assert!(lane_changes > 0, "MOBIL produced no lane change");
     }
 
     #[test]
     fn lane_change_profile_is_smooth_between_centres() {
-        let out = simulate(&SimulatorConfig {
-            noise: NoiseConfig::NONE,
-            ..short_config(5)
-        })
-        .expect("runs");
+        let out = simulate(&SimulatorConfig { noise: NoiseConfig::NONE, ..short_config(5) }).expect("runs");
         let c = SimulatorConfig::default();
         let changer = out
             .recording
@@ -1338,32 +1225,19 @@ mod tests {
                 }
             })
             .expect("a vehicle with one complete lane change");
-        let moving: Vec<&TrackPoint> = changer
-            .points
-            .windows(2)
-            .filter(|w| (w[1].d_m - w[0].d_m).abs() > 1e-9)
-            .map(|w| &w[1])
-            .collect();
+        let moving: Vec<&TrackPoint> =
+            changer.points.windows(2).filter(|w| (w[1].d_m - w[0].d_m).abs() > 1e-9).map(|w| &w[1]).collect();
         let duration = moving.len() as f64 * 0.1;
-        assert!(
-            (2.9..=5.1).contains(&duration),
-            "lateral motion lasted {duration} s"
-        );
+        assert!((2.9..=5.1).contains(&duration), "lateral motion lasted {duration} s");
     }
 
     #[test]
     fn ngsim_round_trip_of_simulated_traffic() {
-        let out = simulate(&SimulatorConfig {
-            duration_s: 20.0,
-            ..short_config(2)
-        })
-        .expect("runs");
+        let out = simulate(&SimulatorConfig { duration_s: 20.0, ..short_config(2) }).expect("runs");
         let mut bytes = Vec::new();
-        ngsim::write_ngsim_to(&out.recording, &mut bytes, &WriteOptions::default())
-            .expect("writes");
+        ngsim::write_ngsim_to(&out.recording, &mut bytes, &WriteOptions::default()).expect("writes");
         let (back, warnings) =
-            ngsim::read_ngsim_from(bytes.as_slice(), "sim", &ngsim::ReadOptions::default())
-                .expect("reads");
+            ngsim::read_ngsim_from(bytes.as_slice(), "sim", &ngsim::ReadOptions::default()).expect("reads");
         assert!(warnings.is_empty());
         let mut original = out.recording.clone();
         original.sort();

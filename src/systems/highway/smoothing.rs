@@ -67,9 +67,7 @@ pub enum SmoothingError {
     #[error("invalid sample period {0} s")]
     InvalidSamplePeriod(f64),
     /// Frames must strictly increase along a track.
-    #[error(
-        "frames not strictly increasing at observation {index} (frame {frame} after {previous})"
-    )]
+    #[error("frames not strictly increasing at observation {index} (frame {frame} after {previous})")]
     NonIncreasingFrames {
         /// Index of the offending observation.
         index: usize,
@@ -156,10 +154,7 @@ impl EkfConfig {
     /// Checks that every value is usable.
     pub fn validate(&self) -> Result<(), SmoothingError> {
         let positive = [
-            (
-                self.longitudinal_position_std_m,
-                "longitudinal_position_std_m",
-            ),
+            (self.longitudinal_position_std_m, "longitudinal_position_std_m"),
             (self.lateral_position_std_m, "lateral_position_std_m"),
             (self.speed_std_mps, "speed_std_mps"),
             (self.jerk_std_mps3, "jerk_std_mps3"),
@@ -167,10 +162,7 @@ impl EkfConfig {
             (self.initial_speed_std_mps, "initial_speed_std_mps"),
             (self.initial_accel_std_mps2, "initial_accel_std_mps2"),
             (self.initial_heading_std_rad, "initial_heading_std_rad"),
-            (
-                self.initial_yaw_rate_std_radps,
-                "initial_yaw_rate_std_radps",
-            ),
+            (self.initial_yaw_rate_std_radps, "initial_yaw_rate_std_radps"),
             (self.max_substep_s, "max_substep_s"),
         ];
         for (value, name) in positive {
@@ -178,8 +170,7 @@ impl EkfConfig {
                 return Err(SmoothingError::InvalidConfig(name));
             }
         }
-        if !(self.position_random_walk_std_m.is_finite() && self.position_random_walk_std_m >= 0.0)
-        {
+        if !(self.position_random_walk_std_m.is_finite() && self.position_random_walk_std_m >= 0.0) {
             return Err(SmoothingError::InvalidConfig("position_random_walk_std_m"));
         }
         Ok(())
@@ -331,17 +322,9 @@ pub struct ExtendedKalmanFilter {
 
 impl ExtendedKalmanFilter {
     /// A filter starting from an explicit prior.
-    pub fn new(
-        config: EkfConfig,
-        state: EkfState,
-        covariance: EkfMatrix,
-    ) -> Result<Self, SmoothingError> {
+    pub fn new(config: EkfConfig, state: EkfState, covariance: EkfMatrix) -> Result<Self, SmoothingError> {
         config.validate()?;
-        Ok(Self {
-            config,
-            state,
-            covariance,
-        })
+        Ok(Self { config, state, covariance })
     }
 
     /// A filter whose prior comes from the first observation (and the second, for
@@ -379,11 +362,7 @@ impl ExtendedKalmanFilter {
             config.initial_heading_std_rad.powi(2),
             config.initial_yaw_rate_std_radps.powi(2),
         ]);
-        Ok(Self {
-            config,
-            state,
-            covariance: EkfMatrix::from_diagonal(&diag),
-        })
+        Ok(Self { config, state, covariance: EkfMatrix::from_diagonal(&diag) })
     }
 
     /// The current state estimate.
@@ -425,11 +404,7 @@ impl ExtendedKalmanFilter {
     /// Measurement update with the observation's position and, if configured and
     /// present, its speed. The observation's frame is not used here.
     pub fn update(&mut self, observation: &Observation) {
-        self.scalar_update(
-            IDX_S,
-            observation.s_m,
-            self.config.longitudinal_position_std_m,
-        );
+        self.scalar_update(IDX_S, observation.s_m, self.config.longitudinal_position_std_m);
         self.scalar_update(IDX_D, observation.d_m, self.config.lateral_position_std_m);
         if self.config.use_speed_measurements
             && let Some(speed) = observation.speed_mps.filter(|v| v.is_finite())
@@ -464,10 +439,7 @@ struct ForwardStep {
     posterior_covariance: EkfMatrix,
 }
 
-fn validate_track(
-    observations: &[Observation],
-    sample_period_s: f64,
-) -> Result<(), SmoothingError> {
+fn validate_track(observations: &[Observation], sample_period_s: f64) -> Result<(), SmoothingError> {
     if !(sample_period_s.is_finite() && sample_period_s > 0.0) {
         return Err(SmoothingError::InvalidSamplePeriod(sample_period_s));
     }
@@ -496,12 +468,8 @@ fn forward_pass(
     let Some(first) = observations.first() else {
         return Ok(Vec::new());
     };
-    let mut filter = ExtendedKalmanFilter::from_first_observations(
-        *config,
-        first,
-        observations.get(1),
-        sample_period_s,
-    )?;
+    let mut filter =
+        ExtendedKalmanFilter::from_first_observations(*config, first, observations.get(1), sample_period_s)?;
     let mut steps = Vec::with_capacity(observations.len());
     for (index, obs) in observations.iter().enumerate() {
         let jacobian_from_previous = if index == 0 {
@@ -536,13 +504,7 @@ pub fn filter_track(
 ) -> Result<Vec<KinematicEstimate>, SmoothingError> {
     Ok(forward_pass(observations, sample_period_s, config)?
         .iter()
-        .map(|step| {
-            KinematicEstimate::from_state(
-                step.frame,
-                &step.posterior_state,
-                &step.posterior_covariance,
-            )
-        })
+        .map(|step| KinematicEstimate::from_state(step.frame, &step.posterior_state, &step.posterior_covariance))
         .collect())
 }
 
@@ -559,11 +521,7 @@ pub fn smooth_track(
     };
     let mut smoothed_state = last.posterior_state;
     let mut smoothed_cov = last.posterior_covariance;
-    let mut out = vec![KinematicEstimate::from_state(
-        last.frame,
-        &smoothed_state,
-        &smoothed_cov,
-    )];
+    let mut out = vec![KinematicEstimate::from_state(last.frame, &smoothed_state, &smoothed_cov)];
     for k in (0..steps.len() - 1).rev() {
         let here = &steps[k];
         let next = &steps[k + 1];
@@ -575,17 +533,12 @@ pub fn smooth_track(
             .ok_or(SmoothingError::SingularCovariance(k))?;
         let gain = here.posterior_covariance * next.jacobian_from_previous.transpose() * prior_inv;
         smoothed_state = here.posterior_state + gain * (smoothed_state - next.prior_state);
-        smoothed_cov = here.posterior_covariance
-            + gain * (smoothed_cov - next.prior_covariance) * gain.transpose();
+        smoothed_cov = here.posterior_covariance + gain * (smoothed_cov - next.prior_covariance) * gain.transpose();
         symmetrize(&mut smoothed_cov);
         if !is_finite_state(&smoothed_state, &smoothed_cov) {
             return Err(SmoothingError::Diverged(k));
         }
-        out.push(KinematicEstimate::from_state(
-            here.frame,
-            &smoothed_state,
-            &smoothed_cov,
-        ));
+        out.push(KinematicEstimate::from_state(here.frame, &smoothed_state, &smoothed_cov));
     }
     out.reverse();
     Ok(out)
@@ -614,11 +567,7 @@ pub fn finite_difference_kinematics(
     };
     let positions: Vec<Option<f64>> = positions_m[..n].iter().map(|&p| Some(p)).collect();
     let speed: Vec<Option<f64>> = (0..n).map(|i| derivative(&positions, i)).collect();
-    let accel = if n >= 3 {
-        (0..n).map(|i| derivative(&speed, i)).collect()
-    } else {
-        vec![None; n]
-    };
+    let accel = if n >= 3 { (0..n).map(|i| derivative(&speed, i)).collect() } else { vec![None; n] };
     (speed, accel)
 }
 
@@ -672,13 +621,8 @@ pub fn smoothing_figure_data(
         time_s: frames.iter().map(|&f| f as f64 * sample_period_s).collect(),
         raw_d_m: observations.iter().map(|o| o.d_m).collect(),
         raw_s_m,
-        raw_speed_mps: observations
-            .iter()
-            .map(|o| o.speed_mps.filter(|v| v.is_finite()))
-            .collect(),
-        raw_accel_mps2: (0..observations.len())
-            .map(|i| measured_accel_mps2.get(i).copied().flatten())
-            .collect(),
+        raw_speed_mps: observations.iter().map(|o| o.speed_mps.filter(|v| v.is_finite())).collect(),
+        raw_accel_mps2: (0..observations.len()).map(|i| measured_accel_mps2.get(i).copied().flatten()).collect(),
         finite_difference_speed_mps: fd_speed,
         finite_difference_accel_mps2: fd_accel,
         smoothed_s_m: smoothed.iter().map(|e| e.s_m).collect(),
@@ -694,12 +638,7 @@ pub fn track_observations(track: &VehicleTrack) -> Vec<Observation> {
     track
         .points
         .iter()
-        .map(|p| Observation {
-            frame: p.frame,
-            s_m: p.s_m,
-            d_m: p.d_m,
-            speed_mps: Some(p.speed_mps),
-        })
+        .map(|p| Observation { frame: p.frame, s_m: p.s_m, d_m: p.d_m, speed_mps: Some(p.speed_mps) })
         .collect()
 }
 
@@ -711,41 +650,28 @@ pub fn smooth_vehicle_track(
     sample_period_s: f64,
     config: &EkfConfig,
 ) -> Result<VehicleTrack, SmoothingError> {
-    let smoothed =
-        smooth_track(&track_observations(track), sample_period_s, config).map_err(|source| {
-            SmoothingError::Vehicle {
-                vehicle_id: track.vehicle_id,
-                source: Box::new(source),
-            }
-        })?;
+    let smoothed = smooth_track(&track_observations(track), sample_period_s, config)
+        .map_err(|source| SmoothingError::Vehicle { vehicle_id: track.vehicle_id, source: Box::new(source) })?;
     let mut out = track.clone();
     for (point, estimate) in out.points.iter_mut().zip(&smoothed) {
         let (sin_h, cos_h) = estimate.heading_rad.sin_cos();
         point.s_m = estimate.s_m;
         point.d_m = estimate.d_m;
         point.speed_mps = estimate.longitudinal_velocity_mps;
-        point.accel_mps2 =
-            estimate.accel_mps2 * cos_h - estimate.speed_mps * estimate.yaw_rate_radps * sin_h;
+        point.accel_mps2 = estimate.accel_mps2 * cos_h - estimate.speed_mps * estimate.yaw_rate_radps * sin_h;
     }
     Ok(out)
 }
 
 /// A copy of `recording` with every track smoothed by [`smooth_vehicle_track`]
 /// (the data pipeline's EKF step before scene extraction).
-pub fn smooth_recording(
-    recording: &Recording,
-    config: &EkfConfig,
-) -> Result<Recording, SmoothingError> {
+pub fn smooth_recording(recording: &Recording, config: &EkfConfig) -> Result<Recording, SmoothingError> {
     let tracks = recording
         .tracks
         .iter()
         .map(|t| smooth_vehicle_track(t, recording.sample_period_s, config))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(Recording {
-        name: recording.name.clone(),
-        sample_period_s: recording.sample_period_s,
-        tracks,
-    })
+    Ok(Recording { name: recording.name.clone(), sample_period_s: recording.sample_period_s, tracks })
 }
 
 /// [`smoothing_figure_data`] for one track of a recording (its speed column is
@@ -756,13 +682,7 @@ pub fn track_figure_data(
     config: &EkfConfig,
 ) -> Result<SmoothingFigureData, SmoothingError> {
     let accel: Vec<Option<f64>> = track.points.iter().map(|p| Some(p.accel_mps2)).collect();
-    smoothing_figure_data(
-        track.vehicle_id.to_string(),
-        &track_observations(track),
-        &accel,
-        sample_period_s,
-        config,
-    )
+    smoothing_figure_data(track.vehicle_id.to_string(), &track_observations(track), &accel, sample_period_s, config)
 }
 
 #[cfg(test)]
@@ -794,24 +714,14 @@ mod tests {
         let (d, d_dot, d_ddot) = if (lc_start..lc_start + lc_len).contains(&t) {
             let k = std::f64::consts::PI / lc_len;
             let u = k * (t - lc_start);
-            (
-                5.5 + width / 2.0 * (1.0 - u.cos()),
-                width / 2.0 * k * u.sin(),
-                width / 2.0 * k * k * u.cos(),
-            )
+            (5.5 + width / 2.0 * (1.0 - u.cos()), width / 2.0 * k * u.sin(), width / 2.0 * k * k * u.cos())
         } else if t < lc_start {
             (5.5, 0.0, 0.0)
         } else {
             (5.5 + width, 0.0, 0.0)
         };
         let speed = s_dot.hypot(d_dot);
-        Truth {
-            s,
-            d,
-            speed,
-            accel: (s_dot * s_ddot + d_dot * d_ddot) / speed,
-            lateral_velocity: d_dot,
-        }
+        Truth { s, d, speed, accel: (s_dot * s_ddot + d_dot * d_ddot) / speed, lateral_velocity: d_dot }
     }
 
     /// Noisy observations of the truth at the given frames.
@@ -862,8 +772,7 @@ mod tests {
         let (fd_lat, _) = finite_difference_kinematics(&frames, &d, PERIOD_S);
         let tr: Vec<Truth> = frames.iter().map(|&f| truth(f as f64 * PERIOD_S)).collect();
         let n = obs.len();
-        let pos =
-            |es: &[f64], ed: &[f64]| rmse((0..n).map(|i| (es[i] - tr[i].s).hypot(ed[i] - tr[i].d)));
+        let pos = |es: &[f64], ed: &[f64]| rmse((0..n).map(|i| (es[i] - tr[i].s).hypot(ed[i] - tr[i].d)));
         let sm_s: Vec<f64> = smoothed.iter().map(|e| e.s_m).collect();
         let sm_d: Vec<f64> = smoothed.iter().map(|e| e.d_m).collect();
         let fi_s: Vec<f64> = filtered.iter().map(|e| e.s_m).collect();
@@ -878,9 +787,7 @@ mod tests {
             fd_accel: rmse((0..n).map(|i| fd_accel[i].unwrap() - tr[i].accel)),
             smoothed_accel: rmse((0..n).map(|i| smoothed[i].accel_mps2 - tr[i].accel)),
             fd_lateral_velocity: rmse((0..n).map(|i| fd_lat[i].unwrap() - tr[i].lateral_velocity)),
-            smoothed_lateral_velocity: rmse(
-                (0..n).map(|i| smoothed[i].lateral_velocity_mps - tr[i].lateral_velocity),
-            ),
+            smoothed_lateral_velocity: rmse((0..n).map(|i| smoothed[i].lateral_velocity_mps - tr[i].lateral_velocity)),
         }
     }
 
@@ -916,30 +823,18 @@ mod tests {
         assert!(e.smoothed_accel < 0.01 * e.fd_accel);
         assert!(e.smoothed_accel < 0.3, "accel rmse {}", e.smoothed_accel);
         assert!(e.smoothed_lateral_velocity < 0.1 * e.fd_lateral_velocity);
-        assert!(
-            e.smoothed_lateral_velocity < 0.25,
-            "lateral rmse {}",
-            e.smoothed_lateral_velocity
-        );
+        assert!(e.smoothed_lateral_velocity < 0.25, "lateral rmse {}", e.smoothed_lateral_velocity);
     }
 
     #[test]
     fn smoother_handles_position_only_tracks_with_gaps() {
         // Every fourth frame missing plus a 1.5 s hole in the middle of the lane change.
-        let frames: Vec<i64> = (0..300)
-            .filter(|f| f % 4 != 3 && !(110..125).contains(f))
-            .collect();
+        let frames: Vec<i64> = (0..300).filter(|f| f % 4 != 3 && !(110..125).contains(f)).collect();
         let obs = noisy_track(&frames, false, 11);
-        let config = EkfConfig {
-            use_speed_measurements: false,
-            ..EkfConfig::default()
-        };
+        let config = EkfConfig { use_speed_measurements: false, ..EkfConfig::default() };
         let e = evaluate(&obs, &config);
         print_errors("position only, gaps", &e);
-        assert_eq!(
-            smooth_track(&obs, PERIOD_S, &config).unwrap().len(),
-            obs.len()
-        );
+        assert_eq!(smooth_track(&obs, PERIOD_S, &config).unwrap().len(), obs.len());
         // Measured (seed 11): position 0.57 -> 0.15 m, speed (fd) 2.8 -> 0.09 m/s,
         // accel (fd) 18.6 -> 0.12 m/s².
         assert!(e.smoothed_position < 0.4 * e.raw_position);
@@ -973,15 +868,9 @@ mod tests {
         ));
         let mut obs = noisy_track(&[0, 1, 2], true, 1);
         obs[1].d_m = f64::NAN;
-        assert_eq!(
-            smooth_track(&obs, PERIOD_S, &config),
-            Err(SmoothingError::NonFinitePosition(1))
-        );
+        assert_eq!(smooth_track(&obs, PERIOD_S, &config), Err(SmoothingError::NonFinitePosition(1)));
         assert!(smooth_track(&obs, 0.0, &config).is_err());
-        let bad = EkfConfig {
-            speed_std_mps: -1.0,
-            ..config
-        };
+        let bad = EkfConfig { speed_std_mps: -1.0, ..config };
         assert!(smooth_track(&noisy_track(&[0], true, 1), PERIOD_S, &bad).is_err());
     }
 
@@ -990,8 +879,7 @@ mod tests {
         let frames: Vec<i64> = (0..50).collect();
         let obs = noisy_track(&frames, true, 3);
         let accel = vec![Some(0.1); obs.len()];
-        let fig =
-            smoothing_figure_data("v1", &obs, &accel, PERIOD_S, &EkfConfig::default()).unwrap();
+        let fig = smoothing_figure_data("v1", &obs, &accel, PERIOD_S, &EkfConfig::default()).unwrap();
         for len in [
             fig.time_s.len(),
             fig.raw_s_m.len(),
@@ -1026,30 +914,18 @@ mod tests {
                 })
                 .collect(),
         };
-        let recording = Recording {
-            name: "synthetic".into(),
-            sample_period_s: PERIOD_S,
-            tracks: vec![track.clone()],
-        };
+        let recording = Recording { name: "synthetic".into(), sample_period_s: PERIOD_S, tracks: vec![track.clone()] };
         let smoothed = smooth_recording(&recording, &EkfConfig::default()).unwrap();
         assert_eq!(smoothed.name, "synthetic");
         let out = &smoothed.tracks[0];
         assert_eq!(out.points.len(), track.points.len());
-        let raw_speed_err = rmse(
-            track
-                .points
-                .iter()
-                .map(|p| p.speed_mps - truth(p.frame as f64 * PERIOD_S).speed),
-        );
+        let raw_speed_err = rmse(track.points.iter().map(|p| p.speed_mps - truth(p.frame as f64 * PERIOD_S).speed));
         let speed_err = rmse(out.points.iter().map(|p| {
             let tr = truth(p.frame as f64 * PERIOD_S);
             // Longitudinal velocity is the truth's s rate.
             p.speed_mps - (tr.speed * tr.speed - tr.lateral_velocity * tr.lateral_velocity).sqrt()
         }));
-        assert!(
-            speed_err < 0.3 * raw_speed_err,
-            "{speed_err} vs {raw_speed_err}"
-        );
+        assert!(speed_err < 0.3 * raw_speed_err, "{speed_err} vs {raw_speed_err}");
         for (a, b) in out.points.iter().zip(&track.points) {
             assert_eq!((a.frame, a.lane), (b.frame, b.lane));
         }
@@ -1070,10 +946,7 @@ mod tests {
         let recordings = crate::systems::highway::commonroad::load_commonroad_csv(path).unwrap();
         let config = EkfConfig::default();
         let started = std::time::Instant::now();
-        let smoothed: Vec<Recording> = recordings
-            .iter()
-            .map(|r| smooth_recording(r, &config).unwrap())
-            .collect();
+        let smoothed: Vec<Recording> = recordings.iter().map(|r| smooth_recording(r, &config).unwrap()).collect();
         let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
         let mut diffs = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
         for (raw, sm) in recordings.iter().zip(&smoothed) {
@@ -1095,14 +968,7 @@ mod tests {
     }
 
     fn state_strategy() -> impl Strategy<Value = EkfState> {
-        (
-            -100.0..100.0f64,
-            0.0..20.0f64,
-            -5.0..35.0f64,
-            -4.0..4.0f64,
-            -0.5..0.5f64,
-            -0.3..0.3f64,
-        )
+        (-100.0..100.0f64, 0.0..20.0f64, -5.0..35.0f64, -4.0..4.0f64, -0.5..0.5f64, -0.3..0.3f64)
             .prop_map(|(s, d, v, a, h, w)| EkfState::from([s, d, v, a, h, w]))
     }
 

@@ -151,10 +151,7 @@ impl VehicleTrack {
     /// The sample at `frame`, if present. Binary search: relies on the
     /// strictly-increasing-frame invariant.
     pub fn point_at(&self, frame: i64) -> Option<&TrackPoint> {
-        self.points
-            .binary_search_by_key(&frame, |p| p.frame)
-            .ok()
-            .map(|i| &self.points[i])
+        self.points.binary_search_by_key(&frame, |p| p.frame).ok().map(|i| &self.points[i])
     }
 
     /// Whether the track has a sample at every frame of `frames` (inclusive range).
@@ -166,10 +163,7 @@ impl VehicleTrack {
             return false;
         }
         // With strictly increasing frames, no gap inside means index arithmetic works.
-        let Ok(start) = self
-            .points
-            .binary_search_by_key(frames.start(), |p| p.frame)
-        else {
+        let Ok(start) = self.points.binary_search_by_key(frames.start(), |p| p.frame) else {
             return false;
         };
         let span = frames.end() - frames.start();
@@ -199,11 +193,7 @@ impl VehicleTrack {
         for p in &self.points {
             match runs.last_mut() {
                 Some(run) if run.lane == p.lane => run.samples += 1,
-                _ => runs.push(LaneRun {
-                    lane: p.lane,
-                    first_frame: p.frame,
-                    samples: 1,
-                }),
+                _ => runs.push(LaneRun { lane: p.lane, first_frame: p.frame, samples: 1 }),
             }
         }
         runs
@@ -213,11 +203,7 @@ impl VehicleTrack {
     /// `min_run_frames` (and runs of unknown lane) are dropped, then a change is
     /// counted between consecutive remaining runs whose lanes differ and both lie
     /// in `lanes`. `min_run_frames = 1` gives the "raw" count.
-    pub fn lane_changes(
-        &self,
-        min_run_frames: usize,
-        lanes: RangeInclusive<u8>,
-    ) -> Vec<LaneChange> {
+    pub fn lane_changes(&self, min_run_frames: usize, lanes: RangeInclusive<u8>) -> Vec<LaneChange> {
         let kept: Vec<(u8, i64)> = self
             .lane_runs()
             .into_iter()
@@ -226,11 +212,7 @@ impl VehicleTrack {
             .collect();
         kept.windows(2)
             .filter(|w| w[0].0 != w[1].0 && lanes.contains(&w[0].0) && lanes.contains(&w[1].0))
-            .map(|w| LaneChange {
-                frame: w[1].1,
-                from_lane: w[0].0,
-                to_lane: w[1].0,
-            })
+            .map(|w| LaneChange { frame: w[1].1, from_lane: w[0].0, to_lane: w[1].0 })
             .collect()
     }
 
@@ -239,11 +221,7 @@ impl VehicleTrack {
         let id = self.vehicle_id;
         for (field, value) in [("length_m", self.length_m), ("width_m", self.width_m)] {
             if !(value.is_finite() && value > 0.0) {
-                return Err(TrackError::InvalidValue {
-                    vehicle_id: id,
-                    field,
-                    value,
-                });
+                return Err(TrackError::InvalidValue { vehicle_id: id, field, value });
             }
         }
         for (i, p) in self.points.iter().enumerate() {
@@ -254,18 +232,11 @@ impl VehicleTrack {
                     frame: p.frame,
                 });
             }
-            for (field, value) in [
-                ("s_m", p.s_m),
-                ("d_m", p.d_m),
-                ("speed_mps", p.speed_mps),
-                ("accel_mps2", p.accel_mps2),
-            ] {
+            for (field, value) in
+                [("s_m", p.s_m), ("d_m", p.d_m), ("speed_mps", p.speed_mps), ("accel_mps2", p.accel_mps2)]
+            {
                 if !value.is_finite() {
-                    return Err(TrackError::InvalidValue {
-                        vehicle_id: id,
-                        field,
-                        value,
-                    });
+                    return Err(TrackError::InvalidValue { vehicle_id: id, field, value });
                 }
             }
         }
@@ -276,11 +247,7 @@ impl VehicleTrack {
 impl Recording {
     /// An empty recording.
     pub fn new(name: impl Into<String>, sample_period_s: f64) -> Self {
-        Self {
-            name: name.into(),
-            sample_period_s,
-            tracks: Vec::new(),
-        }
+        Self { name: name.into(), sample_period_s, tracks: Vec::new() }
     }
 
     /// Checks every invariant listed in the module docs.
@@ -291,9 +258,7 @@ impl Recording {
         let mut seen = BTreeSet::new();
         for track in &self.tracks {
             if !seen.insert(track.vehicle_id) {
-                return Err(TrackError::DuplicateVehicle {
-                    vehicle_id: track.vehicle_id,
-                });
+                return Err(TrackError::DuplicateVehicle { vehicle_id: track.vehicle_id });
             }
             track.validate()?;
         }
@@ -307,11 +272,7 @@ impl Recording {
 
     /// Map from vehicle id to index in `tracks`.
     pub fn index_by_id(&self) -> BTreeMap<u64, usize> {
-        self.tracks
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.vehicle_id, i))
-            .collect()
+        self.tracks.iter().enumerate().map(|(i, t)| (t.vehicle_id, i)).collect()
     }
 
     /// Smallest and largest frame over all tracks, `None` if there is no point.
@@ -328,10 +289,7 @@ impl Recording {
 
     /// Every vehicle present at `frame`, with its sample, in track order.
     pub fn vehicles_at(&self, frame: i64) -> Vec<(&VehicleTrack, &TrackPoint)> {
-        self.tracks
-            .iter()
-            .filter_map(|t| t.point_at(frame).map(|p| (t, p)))
-            .collect()
+        self.tracks.iter().filter_map(|t| t.point_at(frame).map(|p| (t, p))).collect()
     }
 
     /// For each frame, the indices (into `tracks`) of the vehicles present, with
@@ -360,34 +318,17 @@ impl Recording {
         let Some(shortest) = tracks.iter().min_by_key(|t| t.points.len()) else {
             return Vec::new();
         };
-        shortest
-            .points
-            .iter()
-            .map(|p| p.frame)
-            .filter(|f| tracks.iter().all(|t| t.point_at(*f).is_some()))
-            .collect()
+        shortest.points.iter().map(|p| p.frame).filter(|f| tracks.iter().all(|t| t.point_at(*f).is_some())).collect()
     }
 
     /// Total observed vehicle time, hours.
     pub fn vehicle_hours(&self) -> f64 {
-        self.tracks
-            .iter()
-            .map(|t| t.duration_s(self.sample_period_s))
-            .sum::<f64>()
-            / 3600.0
+        self.tracks.iter().map(|t| t.duration_s(self.sample_period_s)).sum::<f64>() / 3600.0
     }
 
     /// Total distance driven, kilometres (sum of |Δs| between consecutive samples).
     pub fn vehicle_km(&self) -> f64 {
-        self.tracks
-            .iter()
-            .map(|t| {
-                t.points
-                    .windows(2)
-                    .map(|w| (w[1].s_m - w[0].s_m).abs())
-                    .sum::<f64>()
-            })
-            .sum::<f64>()
+        self.tracks.iter().map(|t| t.points.windows(2).map(|w| (w[1].s_m - w[0].s_m).abs()).sum::<f64>()).sum::<f64>()
             / 1000.0
     }
 
@@ -406,14 +347,7 @@ mod tests {
     use super::*;
 
     fn point(frame: i64, s: f64, lane: Option<u8>) -> TrackPoint {
-        TrackPoint {
-            frame,
-            s_m: s,
-            d_m: 1.8,
-            lane,
-            speed_mps: 10.0,
-            accel_mps2: 0.0,
-        }
+        TrackPoint { frame, s_m: s, d_m: 1.8, lane, speed_mps: 10.0, accel_mps2: 0.0 }
     }
 
     fn track(id: u64, frames: &[i64]) -> VehicleTrack {
@@ -421,10 +355,7 @@ mod tests {
             vehicle_id: id,
             length_m: 4.5,
             width_m: 1.8,
-            points: frames
-                .iter()
-                .map(|&f| point(f, f as f64, Some(1)))
-                .collect(),
+            points: frames.iter().map(|&f| point(f, f as f64, Some(1))).collect(),
         }
     }
 
@@ -433,11 +364,7 @@ mod tests {
             vehicle_id: 1,
             length_m: 4.5,
             width_m: 1.8,
-            points: lanes
-                .iter()
-                .enumerate()
-                .map(|(i, &l)| point(i as i64, i as f64, l))
-                .collect(),
+            points: lanes.iter().enumerate().map(|(i, &l)| point(i as i64, i as f64, l)).collect(),
         }
     }
 
@@ -459,11 +386,7 @@ mod tests {
         let rec = Recording {
             name: "t".into(),
             sample_period_s: 0.1,
-            tracks: vec![
-                track(1, &[1, 2, 3, 4, 5]),
-                track(2, &[3, 4, 5, 6]),
-                track(3, &[0, 4, 5]),
-            ],
+            tracks: vec![track(1, &[1, 2, 3, 4, 5]), track(2, &[3, 4, 5, 6]), track(3, &[0, 4, 5])],
         };
         assert_eq!(rec.common_frames(&[1, 2, 3]), vec![4, 5]);
         assert_eq!(rec.common_frames(&[1, 2]), vec![3, 4, 5]);
@@ -480,48 +403,28 @@ mod tests {
         rec.tracks.push(track(1, &[1, 2, 3]));
         assert!(rec.validate().is_ok());
         rec.tracks.push(track(1, &[1]));
-        assert!(matches!(
-            rec.validate(),
-            Err(TrackError::DuplicateVehicle { vehicle_id: 1 })
-        ));
+        assert!(matches!(rec.validate(), Err(TrackError::DuplicateVehicle { vehicle_id: 1 })));
         rec.tracks[1] = track(2, &[1, 3, 3]);
-        assert!(matches!(
-            rec.validate(),
-            Err(TrackError::NonIncreasingFrame { frame: 3, .. })
-        ));
+        assert!(matches!(rec.validate(), Err(TrackError::NonIncreasingFrame { frame: 3, .. })));
         rec.tracks[1] = track(2, &[1]);
         rec.tracks[1].points[0].d_m = f64::NAN;
-        assert!(matches!(
-            rec.validate(),
-            Err(TrackError::InvalidValue { field: "d_m", .. })
-        ));
+        assert!(matches!(rec.validate(), Err(TrackError::InvalidValue { field: "d_m", .. })));
         rec.tracks[1].points[0].d_m = 1.0;
         rec.tracks[1].length_m = 0.0;
         assert!(rec.validate().is_err());
         rec.tracks[1].length_m = 4.0;
         rec.sample_period_s = 0.0;
-        assert!(matches!(
-            rec.validate(),
-            Err(TrackError::InvalidSamplePeriod(_))
-        ));
+        assert!(matches!(rec.validate(), Err(TrackError::InvalidSamplePeriod(_))));
     }
 
     #[test]
     fn lane_changes_follow_the_debounce_rule() {
         let l = |n: usize, lane: u8| vec![Some(lane); n];
         // 1 (10) -> 2 (3, jitter) -> 1 (10) -> 2 (10) -> 6 (10) -> 5 (10)
-        let seq: Vec<Option<u8>> =
-            [l(10, 1), l(3, 2), l(10, 1), l(10, 2), l(10, 6), l(10, 5)].concat();
+        let seq: Vec<Option<u8>> = [l(10, 1), l(3, 2), l(10, 1), l(10, 2), l(10, 6), l(10, 5)].concat();
         let t = lanes_track(&seq);
         let debounced = t.lane_changes(DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES);
-        assert_eq!(
-            debounced,
-            vec![LaneChange {
-                frame: 23,
-                from_lane: 1,
-                to_lane: 2
-            }]
-        );
+        assert_eq!(debounced, vec![LaneChange { frame: 23, from_lane: 1, to_lane: 2 }]);
         let raw = t.lane_changes(1, MAINLINE_LANES);
         assert_eq!(raw.len(), 3, "raw counts the jitter both ways: {raw:?}");
         // Unknown-lane runs are dropped, not counted as a lane.
