@@ -33,6 +33,45 @@ enum Command {
     Export(ExportArgs),
     /// Check that candle's second derivatives are exact in this process.
     Selftest,
+    /// Regenerate docs/results/lotka-volterra.md (Algorithm 1, violins, gamma study).
+    LvReport(LvReportArgs),
+}
+
+#[derive(Args)]
+struct LvReportArgs {
+    /// The shipped deterministic model.
+    #[arg(long, default_value = "models/lotka-volterra")]
+    model: PathBuf,
+    /// A model trained on the stochastic variant (optional).
+    #[arg(long)]
+    stochastic_model: Option<PathBuf>,
+    /// Gamma-study runs as GAMMA=DIR, DIR holding eval.jsonl (repeatable).
+    #[arg(long = "gamma-run", value_parser = parse_gamma_run)]
+    gamma_runs: Vec<(f64, PathBuf)>,
+    /// Drawn systems m.
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    systems: u64,
+    /// Rollouts per system n.
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    rollouts: u64,
+    /// Predicted steps T.
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    horizon: u64,
+    /// Seed of the evaluation.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Output markdown file (figures go to a sibling lotka-volterra/ directory).
+    #[arg(long, default_value = "docs/results/lotka-volterra.md")]
+    out: PathBuf,
+}
+
+fn parse_gamma_run(s: &str) -> Result<(f64, PathBuf), String> {
+    let (g, dir) = s.split_once('=').ok_or_else(|| format!("expected GAMMA=DIR, got '{s}'"))?;
+    let gamma: f64 = g.parse().map_err(|_| format!("'{g}' is not a number"))?;
+    if !(gamma >= 0.0 && gamma.is_finite()) {
+        return Err(format!("gamma must be non-negative, got {gamma}"));
+    }
+    Ok((gamma, PathBuf::from(dir)))
 }
 
 #[derive(Args)]
@@ -269,6 +308,26 @@ fn export_cmd(args: ExportArgs) -> Result<()> {
     Ok(())
 }
 
+fn lv_report(args: LvReportArgs) -> Result<()> {
+    use gantrack::eval::lotka_volterra::{DistributionEvalSettings, ReportInputs, write_report};
+    let inputs = ReportInputs {
+        model_dir: args.model,
+        stochastic_model_dir: args.stochastic_model,
+        gamma_runs: args.gamma_runs.into_iter().map(|(g, d)| (format!("{}", d.display()), g, d)).collect(),
+        eval: DistributionEvalSettings {
+            systems: args.systems as usize,
+            rollouts: args.rollouts as usize,
+            horizon: args.horizon as usize,
+            seed: args.seed,
+            ..DistributionEvalSettings::default()
+        },
+        out: args.out,
+    };
+    write_report(&inputs)?;
+    println!("wrote {}", inputs.out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -282,6 +341,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
+        Command::LvReport(args) => lv_report(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

@@ -158,6 +158,70 @@ pub fn consensus_terms(
     })
 }
 
+/// [`consensus_terms`] computed with two fewer first-order network passes.
+///
+/// The straightforward version backpropagates `L_D` into the generator and
+/// `L_G` into the discriminator's LSTM only to throw those gradients away.
+/// Here `L_D` sees the fake actions and `L_G` sees the encoding and D's head
+/// through detached leaf copies, so one backward of `L_D + L_G` yields exactly
+/// `v`. The double backward then stops at those leaves; the missing chain-rule
+/// terms `Jᵀq` through the generator and the discriminator's LSTM are added
+/// by one more first-order backward of `Σ fake·q_fake + Σ enc·q_enc`.
+pub fn consensus_terms_split(
+    generator: &ParamSet,
+    discriminator: &ParamSet,
+    batch: &GanBatch,
+    hidden: usize,
+) -> candle_core::Result<ConsensusTerms> {
+    const LSTM_TENSORS: usize = 4;
+    let fake = gan::generator(&generator.tensors(), &batch.gen_inputs, hidden)?;
+    let disc_params = discriminator.tensors();
+    let enc = gan::discriminator_encode(&disc_params, &batch.disc_inputs, hidden)?;
+    let b = batch.real_actions.dim(0)?;
+    let fake_leaf = Var::from_tensor(&fake.detach())?;
+    let enc_leaf = Var::from_tensor(&enc.detach())?;
+    let head_copies = disc_params[LSTM_TENSORS..]
+        .iter()
+        .map(|t| Var::from_tensor(&t.detach()))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let logits_d = gan::discriminator_head(
+        &disc_params,
+        &Tensor::cat(&[&enc, &enc], 0)?,
+        &Tensor::cat(&[&batch.real_actions, fake_leaf.as_tensor()], 0)?,
+    )?;
+    let copied_params: Vec<Tensor> =
+        disc_params[..LSTM_TENSORS].iter().cloned().chain(head_copies.iter().map(|v| v.as_tensor().clone())).collect();
+    let logits_g = gan::discriminator_head(&copied_params, enc_leaf.as_tensor(), &fake)?;
+    let (loss_d, loss_g) = losses(&logits_d.narrow(0, 0, b)?, &logits_d.narrow(0, b, b)?, &logits_g)?;
+    let store = (&loss_d + &loss_g)?.backward()?;
+    let v_disc = grads_of(&store, &discriminator.vars)?;
+    let v_gen = grads_of(&store, &generator.vars)?;
+    let reg = ((sum_sq(&v_disc)? + sum_sq(&v_gen)?)? * 0.5)?;
+    let store2 = reg.backward()?;
+    let mut h_disc = detach_all(&grads_of(&store2, &discriminator.vars)?);
+    let mut h_gen = detach_all(&grads_of(&store2, &generator.vars)?);
+    let q_fake = grads_of(&store2, std::slice::from_ref(&fake_leaf))?.remove(0).detach();
+    let q_enc = grads_of(&store2, std::slice::from_ref(&enc_leaf))?.remove(0).detach();
+    for (h, q) in h_disc[LSTM_TENSORS..].iter_mut().zip(grads_of(&store2, &head_copies)?) {
+        *h = (&*h + q.detach())?;
+    }
+    let chain = ((&fake * &q_fake)?.sum_all()? + (&enc * &q_enc)?.sum_all()?)?;
+    let store3 = chain.backward()?;
+    for (h, extra) in h_gen.iter_mut().zip(grads_of(&store3, &generator.vars)?) {
+        *h = (&*h + extra.detach())?;
+    }
+    for (h, extra) in h_disc.iter_mut().zip(grads_of(&store3, &discriminator.vars)?) {
+        *h = (&*h + extra.detach())?;
+    }
+    Ok(ConsensusTerms {
+        losses: (scalar(&loss_d)?, scalar(&loss_g)?),
+        h_disc,
+        h_gen,
+        v_disc: detach_all(&v_disc),
+        v_gen: detach_all(&v_gen),
+    })
+}
+
 /// Update directions for both players: `v` when `gamma == 0`, `v + γ∇R` otherwise.
 pub fn directions(
     generator: &ParamSet,
@@ -169,7 +233,7 @@ pub fn directions(
     if gamma == 0.0 {
         return simultaneous_gradients(generator, discriminator, batch, hidden);
     }
-    let t = consensus_terms(generator, discriminator, batch, hidden)?;
+    let t = consensus_terms_split(generator, discriminator, batch, hidden)?;
     let combine = |v: &[Tensor], h: &[Tensor]| -> candle_core::Result<Vec<Tensor>> {
         v.iter().zip(h).map(|(v, h)| v + (h * gamma)?).collect()
     };
@@ -242,6 +306,7 @@ pub(crate) mod tests {
         let (config, generator, discriminator, batch) = tiny_problem(DType::F64, seed);
         let h = config.lstm_hidden;
         let terms = consensus_terms(&generator, &discriminator, &batch, h).unwrap();
+        let split = consensus_terms_split(&generator, &discriminator, &batch, h).unwrap();
         let mut rng = StdRng::seed_from_u64(seed + 100);
         let mut random_like = |ts: &[Tensor]| -> Vec<Tensor> {
             ts.iter()
@@ -258,8 +323,10 @@ pub(crate) mod tests {
         let plus = reg_value(&shifted(&generator, &u_gen, eps), &shifted(&discriminator, &u_disc, eps), &batch, h);
         let minus = reg_value(&shifted(&generator, &u_gen, -eps), &shifted(&discriminator, &u_disc, -eps), &batch, h);
         let fd = (plus - minus) / (2.0 * eps);
+        // Both the straightforward and the split computation (which training uses).
         let analytic = dot(&terms.h_gen, &u_gen) + dot(&terms.h_disc, &u_disc);
-        ((fd - analytic) / analytic).abs()
+        let analytic_split = dot(&split.h_gen, &u_gen) + dot(&split.h_disc, &u_disc);
+        ((fd - analytic) / analytic).abs().max(((fd - analytic_split) / analytic_split).abs())
     }
 
     #[test]
@@ -267,6 +334,27 @@ pub(crate) mod tests {
         for seed in [1, 2, 3] {
             let err = consensus_gradient_relative_error(seed);
             assert!(err <= 1e-6, "seed {seed}: relative error {err:e}");
+        }
+    }
+
+    #[test]
+    fn split_consensus_equals_the_straightforward_one() {
+        for seed in [5, 6] {
+            let (config, generator, discriminator, batch) = tiny_problem(DType::F64, seed);
+            let a = consensus_terms(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
+            let b = consensus_terms_split(&generator, &discriminator, &batch, config.lstm_hidden).unwrap();
+            let pairs = a
+                .h_gen
+                .iter()
+                .chain(&a.h_disc)
+                .chain(&a.v_gen)
+                .chain(&a.v_disc)
+                .zip(b.h_gen.iter().chain(&b.h_disc).chain(&b.v_gen).chain(&b.v_disc));
+            for (x, y) in pairs {
+                let diff = (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+                let scale = x.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap().max(1e-12);
+                assert!(diff <= 1e-10 * scale, "seed {seed}: differ by {diff} (scale {scale})");
+            }
         }
     }
 
