@@ -133,6 +133,10 @@ struct TrainArgs {
     /// Write a checkpoint every N iterations.
     #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
     checkpoint_every: u64,
+    /// Start from this model directory's weights and normalisation (fine-tuning)
+    /// instead of a fresh initialisation. Its configuration must match.
+    #[arg(long, conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// After training, export the model directory here.
     #[arg(long)]
     export: Option<PathBuf>,
@@ -268,6 +272,20 @@ fn train(args: TrainArgs) -> Result<()> {
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)
             .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    } else if let Some(dir) = &args.init_from {
+        let model = gantrack::model::load_model(dir, Some(&system.kind))
+            .with_context(|| format!("cannot load the model to fine-tune from {}", dir.display()))?;
+        if model.card.config != config {
+            bail!("the model in {} has another configuration than the one requested", dir.display());
+        }
+        Trainer::from_pretrained(
+            config,
+            settings,
+            system,
+            model.card.normaliser.clone(),
+            &model.generator,
+            &model.discriminator,
+        )?
     } else {
         Trainer::new(config, settings, system, &data.train)?
     };

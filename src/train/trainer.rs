@@ -316,6 +316,46 @@ impl Trainer {
         Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
     }
 
+    /// A fine-tuning run: starts from trained weights and keeps their
+    /// normalisation (so the networks see the inputs they were trained on);
+    /// the optimiser state starts fresh. `generator` and `discriminator` must
+    /// follow `config`'s parameter specification.
+    pub fn from_pretrained(
+        config: ModelConfig,
+        settings: TrainSettings,
+        system: SystemSpec,
+        normaliser: Normaliser,
+        generator: &ParamSet,
+        discriminator: &ParamSet,
+    ) -> Result<Self, TrainError> {
+        config.validate().map_err(|e| TrainError::InvalidSettings(e.to_string()))?;
+        settings.validate()?;
+        normaliser.validate(config.state_dim, config.action_dim).map_err(TrainError::InvalidData)?;
+        if settings.gamma > 0.0 {
+            selftest::check_double_backprop()?;
+        }
+        let copy = |set: &ParamSet, network: Network| -> Result<ParamSet, TrainError> {
+            let specs = param_specs(&config, network);
+            if specs != set.specs {
+                return Err(TrainError::InvalidData(format!(
+                    "pretrained {} parameters do not match the model configuration",
+                    network.prefix()
+                )));
+            }
+            // Fresh variables: training must not write into the caller's tensors.
+            let values = set.to_f32_vecs()?;
+            let ts = values
+                .into_iter()
+                .zip(&specs)
+                .map(|(v, s)| Tensor::from_vec(v, s.shape.as_slice(), &Device::Cpu))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(ParamSet::from_tensors(specs, &ts)?)
+        };
+        let generator = copy(generator, Network::Generator)?;
+        let discriminator = copy(discriminator, Network::Discriminator)?;
+        Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
+    }
+
     fn assemble(
         config: ModelConfig,
         settings: TrainSettings,
@@ -804,6 +844,35 @@ mod tests {
             let log = std::fs::read_to_string(part_dir.join(EVAL_LOG_FILE)).unwrap();
             assert_eq!(log.lines().count(), full.history().len());
         }
+    }
+
+    #[test]
+    fn fine_tuning_starts_from_the_given_weights_and_normalisation() {
+        let (train, held, system) = data();
+        let dir = temp_run("pre");
+        let mut t = Trainer::new(tiny_config(), settings(10, 0.0), system.clone(), &train).unwrap();
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let mut odd = t.normaliser().clone();
+        odd.state_mean[0] += 0.5;
+        let mut f = Trainer::from_pretrained(
+            tiny_config(),
+            settings(3, 0.0),
+            system.clone(),
+            odd.clone(),
+            t.generator(),
+            t.discriminator(),
+        )
+        .unwrap();
+        assert_eq!(f.gen_values, t.gen_values);
+        assert_eq!(f.normaliser(), &odd);
+        f.step(&train).unwrap();
+        // The source trainer's weights are untouched by fine-tuning.
+        assert_ne!(f.gen_values, t.gen_values);
+        assert_eq!(t.generator.to_f32_vecs().unwrap(), t.gen_values);
+        let other = ModelConfig { lstm_hidden: 8, ..tiny_config() };
+        assert!(
+            Trainer::from_pretrained(other, settings(3, 0.0), system, odd, t.generator(), t.discriminator()).is_err()
+        );
     }
 
     #[test]
