@@ -93,6 +93,18 @@ pub fn exp_f32(x: f32) -> f32 {
     e * scale
 }
 
+/// One LSTM unit's activations: `(i, f, g, o, c, tanh(c))` from the four gate
+/// pre-activations and the previous cell state.
+#[inline(always)]
+fn unit<T: Real>(a_i: T, a_f: T, a_g: T, a_o: T, c_prev: T) -> (T, T, T, T, T, T) {
+    let i = a_i.sigmoid();
+    let f = a_f.sigmoid();
+    let g = a_g.tanh_fast();
+    let o = a_o.sigmoid();
+    let c = f * c_prev + i * g;
+    (i, f, g, o, c, c.tanh_fast())
+}
+
 /// Forward cell on `rows` packed rows: `p` is `[rows, 5H]`, `y` is `[rows, 2H]`.
 #[inline(always)]
 fn cell_forward_body<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
@@ -105,13 +117,9 @@ fn cell_forward_body<T: Real>(p: &[T], y: &mut [T], hidden: usize) {
         let (y_h, y_c) = yr.split_at_mut(h);
         let (c_prev, y_c) = (&c_prev[..h], &mut y_c[..h]);
         for j in 0..h {
-            let i = a_i[j].sigmoid();
-            let f = a_f[j].sigmoid();
-            let g = a_g[j].tanh_fast();
-            let o = a_o[j].sigmoid();
-            let c = f * c_prev[j] + i * g;
+            let (_, _, _, o, c, tau) = unit(a_i[j], a_f[j], a_g[j], a_o[j], c_prev[j]);
             y_c[j] = c;
-            y_h[j] = o * c.tanh_fast();
+            y_h[j] = o * tau;
         }
     }
 }
@@ -128,13 +136,9 @@ fn cell_forward_in_place_body<T: Real>(gates: &[T], c: &mut [T], h: &mut [T], hi
         let (a_g, a_o) = rest.split_at(n);
         let (a_o, cr, hr) = (&a_o[..n], &mut cr[..n], &mut hr[..n]);
         for j in 0..n {
-            let i = a_i[j].sigmoid();
-            let f = a_f[j].sigmoid();
-            let g = a_g[j].tanh_fast();
-            let o = a_o[j].sigmoid();
-            let cj = f * cr[j] + i * g;
-            cr[j] = cj;
-            hr[j] = o * cj.tanh_fast();
+            let (_, _, _, o, c, tau) = unit(a_i[j], a_f[j], a_g[j], a_o[j], cr[j]);
+            cr[j] = c;
+            hr[j] = o * tau;
         }
     }
 }
@@ -158,12 +162,7 @@ fn cell_backward_body<T: Real>(p: &[T], gy: &[T], gp: &mut [T], hidden: usize) {
         let (g_ao, g_cp) = rest.split_at_mut(h);
         let g_cp = &mut g_cp[..h];
         for j in 0..h {
-            let i = a_i[j].sigmoid();
-            let f = a_f[j].sigmoid();
-            let g = a_g[j].tanh_fast();
-            let o = a_o[j].sigmoid();
-            let c = f * c_prev[j] + i * g;
-            let tau = c.tanh_fast();
+            let (i, f, g, o, _, tau) = unit(a_i[j], a_f[j], a_g[j], a_o[j], c_prev[j]);
             let dc = gc[j] + gh[j] * o * (one - tau * tau);
             g_ai[j] = dc * g * i * (one - i);
             g_af[j] = dc * c_prev[j] * f * (one - f);
@@ -201,13 +200,8 @@ fn cell_backward_vjp_body<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hi
         let (d_gh, d_gc) = rest.split_at_mut(h);
         let d_gc = &mut d_gc[..h];
         for j in 0..h {
-            let i = a_i[j].sigmoid();
-            let f = a_f[j].sigmoid();
-            let g = a_g[j].tanh_fast();
-            let o = a_o[j].sigmoid();
             let cp = c_prev[j];
-            let c = f * cp + i * g;
-            let tau = c.tanh_fast();
+            let (i, f, g, o, _, tau) = unit(a_i[j], a_f[j], a_g[j], a_o[j], cp);
             let di = i * (one - i);
             let df = f * (one - f);
             let dg = one - g * g;
