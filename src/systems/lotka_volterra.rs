@@ -328,6 +328,7 @@ mod tests {
             }
             worst = worst.max(((p.invariant(s) - v0) / v0).abs());
         }
+        println!("largest relative drift of V over 1000 RK4 steps (20 systems): {worst:.2e}");
         assert!(worst < 1e-6, "relative drift of V: {worst:e}");
     }
 
@@ -346,6 +347,7 @@ mod tests {
         }
         // RK4 is not exactly time-reversible; its local error O(h^5) leaves ~2e-8 here.
         let err = ((s[0] - start[0]).abs() / start[0]).max((s[1] - start[1]).abs() / start[1]);
+        println!("backward-then-forward relative error after 200 + 200 RK4 steps: {err:.2e}");
         assert!(err < 1e-6, "relative error {err:e} at {s:?}");
     }
 

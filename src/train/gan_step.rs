@@ -333,6 +333,7 @@ pub(crate) mod tests {
     fn consensus_gradient_matches_f64_finite_differences() {
         for seed in [1, 2, 3] {
             let err = consensus_gradient_relative_error(seed);
+            println!("seed {seed}: relative error of the double-backprop gradient of R vs f64 FD: {err:.2e}");
             assert!(err <= 1e-6, "seed {seed}: relative error {err:e}");
         }
     }
