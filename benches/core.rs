@@ -120,6 +120,14 @@ fn cases_for(size: &Size) -> Vec<Case> {
     cases
 }
 
+/// CPU time of the calling thread in milliseconds.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the valid pointer given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
 fn quantile(sorted: &[f64], p: f64) -> f64 {
     let pos = p * (sorted.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
@@ -144,24 +152,28 @@ fn main() {
         cases.retain(|(name, _)| name.contains(filter.as_str()));
     }
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
+    let mut cpu: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
     for round in 0..warmup + reps {
         for (i, (_, run)) in cases.iter_mut().enumerate() {
-            let t0 = Instant::now();
+            let (t0, c0) = (Instant::now(), thread_cpu_ms());
             run();
             if round >= warmup {
                 times[i].push(t0.elapsed().as_secs_f64() * 1e3);
+                cpu[i].push(thread_cpu_ms() - c0);
             }
         }
     }
-    println!("{:<32} {:>10} {:>10} {:>10} {:>10}", "case", "median ms", "p25", "p75", "min");
+    println!("{:<32} {:>10} {:>10} {:>10} {:>10} {:>10}", "case", "median ms", "p25", "p75", "min", "cpu med");
     let mut out = serde_json::Map::new();
-    for ((name, _), t) in cases.iter().zip(&mut times) {
+    for (((name, _), t), c) in cases.iter().zip(&mut times).zip(&mut cpu) {
         t.sort_by(f64::total_cmp);
+        c.sort_by(f64::total_cmp);
         let (med, p25, p75, min) = (quantile(t, 0.5), quantile(t, 0.25), quantile(t, 0.75), t[0]);
-        println!("{name:<32} {med:>10.2} {p25:>10.2} {p75:>10.2} {min:>10.2}");
+        let cpu_med = quantile(c, 0.5);
+        println!("{name:<32} {med:>10.2} {p25:>10.2} {p75:>10.2} {min:>10.2} {cpu_med:>10.2}");
         out.insert(
             name.clone(),
-            serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "reps": t.len()}),
+            serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "cpu_median_ms": cpu_med, "reps": t.len()}),
         );
     }
     if let Some(path) = json {

@@ -9,7 +9,7 @@
 
 use candle_core::{D, Tensor};
 
-use super::cell_op::lstm_cell;
+use super::lstm_op::lstm_sequence;
 
 /// Parameters of the four LSTM tensors at the front of a network's slice.
 const LSTM_TENSORS: usize = 4;
@@ -18,26 +18,15 @@ const LSTM_TENSORS: usize = 4;
 /// the last hidden output `[B, H]`. `params` starts with
 /// `weight_ih [4H, in], weight_hh [4H, H], bias_ih [4H], bias_hh [4H]`.
 pub fn lstm_last_output(params: &[Tensor], inputs: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
+    lstm_sequence(inputs, &combined_lstm_weight(params)?, hidden)
+}
+
+/// `[W_ihᵀ; b_ih + b_hh; W_hhᵀ]` (`[in + 1 + H, 4H]`): input rows, the bias row
+/// (matched by the inputs' ones column), then the recurrent rows.
+pub fn combined_lstm_weight(params: &[Tensor]) -> candle_core::Result<Tensor> {
     let (w_ih, w_hh, b_ih, b_hh) = (&params[0], &params[1], &params[2], &params[3]);
-    let (steps, batch, width) = inputs.dims3()?;
     let bias = (b_ih + b_hh)?.unsqueeze(1)?;
-    // [in + 1 + H, 4H]: input rows, the bias row, then the recurrent rows.
-    let w = Tensor::cat(&[w_ih, &bias, w_hh], 1)?.t()?.contiguous()?;
-    let w_input = w.narrow(0, 0, width)?;
-    let mut h: Option<Tensor> = None;
-    let mut c = Tensor::zeros((batch, hidden), inputs.dtype(), inputs.device())?;
-    for t in 0..steps {
-        let x = inputs.get(t)?;
-        let gates = match &h {
-            // The initial hidden state is zero: skip its matmul.
-            None => x.matmul(&w_input)?,
-            Some(h) => Tensor::cat(&[&x, h], 1)?.matmul(&w)?,
-        };
-        let y = lstm_cell(&Tensor::cat(&[&gates, &c], 1)?, hidden)?;
-        h = Some(y.narrow(1, 0, hidden)?);
-        c = y.narrow(1, hidden, hidden)?;
-    }
-    h.ok_or_else(|| candle_core::Error::Msg("LSTM over an empty window".into()))
+    Tensor::cat(&[w_ih, &bias, w_hh], 1)?.t()?.contiguous()
 }
 
 /// Fully connected stack: `(weight, bias)` pairs, ReLU after all but the last.

@@ -11,4 +11,5 @@ pub mod cell_op;
 pub mod gan;
 pub mod inference;
 pub mod kernels;
+pub mod lstm_op;
 pub mod params;

@@ -1,0 +1,389 @@
+//! The whole LSTM recurrence as one candle op, with a hand-written
+//! backpropagation through time.
+//!
+//! Unrolled in candle, a 10-step LSTM is about 60 graph nodes forward and as
+//! many in backward, each with its allocations and gradient bookkeeping; that
+//! overhead, not arithmetic, dominated a training step. Here the forward is one
+//! op (`gemm` + the fused cell kernel per step) and its backward is one op
+//! (recomputed forward, then BPTT). The backward's own backward, needed only by
+//! consensus optimisation, rebuilds the unrolled graph and differentiates it
+//! with candle's autograd, so second derivatives stay exact without a second
+//! hand derivation.
+//!
+//! Layout: inputs `X [T, B, F + 1]` are data (last column ones, never tracked:
+//! the op gives no gradient to them), the combined weight is
+//! `W [F + 1 + H, 4H]` = `[W_ihᵀ; bias; W_hhᵀ]` and the output is `h_T [B, H]`.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, Var};
+
+use super::cell_op::lstm_cell;
+use super::kernels::{Real, cell_backward, cell_forward};
+
+/// `c (m×n, row-major) (+)= a·b` with explicit strides (`rs` row stride, `cs`
+/// column stride) for `a` (m×k) and `b` (k×n).
+#[allow(clippy::too_many_arguments)]
+fn gemm_strided<T: Real>(
+    (m, k, n): (usize, usize, usize),
+    a: &[T],
+    (a_rs, a_cs): (usize, usize),
+    b: &[T],
+    (b_rs, b_cs): (usize, usize),
+    c: &mut [T],
+    accumulate: bool,
+) -> candle_core::Result<()> {
+    let reach = |rows: usize, cols: usize, rs: usize, cs: usize| {
+        if rows == 0 || cols == 0 { 0 } else { (rows - 1) * rs + (cols - 1) * cs + 1 }
+    };
+    if reach(m, k, a_rs, a_cs) > a.len() || reach(k, n, b_rs, b_cs) > b.len() || c.len() != m * n {
+        return Err(candle_core::Error::Msg("lstm_sequence: matrix buffer too small".into()));
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(T::ZERO);
+        }
+        return Ok(());
+    }
+    // SAFETY: the reach checks above keep every strided access inside the
+    // three slices; `c` is exclusively borrowed and does not alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    Ok(())
+}
+
+/// Dimensions of one application.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    steps: usize,
+    batch: usize,
+    /// Input width including the ones column.
+    input: usize,
+    hidden: usize,
+}
+
+impl Dims {
+    fn of(x: &Layout, w: &Layout, hidden: usize) -> candle_core::Result<Self> {
+        let (steps, batch, input) = x.shape().dims3()?;
+        let (rows, cols) = w.shape().dims2()?;
+        if rows != input + hidden || cols != 4 * hidden || steps == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "lstm_sequence: weight {rows}x{cols} does not fit inputs of width {input} and {hidden} units over {steps} steps"
+            )));
+        }
+        Ok(Self { steps, batch, input, hidden })
+    }
+}
+
+fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    let (a, b) = l.contiguous_offsets().ok_or(candle_core::Error::RequiresContiguous { op: "lstm_sequence" })?;
+    Ok(&data[a..b])
+}
+
+/// Forward recurrence. With `record`, also returns every step's packed cell
+/// input `P_t = [a_t | c_{t-1}]` (`[T, B, 5H]`) and matmul input
+/// `Z_t = [x_t | h_{t-1}]` (`[T, B, K]`) for the backward.
+fn forward<T: Real>(x: &[T], w: &[T], d: Dims, record: bool) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
+    let (b, f, h) = (d.batch, d.input, d.hidden);
+    let k = f + h;
+    let mut z_all = if record { vec![T::ZERO; d.steps * b * k] } else { Vec::new() };
+    let mut p_all = if record { vec![T::ZERO; d.steps * b * 5 * h] } else { Vec::new() };
+    let mut z = vec![T::ZERO; b * k];
+    let mut p = vec![T::ZERO; b * 5 * h];
+    let mut gates = vec![T::ZERO; b * 4 * h];
+    let mut y = vec![T::ZERO; b * 2 * h];
+    for t in 0..d.steps {
+        let xt = &x[t * b * f..(t + 1) * b * f];
+        for r in 0..b {
+            z[r * k..r * k + f].copy_from_slice(&xt[r * f..(r + 1) * f]);
+            if t == 0 {
+                z[r * k + f..(r + 1) * k].fill(T::ZERO);
+            } else {
+                z[r * k + f..(r + 1) * k].copy_from_slice(&y[r * 2 * h..r * 2 * h + h]);
+            }
+        }
+        // The initial hidden state is zero: only the input rows contribute.
+        let kk = if t == 0 { f } else { k };
+        gemm_strided((b, kk, 4 * h), &z, (k, 1), w, (4 * h, 1), &mut gates, false)?;
+        for r in 0..b {
+            p[r * 5 * h..r * 5 * h + 4 * h].copy_from_slice(&gates[r * 4 * h..(r + 1) * 4 * h]);
+            if t == 0 {
+                p[r * 5 * h + 4 * h..(r + 1) * 5 * h].fill(T::ZERO);
+            } else {
+                p[r * 5 * h + 4 * h..(r + 1) * 5 * h].copy_from_slice(&y[r * 2 * h + h..(r + 1) * 2 * h]);
+            }
+        }
+        cell_forward(&p, &mut y, h);
+        if record {
+            z_all[t * b * k..(t + 1) * b * k].copy_from_slice(&z);
+            p_all[t * b * 5 * h..(t + 1) * b * 5 * h].copy_from_slice(&p);
+        }
+    }
+    let mut out = vec![T::ZERO; b * h];
+    for r in 0..b {
+        out[r * h..(r + 1) * h].copy_from_slice(&y[r * 2 * h..r * 2 * h + h]);
+    }
+    Ok((out, p_all, z_all))
+}
+
+/// Gradient of `⟨ḡ, h_T⟩` with respect to `W` by backpropagation through time.
+fn backward<T: Real>(x: &[T], w: &[T], g: &[T], d: Dims) -> candle_core::Result<Vec<T>> {
+    let (b, f, h) = (d.batch, d.input, d.hidden);
+    let k = f + h;
+    let (_, p_all, z_all) = forward(x, w, d, true)?;
+    let mut dw = vec![T::ZERO; k * 4 * h];
+    let mut gy = vec![T::ZERO; b * 2 * h];
+    let mut gp = vec![T::ZERO; b * 5 * h];
+    let mut da = vec![T::ZERO; b * 4 * h];
+    let mut dh = g.to_vec();
+    let mut dc = vec![T::ZERO; b * h];
+    let w_rec = &w[f * 4 * h..];
+    for t in (0..d.steps).rev() {
+        for r in 0..b {
+            gy[r * 2 * h..r * 2 * h + h].copy_from_slice(&dh[r * h..(r + 1) * h]);
+            gy[r * 2 * h + h..(r + 1) * 2 * h].copy_from_slice(&dc[r * h..(r + 1) * h]);
+        }
+        cell_backward(&p_all[t * b * 5 * h..(t + 1) * b * 5 * h], &gy, &mut gp, h);
+        for r in 0..b {
+            da[r * 4 * h..(r + 1) * 4 * h].copy_from_slice(&gp[r * 5 * h..r * 5 * h + 4 * h]);
+            dc[r * h..(r + 1) * h].copy_from_slice(&gp[r * 5 * h + 4 * h..(r + 1) * 5 * h]);
+        }
+        // dW += Z_tᵀ δa_t; Z_t is [B, K] row-major, so Z_tᵀ has strides (1, K).
+        let z = &z_all[t * b * k..(t + 1) * b * k];
+        gemm_strided((k, b, 4 * h), z, (1, k), &da, (4 * h, 1), &mut dw, true)?;
+        if t > 0 {
+            // δh_{t-1} = δa_t W_hhᵀ, W_hh the last H rows of W (so Wᵀ strides (1, 4H)).
+            gemm_strided((b, 4 * h, h), &da, (4 * h, 1), w_rec, (1, 4 * h), &mut dh, false)?;
+        }
+    }
+    Ok(dw)
+}
+
+/// `(X, W) -> h_T`.
+#[derive(Debug, Clone, Copy)]
+struct LstmSequence {
+    hidden: usize,
+}
+
+/// `(X, W, ḡ) -> ∂⟨ḡ, h_T⟩/∂W`.
+#[derive(Debug, Clone, Copy)]
+struct LstmSequenceBackward {
+    hidden: usize,
+}
+
+macro_rules! for_float {
+    ($s:expr, $body:ident, $($args:expr),*) => {
+        match $s {
+            CpuStorage::F32(_) => $body::<f32>($($args),*).map(|(v, shape)| (CpuStorage::F32(v), shape)),
+            CpuStorage::F64(_) => $body::<f64>($($args),*).map(|(v, shape)| (CpuStorage::F64(v), shape)),
+            _ => Err(candle_core::Error::Msg("lstm_sequence supports f32 and f64".into())),
+        }
+    };
+}
+
+fn run_forward<T: Real + candle_core::WithDType>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    hidden: usize,
+) -> candle_core::Result<(Vec<T>, Shape)> {
+    let d = Dims::of(l1, l2, hidden)?;
+    let (out, _, _) = forward(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, d, false)?;
+    Ok((out, Shape::from((d.batch, hidden))))
+}
+
+fn run_backward<T: Real + candle_core::WithDType>(
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    (s3, l3): (&CpuStorage, &Layout),
+    hidden: usize,
+) -> candle_core::Result<(Vec<T>, Shape)> {
+    let d = Dims::of(l1, l2, hidden)?;
+    if l3.shape().dims2()? != (d.batch, hidden) {
+        return Err(candle_core::Error::Msg("lstm_sequence backward: gradient shape mismatch".into()));
+    }
+    let dw = backward(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?, d)?;
+    Ok((dw, Shape::from((d.input + hidden, 4 * hidden))))
+}
+
+impl CustomOp2 for LstmSequence {
+    fn name(&self) -> &'static str {
+        "lstm_sequence"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        for_float!(s1, run_forward, s1, l1, s2, l2, self.hidden)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        Ok((None, Some(x.apply_op3(w, &grad, LstmSequenceBackward { hidden: self.hidden })?)))
+    }
+}
+
+impl CustomOp3 for LstmSequenceBackward {
+    fn name(&self) -> &'static str {
+        "lstm_sequence_backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        for_float!(s1, run_backward, (s1, l1), (s2, l2), (s3, l3), self.hidden)
+    }
+
+    /// Second order: differentiates `⟨Ŵ, ∂⟨ḡ, h_T⟩/∂W⟩` with respect to `W` and
+    /// `ḡ` by candle's autograd on the unrolled recurrence.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        w_hat: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let w_var = Var::from_tensor(&w.detach())?;
+        let g_var = Var::from_tensor(&g.detach())?;
+        let h_t = unrolled(&x.detach(), w_var.as_tensor(), self.hidden)?;
+        let inner = (h_t * g_var.as_tensor())?.sum_all()?;
+        let dw = inner
+            .backward()?
+            .get(w_var.as_tensor())
+            .cloned()
+            .ok_or_else(|| candle_core::Error::Msg("lstm_sequence: no weight gradient".into()))?;
+        let outer = (dw * w_hat.detach())?.sum_all()?;
+        let grads = outer.backward()?;
+        let gw = grads.get(w_var.as_tensor()).map(|t| t.detach());
+        let gg = grads.get(g_var.as_tensor()).map(|t| t.detach());
+        Ok((None, gw, gg))
+    }
+}
+
+/// The recurrence unrolled into per-step candle ops (reference and second order).
+pub fn unrolled(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
+    let (steps, batch, width) = inputs.dims3()?;
+    let w_input = w.narrow(0, 0, width)?;
+    let mut h: Option<Tensor> = None;
+    let mut c = Tensor::zeros((batch, hidden), inputs.dtype(), inputs.device())?;
+    for t in 0..steps {
+        let x = inputs.get(t)?;
+        let gates = match &h {
+            None => x.matmul(&w_input)?,
+            Some(h) => Tensor::cat(&[&x, h], 1)?.matmul(w)?,
+        };
+        let y = lstm_cell(&Tensor::cat(&[&gates, &c], 1)?, hidden)?;
+        h = Some(y.narrow(1, 0, hidden)?);
+        c = y.narrow(1, hidden, hidden)?;
+    }
+    h.ok_or_else(|| candle_core::Error::Msg("LSTM over an empty window".into()))
+}
+
+/// The last hidden output of the LSTM over `inputs` (`[T, B, F + 1]`, data)
+/// with combined weight `w` (`[F + 1 + H, 4H]`), as one graph node.
+pub fn lstm_sequence(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
+    inputs.contiguous()?.apply_op2(&w.contiguous()?, LstmSequence { hidden })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    fn random(rng: &mut StdRng, shape: &[usize], scale: f64) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-scale..scale)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn inputs(rng: &mut StdRng, t: usize, b: usize, f: usize) -> Tensor {
+        let x = random(rng, &[t, b, f], 1.5);
+        let ones = Tensor::ones((t, b, 1), DType::F64, &Device::Cpu).unwrap();
+        Tensor::cat(&[&x, &ones], 2).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    /// Forward, first and second derivatives of the fused op equal those of the
+    /// unrolled graph (which is itself checked against finite differences).
+    #[test]
+    fn fused_sequence_matches_the_unrolled_graph_to_second_order() {
+        let mut rng = StdRng::seed_from_u64(21);
+        let (t, b, f, h) = (4, 3, 2, 5);
+        let x = inputs(&mut rng, t, b, f);
+        let w0 = random(&mut rng, &[f + 1 + h, 4 * h], 0.6);
+        let cot = random(&mut rng, &[b, h], 1.0);
+        let run = |fused: bool| {
+            let w = Var::from_tensor(&w0).unwrap();
+            let out = if fused { lstm_sequence(&x, w.as_tensor(), h) } else { unrolled(&x, w.as_tensor(), h) }.unwrap();
+            // A loss whose incoming gradient depends on the output (second order matters).
+            let loss = ((&out * &out).unwrap() * &cot).unwrap().sum_all().unwrap();
+            let g = loss.backward().unwrap().get(w.as_tensor()).cloned().unwrap();
+            let reg = (g.sqr().unwrap().sum_all().unwrap() * 0.5).unwrap();
+            let gg = reg.backward().unwrap().get(w.as_tensor()).cloned().unwrap();
+            (out.detach(), g.detach(), gg.detach())
+        };
+        let (o1, g1, gg1) = run(true);
+        let (o2, g2, gg2) = run(false);
+        assert!(max_diff(&o1, &o2) < 1e-12, "forward");
+        assert!(max_diff(&g1, &g2) < 1e-12, "first order");
+        assert!(max_diff(&gg1, &gg2) < 1e-10, "second order");
+    }
+
+    #[test]
+    fn f32_matches_f64() {
+        let mut rng = StdRng::seed_from_u64(22);
+        let (t, b, f, h) = (6, 4, 3, 8);
+        let x = inputs(&mut rng, t, b, f);
+        let w = random(&mut rng, &[f + 1 + h, 4 * h], 0.5);
+        let a = lstm_sequence(&x, &w, h).unwrap();
+        let c = lstm_sequence(&x.to_dtype(DType::F32).unwrap(), &w.to_dtype(DType::F32).unwrap(), h).unwrap();
+        assert!(max_diff(&a, &c.to_dtype(DType::F64).unwrap()) < 1e-5);
+    }
+
+    #[test]
+    fn mismatched_shapes_are_errors() {
+        let mut rng = StdRng::seed_from_u64(23);
+        let x = inputs(&mut rng, 2, 2, 2);
+        let w = random(&mut rng, &[7, 8], 0.5);
+        assert!(lstm_sequence(&x, &w, 3).is_err());
+    }
+}
