@@ -30,25 +30,31 @@ import json, statistics, sys
 tmp, out = sys.argv[1], sys.argv[2]
 cases = ["train_step_plain", "train_step_consensus", "rollout_window", "rollout_carry",
          "rollout_window_b1", "rollout_carry_b1"]
+# Wall-clock medians, and CPU-time medians (process CPU for torch, thread CPU
+# for gantrack; both one thread), which are steadier on a shared machine.
 torch, rust = {}, {}
 for p in (1, 2):
     t = json.load(open(f"{tmp}/torch{p}.json"))
     for run in t["runs"]:
         for c in cases:
-            torch.setdefault((c, run["size"]), []).append(run[c]["median_ms"])
+            torch.setdefault((c, run["size"]), []).append((run[c]["median_ms"], run[c]["cpu_median_ms"]))
     r = json.load(open(f"{tmp}/rust{p}.json"))
     for key, v in r.items():
         c, size = key.split("/")
-        rust.setdefault((c, size), []).append(v["median_ms"])
-print(f"{'case':<24} {'size':<8} {'torch ms':>9} {'gantrack ms':>12} {'ratio':>6}")
+        rust.setdefault((c, size), []).append((v["median_ms"], v["cpu_median_ms"]))
+print(f"{'case':<24} {'size':<8} {'torch wall':>10} {'ours wall':>10} {'ratio':>6} {'torch cpu':>10} {'ours cpu':>9} {'ratio':>6}")
 rows = []
 for size in ("toy", "vehicle"):
     for c in cases:
         if (c, size) not in torch or (c, size) not in rust:
             continue
-        tm, rm = statistics.mean(torch[(c, size)]), statistics.mean(rust[(c, size)])
-        rows.append({"case": c, "size": size, "torch_ms": tm, "gantrack_ms": rm, "ratio": rm / tm})
-        print(f"{c:<24} {size:<8} {tm:>9.2f} {rm:>12.2f} {rm / tm:>6.2f}")
+        tw = statistics.mean(v[0] for v in torch[(c, size)])
+        tc = statistics.mean(v[1] for v in torch[(c, size)])
+        rw = statistics.mean(v[0] for v in rust[(c, size)])
+        rc = statistics.mean(v[1] for v in rust[(c, size)])
+        rows.append({"case": c, "size": size, "torch_wall_ms": tw, "gantrack_wall_ms": rw, "wall_ratio": rw / tw,
+                     "torch_cpu_ms": tc, "gantrack_cpu_ms": rc, "cpu_ratio": rc / tc})
+        print(f"{c:<24} {size:<8} {tw:>10.2f} {rw:>10.2f} {rw / tw:>6.2f} {tc:>10.2f} {rc:>9.2f} {rc / tc:>6.2f}")
 if out:
     json.dump(rows, open(out, "w"), indent=1)
     print("wrote", out)

@@ -228,6 +228,34 @@ fn cell_backward_vjp_body<T: Real>(p: &[T], gy: &[T], w: &[T], out: &mut [T], hi
     }
 }
 
+/// Jacobian-vector product of the cell: for packed rows `p` `[rows, 5H]` and a
+/// tangent `w` `[rows, 5H]` of `p`, writes the tangent `[ḣ | ċ]` `[rows, 2H]`.
+#[inline(always)]
+fn cell_jvp_body<T: Real>(p: &[T], w: &[T], out: &mut [T], hidden: usize) {
+    let h = hidden;
+    let one = T::ONE;
+    for ((pr, wr), outr) in p.chunks_exact(5 * h).zip(w.chunks_exact(5 * h)).zip(out.chunks_exact_mut(2 * h)) {
+        let (a_i, rest) = pr.split_at(h);
+        let (a_f, rest) = rest.split_at(h);
+        let (a_g, rest) = rest.split_at(h);
+        let (a_o, c_prev) = rest.split_at(h);
+        let (w_i, rest) = wr.split_at(h);
+        let (w_f, rest) = rest.split_at(h);
+        let (w_g, rest) = rest.split_at(h);
+        let (w_o, w_c) = rest.split_at(h);
+        let (c_prev, w_c) = (&c_prev[..h], &w_c[..h]);
+        let (d_h, d_c) = outr.split_at_mut(h);
+        let d_c = &mut d_c[..h];
+        for j in 0..h {
+            let cp = c_prev[j];
+            let (i, f, g, o, _, tau) = unit(a_i[j], a_f[j], a_g[j], a_o[j], cp);
+            let dc = w_i[j] * g * i * (one - i) + w_f[j] * cp * f * (one - f) + w_g[j] * i * (one - g * g) + w_c[j] * f;
+            d_c[j] = dc;
+            d_h[j] = w_o[j] * tau * o * (one - o) + o * (one - tau * tau) * dc;
+        }
+    }
+}
+
 /// Which SIMD instruction set the f32 kernels were compiled for at run time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SimdLevel {
@@ -300,6 +328,11 @@ dispatched!(
     /// `gy = [gh | gc]` `[rows, 2H]` of the output, writes the cotangent of `p`
     /// into `gp` `[rows, 5H]`.
     cell_backward => cell_backward_body(p: &[T], gy: &[T], gp: &mut [T], hidden: usize)
+);
+dispatched!(
+    /// Jacobian-vector product: tangent `w` `[rows, 5H]` of `p` to the tangent
+    /// `[ḣ | ċ]` `[rows, 2H]` of the output.
+    cell_jvp => cell_jvp_body(p: &[T], w: &[T], out: &mut [T], hidden: usize)
 );
 dispatched!(
     /// Vector-Jacobian product of [`cell_backward`]: given `p`, `gy` and a
@@ -409,6 +442,28 @@ mod tests {
             analytic += dot(&o[5 * h..], &dgy[r * 2 * h..(r + 1) * 2 * h]);
         }
         assert!((fd - analytic).abs() < 1e-8 * (1.0 + analytic.abs()), "fd {fd} vs {analytic}");
+    }
+
+    #[test]
+    fn jvp_is_the_directional_derivative_of_forward() {
+        let mut rng = StdRng::seed_from_u64(5);
+        let (h, rows) = (4, 3);
+        let p = random(&mut rng, rows * 5 * h, 2.0);
+        let dir = random(&mut rng, rows * 5 * h, 1.0);
+        let mut jvp = vec![0.0; rows * 2 * h];
+        cell_jvp(&p, &dir, &mut jvp, h);
+        let eps = 1e-6;
+        let at = |s: f64| {
+            let q: Vec<f64> = p.iter().zip(&dir).map(|(a, d)| a + s * d).collect();
+            let mut y = vec![0.0; rows * 2 * h];
+            cell_forward(&q, &mut y, h);
+            y
+        };
+        let (plus, minus) = (at(eps), at(-eps));
+        for k in 0..rows * 2 * h {
+            let fd = (plus[k] - minus[k]) / (2.0 * eps);
+            assert!((fd - jvp[k]).abs() < 1e-8, "{k}: fd {fd} vs {}", jvp[k]);
+        }
     }
 
     #[test]

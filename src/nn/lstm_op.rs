@@ -14,10 +14,10 @@
 //! the op gives no gradient to them), the combined weight is
 //! `W [F + 1 + H, 4H]` = `[W_ihᵀ; bias; W_hhᵀ]` and the output is `h_T [B, H]`.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 
 use super::cell_op::lstm_cell;
-use super::kernels::{Real, cell_backward, cell_forward};
+use super::kernels::{Real, cell_backward, cell_backward_vjp, cell_forward, cell_jvp};
 
 /// `c (m×n, row-major) (+)= a·b` with explicit strides (`rs` row stride, `cs`
 /// column stride) for `a` (m×k) and `b` (k×n).
@@ -182,6 +182,110 @@ fn backward<T: Real>(x: &[T], w: &[T], g: &[T], d: Dims) -> candle_core::Result<
     Ok(dw)
 }
 
+/// Second derivatives for consensus optimisation: with `δW(W, ḡ)` the BPTT
+/// gradient, returns `(∂/∂W, ∂/∂ḡ)` of `⟨Ŵ, δW⟩`. Since `⟨Ŵ, Jᵀḡ⟩ = ⟨ḡ, JŴ⟩`,
+/// this is reverse mode over the primal plus tangent recurrence: the tangent
+/// `ḣ_T = JŴ` (forward mode along `Ŵ`) is `∂/∂ḡ`, and backpropagating
+/// `⟨ḡ, ḣ_T⟩` through both recurrences gives `∂/∂W`.
+fn second_order<T: Real>(x: &[T], w: &[T], g: &[T], w_hat: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>)> {
+    let (b, f, h) = (d.batch, d.input, d.hidden);
+    let k = f + h;
+    let (_, p_all, z_all) = forward(x, w, d, true)?;
+    let w_rec = &w[f * 4 * h..];
+    let w_hat_rec = &w_hat[f * 4 * h..];
+    // Tangent pass: ṗ_t = [ȧ_t | ċ_{t-1}], ȧ_t = [0 | ḣ_{t-1}] W + z_t Ŵ.
+    let mut pdot_all = vec![T::ZERO; d.steps * b * 5 * h];
+    let mut hdot_prev_all = vec![T::ZERO; d.steps * b * h];
+    let mut adot = vec![T::ZERO; b * 4 * h];
+    let mut ydot = vec![T::ZERO; b * 2 * h];
+    let mut hdot = vec![T::ZERO; b * h];
+    for t in 0..d.steps {
+        let z = &z_all[t * b * k..(t + 1) * b * k];
+        gemm_strided((b, k, 4 * h), z, (k, 1), w_hat, (4 * h, 1), &mut adot, false)?;
+        if t > 0 {
+            gemm_strided((b, h, 4 * h), &hdot, (h, 1), w_rec, (4 * h, 1), &mut adot, true)?;
+        }
+        let pdot = &mut pdot_all[t * b * 5 * h..(t + 1) * b * 5 * h];
+        for r in 0..b {
+            pdot[r * 5 * h..r * 5 * h + 4 * h].copy_from_slice(&adot[r * 4 * h..(r + 1) * 4 * h]);
+            if t == 0 {
+                pdot[r * 5 * h + 4 * h..(r + 1) * 5 * h].fill(T::ZERO);
+            } else {
+                pdot[r * 5 * h + 4 * h..(r + 1) * 5 * h].copy_from_slice(&ydot[r * 2 * h + h..(r + 1) * 2 * h]);
+            }
+        }
+        hdot_prev_all[t * b * h..(t + 1) * b * h].copy_from_slice(&hdot);
+        cell_jvp(&p_all[t * b * 5 * h..(t + 1) * b * 5 * h], pdot, &mut ydot, h);
+        for r in 0..b {
+            hdot[r * h..(r + 1) * h].copy_from_slice(&ydot[r * 2 * h..r * 2 * h + h]);
+        }
+    }
+    let grad_g = hdot.clone();
+    // Reverse pass over both recurrences for S = ⟨ḡ, ḣ_T⟩.
+    let mut gw = vec![T::ZERO; k * 4 * h];
+    let (mut h_bar, mut c_bar) = (vec![T::ZERO; b * h], vec![T::ZERO; b * h]);
+    let (mut hdot_bar, mut cdot_bar) = (g.to_vec(), vec![T::ZERO; b * h]);
+    let mut u = vec![T::ZERO; b * 2 * h];
+    let mut pdot_bar = vec![T::ZERO; b * 5 * h];
+    let mut vjp = vec![T::ZERO; b * 7 * h];
+    let mut prim = vec![T::ZERO; b * 5 * h];
+    let mut a_bar = vec![T::ZERO; b * 4 * h];
+    let mut adot_bar = vec![T::ZERO; b * 4 * h];
+    for t in (0..d.steps).rev() {
+        let p = &p_all[t * b * 5 * h..(t + 1) * b * 5 * h];
+        let pdot = &pdot_all[t * b * 5 * h..(t + 1) * b * 5 * h];
+        for r in 0..b {
+            u[r * 2 * h..r * 2 * h + h].copy_from_slice(&hdot_bar[r * h..(r + 1) * h]);
+            u[r * 2 * h + h..(r + 1) * 2 * h].copy_from_slice(&cdot_bar[r * h..(r + 1) * h]);
+        }
+        // Tangent cell: its cotangent on ṗ, and its second-order term on p.
+        cell_backward(p, &u, &mut pdot_bar, h);
+        cell_backward_vjp(p, &u, pdot, &mut vjp, h);
+        // Primal cell.
+        for r in 0..b {
+            u[r * 2 * h..r * 2 * h + h].copy_from_slice(&h_bar[r * h..(r + 1) * h]);
+            u[r * 2 * h + h..(r + 1) * 2 * h].copy_from_slice(&c_bar[r * h..(r + 1) * h]);
+        }
+        cell_backward(p, &u, &mut prim, h);
+        for r in 0..b {
+            for j in 0..4 * h {
+                a_bar[r * 4 * h + j] = prim[r * 5 * h + j] + vjp[r * 7 * h + j];
+                adot_bar[r * 4 * h + j] = pdot_bar[r * 5 * h + j];
+            }
+            for j in 0..h {
+                c_bar[r * h + j] = prim[r * 5 * h + 4 * h + j] + vjp[r * 7 * h + 4 * h + j];
+                cdot_bar[r * h + j] = pdot_bar[r * 5 * h + 4 * h + j];
+            }
+        }
+        let z = &z_all[t * b * k..(t + 1) * b * k];
+        gemm_strided((k, b, 4 * h), z, (1, k), &a_bar, (4 * h, 1), &mut gw, true)?;
+        if t > 0 {
+            // ȧ_t's term [0 | ḣ_{t-1}] W: its weight gradient lands in the recurrent rows.
+            let hdot_prev = &hdot_prev_all[t * b * h..(t + 1) * b * h];
+            gemm_strided((h, b, 4 * h), hdot_prev, (1, h), &adot_bar, (4 * h, 1), &mut gw[f * 4 * h..], true)?;
+            gemm_strided((b, 4 * h, h), &adot_bar, (4 * h, 1), w_rec, (1, 4 * h), &mut hdot_bar, false)?;
+            gemm_strided((b, 4 * h, h), &a_bar, (4 * h, 1), w_rec, (1, 4 * h), &mut h_bar, false)?;
+            gemm_strided((b, 4 * h, h), &adot_bar, (4 * h, 1), w_hat_rec, (1, 4 * h), &mut h_bar, true)?;
+        }
+    }
+    Ok((gw, grad_g))
+}
+
+fn second_order_tensors<T: Real + candle_core::WithDType>(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Tensor,
+    w_hat: &Tensor,
+    hidden: usize,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let (steps, batch, input) = x.dims3()?;
+    let d = Dims { steps, batch, input, hidden };
+    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<T>();
+    let (gw, gg) = second_order(&flat(x)?, &flat(w)?, &flat(g)?, &flat(w_hat)?, d)?;
+    let dev = w.device();
+    Ok((Tensor::from_vec(gw, (input + hidden, 4 * hidden), dev)?, Tensor::from_vec(gg, (batch, hidden), dev)?))
+}
+
 /// `(X, W) -> h_T`.
 #[derive(Debug, Clone, Copy)]
 struct LstmSequence {
@@ -235,7 +339,13 @@ impl CustomOp2 for LstmSequence {
         "lstm_sequence"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         for_float!(s1, run_forward, s1, l1, s2, l2, self.hidden)
     }
 
@@ -268,8 +378,8 @@ impl CustomOp3 for LstmSequenceBackward {
         for_float!(s1, run_backward, (s1, l1), (s2, l2), (s3, l3), self.hidden)
     }
 
-    /// Second order: differentiates `⟨Ŵ, ∂⟨ḡ, h_T⟩/∂W⟩` with respect to `W` and
-    /// `ḡ` by candle's autograd on the unrolled recurrence.
+    /// Second order (consensus optimisation), by hand: see [`second_order`].
+    /// Its result is not differentiable again (no third derivatives).
     fn bwd(
         &self,
         x: &Tensor,
@@ -278,20 +388,12 @@ impl CustomOp3 for LstmSequenceBackward {
         _res: &Tensor,
         w_hat: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let w_var = Var::from_tensor(&w.detach())?;
-        let g_var = Var::from_tensor(&g.detach())?;
-        let h_t = unrolled(&x.detach(), w_var.as_tensor(), self.hidden)?;
-        let inner = (h_t * g_var.as_tensor())?.sum_all()?;
-        let dw = inner
-            .backward()?
-            .get(w_var.as_tensor())
-            .cloned()
-            .ok_or_else(|| candle_core::Error::Msg("lstm_sequence: no weight gradient".into()))?;
-        let outer = (dw * w_hat.detach())?.sum_all()?;
-        let grads = outer.backward()?;
-        let gw = grads.get(w_var.as_tensor()).map(|t| t.detach());
-        let gg = grads.get(g_var.as_tensor()).map(|t| t.detach());
-        Ok((None, gw, gg))
+        let (gw, gg) = match w.dtype() {
+            candle_core::DType::F32 => second_order_tensors::<f32>(x, w, g, w_hat, self.hidden)?,
+            candle_core::DType::F64 => second_order_tensors::<f64>(x, w, g, w_hat, self.hidden)?,
+            other => return Err(candle_core::Error::Msg(format!("lstm_sequence: unsupported dtype {other:?}"))),
+        };
+        Ok((None, Some(gw), Some(gg)))
     }
 }
 
@@ -323,7 +425,7 @@ pub fn lstm_sequence(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{DType, Device};
+    use candle_core::{DType, Device, Var};
     use rand::{Rng, SeedableRng, rngs::StdRng};
 
     fn random(rng: &mut StdRng, shape: &[usize], scale: f64) -> Tensor {
