@@ -28,12 +28,14 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train (or resume) a model and optionally export it as a model directory.
+    #[command(allow_negative_numbers = true)]
     Train(TrainArgs),
     /// Export a run's checkpoint as a model directory.
     Export(ExportArgs),
     /// Check that candle's second derivatives are exact in this process.
     Selftest,
     /// Regenerate docs/results/lotka-volterra.md (Algorithm 1, violins, gamma study).
+    #[command(allow_negative_numbers = true)]
     LvReport(LvReportArgs),
 }
 

@@ -1,0 +1,118 @@
+//! End-to-end tests of the `gantrack-train` binary: a short real run with
+//! resume and export, and every kind of bad option getting a clear message.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gantrack-train"));
+    // The binary must set the double-backprop flag itself.
+    c.env_remove("CANDLE_GRAD_DO_NOT_DETACH");
+    c
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gantrack-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("the binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+const SMALL: [&str; 12] = [
+    "--train-examples",
+    "400",
+    "--validation-examples",
+    "40",
+    "--test-examples",
+    "40",
+    "--eval-every",
+    "5",
+    "--checkpoint-every",
+    "5",
+    "--batch-size",
+    "16",
+];
+
+fn train(run_dir: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["train", "--quiet", "--run-dir", run_dir.to_str().unwrap()];
+    args.extend_from_slice(&SMALL);
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+#[test]
+fn selftest_passes_without_the_flag_in_the_environment() {
+    let o = run(&["selftest"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("exact"));
+}
+
+#[test]
+fn short_consensus_run_resumes_and_exports_a_loadable_model() {
+    let dir = temp("run");
+    let model = dir.join("model");
+    let o = train(&dir, &["--iterations", "10", "--gamma", "0.33"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(dir.join("checkpoint.safetensors").exists());
+    let o = train(&dir, &["--iterations", "15", "--gamma", "0.33", "--resume", "--export", model.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let log = std::fs::read_to_string(dir.join("eval.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 4, "evaluations at 0, 5, 10, 15:\n{log}");
+    let loaded = gantrack::model::load_model(&model, Some("lotka-volterra")).unwrap();
+    assert_eq!(loaded.card.config.noise_dim, 16);
+    assert!(loaded.card.metrics.contains_key("test_mae"));
+    // Resuming with other settings is refused.
+    let o = train(&dir, &["--iterations", "20", "--gamma", "1.0", "--resume"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("settings differ"), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_options_get_clear_messages() {
+    let dir = temp("bad");
+    let d = dir.to_str().unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["train", "--run-dir", d, "--iterations", "0"], "iterations"),
+        (vec!["train", "--run-dir", d, "--iterations", "-3"], "iterations"),
+        (vec!["train", "--run-dir", d, "--batch-size", "0"], "batch-size"),
+        (vec!["train", "--run-dir", d, "--system", "mars"], "mars"),
+        (vec!["train", "--run-dir", d, "--lr", "-0.1"], "--lr"),
+        (vec!["train", "--run-dir", d, "--gamma", "nan"], "--gamma"),
+        (vec!["train", "--run-dir", d, "--optimizer", "adam"], "adam"),
+        (vec!["train", "--run-dir", d, "--process-noise", "-1"], "process-noise"),
+        (vec!["train", "--run-dir", "/proc/gantrack/nope"], "cannot create directory"),
+        (vec!["train", "--run-dir", d, "--resume"], "cannot resume"),
+        (vec!["export", "--run-dir", d, "--out", "/proc/gantrack/out"], "cannot create directory"),
+    ];
+    for (args, needle) in cases {
+        let o = run(&args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(stderr(&o).contains(needle), "{args:?}: expected '{needle}' in:\n{}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{args:?} panicked:\n{}", stderr(&o));
+    }
+}
+
+#[test]
+fn a_model_of_another_system_is_refused() {
+    let dir = temp("other");
+    let model = dir.join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/lotka-volterra");
+    for f in ["card.json", "model.safetensors"] {
+        std::fs::copy(shipped.join(f), model.join(f)).unwrap();
+    }
+    let card = std::fs::read_to_string(model.join("card.json")).unwrap();
+    std::fs::write(model.join("card.json"), card.replace("\"kind\": \"lotka-volterra\"", "\"kind\": \"highway\""))
+        .unwrap();
+    let run_dir = dir.join("run");
+    let o = train(&run_dir, &["--iterations", "5", "--init-from", model.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("trained on 'highway', not 'lotka-volterra'"), "{}", stderr(&o));
+}
