@@ -200,9 +200,11 @@ impl Predictor {
         }
     }
 
-    fn denormalise_rows(&self, actions: &mut [f32]) {
-        for a in actions.chunks_exact_mut(self.config.action_dim) {
-            self.normaliser.denormalise_action(a);
+    /// Denormalises `[rows, A]` actions given the `[rows, S]` states they follow.
+    fn denormalise_rows(&self, actions: &mut [f32], current_states: &[f32]) {
+        let s = self.config.state_dim;
+        for (a, state) in actions.chunks_exact_mut(self.config.action_dim).zip(current_states.chunks_exact(s)) {
+            self.normaliser.denormalise_action(a, state);
         }
     }
 
@@ -272,7 +274,7 @@ impl Predictor {
                 RolloutMode::Carried => self.weights.step(&proj, rows, &mut hidden_out, &mut scratch)?,
             }
             self.weights.head(&hidden_out, rows, &mut actions, &mut scratch)?;
-            self.denormalise_rows(&mut actions);
+            self.denormalise_rows(&mut actions, &current);
             for r in 0..rows {
                 system.apply_action(
                     &current[r * s..(r + 1) * s],
@@ -344,7 +346,10 @@ impl ActionSampler for Predictor {
             self.weights.recur(proj.chunks_exact(n * g), n, &mut hidden_out, &mut scratch)?;
             let dest = &mut out[first * a..(first + n) * a];
             self.weights.head(&hidden_out, n, dest, &mut scratch)?;
-            self.denormalise_rows(dest);
+            let current: Vec<f32> = (first..first + n)
+                .flat_map(|r| histories[(r * h + h - 1) * s..(r * h + h) * s].iter().copied())
+                .collect();
+            self.denormalise_rows(dest, &current);
             first += n;
         }
         Ok(())
@@ -401,6 +406,7 @@ mod tests {
             state_std: vec![0.5, 2.0],
             action_mean: vec![0.1, -0.1],
             action_std: vec![0.3, 0.2],
+            action_reference: Vec::new(),
         };
         Predictor::new(config, weights, normaliser).unwrap()
     }
@@ -454,7 +460,9 @@ mod tests {
             }
             let mut actions = vec![0.0f32; rows * 2];
             p.weights.forward(&inputs, h, rows, &mut actions).unwrap();
-            p.denormalise_rows(&mut actions);
+            let current: Vec<f32> =
+                (0..rows).flat_map(|r| windows[(r * h + h - 1) * s..(r * h + h) * s].to_vec()).collect();
+            p.denormalise_rows(&mut actions, &current);
             let mut new_noise = vec![0.0f32; rows * z];
             for r in 0..rows {
                 let w = &mut windows[r * h * s..(r + 1) * h * s];

@@ -4,6 +4,12 @@
 //! set and are stored in the model card, so a loaded model normalises exactly
 //! as it was trained. Components with (near) zero spread, such as presence
 //! flags that never change, get `std = 1` so they pass through unscaled.
+//!
+//! An action component with a reference state component (see
+//! `DynamicSystem::action_reference`) is normalised as
+//! `(action - state[ref] - mean) / std` with the statistics of that difference:
+//! a next velocity of 25 m/s is learnt as a change of a few cm/s, not as a
+//! value spread over the whole data set's range of speeds.
 
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +29,10 @@ pub struct Normaliser {
     pub action_mean: Vec<f32>,
     /// Standard deviation of each action component.
     pub action_std: Vec<f32>,
+    /// For each action component, the state component it is taken relative to
+    /// (empty: every action absolute). Statistics above are of the differences.
+    #[serde(default)]
+    pub action_reference: Vec<Option<usize>>,
 }
 
 fn mean_std(values: impl Iterator<Item = f32> + Clone, dim: usize, index: usize) -> (f32, f32) {
@@ -52,15 +62,47 @@ impl Normaliser {
             state_std: vec![1.0; state_dim],
             action_mean: vec![0.0; action_dim],
             action_std: vec![1.0; action_dim],
+            action_reference: Vec::new(),
         }
     }
 
-    /// Statistics of a training set (states over every window position).
+    /// Statistics of a training set (states over every window position),
+    /// every action absolute.
     pub fn fit(data: &WindowedDataset) -> Self {
+        Self::fit_with_reference(data, Vec::new())
+    }
+
+    /// Statistics of a training set with actions relative to the current
+    /// state's `reference` components (see the module documentation).
+    pub fn fit_with_reference(data: &WindowedDataset, reference: Vec<Option<usize>>) -> Self {
         let (s, a) = (data.state_dim, data.action_dim);
         let (state_mean, state_std) = (0..s).map(|i| mean_std(data.histories.iter().copied(), s, i)).unzip();
-        let (action_mean, action_std) = (0..a).map(|i| mean_std(data.actions.iter().copied(), a, i)).unzip();
-        Self { state_mean, state_std, action_mean, action_std }
+        let mut shell = Self {
+            state_mean,
+            state_std,
+            action_mean: vec![0.0; a],
+            action_std: vec![1.0; a],
+            action_reference: reference,
+        };
+        let mut offsets = Vec::with_capacity(data.actions.len());
+        for i in 0..data.len() {
+            let current = &data.history(i)[(data.history_len - 1) * s..];
+            for (k, &v) in data.action(i).iter().enumerate() {
+                offsets.push(v - shell.reference_value(k, current));
+            }
+        }
+        let (action_mean, action_std) = (0..a).map(|i| mean_std(offsets.iter().copied(), a, i)).unzip();
+        shell.action_mean = action_mean;
+        shell.action_std = action_std;
+        shell
+    }
+
+    /// The value action component `k` is taken relative to (0 when absolute).
+    fn reference_value(&self, k: usize, current_state: &[f32]) -> f32 {
+        match self.action_reference.get(k) {
+            Some(Some(j)) => current_state.get(*j).copied().unwrap_or(0.0),
+            _ => 0.0,
+        }
     }
 
     /// Number of state components.
@@ -94,6 +136,15 @@ impl Normaliser {
         if self.state_std.iter().chain(&self.action_std).any(|&v| v <= 0.0) {
             return Err("normalisation has a non-positive standard deviation".into());
         }
+        if !self.action_reference.is_empty() && self.action_reference.len() != action_dim {
+            return Err(format!(
+                "action reference has {} entries, model expects {action_dim}",
+                self.action_reference.len()
+            ));
+        }
+        if let Some(bad) = self.action_reference.iter().flatten().find(|&&j| j >= state_dim) {
+            return Err(format!("action reference points at state component {bad} of {state_dim}"));
+        }
         Ok(())
     }
 
@@ -104,17 +155,18 @@ impl Normaliser {
         }
     }
 
-    /// Normalises one action in place.
-    pub fn normalise_action(&self, action: &mut [f32]) {
-        for ((v, m), s) in action.iter_mut().zip(&self.action_mean).zip(&self.action_std) {
-            *v = (*v - m) / s;
+    /// Normalises one action in place, given the state it follows.
+    pub fn normalise_action(&self, action: &mut [f32], current_state: &[f32]) {
+        for (k, v) in action.iter_mut().enumerate() {
+            *v = (*v - self.reference_value(k, current_state) - self.action_mean[k]) / self.action_std[k];
         }
     }
 
-    /// Maps one normalised action back to physical units in place.
-    pub fn denormalise_action(&self, action: &mut [f32]) {
-        for ((v, m), s) in action.iter_mut().zip(&self.action_mean).zip(&self.action_std) {
-            *v = *v * s + m;
+    /// Maps one normalised action back to physical units in place, given the
+    /// state it follows.
+    pub fn denormalise_action(&self, action: &mut [f32], current_state: &[f32]) {
+        for (k, v) in action.iter_mut().enumerate() {
+            *v = *v * self.action_std[k] + self.action_mean[k] + self.reference_value(k, current_state);
         }
     }
 }
@@ -134,11 +186,32 @@ mod tests {
         // The constant component passes through with std 1.
         assert_eq!(n.state_std[1], 1.0);
         let mut a = [20.0f32];
-        n.normalise_action(&mut a);
+        n.normalise_action(&mut a, &[3.0, 5.0]);
         assert!((a[0] - 1.0).abs() < 1e-6);
-        n.denormalise_action(&mut a);
+        n.denormalise_action(&mut a, &[3.0, 5.0]);
         assert!((a[0] - 20.0).abs() < 1e-5);
         assert!(n.validate(2, 1).is_ok());
         assert!(n.validate(3, 1).is_err());
+    }
+
+    #[test]
+    fn referenced_actions_are_normalised_as_changes() {
+        // The action is the next value of state component 1, which moves by +/-0.1.
+        let mut data = WindowedDataset::new(2, 1, 1);
+        for (i, v) in [10.0f32, 20.0, 30.0, 40.0].iter().enumerate() {
+            let step = if i % 2 == 0 { 0.1 } else { -0.1 };
+            data.push(&[0.0, *v], &[v + step]);
+        }
+        let absolute = Normaliser::fit(&data);
+        let relative = Normaliser::fit_with_reference(&data, vec![Some(1)]);
+        assert!(absolute.action_std[0] > 10.0);
+        assert!((relative.action_std[0] - 0.1).abs() < 1e-5, "{}", relative.action_std[0]);
+        let mut a = [40.1f32];
+        relative.normalise_action(&mut a, &[0.0, 40.0]);
+        assert!((a[0] - 1.0).abs() < 1e-3, "{}", a[0]);
+        relative.denormalise_action(&mut a, &[0.0, 40.0]);
+        assert!((a[0] - 40.1).abs() < 1e-4);
+        assert!(relative.validate(2, 1).is_ok());
+        assert!(Normaliser { action_reference: vec![Some(5)], ..relative.clone() }.validate(2, 1).is_err());
     }
 }

@@ -23,6 +23,15 @@ pub trait DynamicSystem: Send + Sync {
     /// Writes `update(state, action)` into `next`. All three slices have the
     /// documented lengths; callers check them.
     fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]);
+
+    /// For each action component, the state component whose current value it
+    /// continues (an absolute next velocity continues the current velocity), or
+    /// `None`. Models normalise such components relative to that state value, so
+    /// a network learns the small change rather than the large absolute value.
+    /// The default is all `None` (actions that are already increments).
+    fn action_reference(&self) -> Vec<Option<usize>> {
+        vec![None; self.action_dim()]
+    }
 }
 
 /// Which system a model was trained on and with what constants: stored in

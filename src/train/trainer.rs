@@ -309,7 +309,9 @@ impl Trainer {
         if settings.gamma > 0.0 {
             selftest::check_double_backprop()?;
         }
-        let normaliser = Normaliser::fit(train);
+        // Actions that continue a state component are learnt as changes of it.
+        let reference = crate::systems::build_system(&system).map(|s| s.action_reference()).unwrap_or_default();
+        let normaliser = Normaliser::fit_with_reference(train, reference);
         let mut rng = StdRng::seed_from_u64(mix_seed(settings.seed, u64::MAX));
         let generator = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
         let discriminator = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng)?;
@@ -558,7 +560,7 @@ impl Trainer {
         let mut actions = Vec::with_capacity(b * a);
         for &i in &picks {
             let mut act = train.action(i).to_vec();
-            self.normaliser.normalise_action(&mut act);
+            self.normaliser.normalise_action(&mut act, &train.history(i)[(t - 1) * s..t * s]);
             actions.extend_from_slice(&act);
         }
         let dev = Device::Cpu;

@@ -889,6 +889,16 @@ impl DynamicSystem for HighwayScene {
         self.step_period_s
     }
 
+    fn action_reference(&self) -> Vec<Option<usize>> {
+        let mut reference = vec![None; ACTION_DIM];
+        reference[ACTION_CENTRE_LATERAL_OFFSET] = Some(STATE_CENTRE_LATERAL_OFFSET);
+        reference[ACTION_CENTRE_VELOCITY] = Some(STATE_CENTRE_VELOCITY);
+        for i in 0..NUM_SURROUNDING {
+            reference[ACTION_SURROUNDING_VELOCITY[i]] = Some(STATE_SURROUNDING_VELOCITY[i]);
+        }
+        reference
+    }
+
     fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
         let dt = self.step_period_s as f32;
         let centre_v = state[STATE_CENTRE_VELOCITY];
