@@ -7,6 +7,8 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use gantrack::config::{ModelConfig, NoiseKind};
+use gantrack::eval::tracking::{StudyModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
+use gantrack::model::load_model;
 use gantrack::systems::SystemSpec;
 use gantrack::systems::lotka_volterra::LvSettings;
 use gantrack::train::job::{JobData, LvDataSizes, Snapshot, export, lotka_volterra_data};
@@ -33,6 +35,42 @@ enum Command {
     Export(ExportArgs),
     /// Check that candle's second derivatives are exact in this process.
     Selftest,
+    /// Regenerate docs/results/tracking.md (Fig. 2d and the ambiguous-start experiment).
+    TrackingStudy(TrackingStudyArgs),
+}
+
+#[derive(Args)]
+struct TrackingStudyArgs {
+    /// Lotka-Volterra model directory.
+    #[arg(long, default_value = "models/lotka-volterra")]
+    model: PathBuf,
+    /// Report to write.
+    #[arg(long, default_value = "docs/results/tracking.md")]
+    out: PathBuf,
+    /// Directory of the report's SVG figures.
+    #[arg(long, default_value = "docs/results/tracking")]
+    figures: PathBuf,
+    /// Random systems of the Fig. 2d study.
+    #[arg(long, default_value_t = 200)]
+    systems: usize,
+    /// Particles per filter.
+    #[arg(long, default_value_t = 100)]
+    particles: usize,
+    /// Tracked steps per system.
+    #[arg(long, default_value_t = 50)]
+    horizon: usize,
+    /// Absolute measurement noise (standard deviation) on x and y.
+    #[arg(long, default_value_t = 0.05)]
+    measurement_std: f64,
+    /// Multiplicative process noise of the true system and the oracle.
+    #[arg(long, default_value_t = 0.1)]
+    process_noise: f64,
+    /// Runs of the ambiguous-start experiment (0 skips it).
+    #[arg(long, default_value_t = 100)]
+    ambiguous_runs: usize,
+    /// Master seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -269,6 +307,29 @@ fn export_cmd(args: ExportArgs) -> Result<()> {
     Ok(())
 }
 
+fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
+    let model = load_model(&args.model, Some("lotka-volterra"))
+        .with_context(|| format!("cannot load the model in {}", args.model.display()))?;
+    let model = StudyModel::from_loaded(model)?;
+    let options = TrackingStudyOptions {
+        systems: args.systems,
+        particles: args.particles,
+        horizon: args.horizon,
+        measurement_std: args.measurement_std,
+        process_noise: args.process_noise,
+        ambiguous_runs: args.ambiguous_runs,
+        seed: args.seed,
+        ..TrackingStudyOptions::default()
+    };
+    let study = run_tracking_study(&model, &options, &mut |line| eprintln!("{line}"))?;
+    write_tracking_report(&study, &args.out, &args.figures)?;
+    for p in &study.proposals {
+        println!("{:<40} RMSE {:.4}  coverage {:.3}  ESS {:.1}", p.proposal, p.rmse, p.coverage, p.mean_ess);
+    }
+    println!("wrote {} and figures in {}", args.out.display(), args.figures.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -282,6 +343,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
+        Command::TrackingStudy(args) => tracking_study(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

@@ -1,3 +1,4 @@
 //! Evaluation: distribution statistics and the paper's studies.
 
 pub mod stats;
+pub mod tracking;
