@@ -65,9 +65,18 @@ struct TrackingStudyArgs {
     /// Multiplicative process noise of the true system and the oracle.
     #[arg(long, default_value_t = 0.1)]
     process_noise: f64,
+    /// Process noise of the oracle proposal (default: the truth's).
+    #[arg(long)]
+    oracle_process_noise: Option<f64>,
+    /// Additive noise of the "generator + process noise" proposal (default: calibrated; 0 = no such row).
+    #[arg(long)]
+    generator_process_noise: Option<f64>,
     /// Runs of the ambiguous-start experiment (0 skips it).
     #[arg(long, default_value_t = 100)]
     ambiguous_runs: usize,
+    /// Steps with prey-only measurements in the ambiguous-start experiment.
+    #[arg(long, default_value_t = 30)]
+    ambiguous_steps: usize,
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -317,7 +326,10 @@ fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
         horizon: args.horizon,
         measurement_std: args.measurement_std,
         process_noise: args.process_noise,
+        oracle_process_noise: args.oracle_process_noise,
+        generator_process_noise: args.generator_process_noise,
         ambiguous_runs: args.ambiguous_runs,
+        ambiguous_steps: args.ambiguous_steps,
         seed: args.seed,
         ..TrackingStudyOptions::default()
     };

@@ -8,10 +8,12 @@
 //! noise `process_noise`, see [`crate::systems::lotka_volterra`]) over `horizon` steps; every
 //! step both components are measured with absolute Gaussian noise `measurement_std`. Every
 //! filter starts from the true history window shifted rigidly per particle by
-//! `N(0, initial_spread²)` and runs with three proposals:
-//! - the generator (the paper's implicit proposal);
-//! - the oracle: the true dynamics of that system with the same process noise as the truth (the
-//!   correctly specified Bayesian filter, so its 90 % intervals should cover about 90 %);
+//! `N(0, initial_spread²)` and runs with these proposals:
+//! - the generator alone (the paper's implicit proposal; its sample spread is its only noise);
+//! - the generator plus additive process noise, calibrated on simulated windows of the true
+//!   system ([`calibrate_generator_noise`]) unless given;
+//! - the oracle: the true dynamics of that system with the truth's process noise (the correctly
+//!   specified Bayesian filter, so its 90 % intervals should cover about 90 %);
 //! - constant velocity, whose process noise is fitted as the RMS second difference of
 //!   simulated true trajectories (the one-step prediction error of constant velocity).
 //!
@@ -20,17 +22,13 @@
 //! effective sample size after the measurement update (summed over components).
 //!
 //! # Ambiguous start
-//! A start where the measurements cannot tell two hypotheses apart for a while: the filter
-//! begins in the trough of the prey population (the sample with the smallest `x` among the
-//! first `horizon` steps of a random system), where the prey count says almost nothing about
-//! the predators (`x' = x (a - b y)` is small whatever `y` is). Two hypotheses: the true window
-//! and a decoy whose predator count is `decoy_factor` times larger or smaller (same prey, and
-//! the same parameters, integrated backwards for its window). Only the prey `x` is measured
-//! (a partial measurement). When the prey recovers, the measurements decide. A single particle
-//! filter (one component) resamples both hypotheses together and tends to lose one; the mixture
-//! keeps one component per hypothesis until the evidence is in. Counted per run: whether the
-//! posterior mass near the true trajectory (particles closer to the truth than to the decoy's
-//! trajectory) ever falls below 10⁻³ ("lost"), and whether it ends above 1/2.
+//! With only the prey observed, the system `(a, b/k, c, d)` at `(x, k y)` produces exactly the
+//! same prey path as `(a, b, c, d)` at `(x, y)` (see [`scenario`]). Each run starts from two
+//! equally weighted hypotheses, the true window and such a decoy, measures only the prey for
+//! `ambiguous_steps` steps (the exact posterior stays 1/2 : 1/2) and then the predators too,
+//! which decides. A single filter (one component) resamples both hypotheses together and drifts
+//! to one of them; the mixture keeps one component per hypothesis. Counted per run: whether the
+//! mass on the true mode stayed at or above 1 % until the decision, and whether it ends above 1/2.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -50,7 +48,7 @@ use crate::systems::DynamicSystem;
 use crate::systems::lotka_volterra::{LvParams, LvSettings, LvTrajectory};
 use crate::tracking::{
     ConstantVelocityProposal, FilterOptions, GaussianMeasurement, GeneratorProposal, Hypothesis, InitialBelief,
-    LvOracleProposal, Measurement, MeasurementModel, MixtureFilter, Proposal, TrackingError,
+    LvOracleProposal, Measurement, MeasurementModel, MixtureFilter, ProcessNoise, Proposal, TrackingError,
 };
 
 /// Errors of the study.
@@ -128,12 +126,21 @@ pub struct TrackingStudyOptions {
     pub measurement_std: f64,
     /// Multiplicative process noise σ of the true system (and of the oracle).
     pub process_noise: f64,
+    /// Process noise σ of the oracle proposal; `None` uses the truth's (the correctly
+    /// specified filter). Needed when the truth is deterministic (`process_noise` 0).
+    pub oracle_process_noise: Option<f64>,
+    /// Relative process noise (both components) of the extra "generator + relative process
+    /// noise" proposal; `None` calibrates it per component on simulated windows (see
+    /// [`calibrate_generator_noise`]); `Some(0.0)` leaves the row out.
+    pub generator_process_noise: Option<f64>,
     /// Standard deviation of the initial belief's rigid shift, per component.
     pub initial_spread: f64,
     /// Runs of the ambiguous-start experiment (0 skips it).
     pub ambiguous_runs: usize,
-    /// Ratio of the decoy's predator count to the truth's (or its inverse, drawn per run).
-    pub decoy_factor: f64,
+    /// Smallest ratio (or inverse ratio) of the decoy's predator count to the truth's.
+    pub decoy_min_ratio: f64,
+    /// Steps with prey-only measurements before the predators are measured too.
+    pub ambiguous_steps: usize,
     /// Measurement noise of the prey count in the ambiguous experiment.
     pub ambiguous_measurement_std: f64,
     /// Relative initial spread (fraction of each component) in the ambiguous experiment.
@@ -150,11 +157,14 @@ impl Default for TrackingStudyOptions {
             horizon: 50,
             measurement_std: 0.05,
             process_noise: 0.1,
+            oracle_process_noise: None,
+            generator_process_noise: None,
             initial_spread: 0.05,
             ambiguous_runs: 100,
-            decoy_factor: 1.5,
+            decoy_min_ratio: 1.3,
+            ambiguous_steps: 30,
             ambiguous_measurement_std: 0.02,
-            ambiguous_spread: 0.1,
+            ambiguous_spread: 0.05,
             seed: 0,
         }
     }
@@ -171,16 +181,18 @@ impl TrackingStudyOptions {
         {
             return bad("systems, particles, horizon or ambiguous runs are implausibly large");
         }
-        let positive = [self.measurement_std, self.ambiguous_measurement_std, self.decoy_factor];
+        let positive = [self.measurement_std, self.ambiguous_measurement_std, self.decoy_min_ratio];
         if positive.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
             return bad("measurement noise and decoy factor must be positive");
         }
-        let non_negative = [self.process_noise, self.initial_spread, self.ambiguous_spread];
+        let oracle = self.oracle_process_noise.unwrap_or(0.0);
+        let generator = self.generator_process_noise.unwrap_or(0.0);
+        let non_negative = [self.process_noise, oracle, generator, self.initial_spread, self.ambiguous_spread];
         if non_negative.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
             return bad("process noise and spreads must be finite and >= 0");
         }
-        if self.decoy_factor == 1.0 {
-            return bad("decoy_factor 1 makes the decoy identical to the truth");
+        if self.decoy_min_ratio <= 1.0 {
+            return bad("decoy_min_ratio must exceed 1 (otherwise the decoy can equal the truth)");
         }
         Ok(())
     }
@@ -190,6 +202,7 @@ impl TrackingStudyOptions {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kind {
     Generator,
+    GeneratorWithNoise,
     Oracle,
     ConstantVelocity,
 }
@@ -198,6 +211,7 @@ impl Kind {
     fn label(self) -> &'static str {
         match self {
             Kind::Generator => "generator",
+            Kind::GeneratorWithNoise => "generator + relative process noise",
             Kind::Oracle => "oracle (true dynamics + process noise)",
             Kind::ConstantVelocity => "constant velocity",
         }
@@ -261,14 +275,25 @@ pub struct AmbiguousMetrics {
     pub runs: usize,
     /// Runs that failed with an error.
     pub failures: usize,
-    /// Runs whose mass near the true trajectory never fell below 10⁻³.
-    pub never_lost: usize,
-    /// Runs ending with more than half of the mass near the true trajectory.
+    /// Runs whose mass on the true mode never fell below 1 % before the decision step.
+    pub kept_until_decision: usize,
+    /// Mean number of particles on the true mode at the last prey-only step.
+    pub mean_true_particles_at_decision: f64,
+    /// Runs with at least 5 % of the particles on the true mode at the last prey-only step
+    /// (the true hypothesis is still represented when the decisive measurement comes).
+    pub represented_at_decision: usize,
+    /// Mean of |mass on the true mode - 1/2| at the last prey-only step (the exact posterior
+    /// there is 1/2: both systems explain every prey measurement equally well).
+    pub mean_imbalance_at_decision: f64,
+    /// Runs with more than half of the mass on the true mode right after the first predator
+    /// measurement.
+    pub decided_at_once: usize,
+    /// RMSE of the posterior mean over the first five steps with predator measurements.
+    pub rmse_after_decision: f64,
+    /// Runs ending with more than half of the mass on the true mode.
     pub ended_on_truth: usize,
-    /// Mean mass near the true trajectory at each step.
+    /// Mean mass on the true mode at each step.
     pub mean_true_mass_by_step: Vec<f64>,
-    /// RMSE of the posterior mean over the last quarter of the steps.
-    pub final_rmse: f64,
 }
 
 /// One ambiguous run for the figure: posterior draws of the predator count over time.
@@ -297,6 +322,8 @@ pub struct TrackingStudy {
     pub sample_period: f64,
     /// Fitted process noise of the constant-velocity proposal.
     pub cv_noise_std: f64,
+    /// Relative noise of the "generator + relative process noise" proposal (calibrated or given).
+    pub generator_noise_std: [f64; 2],
     /// RMSE of the raw measurements against the truth (reference).
     pub measurement_rmse: f64,
     /// Per proposal.
@@ -335,6 +362,56 @@ fn fit_constant_velocity_noise(settings: &LvSettings, horizon: usize, seed: u64)
         }
     }
     (sum / count.max(1) as f64).sqrt()
+}
+
+/// Per-component relative (log-scale) noise that makes the generator's one-step spread match
+/// its one-step error: on 2000 windows simulated from the true system (cut like the training
+/// windows, up to `train_offset_span` samples along the orbit), the mean squared log error of
+/// one generator draw against the true next state, minus the variance of the generator's own
+/// log draws (from two draws per window): `q² = max(0, E[e²] - Var[ln G])`. Windows where a
+/// draw is not positive are skipped (the log is undefined there).
+pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed: u64) -> Result<[f64; 2], StudyError> {
+    let n = 2000;
+    let h = settings.history_len;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut windows = Vec::with_capacity(n * h * 2);
+    let mut truth_next = Vec::with_capacity(n);
+    for _ in 0..n {
+        let offset = rng.random_range(0..=settings.train_offset_span);
+        let traj = LvTrajectory::sample(settings, offset + 1, &mut rng);
+        let states: Vec<[f64; 2]> = traj.history.iter().chain(&traj.future).copied().collect();
+        let end = h - 1 + offset;
+        windows.extend(window_f32(&states[end + 1 - h..=end]));
+        truth_next.push(states[end + 1]);
+    }
+    let draw = |rng: &mut StdRng| -> Result<Vec<f32>, StudyError> {
+        let mut actions = vec![0.0f32; n * 2];
+        model.sampler.sample_actions(&windows, n, rng, &mut actions).map_err(TrackingError::from)?;
+        let mut next = vec![0.0f32; n * 2];
+        for r in 0..n {
+            let newest = &windows[(r * h + h - 1) * 2..(r * h + h) * 2];
+            model.system.apply_action(newest, &actions[r * 2..r * 2 + 2], &mut next[r * 2..r * 2 + 2]);
+        }
+        Ok(next)
+    };
+    let (first, second) = (draw(&mut rng)?, draw(&mut rng)?);
+    let mut q = [0.0; 2];
+    for (k, qk) in q.iter_mut().enumerate() {
+        let (mut sq, mut var, mut used) = (0.0, 0.0, 0usize);
+        for r in 0..n {
+            let (g1, g2) = (first[r * 2 + k] as f64, second[r * 2 + k] as f64);
+            if g1 > 0.0 && g2 > 0.0 && truth_next[r][k] > 0.0 {
+                sq += (truth_next[r][k].ln() - g1.ln()).powi(2);
+                var += (g1.ln() - g2.ln()).powi(2) / 2.0;
+                used += 1;
+            }
+        }
+        if used == 0 {
+            return Err(StudyError::Model("the generator drew no positive states to calibrate on".into()));
+        }
+        *qk = ((sq - var) / used as f64).max(0.0).sqrt();
+    }
+    Ok(q)
 }
 
 /// Per-step record of one filter run.
@@ -383,14 +460,19 @@ fn build_proposal(
     kind: Kind,
     model: &StudyModel,
     params: LvParams,
-    truth_settings: &LvSettings,
+    oracle_settings: &LvSettings,
     cv_noise: f64,
+    generator_noise: [f64; 2],
 ) -> Result<Arc<dyn Proposal>, TrackingError> {
     Ok(match kind {
         Kind::Generator => Arc::new(GeneratorProposal::new(model.sampler.clone(), model.system.clone())?),
-        Kind::Oracle => Arc::new(LvOracleProposal::new(params, truth_settings.clone())?),
+        Kind::GeneratorWithNoise => Arc::new(
+            GeneratorProposal::new(model.sampler.clone(), model.system.clone())?
+                .with_process_noise(ProcessNoise::Relative(generator_noise.iter().map(|q| *q as f32).collect()))?,
+        ),
+        Kind::Oracle => Arc::new(LvOracleProposal::new(params, oracle_settings.clone())?),
         Kind::ConstantVelocity => {
-            Arc::new(ConstantVelocityProposal::new(truth_settings.history_len, vec![cv_noise as f32; 2])?)
+            Arc::new(ConstantVelocityProposal::new(oracle_settings.history_len, vec![cv_noise as f32; 2])?)
         }
     })
 }
@@ -454,8 +536,6 @@ impl Accumulator {
     }
 }
 
-const KINDS: [Kind; 3] = [Kind::Generator, Kind::Oracle, Kind::ConstantVelocity];
-
 /// Runs the whole study; `progress` receives one line per finished block of work.
 pub fn run_tracking_study(
     model: &StudyModel,
@@ -475,10 +555,20 @@ pub fn run_tracking_study(
         )));
     }
     let truth_settings = LvSettings { process_noise: options.process_noise, ..base.clone() };
+    let oracle_settings =
+        LvSettings { process_noise: options.oracle_process_noise.unwrap_or(options.process_noise), ..base.clone() };
     let cv_noise = fit_constant_velocity_noise(&truth_settings, options.horizon, sub_seed(options.seed, 1, 0));
     let measurement_model: Arc<dyn MeasurementModel> =
         Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], options.measurement_std)?);
-    let mut acc: Vec<Accumulator> = KINDS.iter().map(|_| Accumulator::default()).collect();
+    let mut kinds = vec![Kind::Generator, Kind::Oracle, Kind::ConstantVelocity];
+    let generator_noise = match options.generator_process_noise {
+        Some(q) => [q, q],
+        None => calibrate_generator_noise(model, &truth_settings, sub_seed(options.seed, 6, 0))?,
+    };
+    if generator_noise.iter().any(|q| *q > 0.0) {
+        kinds.insert(1, Kind::GeneratorWithNoise);
+    }
+    let mut acc: Vec<Accumulator> = kinds.iter().map(|_| Accumulator::default()).collect();
     let mut examples = Vec::new();
     let (mut meas_sq, mut meas_n) = (0.0, 0usize);
     let sample_period = base.sample_period();
@@ -499,8 +589,8 @@ pub fn run_tracking_study(
         }
         let spread = vec![options.initial_spread as f32; 2];
         let belief = InitialBelief::history(traj.history_f32(), spread);
-        for (k, &kind) in KINDS.iter().enumerate() {
-            let proposal = build_proposal(kind, model, traj.params, &truth_settings, cv_noise)?;
+        for (k, &kind) in kinds.iter().enumerate() {
+            let proposal = build_proposal(kind, model, traj.params, &oracle_settings, cv_noise, generator_noise)?;
             let filter_options = FilterOptions::new(options.particles, sub_seed(options.seed, 3, i as u64));
             match run_track(proposal, measurement_model.clone(), &belief, filter_options, &zs) {
                 Ok(track) => {
@@ -527,14 +617,15 @@ pub fn run_tracking_study(
             progress(&format!("Fig. 2d study: {}/{} systems", i + 1, options.systems));
         }
     }
-    let proposals: Vec<ProposalMetrics> = acc.into_iter().zip(KINDS).map(|(a, k)| a.finish(k.label())).collect();
+    let proposals: Vec<ProposalMetrics> = acc.into_iter().zip(&kinds).map(|(a, k)| a.finish(k.label())).collect();
     let (ambiguous, ambiguous_examples, ambiguous_example_run) =
-        run_ambiguous(model, options, &truth_settings, progress)?;
+        run_ambiguous(model, options, &truth_settings, generator_noise, progress)?;
     Ok(TrackingStudy {
         options: options.clone(),
         model: model.description.clone(),
         sample_period,
         cv_noise_std: cv_noise,
+        generator_noise_std: generator_noise,
         measurement_rmse: (meas_sq / meas_n.max(1) as f64).sqrt(),
         proposals,
         examples,
@@ -545,30 +636,109 @@ pub fn run_tracking_study(
     })
 }
 
-/// One ambiguous scenario: the truth from the trough, and the decoy.
+/// One ambiguous scenario: the truth and a decoy system with the same prey counts.
 struct Scenario {
+    /// Parameters of the truth.
     params: LvParams,
+    /// Parameters of the decoy: `b / k` instead of `b`.
+    decoy_params: LvParams,
+    /// Ratio `k` of the decoy's predator count to the truth's.
+    ratio: f64,
+    /// The truth's history window and future (stochastic).
     truth_history: Vec<[f64; 2]>,
     truth: Vec<[f64; 2]>,
-    decoy_history: Vec<[f64; 2]>,
-    decoy: Vec<[f64; 2]>,
 }
 
+impl Scenario {
+    /// The decoy's state at a truth state: the same prey, `k` times the predators.
+    fn decoy(&self, s: [f64; 2]) -> [f64; 2] {
+        [s[0], self.ratio * s[1]]
+    }
+}
+
+/// Draws the decoy's predation rate `b'` in the parameter range with `b / b'` at least
+/// `min_ratio` away from 1 (either side; the farther end of the range if neither side can).
+fn decoy_predation(b: f64, settings: &LvSettings, min_ratio: f64, rng: &mut StdRng) -> f64 {
+    let (lo, hi) = (settings.param_low, settings.param_high);
+    let below = (lo, (b / min_ratio).min(hi));
+    let above = ((b * min_ratio).max(lo), hi);
+    let len = |r: (f64, f64)| (r.1 - r.0).max(0.0);
+    let total = len(below) + len(above);
+    if total <= 0.0 {
+        return if b - lo > hi - b { lo } else { hi };
+    }
+    let u = rng.random::<f64>() * total;
+    if u < len(below) { below.0 + u } else { above.0 + (u - len(below)) }
+}
+
+/// `x' = x (a - b y)` and `y' = y (c x - d)`: with only `x` observed, the system
+/// `(a, b / k, c, d)` from `(x, k y)` produces exactly the same prey path as `(a, b, c, d)` from
+/// `(x, y)` for any `k`, also with the multiplicative process noise (scaling `y` commutes with
+/// it). So the decoy is a second, equally valid explanation of every prey measurement.
 fn scenario(options: &TrackingStudyOptions, settings: &LvSettings, rng: &mut StdRng) -> Scenario {
-    let h = settings.history_len;
-    let horizon = options.horizon;
-    let traj = LvTrajectory::sample(settings, horizon, rng);
-    let path: Vec<[f64; 2]> = traj.history.iter().chain(&traj.future).copied().collect();
-    // The prey trough within the first `horizon` future samples (path index h + j is sample j).
-    let trough = (h..h + horizon).min_by(|&a, &b| path[a][0].total_cmp(&path[b][0])).unwrap_or(h - 1);
-    let truth_history = path[trough + 1 - h..=trough].to_vec();
-    let current = path[trough];
-    let truth = LvTrajectory::continue_from(settings, &traj.params, current, horizon, rng);
-    let factor = if rng.random::<bool>() { options.decoy_factor } else { 1.0 / options.decoy_factor };
-    let decoy_state = [current[0], current[1] * factor];
-    let deterministic = LvSettings { process_noise: 0.0, ..settings.clone() };
-    let decoy_traj = LvTrajectory::from_state(&deterministic, traj.params, decoy_state, horizon, rng);
-    Scenario { params: traj.params, truth_history, truth, decoy_history: decoy_traj.history, decoy: decoy_traj.future }
+    let traj = LvTrajectory::sample(settings, options.horizon, rng);
+    let b_decoy = decoy_predation(traj.params.b, settings, options.decoy_min_ratio, rng);
+    let ratio = traj.params.b / b_decoy;
+    Scenario {
+        params: traj.params,
+        decoy_params: LvParams { b: b_decoy, ..traj.params },
+        ratio,
+        truth_history: traj.history,
+        truth: traj.future,
+    }
+}
+
+/// The exact model of the ambiguous scenario: it knows the candidate systems but not which
+/// one is true. Each particle moves by the true dynamics (with the truth's process noise) of
+/// the candidate that best explains its own last transition, so the particles of each
+/// hypothesis keep their system, as the generator's particles do through their histories.
+struct CandidateOracle {
+    candidates: [LvParams; 2],
+    settings: LvSettings,
+}
+
+impl Proposal for CandidateOracle {
+    fn name(&self) -> &str {
+        "two-system oracle"
+    }
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn history_len(&self) -> usize {
+        self.settings.history_len
+    }
+    fn propagate(
+        &self,
+        windows: &[f32],
+        rows: usize,
+        _exterior: Option<&crate::tracking::Exterior>,
+        rng: &mut StdRng,
+        next: &mut [f32],
+    ) -> Result<(), TrackingError> {
+        let h = self.settings.history_len;
+        if h < 2 || windows.len() != rows * h * 2 || next.len() != rows * 2 {
+            return Err(TrackingError::InvalidConfig("two-system oracle: bad buffers or a one-state history".into()));
+        }
+        let deterministic = LvSettings { process_noise: 0.0, ..self.settings.clone() };
+        for r in 0..rows {
+            let w = &windows[r * h * 2..(r + 1) * h * 2];
+            let state = |t: usize| [w[t * 2] as f64, w[t * 2 + 1] as f64];
+            let (previous, newest) = (state(h - 2), state(h - 1));
+            let miss = |p: &LvParams| {
+                let predicted = p.advance(&deterministic, previous, false);
+                (predicted[0] - newest[0]).powi(2) + (predicted[1] - newest[1]).powi(2)
+            };
+            let params = if miss(&self.candidates[0]) <= miss(&self.candidates[1]) {
+                &self.candidates[0]
+            } else {
+                &self.candidates[1]
+            };
+            let n = params.advance_noisy(&self.settings, newest, rng);
+            next[r * 2] = n[0] as f32;
+            next[r * 2 + 1] = n[1] as f32;
+        }
+        Ok(())
+    }
 }
 
 fn window_f32(states: &[[f64; 2]]) -> Vec<f32> {
@@ -580,20 +750,28 @@ fn relative_spread(states: &[[f64; 2]], fraction: f64) -> Vec<f32> {
     vec![(fraction * last[0].abs()) as f32, (fraction * last[1].abs()) as f32]
 }
 
-/// Mass of the particles closer to the truth than to the decoy.
-fn true_mass(filter: &MixtureFilter, truth: [f64; 2], decoy: [f64; 2]) -> f64 {
+/// Posterior mass and number of the particles closer to the true predator count than to the
+/// decoy's.
+fn true_mode(filter: &MixtureFilter, truth_y: f64, decoy_y: f64) -> (f64, usize) {
     let p = filter.particles();
-    let dist = |x: &[f32], y: [f64; 2]| (x[0] as f64 - y[0]).powi(2) + (x[1] as f64 - y[1]).powi(2);
     p.states
         .chunks_exact(2)
         .zip(&p.log_weights)
-        .filter(|(x, _)| dist(x, truth) < dist(x, decoy))
-        .map(|(_, l)| l.exp())
-        .sum()
+        .filter(|(x, _)| (x[1] as f64 - truth_y).abs() < (x[1] as f64 - decoy_y).abs())
+        .fold((0.0, 0), |(m, n), (_, l)| (m + l.exp(), n + 1))
 }
 
-/// Mass near the truth per step, posterior draws of y, and the squared error of the last quarter.
-type AmbiguousTrack = (Vec<f64>, Vec<(f64, f64)>, f64, usize);
+/// Per step of one ambiguous run.
+struct AmbiguousTrack {
+    /// Mass on the true mode.
+    masses: Vec<f64>,
+    /// Particles on the true mode.
+    particles: Vec<usize>,
+    /// Squared error of the posterior mean, summed over both components.
+    squared_errors: Vec<f64>,
+    /// Posterior draws `(time, y)`.
+    draws: Vec<(f64, f64)>,
+}
 
 fn ambiguous_track(
     mut filter: MixtureFilter,
@@ -603,60 +781,105 @@ fn ambiguous_track(
     draw_seed: u64,
 ) -> Result<AmbiguousTrack, TrackingError> {
     let mut draw_rng = StdRng::seed_from_u64(draw_seed);
-    let horizon = zs.len();
-    let (mut masses, mut draws, mut sq, mut count) = (Vec::new(), Vec::new(), 0.0, 0);
+    let mut track =
+        AmbiguousTrack { masses: Vec::new(), particles: Vec::new(), squared_errors: Vec::new(), draws: Vec::new() };
     for (t, z) in zs.iter().enumerate() {
         let report = filter.step(Some(z), None)?;
-        masses.push(true_mass(&filter, sc.truth[t], sc.decoy[t]));
+        let (mass, particles) = true_mode(&filter, sc.truth[t][1], sc.decoy(sc.truth[t])[1]);
+        track.masses.push(mass);
+        track.particles.push(particles);
+        let m = &report.estimate.mean;
+        track.squared_errors.push((m[0] - sc.truth[t][0]).powi(2) + (m[1] - sc.truth[t][1]).powi(2));
         for y in filter.sample_states(40, &mut draw_rng)?.chunks_exact(2) {
-            draws.push((time[t], y[1] as f64));
-        }
-        if 4 * t >= 3 * horizon {
-            let m = &report.estimate.mean;
-            sq += (m[0] - sc.truth[t][0]).powi(2) + (m[1] - sc.truth[t][1]).powi(2);
-            count += 2;
+            track.draws.push((time[t], y[1] as f64));
         }
     }
-    Ok((masses, draws, sq, count))
+    Ok(track)
 }
 
 type AmbiguousOutput = (Vec<AmbiguousMetrics>, Vec<AmbiguousExample>, usize);
+
+/// How the filters of the ambiguous experiment are laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    /// One component: a plain particle filter.
+    Single,
+    /// The default mixture (re-clustering every 5 steps, merge, split, cap 4).
+    Mixture,
+    /// A mixture whose components stay the initial hypotheses (no re-clustering).
+    FixedMixture,
+}
+
+impl Layout {
+    fn label(self) -> &'static str {
+        match self {
+            Layout::Single => "single PF",
+            Layout::Mixture => "mixture",
+            Layout::FixedMixture => "mixture, no re-clustering",
+        }
+    }
+
+    fn options(self, particles: usize, seed: u64) -> FilterOptions {
+        match self {
+            Layout::Single => FilterOptions::single(particles, seed),
+            Layout::Mixture => FilterOptions::new(particles, seed),
+            Layout::FixedMixture => {
+                let mut o = FilterOptions::new(particles, seed);
+                o.clustering.every = 0;
+                o
+            }
+        }
+    }
+}
+
+/// True-mode mass below which a filter has lost the true mode (one particle of 100).
+const LOST_MASS: f64 = 0.01;
 
 fn run_ambiguous(
     model: &StudyModel,
     options: &TrackingStudyOptions,
     truth_settings: &LvSettings,
+    generator_noise: [f64; 2],
     progress: &mut dyn FnMut(&str),
 ) -> Result<AmbiguousOutput, StudyError> {
     if options.ambiguous_runs == 0 {
         return Ok((Vec::new(), Vec::new(), 0));
     }
-    let filters: [(Kind, bool); 4] =
-        [(Kind::Generator, false), (Kind::Generator, true), (Kind::Oracle, false), (Kind::Oracle, true)];
-    let name = |(kind, mixture): (Kind, bool)| {
-        format!(
-            "{}, {}",
-            if mixture { "mixture" } else { "single PF" },
-            if kind == Kind::Generator { "generator" } else { "oracle" }
-        )
+    // The exact model of the scenario, and the generator (with its noise if it has one).
+    let generator = if generator_noise.iter().any(|q| *q > 0.0) { Kind::GeneratorWithNoise } else { Kind::Generator };
+    let filters: Vec<(Kind, Layout)> = [Kind::Oracle, generator]
+        .into_iter()
+        .flat_map(|k| [Layout::Single, Layout::Mixture, Layout::FixedMixture].map(|l| (k, l)))
+        .collect();
+    let name = |(kind, layout): (Kind, Layout)| {
+        let proposal = match kind {
+            Kind::Oracle => "two-system oracle",
+            Kind::GeneratorWithNoise => "generator + rel. noise",
+            _ => "generator",
+        };
+        format!("{}, {proposal}", layout.label())
     };
     let measurement_model: Arc<dyn MeasurementModel> =
         Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], options.ambiguous_measurement_std)?);
     let horizon = options.horizon;
+    let decision = options.ambiguous_steps.min(horizon);
     let mut metrics: Vec<AmbiguousMetrics> = filters
         .iter()
         .map(|&f| AmbiguousMetrics {
             filter: name(f),
             runs: 0,
             failures: 0,
-            never_lost: 0,
+            kept_until_decision: 0,
+            mean_true_particles_at_decision: 0.0,
+            represented_at_decision: 0,
+            mean_imbalance_at_decision: 0.0,
+            decided_at_once: 0,
+            rmse_after_decision: 0.0,
             ended_on_truth: 0,
             mean_true_mass_by_step: vec![0.0; horizon],
-            final_rmse: 0.0,
         })
         .collect();
-    let mut final_sq = vec![(0.0f64, 0usize); filters.len()];
-    // Per run and filter: (mass curve, draws) kept only for choosing and drawing the example.
+    let mut after_sq = vec![(0.0f64, 0usize); filters.len()];
     let mut example: Option<(usize, Vec<AmbiguousExample>)> = None;
     let mut first_examples: Option<Vec<AmbiguousExample>> = None;
     let sample_period = truth_settings.sample_period();
@@ -664,16 +887,19 @@ fn run_ambiguous(
     for run in 0..options.ambiguous_runs {
         let mut rng = StdRng::seed_from_u64(sub_seed(options.seed, 4, run as u64));
         let sc = scenario(options, truth_settings, &mut rng);
+        let noise = options.ambiguous_measurement_std;
         let zs: Vec<Measurement> = sc
             .truth
             .iter()
-            .map(|x| {
-                Measurement::new(
-                    vec![0],
-                    vec![x[0] + options.ambiguous_measurement_std * rng.sample::<f64, _>(StandardNormal)],
-                )
+            .enumerate()
+            .map(|(t, x)| {
+                let zx = x[0] + noise * rng.sample::<f64, _>(StandardNormal);
+                let zy = x[1] + noise * rng.sample::<f64, _>(StandardNormal);
+                // Prey only while ambiguous; from the decision step on, the predators too.
+                if t < decision { Measurement::new(vec![0], vec![zx]) } else { Measurement::full(vec![zx, zy]) }
             })
             .collect();
+        let decoy_history: Vec<[f64; 2]> = sc.truth_history.iter().map(|s| sc.decoy(*s)).collect();
         let mut hyps = vec![
             Hypothesis {
                 window: window_f32(&sc.truth_history),
@@ -681,8 +907,8 @@ fn run_ambiguous(
                 weight: 1.0,
             },
             Hypothesis {
-                window: window_f32(&sc.decoy_history),
-                spread: relative_spread(&sc.decoy_history, options.ambiguous_spread),
+                window: window_f32(&decoy_history),
+                spread: relative_spread(&decoy_history, options.ambiguous_spread),
                 weight: 1.0,
             },
         ];
@@ -691,63 +917,74 @@ fn run_ambiguous(
         }
         let belief = InitialBelief::Hypotheses(hyps);
         let mut run_examples = Vec::new();
-        let mut single_lost = false;
-        let mut mixture_kept = false;
-        for (f, &(kind, mixture)) in filters.iter().enumerate() {
+        let (mut single_lost, mut mixture_kept) = (false, false);
+        for (f, &(kind, layout)) in filters.iter().enumerate() {
             let seed = sub_seed(options.seed, 5, run as u64);
-            let filter_options = if mixture {
-                FilterOptions::new(options.particles, seed)
+            let filter_options = layout.options(options.particles, seed);
+            let proposal: Arc<dyn Proposal> = if kind == Kind::Oracle {
+                Arc::new(CandidateOracle { candidates: [sc.params, sc.decoy_params], settings: truth_settings.clone() })
             } else {
-                FilterOptions::single(options.particles, seed)
+                build_proposal(kind, model, sc.params, truth_settings, 0.0, generator_noise)?
             };
-            let proposal = build_proposal(kind, model, sc.params, truth_settings, 0.0)?;
             let filter = MixtureFilter::new(proposal, measurement_model.clone(), &belief, filter_options);
             match filter.and_then(|f| ambiguous_track(f, &sc, &zs, &time, seed ^ 0xA5A5)) {
-                Ok((masses, draws, sq, count)) => {
+                Ok(track) => {
                     let m = &mut metrics[f];
                     m.runs += 1;
-                    let lost = masses.iter().any(|&x| x < 1e-3);
-                    m.never_lost += usize::from(!lost);
-                    m.ended_on_truth += usize::from(masses.last().is_some_and(|&x| x > 0.5));
-                    m.mean_true_mass_by_step.iter_mut().zip(&masses).for_each(|(a, b)| *a += b);
-                    final_sq[f].0 += sq;
-                    final_sq[f].1 += count;
-                    if kind == Kind::Generator {
-                        if mixture {
-                            mixture_kept = !lost;
-                        } else {
-                            single_lost = lost;
-                        }
+                    let last_ambiguous = decision.max(1) - 1;
+                    let kept = track.masses[..=last_ambiguous].iter().all(|&x| x >= LOST_MASS);
+                    m.kept_until_decision += usize::from(kept);
+                    m.mean_true_particles_at_decision += track.particles[last_ambiguous] as f64;
+                    let represented = 20 * track.particles[last_ambiguous] >= options.particles;
+                    m.represented_at_decision += usize::from(represented);
+                    m.mean_imbalance_at_decision += (track.masses[last_ambiguous] - 0.5).abs();
+                    m.decided_at_once += usize::from(track.masses.get(decision).is_some_and(|&x| x > 0.5));
+                    for e in track.squared_errors.iter().skip(decision).take(5) {
+                        after_sq[f].0 += e;
+                        after_sq[f].1 += 2;
                     }
-                    run_examples.push(AmbiguousExample {
-                        filter: name((kind, mixture)),
-                        time: time.clone(),
-                        truth_y: sc.truth.iter().map(|s| s[1]).collect(),
-                        decoy_y: sc.decoy.iter().map(|s| s[1]).collect(),
-                        draws,
-                    });
+                    m.ended_on_truth += usize::from(track.masses.last().is_some_and(|&x| x > 0.5));
+                    m.mean_true_mass_by_step.iter_mut().zip(&track.masses).for_each(|(a, b)| *a += b);
+                    // The figures show the generator's filters.
+                    if kind != Kind::Oracle {
+                        match layout {
+                            Layout::Single => single_lost = !represented,
+                            Layout::Mixture => mixture_kept = represented,
+                            Layout::FixedMixture => {}
+                        }
+                        run_examples.push(AmbiguousExample {
+                            filter: name((kind, layout)),
+                            time: time.clone(),
+                            truth_y: sc.truth.iter().map(|s| s[1]).collect(),
+                            decoy_y: sc.truth.iter().map(|s| sc.decoy(*s)[1]).collect(),
+                            draws: track.draws,
+                        });
+                    }
                 }
                 Err(e) => {
                     metrics[f].failures += 1;
-                    tracing::warn!(run, filter = %name((kind, mixture)), error = %e, "ambiguous run failed");
+                    tracing::warn!(run, filter = %name((kind, layout)), error = %e, "ambiguous run failed");
                 }
             }
         }
-        if first_examples.is_none() && run_examples.len() == filters.len() {
+        let complete = run_examples.len() == filters.iter().filter(|(k, _)| *k != Kind::Oracle).count();
+        if first_examples.is_none() && complete {
             first_examples = Some(run_examples.clone());
         }
-        // Show the first run where the generator's single filter loses the truth and the mixture keeps it.
-        if example.is_none() && single_lost && mixture_kept && run_examples.len() == filters.len() {
+        // Show the first run where the single filter loses the true mode and the mixture keeps it.
+        if example.is_none() && single_lost && mixture_kept && complete {
             example = Some((run, run_examples));
         }
         if (run + 1) % 20 == 0 || run + 1 == options.ambiguous_runs {
             progress(&format!("ambiguous start: {}/{} runs", run + 1, options.ambiguous_runs));
         }
     }
-    for (m, (sq, n)) in metrics.iter_mut().zip(final_sq) {
+    for (m, (sq, n)) in metrics.iter_mut().zip(after_sq) {
         let runs = m.runs.max(1) as f64;
         m.mean_true_mass_by_step.iter_mut().for_each(|v| *v /= runs);
-        m.final_rmse = (sq / n.max(1) as f64).sqrt();
+        m.mean_true_particles_at_decision /= runs;
+        m.mean_imbalance_at_decision /= runs;
+        m.rmse_after_decision = (sq / n.max(1) as f64).sqrt();
     }
     let (run, examples) = match (example, first_examples) {
         (Some((run, ex)), _) => (run, ex),
@@ -827,10 +1064,8 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
         let file = figures.join(format!("ambiguous-{}.svg", slug(&ex.filter)));
         let series = vec![
             Series::new("posterior draws", ex.draws.clone()).with_color(palette_color(0)),
-            Series::new("truth", ex.time.iter().copied().zip(ex.truth_y.iter().copied()).collect())
-                .with_color(Rgb(20, 20, 20)),
-            Series::new("decoy", ex.time.iter().copied().zip(ex.decoy_y.iter().copied()).collect())
-                .with_color(palette_color(3)),
+            Series::new("truth", dense_path(&ex.time, &ex.truth_y)).with_color(Rgb(20, 20, 20)),
+            Series::new("decoy", dense_path(&ex.time, &ex.decoy_y)).with_color(palette_color(3)),
         ];
         let fig = Figure::new(
             format!("Ambiguous start, {} (run {})", ex.filter, study.ambiguous_example_run),
@@ -875,6 +1110,21 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
         std::fs::create_dir_all(dir).map_err(io_error(dir))?;
     }
     std::fs::write(markdown, text).map_err(io_error(markdown))
+}
+
+/// A path as closely spaced points (the scatter figure has no lines): 8 per interval.
+fn dense_path(time: &[f64], values: &[f64]) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64)> = Vec::with_capacity(8 * time.len());
+    for i in 0..time.len() {
+        out.push((time[i], values[i]));
+        if i + 1 < time.len() {
+            for j in 1..8 {
+                let f = j as f64 / 8.0;
+                out.push((time[i] + f * (time[i + 1] - time[i]), values[i] + f * (values[i + 1] - values[i])));
+            }
+        }
+    }
+    out
 }
 
 /// File-name form of a label: the part before any parenthesis, lower case, words joined by '-'.
@@ -940,8 +1190,15 @@ fn render_markdown(
     );
     let _ = writeln!(
         s,
-        "- Proposals: the generator; the oracle (true parameters, same process noise as the truth); constant velocity with \
-         process noise {:.4} (the RMS second difference of simulated true trajectories).",
+        "- Proposals: the generator alone (its own sample spread is the only noise); the generator plus relative \
+         (log-normal) process noise ({:.4}, {:.4}) on (x, y); the oracle (true parameters, process noise σ = {}); constant \
+         velocity with process noise {:.4}. Each noise level is fitted on simulated data of the true system, never on the \
+         tracked systems: the generator's as the part of its one-step squared log error that the variance of its own log \
+         draws does not explain (`q² = E[e²] - Var[ln G]`, 2000 windows), the constant velocity's as the RMS second \
+         difference of simulated trajectories.",
+        study.generator_noise_std[0],
+        study.generator_noise_std[1],
+        o.oracle_process_noise.unwrap_or(o.process_noise),
         study.cv_noise_std
     );
     let _ = writeln!(
@@ -1014,49 +1271,64 @@ fn render_markdown(
         let _ = writeln!(s, "## Ambiguous start: single particle filter vs mixture\n");
         let _ = writeln!(
             s,
-            "{} runs. Each starts at the prey trough of a random system (the smallest x among its first {} samples), where \
-             the prey count says little about the predators. Two equally weighted hypotheses: the true history window and a \
-             decoy with the predator count multiplied or divided by {} (same prey, same parameters, integrated backwards), \
-             each spread by {} % of its state. Only the prey x is measured, σ = {}. The single filter puts both hypotheses in \
-             one component (the cap is 1); the mixture starts with one component per hypothesis. Same particles ({}), \
-             seeds and measurements for both.\n",
-            o.ambiguous_runs,
-            o.horizon,
-            o.decoy_factor,
-            100.0 * o.ambiguous_spread,
-            o.ambiguous_measurement_std,
-            o.particles
+            "{runs} runs on random systems. With only the prey x observed, `x\' = x (a - b y)`, `y\' = y (c x - d)` cannot \
+             tell the system (a, b, c, d) at (x, y) from the system (a, b/k, c, d) at (x, k y): both give exactly the same \
+             prey path, also under the multiplicative process noise. Each run starts from two equally weighted hypotheses, the \
+             true history window and the decoy window (the same prey, k times the predators; k = b / b\' with the decoy\'s \
+             b\' drawn from the training range so that k or 1/k is at least {ratio}), each spread by {spread} % of its state. \
+             For the first {amb} steps only the prey is measured (σ = {noise}); the exact posterior then gives each hypothesis \
+             1/2. From step {dec} on the predators are measured too, which decides. Only the generator can hold both \
+             hypotheses in one filter: each particle\'s own history tells it which system it is in (the oracle proposal \
+             knows the one true parameter set). The single filter has one component (both hypotheses resampled together); \
+             the mixture starts with one component per hypothesis. Same {n} particles, seeds and measurements for both.\n",
+            runs = o.ambiguous_runs,
+            ratio = o.decoy_min_ratio,
+            spread = 100.0 * o.ambiguous_spread,
+            amb = o.ambiguous_steps,
+            noise = o.ambiguous_measurement_std,
+            dec = o.ambiguous_steps + 1,
+            n = o.particles
         );
         let _ = writeln!(
             s,
-            "| filter | runs | never lost the true mode | ended on the true mode | RMSE, last quarter | failed |"
+            "| filter | runs | mass on the true mode >= 1 % to step {a} | >= 5 % of the particles on it at step {a} | \
+             particles on it at step {a} | abs(mass - 1/2) at step {a} | right at step {d} | RMSE steps {d}-{e} | ended on it | failed |",
+            a = o.ambiguous_steps,
+            d = o.ambiguous_steps + 1,
+            e = o.ambiguous_steps + 5
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
         for m in &study.ambiguous {
             let r = m.runs.max(1) as f64;
             let _ = writeln!(
                 s,
-                "| {} | {} | {} ({}) | {} ({}) | {:.4} | {} |",
+                "| {} | {} | {} | {} | {:.1} | {:.3} | {} | {:.4} | {} | {} |",
                 m.filter,
                 m.runs,
-                m.never_lost,
-                pct(m.never_lost as f64 / r),
-                m.ended_on_truth,
+                pct(m.kept_until_decision as f64 / r),
+                pct(m.represented_at_decision as f64 / r),
+                m.mean_true_particles_at_decision,
+                m.mean_imbalance_at_decision,
+                pct(m.decided_at_once as f64 / r),
+                m.rmse_after_decision,
                 pct(m.ended_on_truth as f64 / r),
-                m.final_rmse,
                 m.failures
             );
         }
         let _ = writeln!(
             s,
-            "\n\"True mode\" mass: the posterior weight of particles closer (in x, y) to the true state than to the decoy's \
-             noise-free trajectory. Lost: that mass fell below 10⁻³ at some step. Ended on: above 1/2 at the last step.\n"
+            "\nMass on the true mode: the posterior weight of the particles whose predator count is closer to the truth\'s \
+             than to the decoy\'s. Kept: that mass never fell below {} (one particle in 100) during the prey-only steps. \
+             Right at step {}: above 1/2 right after the first predator measurement. Ended on it: above 1/2 at the last \
+             step. Means over runs.\n",
+            LOST_MASS,
+            o.ambiguous_steps + 1
         );
         let _ = writeln!(s, "![true mass]({mass_link})\n");
         let _ = writeln!(
             s,
-            "Run {} (the first where the generator's single filter lost the true mode and the mixture kept it, else run 0), \
-             40 posterior draws of y per step:\n",
+            "Run {} (the first where the single filter lost the true mode and the mixture kept it, else run 0), 40 \
+             posterior draws of y per step:\n",
             study.ambiguous_example_run
         );
         for (name, l) in ambiguous_links {
@@ -1173,8 +1445,8 @@ mod tests {
             |s: &TrackingStudy| s.proposals.iter().map(|p| (p.rmse, p.coverage, p.mean_ess)).collect::<Vec<_>>();
         assert_eq!(strip(&a), strip(&b));
         assert_eq!(
-            a.ambiguous.iter().map(|m| m.never_lost).collect::<Vec<_>>(),
-            b.ambiguous.iter().map(|m| m.never_lost).collect::<Vec<_>>()
+            a.ambiguous.iter().map(|m| m.kept_until_decision).collect::<Vec<_>>(),
+            b.ambiguous.iter().map(|m| m.kept_until_decision).collect::<Vec<_>>()
         );
     }
 
@@ -1202,7 +1474,7 @@ mod tests {
         for o in [
             TrackingStudyOptions { systems: 0, ..tiny_options() },
             TrackingStudyOptions { measurement_std: 0.0, ..tiny_options() },
-            TrackingStudyOptions { decoy_factor: 1.0, ..tiny_options() },
+            TrackingStudyOptions { decoy_min_ratio: 1.0, ..tiny_options() },
             TrackingStudyOptions { process_noise: f64::NAN, ..tiny_options() },
         ] {
             assert!(run_tracking_study(&model, &o, &mut |_| {}).is_err());

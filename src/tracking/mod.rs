@@ -39,7 +39,7 @@ pub use filter::{
     ParticleSnapshot, StepReport,
 };
 pub use measurement::{GaussianMeasurement, Measurement, MeasurementModel};
-pub use proposal::{ConstantVelocityProposal, Exterior, GeneratorProposal, LvOracleProposal, Proposal};
+pub use proposal::{ConstantVelocityProposal, Exterior, GeneratorProposal, LvOracleProposal, ProcessNoise, Proposal};
 pub use resampling::ResamplingScheme;
 
 use crate::rollout::RolloutError;

@@ -133,11 +133,54 @@ pub fn default_rollout<P: Proposal + ?Sized>(
     Ok(out)
 }
 
-/// The generator as implicit proposal: `x_k = update(x_{k-1}, a)`, `a ~ G(z | window)`.
+/// Extra process noise on top of a proposal's samples, per state component.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum ProcessNoise {
+    /// None: the generator's own sample spread is the only noise.
+    None,
+    /// `x += q ε`, `ε ~ N(0, 1)`: absolute standard deviations `q`.
+    Additive(Vec<f32>),
+    /// `x *= exp(q ε - q² / 2)`: relative (log-normal, mean-preserving, sign-keeping), as the
+    /// Lotka-Volterra system's own process noise.
+    Relative(Vec<f32>),
+}
+
+impl ProcessNoise {
+    fn values(&self) -> &[f32] {
+        match self {
+            ProcessNoise::None => &[],
+            ProcessNoise::Additive(q) | ProcessNoise::Relative(q) => q,
+        }
+    }
+
+    fn is_active(&self) -> bool {
+        self.values().iter().any(|q| *q > 0.0)
+    }
+
+    fn apply(&self, state: &mut [f32], rng: &mut StdRng) {
+        match self {
+            ProcessNoise::None => {}
+            ProcessNoise::Additive(q) => {
+                for (v, q) in state.iter_mut().zip(q) {
+                    *v += q * rng.sample::<f32, _>(StandardNormal);
+                }
+            }
+            ProcessNoise::Relative(q) => {
+                for (v, q) in state.iter_mut().zip(q) {
+                    *v *= (q * rng.sample::<f32, _>(StandardNormal) - 0.5 * q * q).exp();
+                }
+            }
+        }
+    }
+}
+
+/// The generator as implicit proposal: `x_k = update(x_{k-1}, a)`, `a ~ G(z | window)`,
+/// optionally with extra [`ProcessNoise`].
 #[derive(Clone)]
 pub struct GeneratorProposal {
     sampler: Arc<dyn ActionSampler>,
     system: Arc<dyn DynamicSystem>,
+    process_noise: ProcessNoise,
 }
 
 impl std::fmt::Debug for GeneratorProposal {
@@ -166,7 +209,32 @@ impl GeneratorProposal {
         if sampler.state_dim() == 0 || sampler.history_len() == 0 {
             return Err(TrackingError::InvalidConfig("sampler has an empty state or history".into()));
         }
-        Ok(Self { sampler, system })
+        Ok(Self { sampler, system, process_noise: ProcessNoise::None })
+    }
+
+    /// The same proposal with extra process noise on each proposed state, for a generator whose
+    /// own sample spread is smaller than its error (one finite, non-negative value per state
+    /// component). The batched prior update stays one `sample_actions` call; futures are then
+    /// rolled out step by step (the sampler's cached rollout cannot add the noise).
+    pub fn with_process_noise(mut self, noise: ProcessNoise) -> Result<Self, TrackingError> {
+        let q = noise.values();
+        if !matches!(noise, ProcessNoise::None) && q.len() != self.sampler.state_dim() {
+            return Err(TrackingError::InvalidConfig(format!(
+                "{} process-noise values for state dimension {}",
+                q.len(),
+                self.sampler.state_dim()
+            )));
+        }
+        if q.iter().any(|q| !(q.is_finite() && *q >= 0.0)) {
+            return Err(TrackingError::InvalidConfig("process noise must be finite and >= 0".into()));
+        }
+        self.process_noise = noise;
+        Ok(self)
+    }
+
+    /// The extra process noise.
+    pub fn process_noise(&self) -> &ProcessNoise {
+        &self.process_noise
     }
 
     /// The dynamic system actions are applied to.
@@ -203,6 +271,9 @@ impl Proposal for GeneratorProposal {
             let newest = &windows[(r * h + h - 1) * s..(r * h + h) * s];
             self.system.apply_action(newest, &actions[r * a..(r + 1) * a], &mut next[r * s..(r + 1) * s]);
         }
+        if self.process_noise.is_active() {
+            next.chunks_exact_mut(s).for_each(|row| self.process_noise.apply(row, rng));
+        }
         Ok(())
     }
 
@@ -213,6 +284,9 @@ impl Proposal for GeneratorProposal {
         horizon: usize,
         rng: &mut StdRng,
     ) -> Result<Vec<f32>, TrackingError> {
+        if self.process_noise.is_active() {
+            return default_rollout(self, windows, rows, horizon, rng);
+        }
         // The sampler's own (for the generator: cached sliding-window) rollout.
         Ok(self.sampler.rollout(&*self.system, windows, rows, horizon, rng)?)
     }
@@ -431,7 +505,31 @@ mod tests {
             assert!((next[r * 2] - 1.4).abs() < 1e-6);
             assert!((next[r * 2 + 1] - (2.0 - 0.2 + r as f32)).abs() < 1e-5);
         }
-        assert!(GeneratorProposal::new(sampler, Arc::new(Additive(3))).is_err());
+        assert!(GeneratorProposal::new(sampler.clone(), Arc::new(Additive(3))).is_err());
+    }
+
+    #[test]
+    fn process_noise_spreads_the_generator_and_is_validated() {
+        let sampler = Arc::new(VelocitySampler::new(2, 4, 0.0));
+        let base = GeneratorProposal::new(sampler, Arc::new(Additive(2))).unwrap();
+        let w: Vec<f32> = windows(1, 4).repeat(2000);
+        let spread = |noise: ProcessNoise| {
+            let p = base.clone().with_process_noise(noise).unwrap();
+            let mut next = vec![0.0; 4000];
+            p.propagate(&w, 2000, None, &mut StdRng::seed_from_u64(1), &mut next).unwrap();
+            let x: Vec<f64> = next.chunks_exact(2).map(|s| s[0] as f64).collect();
+            let mean = x.iter().sum::<f64>() / x.len() as f64;
+            (mean, (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / x.len() as f64).sqrt())
+        };
+        // Deterministic next x is 1.4; additive 0.1 gives std 0.1, relative 0.1 gives ~0.14.
+        let (m, sd) = spread(ProcessNoise::Additive(vec![0.1, 0.0]));
+        assert!((m - 1.4).abs() < 0.01 && (sd - 0.1).abs() < 0.01, "{m} {sd}");
+        let (m, sd) = spread(ProcessNoise::Relative(vec![0.1, 0.0]));
+        assert!((m - 1.4).abs() < 0.01 && (sd - 0.14).abs() < 0.015, "{m} {sd}");
+        assert_eq!(spread(ProcessNoise::None).1, 0.0);
+        assert!(base.clone().with_process_noise(ProcessNoise::Additive(vec![0.1])).is_err());
+        assert!(base.clone().with_process_noise(ProcessNoise::Relative(vec![0.1, f32::NAN])).is_err());
+        assert!(base.with_process_noise(ProcessNoise::Additive(vec![-0.1, 0.0])).is_err());
     }
 
     #[test]
