@@ -365,11 +365,13 @@ fn fit_constant_velocity_noise(settings: &LvSettings, horizon: usize, seed: u64)
 }
 
 /// Per-component relative (log-scale) noise that makes the generator's one-step spread match
-/// its one-step error: on 2000 windows simulated from the true system (cut like the training
-/// windows, up to `train_offset_span` samples along the orbit), the mean squared log error of
-/// one generator draw against the true next state, minus the variance of the generator's own
-/// log draws (from two draws per window): `q² = max(0, E[e²] - Var[ln G])`. Windows where a
-/// draw is not positive are skipped (the log is undefined there).
+/// its one-step error, on 2000 windows simulated from the true system (cut like the training
+/// windows, up to `train_offset_span` samples along the orbit), in log space: the proposal's
+/// variance `Var[G] + q²` should equal the squared error of the generator's mean prediction,
+/// `E[(y - E G)²]`. With two draws `g1, g2` per window, `E[(y - g1)²] = E[(y - E G)²] + Var[G]`
+/// and `E[(g1 - g2)²] = 2 Var[G]`, so `q² = max(0, E[(y - g1)²] - E[(g1 - g2)²])`. (A generator
+/// that samples the true conditional distribution gets `q = 0`.) Windows where a draw is not
+/// positive are skipped (the log is undefined there).
 pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed: u64) -> Result<[f64; 2], StudyError> {
     let n = 2000;
     let h = settings.history_len;
@@ -409,7 +411,7 @@ pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed
         if used == 0 {
             return Err(StudyError::Model("the generator drew no positive states to calibrate on".into()));
         }
-        *qk = ((sq - var) / used as f64).max(0.0).sqrt();
+        *qk = ((sq - 2.0 * var) / used as f64).max(0.0).sqrt();
     }
     Ok(q)
 }
@@ -1193,8 +1195,8 @@ fn render_markdown(
         "- Proposals: the generator alone (its own sample spread is the only noise); the generator plus relative \
          (log-normal) process noise ({:.4}, {:.4}) on (x, y); the oracle (true parameters, process noise σ = {}); constant \
          velocity with process noise {:.4}. Each noise level is fitted on simulated data of the true system, never on the \
-         tracked systems: the generator's as the part of its one-step squared log error that the variance of its own log \
-         draws does not explain (`q² = E[e²] - Var[ln G]`, 2000 windows), the constant velocity's as the RMS second \
+         tracked systems: the generator's so that its one-step spread matches the squared log error of its mean \
+         prediction (`Var[ln G] + q² = E[(ln y - E ln G)²]`, 2000 windows), the constant velocity's as the RMS second \
          difference of simulated trajectories.",
         study.generator_noise_std[0],
         study.generator_noise_std[1],
@@ -1401,7 +1403,15 @@ mod tests {
     }
 
     fn tiny_options() -> TrackingStudyOptions {
-        TrackingStudyOptions { systems: 3, particles: 30, horizon: 8, ambiguous_runs: 2, ..Default::default() }
+        TrackingStudyOptions {
+            systems: 3,
+            particles: 30,
+            horizon: 8,
+            ambiguous_runs: 2,
+            ambiguous_steps: 5,
+            generator_process_noise: Some(0.02),
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -1410,7 +1420,17 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let mut lines = Vec::new();
         let study = run_tracking_study(&tiny_model(), &tiny_options(), &mut |l| lines.push(l.to_string())).unwrap();
-        assert_eq!(study.proposals.len(), 3);
+        let names: Vec<&str> = study.proposals.iter().map(|p| p.proposal.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "generator",
+                "generator + relative process noise",
+                "oracle (true dynamics + process noise)",
+                "constant velocity"
+            ]
+        );
+        assert_eq!(study.generator_noise_std, [0.02, 0.02]);
         for p in &study.proposals {
             assert_eq!(p.runs + p.failures, 3);
             assert!(p.rmse.is_finite() && p.rmse > 0.0, "{p:?}");
@@ -1418,7 +1438,8 @@ mod tests {
             assert!(p.mean_ess >= 1.0 && p.mean_ess <= 30.0 + 1e-9);
             assert_eq!(p.rmse_by_step.len(), 8);
         }
-        assert_eq!(study.ambiguous.len(), 4);
+        assert_eq!(study.ambiguous.len(), 6);
+        assert_eq!(study.ambiguous_examples.len(), 3, "figures of the generator's three filters");
         assert!(study.ambiguous.iter().all(|m| m.runs == 2));
         assert!(lines.iter().any(|l| l.contains("3/3 systems")));
         let md = dir.join("tracking.md");
@@ -1427,7 +1448,10 @@ mod tests {
         assert!(text.contains("| generator |") && text.contains("tracking/fig2d-generator.svg"), "{text}");
         for f in [
             "fig2d-generator.svg",
+            "fig2d-generator-relative-process-noise.svg",
             "fig2d-oracle.svg",
+            "ambiguous-single-pf-generator-rel-noise.svg",
+            "ambiguous-mixture-generator-rel-noise.svg",
             "rmse-by-step.svg",
             "coverage-by-step.svg",
             "ambiguous-true-mass.svg",
@@ -1457,8 +1481,7 @@ mod tests {
         let options =
             TrackingStudyOptions { systems: 40, particles: 100, horizon: 30, ambiguous_runs: 0, ..Default::default() };
         let study = run_tracking_study(&tiny_model(), &options, &mut |_| {}).unwrap();
-        let oracle = &study.proposals[1];
-        assert!(oracle.proposal.starts_with("oracle"));
+        let oracle = study.proposals.iter().find(|p| p.proposal.starts_with("oracle")).unwrap();
         assert!((0.8..=0.97).contains(&oracle.coverage), "oracle coverage {}", oracle.coverage);
         assert!(
             oracle.rmse < study.measurement_rmse,
@@ -1466,6 +1489,65 @@ mod tests {
             oracle.rmse,
             study.measurement_rmse
         );
+    }
+
+    /// An action sampler that always proposes "no change", optionally with relative noise.
+    struct Standstill(f32);
+    impl ActionSampler for Standstill {
+        fn history_len(&self) -> usize {
+            LvSettings::default().history_len
+        }
+        fn state_dim(&self) -> usize {
+            2
+        }
+        fn action_dim(&self) -> usize {
+            2
+        }
+        fn sample_actions(
+            &self,
+            histories: &[f32],
+            rows: usize,
+            rng: &mut StdRng,
+            out: &mut [f32],
+        ) -> Result<(), RolloutError> {
+            let h = self.history_len();
+            for r in 0..rows {
+                for k in 0..2 {
+                    let x = histories[(r * h + h - 1) * 2 + k];
+                    out[r * 2 + k] = x * ((self.0 * rng.sample::<f32, _>(StandardNormal)).exp() - 1.0);
+                }
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn generator_noise_calibration_matches_the_missing_spread() {
+        let settings = LvSettings::stochastic(0.1);
+        let model = |spread: f32| StudyModel { sampler: Arc::new(Standstill(spread)), ..tiny_model() };
+        // A noiseless "no change" model needs all of the log increment's spread.
+        let q = calibrate_generator_noise(&model(0.0), &settings, 7).unwrap();
+        let mut rng = StdRng::seed_from_u64(8);
+        let mut sq = [0.0; 2];
+        for _ in 0..4000 {
+            let offset = rng.random_range(0..=settings.train_offset_span);
+            let t = LvTrajectory::sample(&settings, offset + 1, &mut rng);
+            let path: Vec<[f64; 2]> = t.history.iter().chain(&t.future).copied().collect();
+            let end = settings.history_len - 1 + offset;
+            for k in 0..2 {
+                sq[k] += (path[end + 1][k].ln() - path[end][k].ln()).powi(2) / 4000.0;
+            }
+        }
+        // Independent windows; the log increments are heavy-tailed (prey troughs), hence 25 %.
+        for k in 0..2 {
+            assert!((q[k] / sq[k].sqrt() - 1.0).abs() < 0.25, "component {k}: {} vs {}", q[k], sq[k].sqrt());
+        }
+        // A model that already spreads by 0.1 (in log) needs correspondingly less (same windows).
+        let q_noisy = calibrate_generator_noise(&model(0.1), &settings, 7).unwrap();
+        for k in 0..2 {
+            let expected = (q[k] * q[k] - 0.01).max(0.0).sqrt();
+            assert!((q_noisy[k] - expected).abs() < 0.03, "component {k}: {} vs {expected}", q_noisy[k]);
+        }
     }
 
     #[test]
