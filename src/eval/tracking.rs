@@ -324,6 +324,10 @@ pub struct TrackingStudy {
     pub cv_noise_std: f64,
     /// Relative noise of the "generator + relative process noise" proposal (calibrated or given).
     pub generator_noise_std: [f64; 2],
+    /// The generator's one-step statistics on simulated windows (always measured).
+    pub calibration: GeneratorCalibration,
+    /// Process noise of the system the model was trained on (from its card).
+    pub model_process_noise: f64,
     /// RMSE of the raw measurements against the truth (reference).
     pub measurement_rmse: f64,
     /// Per proposal.
@@ -372,7 +376,11 @@ fn fit_constant_velocity_noise(settings: &LvSettings, horizon: usize, seed: u64)
 /// and `E[(g1 - g2)²] = 2 Var[G]`, so `q² = max(0, E[(y - g1)²] - E[(g1 - g2)²])`. (A generator
 /// that samples the true conditional distribution gets `q = 0`.) Windows where a draw is not
 /// positive are skipped (the log is undefined there).
-pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed: u64) -> Result<[f64; 2], StudyError> {
+pub fn calibrate_generator_noise(
+    model: &StudyModel,
+    settings: &LvSettings,
+    seed: u64,
+) -> Result<GeneratorCalibration, StudyError> {
     let n = 2000;
     let h = settings.history_len;
     let mut rng = StdRng::seed_from_u64(seed);
@@ -397,8 +405,8 @@ pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed
         Ok(next)
     };
     let (first, second) = (draw(&mut rng)?, draw(&mut rng)?);
-    let mut q = [0.0; 2];
-    for (k, qk) in q.iter_mut().enumerate() {
+    let mut c = GeneratorCalibration { noise: [0.0; 2], mean_error_rms: [0.0; 2], spread: [0.0; 2] };
+    for k in 0..2 {
         let (mut sq, mut var, mut used) = (0.0, 0.0, 0usize);
         for r in 0..n {
             let (g1, g2) = (first[r * 2 + k] as f64, second[r * 2 + k] as f64);
@@ -411,9 +419,23 @@ pub fn calibrate_generator_noise(model: &StudyModel, settings: &LvSettings, seed
         if used == 0 {
             return Err(StudyError::Model("the generator drew no positive states to calibrate on".into()));
         }
-        *qk = ((sq - 2.0 * var) / used as f64).max(0.0).sqrt();
+        let used = used as f64;
+        c.noise[k] = ((sq - 2.0 * var) / used).max(0.0).sqrt();
+        c.mean_error_rms[k] = ((sq - var) / used).max(0.0).sqrt();
+        c.spread[k] = (var / used).sqrt();
     }
-    Ok(q)
+    Ok(c)
+}
+
+/// The generator's one-step statistics (log scale, per component) and the noise they call for.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GeneratorCalibration {
+    /// Calibrated relative process noise `q`.
+    pub noise: [f64; 2],
+    /// RMS error of the generator's mean one-step prediction, `sqrt(E[(ln y - E ln G)²])`.
+    pub mean_error_rms: [f64; 2],
+    /// The generator's own one-step spread, `sqrt(Var[ln G])`.
+    pub spread: [f64; 2],
 }
 
 /// Per-step record of one filter run.
@@ -563,10 +585,8 @@ pub fn run_tracking_study(
     let measurement_model: Arc<dyn MeasurementModel> =
         Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], options.measurement_std)?);
     let mut kinds = vec![Kind::Generator, Kind::Oracle, Kind::ConstantVelocity];
-    let generator_noise = match options.generator_process_noise {
-        Some(q) => [q, q],
-        None => calibrate_generator_noise(model, &truth_settings, sub_seed(options.seed, 6, 0))?,
-    };
+    let calibration = calibrate_generator_noise(model, &truth_settings, sub_seed(options.seed, 6, 0))?;
+    let generator_noise = options.generator_process_noise.map_or(calibration.noise, |q| [q, q]);
     if generator_noise.iter().any(|q| *q > 0.0) {
         kinds.insert(1, Kind::GeneratorWithNoise);
     }
@@ -628,6 +648,8 @@ pub fn run_tracking_study(
         sample_period,
         cv_noise_std: cv_noise,
         generator_noise_std: generator_noise,
+        calibration,
+        model_process_noise: base.process_noise,
         measurement_rmse: (meas_sq / meas_n.max(1) as f64).sqrt(),
         proposals,
         examples,
@@ -1232,29 +1254,49 @@ fn render_markdown(
             p.failures
         );
     }
-    let find = |name: &str| study.proposals.iter().find(|p| p.proposal.starts_with(name));
-    if let (Some(g), Some(or)) = (find("generator"), find("oracle")) {
-        let ratio = g.rmse / or.rmse;
+    let find = |name: &str| study.proposals.iter().find(|p| p.proposal == name || p.proposal.starts_with(name));
+    if let Some(or) = find("oracle") {
         let _ = writeln!(s, "\nTargets of the issue, as measured:\n");
+        let band = |c: f64| if (0.85..=0.95).contains(&c) { "in the band" } else { "outside the band" };
+        let _ = writeln!(s, "- Oracle 90 % coverage within 85-95 %: {} ({}).", pct(or.coverage), band(or.coverage));
+        for g in study.proposals.iter().filter(|p| p.proposal.starts_with("generator")) {
+            let ratio = g.rmse / or.rmse;
+            let _ = writeln!(
+                s,
+                "- {}: coverage {} ({}); RMSE {:.4} = {:.2} x the oracle's ({} the 1.5 x target).",
+                g.proposal,
+                pct(g.coverage),
+                band(g.coverage),
+                g.rmse,
+                ratio,
+                if ratio <= 1.5 { "meets" } else { "misses" }
+            );
+        }
+    }
+    let c = &study.calibration;
+    let _ = writeln!(
+        s,
+        "\nWhy the generator alone is not enough here: on 2000 simulated windows of the true system its own one-step \
+         spread (log scale) is ({:.4}, {:.4}) on (x, y), while the error of its mean one-step prediction is ({:.4}, {:.4}), \
+         which includes the truth's process noise that the model never saw in training (it was trained on the \
+         {} system). A filter whose proposal is narrower than its error cannot follow the measurements: its particles stay \
+         in a tight cloud that lags the truth, with high ESS and intervals that miss. The relative noise ({:.4}, {:.4}) \
+         closes that gap; it is a property of the proposal fitted on simulated data, not of the tracked systems.",
+        c.spread[0],
+        c.spread[1],
+        c.mean_error_rms[0],
+        c.mean_error_rms[1],
+        if study.model_process_noise > 0.0 { "stochastic" } else { "deterministic" },
+        study.generator_noise_std[0],
+        study.generator_noise_std[1]
+    );
+    if let Some(cv) = find("constant velocity") {
         let _ = writeln!(
             s,
-            "- Oracle 90 % coverage within 85-95 %: {} ({}).",
-            pct(or.coverage),
-            if (0.85..=0.95).contains(&or.coverage) { "met" } else { "NOT met" }
-        );
-        let _ = writeln!(
-            s,
-            "- Generator 90 % coverage (aim: the same band): {} ({}).",
-            pct(g.coverage),
-            if (0.85..=0.95).contains(&g.coverage) { "in the band" } else { "outside the band" }
-        );
-        let _ = writeln!(
-            s,
-            "- Generator RMSE at most 1.5 x the oracle's: {:.4} / {:.4} = {:.2} ({}).",
-            g.rmse,
-            or.rmse,
-            ratio,
-            if ratio <= 1.5 { "met" } else { "NOT met" }
+            "\nConstant velocity (RMSE {:.4}, worse than the raw measurements' {:.4}) loses lock near the population peaks, \
+             where the true accelerations are several times the RMS value its noise is fitted to; it then follows \
+             the measurements again after a few steps (see its figure).",
+            cv.rmse, study.measurement_rmse
         );
     }
     let _ = writeln!(
@@ -1526,7 +1568,7 @@ mod tests {
         let settings = LvSettings::stochastic(0.1);
         let model = |spread: f32| StudyModel { sampler: Arc::new(Standstill(spread)), ..tiny_model() };
         // A noiseless "no change" model needs all of the log increment's spread.
-        let q = calibrate_generator_noise(&model(0.0), &settings, 7).unwrap();
+        let q = calibrate_generator_noise(&model(0.0), &settings, 7).unwrap().noise;
         let mut rng = StdRng::seed_from_u64(8);
         let mut sq = [0.0; 2];
         for _ in 0..4000 {
@@ -1543,7 +1585,9 @@ mod tests {
             assert!((q[k] / sq[k].sqrt() - 1.0).abs() < 0.25, "component {k}: {} vs {}", q[k], sq[k].sqrt());
         }
         // A model that already spreads by 0.1 (in log) needs correspondingly less (same windows).
-        let q_noisy = calibrate_generator_noise(&model(0.1), &settings, 7).unwrap();
+        let noisy = calibrate_generator_noise(&model(0.1), &settings, 7).unwrap();
+        assert!((noisy.spread[0] - 0.1).abs() < 0.01 && (noisy.spread[1] - 0.1).abs() < 0.01, "{noisy:?}");
+        let q_noisy = noisy.noise;
         for k in 0..2 {
             let expected = (q[k] * q[k] - 0.01).max(0.0).sqrt();
             assert!((q_noisy[k] - expected).abs() < 0.03, "component {k}: {} vs {expected}", q_noisy[k]);

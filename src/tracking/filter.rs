@@ -728,6 +728,9 @@ impl MixtureFilter {
                     let log_weight = (hyp.weight / total).ln();
                     state.components.push(Component { label: *label as u64, log_weight, start, len: n });
                 }
+                if state.windows.iter().any(|v| !v.is_finite()) {
+                    return bad("a spread overflows the state (non-finite particle windows)".into());
+                }
                 state.next_label = hypotheses.len() as u64;
                 let cap = options.clustering.effective_cap(options.particles);
                 if state.components.len() > cap {
@@ -1207,6 +1210,10 @@ mod tests {
         assert!(err(MixtureFilter::new(cv(0.1), gaussian(0.1), &no_mass, FilterOptions::default())).contains("-inf"));
         let none = InitialBelief::Hypotheses(vec![]);
         assert!(MixtureFilter::new(cv(0.1), gaussian(0.1), &none, FilterOptions::default()).is_err());
+        let overflow = InitialBelief::history(vec![1.0; 2 * H], vec![f32::MAX; 2]);
+        assert!(
+            err(MixtureFilter::new(cv(0.1), gaussian(0.1), &overflow, FilterOptions::default())).contains("overflow")
+        );
         let zero_weight =
             InitialBelief::Hypotheses(vec![Hypothesis { window: vec![0.0; 2 * H], spread: vec![0.0; 2], weight: 0.0 }]);
         assert!(MixtureFilter::new(cv(0.1), gaussian(0.1), &zero_weight, FilterOptions::default()).is_err());

@@ -13,11 +13,26 @@
 //! - [`filter`]: [`MixtureFilter`], its options, initial beliefs, estimates and futures.
 //! - [`proposal`]: the [`Proposal`] trait and its adapters: the generator
 //!   ([`GeneratorProposal`]), the true Lotka-Volterra dynamics with process noise
-//!   ([`LvOracleProposal`]) and a naive constant-velocity model ([`ConstantVelocityProposal`]).
+//!   ([`LvOracleProposal`]) and a naive constant-velocity model ([`ConstantVelocityProposal`]);
+//!   optional extra [`ProcessNoise`] on the generator.
 //! - [`measurement`]: the [`MeasurementModel`] trait, [`Measurement`] (possibly partial) and
 //!   the Gaussian model on any subset of state components ([`GaussianMeasurement`]).
 //! - [`resampling`]: systematic (default), stratified, residual and multinomial offspring counts.
-//! - [`clustering`]: weighted k-means re-clustering with merge, split and a component cap.
+//! - [`clustering`]: k-means re-clustering with merge and split rules and a component cap.
+//!
+//! Use (one filter per tracked scene; `tests/tracking.rs` has the same as a compiled test):
+//!
+//! ```text
+//! let model = load_model(dir, Some("lotka-volterra"))?;                 // once, shared
+//! let proposal = Arc::new(GeneratorProposal::new(Arc::new(model.predictor), Arc::from(model.system))?);
+//! let measurement = Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], 0.05)?);
+//! let belief = InitialBelief::history(window, vec![0.05, 0.05]);      // or ::stationary(first z, ...)
+//! let mut filter = MixtureFilter::new(proposal.clone(), measurement.clone(), &belief,
+//!                                     FilterOptions::new(100, seed))?;
+//! let report = filter.step(Some(&Measurement::from_optional(&[Some(x), None])), None)?;
+//! report.estimate.components[0].{weight, mean, covariance, ess};
+//! let futures = filter.sample_futures(100, 50, &mut rng)?;            // [K, horizon, S]
+//! ```
 //!
 //! Invariants:
 //! - This module never touches the network layer: nothing here imports candle or `crate::nn`;
