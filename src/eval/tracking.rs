@@ -245,6 +245,8 @@ pub struct ProposalMetrics {
     pub rmse_by_step: Vec<f64>,
     /// Coverage at each step.
     pub coverage_by_step: Vec<f64>,
+    /// Per-system RMSE: median, 90th percentile and maximum over the systems.
+    pub system_rmse_quantiles: [f64; 3],
 }
 
 /// One tracked system for the figure.
@@ -513,6 +515,7 @@ struct Accumulator {
     runs: usize,
     failures: usize,
     sq_by_step: Vec<f64>,
+    system_rmse: Vec<f64>,
     inside_by_step: Vec<usize>,
 }
 
@@ -522,9 +525,11 @@ impl Accumulator {
             self.sq_by_step.resize(truth.len(), 0.0);
             self.inside_by_step.resize(truth.len(), 0);
         }
+        let mut system_sq = 0.0;
         for (t, x) in truth.iter().enumerate() {
             for (k, &truth_k) in x.iter().enumerate() {
                 let e = track.mean[t][k] - truth_k;
+                system_sq += e * e;
                 self.sq[k] += e * e;
                 self.sq_by_step[t] += e * e;
                 let inside = track.lower[t][k] <= truth_k && truth_k <= track.upper[t][k];
@@ -532,6 +537,7 @@ impl Accumulator {
                 self.inside_by_step[t] += usize::from(inside);
             }
         }
+        self.system_rmse.push((system_sq / (2 * truth.len().max(1)) as f64).sqrt());
         self.values += truth.len();
         self.ess += track.ess.iter().sum::<f64>();
         self.components += track.components.iter().sum::<usize>() as f64;
@@ -540,10 +546,16 @@ impl Accumulator {
         self.runs += 1;
     }
 
-    fn finish(self, proposal: &str) -> ProposalMetrics {
+    fn finish(mut self, proposal: &str) -> ProposalMetrics {
         let v = self.values.max(1) as f64;
         let runs = self.runs.max(1) as f64;
+        self.system_rmse.sort_by(f64::total_cmp);
+        let at = |p: f64| {
+            let n = self.system_rmse.len();
+            if n == 0 { f64::NAN } else { self.system_rmse[((p * (n - 1) as f64).round() as usize).min(n - 1)] }
+        };
         ProposalMetrics {
+            system_rmse_quantiles: [at(0.5), at(0.9), at(1.0)],
             proposal: proposal.into(),
             runs: self.runs,
             failures: self.failures,
@@ -814,7 +826,7 @@ fn ambiguous_track(
         track.particles.push(particles);
         let m = &report.estimate.mean;
         track.squared_errors.push((m[0] - sc.truth[t][0]).powi(2) + (m[1] - sc.truth[t][1]).powi(2));
-        for y in filter.sample_states(40, &mut draw_rng)?.chunks_exact(2) {
+        for y in filter.sample_states(DRAWS_PER_STEP, &mut draw_rng)?.chunks_exact(2) {
             track.draws.push((time[t], y[1] as f64));
         }
     }
@@ -855,6 +867,9 @@ impl Layout {
         }
     }
 }
+
+/// Posterior draws of y per step in the ambiguous figures.
+const DRAWS_PER_STEP: usize = 25;
 
 /// True-mode mass below which a filter has lost the true mode (one particle of 100).
 const LOST_MASS: f64 = 0.01;
@@ -969,8 +984,8 @@ fn run_ambiguous(
                     }
                     m.ended_on_truth += usize::from(track.masses.last().is_some_and(|&x| x > 0.5));
                     m.mean_true_mass_by_step.iter_mut().zip(&track.masses).for_each(|(a, b)| *a += b);
-                    // The figures show the generator's filters.
-                    if kind != Kind::Oracle {
+                    // The figures show the generator's single filter and mixture.
+                    if kind != Kind::Oracle && layout != Layout::FixedMixture {
                         match layout {
                             Layout::Single => single_lost = !represented,
                             Layout::Mixture => mixture_kept = represented,
@@ -991,7 +1006,7 @@ fn run_ambiguous(
                 }
             }
         }
-        let complete = run_examples.len() == filters.iter().filter(|(k, _)| *k != Kind::Oracle).count();
+        let complete = run_examples.len() == 2;
         if first_examples.is_none() && complete {
             first_examples = Some(run_examples.clone());
         }
@@ -1233,18 +1248,21 @@ fn render_markdown(
     let _ = writeln!(s, "## Results over {} systems\n", o.systems);
     let _ = writeln!(
         s,
-        "| proposal | RMSE | RMSE x | RMSE y | 90 % coverage | coverage x | coverage y | mean ESS (of {}) | components | ms / step | failed |",
+        "| proposal | RMSE | RMSE x | RMSE y | per-system RMSE: median / p90 / max | 90 % coverage | coverage x | coverage y | mean ESS (of {}) | components | ms / step | failed |",
         o.particles
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for p in &study.proposals {
         let _ = writeln!(
             s,
-            "| {} | {:.4} | {:.4} | {:.4} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {} |",
+            "| {} | {:.4} | {:.4} | {:.4} | {:.4} / {:.4} / {:.4} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {} |",
             p.proposal,
             p.rmse,
             p.rmse_per_component[0],
             p.rmse_per_component[1],
+            p.system_rmse_quantiles[0],
+            p.system_rmse_quantiles[1],
+            p.system_rmse_quantiles[2],
             pct(p.coverage),
             pct(p.coverage_per_component[0]),
             pct(p.coverage_per_component[1]),
@@ -1321,10 +1339,12 @@ fn render_markdown(
              true history window and the decoy window (the same prey, k times the predators; k = b / b\' with the decoy\'s \
              b\' drawn from the training range so that k or 1/k is at least {ratio}), each spread by {spread} % of its state. \
              For the first {amb} steps only the prey is measured (σ = {noise}); the exact posterior then gives each hypothesis \
-             1/2. From step {dec} on the predators are measured too, which decides. Only the generator can hold both \
-             hypotheses in one filter: each particle\'s own history tells it which system it is in (the oracle proposal \
-             knows the one true parameter set). The single filter has one component (both hypotheses resampled together); \
-             the mixture starts with one component per hypothesis. Same {n} particles, seeds and measurements for both.\n",
+             1/2. From step {dec} on the predators are measured too, which decides. Two proposals: the generator (with \
+             its calibrated noise), for which each particle\'s own history says which system it is in; and a two-system \
+             oracle, the exact model of the scenario, which knows both candidate systems and moves each particle by the \
+             true dynamics of the one that fits its own last transition. Filters: a single filter (one component, both \
+             hypotheses resampled together), the default mixture (one component per hypothesis to start, re-clustered \
+             every 5 steps) and a mixture without re-clustering. Same {n} particles, seeds and measurements for all.\n",
             runs = o.ambiguous_runs,
             ratio = o.decoy_min_ratio,
             spread = 100.0 * o.ambiguous_spread,
@@ -1368,12 +1388,45 @@ fn render_markdown(
             LOST_MASS,
             o.ambiguous_steps + 1
         );
+        let row = |name: &str| study.ambiguous.iter().find(|m| m.filter == name);
+        let share = |m: &AmbiguousMetrics, n: usize| pct(n as f64 / m.runs.max(1) as f64);
+        for proposal in ["two-system oracle", "generator + rel. noise", "generator"] {
+            let (Some(single), Some(mixture)) =
+                (row(&format!("single PF, {proposal}")), row(&format!("mixture, {proposal}")))
+            else {
+                continue;
+            };
+            let _ = writeln!(
+                s,
+                "- {proposal}: the true hypothesis is still represented (>= 5 % of the particles) when the predators are \
+                 first measured in {} of the runs with the mixture and {} with the single filter; the first predator \
+                 measurement puts the mass on it in {} vs {}; RMSE over the next five steps {:.4} vs {:.4}.",
+                share(mixture, mixture.represented_at_decision),
+                share(single, single.represented_at_decision),
+                share(mixture, mixture.decided_at_once),
+                share(single, single.decided_at_once),
+                mixture.rmse_after_decision,
+                single.rmse_after_decision
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\nBoth kinds of filter carry the same evidence; the mixture differs in keeping a full particle budget on each \
+             hypothesis whatever its weight, where the single filter\'s particles follow the weights (systematic \
+             resampling adds little drift of its own). So the difference shows in the runs where the true hypothesis\'s \
+             weight dips to a few percent before the decision: the single filter then has few or no particles left there. \
+             The weights themselves are Monte Carlo estimates and wander away from the exact 1/2 (column abs(mass - 1/2)) \
+             in all filters, and re-clustering can merge the two components where the two predator paths come close \
+             (the prey trough), after which the mixture behaves like a single filter. With the generator the two \
+             hypotheses are not exactly equivalent under the model (it only approximates each system\'s dynamics), so \
+             the evidence can drift to one of them, not always the true one, in every filter.\n"
+        );
         let _ = writeln!(s, "![true mass]({mass_link})\n");
         let _ = writeln!(
             s,
-            "Run {} (the first where the single filter lost the true mode and the mixture kept it, else run 0), 40 \
-             posterior draws of y per step:\n",
-            study.ambiguous_example_run
+            "Run {} (the first where the generator's single filter lost the true mode and its mixture kept it, else run \
+             0), {} posterior draws of y per step:\n",
+            study.ambiguous_example_run, DRAWS_PER_STEP
         );
         for (name, l) in ambiguous_links {
             let _ = writeln!(s, "![{name}]({l})\n");
@@ -1481,7 +1534,7 @@ mod tests {
             assert_eq!(p.rmse_by_step.len(), 8);
         }
         assert_eq!(study.ambiguous.len(), 6);
-        assert_eq!(study.ambiguous_examples.len(), 3, "figures of the generator's three filters");
+        assert_eq!(study.ambiguous_examples.len(), 2, "figures of the generator's single filter and mixture");
         assert!(study.ambiguous.iter().all(|m| m.runs == 2));
         assert!(lines.iter().any(|l| l.contains("3/3 systems")));
         let md = dir.join("tracking.md");
