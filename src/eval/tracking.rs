@@ -1129,7 +1129,7 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
         line_plot(
             &mass_file,
             &Figure::new(
-                format!("Posterior mass near the true trajectory, mean of {} runs", o.ambiguous_runs),
+                format!("Posterior mass on the true mode, mean of {} runs", o.ambiguous_runs),
                 "step",
                 "mass",
             ),

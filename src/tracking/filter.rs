@@ -34,7 +34,7 @@
 //! # Memory
 //! A filter holds, per particle, its history window (`H · S · 4` bytes) and one log weight
 //! (8 bytes): 88 bytes for the Lotka-Volterra sizes (H = 10, S = 2), 488 bytes for the vehicle
-//! sizes (H = 10, S = 12); plus 32 bytes per component and about 0.5 kB fixed (options, the
+//! sizes (H = 10, S = 12); plus 32 bytes per component and under 640 bytes fixed (options, the
 //! random generator, two `Arc`s). 100 LV particles take under 10 kB, so a server can hold
 //! thousands. A step temporarily needs about twice that (the working copy and buffers).
 
