@@ -1128,11 +1128,7 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
             .collect();
         line_plot(
             &mass_file,
-            &Figure::new(
-                format!("Posterior mass on the true mode, mean of {} runs", o.ambiguous_runs),
-                "step",
-                "mass",
-            ),
+            &Figure::new(format!("Posterior mass on the true mode, mean of {} runs", o.ambiguous_runs), "step", "mass"),
             &series,
             &LinePlotOptions { y_range: Some((0.0, 1.0)), legend: LegendPosition::LowerRight, ..Default::default() },
         )?;
