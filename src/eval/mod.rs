@@ -2,3 +2,4 @@
 
 pub mod lotka_volterra;
 pub mod stats;
+pub mod tracking;
