@@ -10,6 +10,8 @@ pub mod model;
 pub mod nn;
 pub mod plot;
 pub mod rollout;
+pub mod service;
+pub mod summary;
 pub mod systems;
 pub mod tracking;
 pub mod train;
