@@ -1,0 +1,122 @@
+#!/usr/bin/env python3
+"""Example gantrack client in Python (grpcio + stubs generated from the proto).
+
+    pip install grpcio==1.86.0 grpcio-tools==1.85.4
+    cargo run --release --bin gantrack-serve          # in another terminal
+    python3 examples/python/client.py --target 127.0.0.1:50051
+
+It generates the Python stubs from proto/gantrack/v1/gantrack.proto (into a
+temporary directory unless --stubs-dir is given), lists the models, makes a
+one-off prediction from a simulated Lotka-Volterra history, and streams 30 noisy
+measurements of the same system to a tracked scene, printing the tracking error.
+"""
+
+import argparse
+import math
+import os
+import random
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PROTO_ROOT = os.path.join(HERE, "..", "..", "proto")
+
+
+def generate_stubs(out_dir):
+    """Compiles the proto with grpc_tools into out_dir and makes it importable."""
+    os.makedirs(out_dir, exist_ok=True)
+    subprocess.run(
+        [sys.executable, "-m", "grpc_tools.protoc", "-I", PROTO_ROOT,
+         "--python_out", out_dir, "--grpc_python_out", out_dir, "gantrack/v1/gantrack.proto"],
+        check=True,
+    )
+    sys.path.insert(0, out_dir)
+
+
+def lotka_volterra(start, steps, a=4.0, b=4.0, c=4.0, d=4.0, dt=0.01, substeps=5):
+    """States of x' = ax - bxy, y' = cxy - dy every dt*substeps (RK4), like the training data."""
+
+    def rhs(s):
+        x, y = s
+        return (a * x - b * x * y, c * x * y - d * y)
+
+    states, s = [], start
+    for _ in range(steps):
+        for _ in range(substeps):
+            k1 = rhs(s)
+            k2 = rhs((s[0] + 0.5 * dt * k1[0], s[1] + 0.5 * dt * k1[1]))
+            k3 = rhs((s[0] + 0.5 * dt * k2[0], s[1] + 0.5 * dt * k2[1]))
+            k4 = rhs((s[0] + dt * k3[0], s[1] + dt * k3[1]))
+            s = (s[0] + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+                 s[1] + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+        states.append(s)
+    return states
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--target", default="127.0.0.1:50051", help="gRPC address of gantrack-serve")
+    parser.add_argument("--stubs-dir", default=None, help="where to generate the Python stubs")
+    parser.add_argument("--token", default=os.environ.get("GANTRACK_AUTH_TOKEN"), help="bearer token, if the server needs one")
+    args = parser.parse_args()
+
+    generate_stubs(args.stubs_dir or tempfile.mkdtemp(prefix="gantrack-stubs-"))
+    import grpc
+    from gantrack.v1 import gantrack_pb2 as pb
+    from gantrack.v1 import gantrack_pb2_grpc as rpc
+
+    metadata = [("authorization", "Bearer " + args.token)] if args.token else None
+    channel = grpc.insecure_channel(args.target)
+    grpc.channel_ready_future(channel).result(timeout=30)
+    stub = rpc.PredictionServiceStub(channel)
+
+    models = stub.ListModels(pb.ListModelsRequest(), metadata=metadata)
+    print("models: " + ", ".join(m.id for m in models.models))
+    model = stub.GetModel(pb.GetModelRequest(), metadata=metadata)
+    history_len, time_step = model.history_len, model.time_step
+
+    # A simulated system: the first history_len states are the history, the rest the truth.
+    states = lotka_volterra((2.0, 1.5), history_len + 30)
+    history, truth = states[:history_len], states[history_len:]
+
+    def step(s):
+        return pb.HistoryStep(agents=[pb.AgentObservation(agent_id="prey", values=[s[0]]),
+                                      pb.AgentObservation(agent_id="predator", values=[s[1]])])
+
+    prediction = stub.Predict(
+        pb.PredictRequest(history=[step(s) for s in history],
+                          options=pb.PredictionOptions(horizon=10, num_samples=20, seed=1)),
+        metadata=metadata,
+    ).prediction
+    prey = next(a for a in prediction.summary if a.agent_id == "prey")
+    print(f"predict: {len(prediction.samples)} samples, prey mean after 10 steps {prey.mean[-1]:.3f} "
+          f"(truth {truth[9][0]:.3f}), {len(prediction.representatives)} representatives")
+
+    # Stream noisy measurements to a tracked scene that starts from the known history.
+    rng = random.Random(0)
+
+    def requests():
+        for k, s in enumerate(truth):
+            yield pb.TrackRequest(
+                scene_id="python-example" if k == 0 else "",
+                options=pb.SceneOptions(initial_history=[step(x) for x in history], measurement_std=[0.05])
+                if k == 0 else None,
+                measurement=pb.Measurement(
+                    timestamp=(k + 1) * time_step,
+                    agents=[pb.AgentObservation(agent_id="prey", values=[s[0] + rng.gauss(0, 0.05)]),
+                            pb.AgentObservation(agent_id="predator", values=[s[1] + rng.gauss(0, 0.05)])]),
+            )
+
+    errors = []
+    for response, s in zip(stub.Track(requests(), metadata=metadata), truth):
+        if response.HasField("error"):
+            raise SystemExit(f"error: {response.error.code} {response.error.field}: {response.error.message}")
+        mean = response.estimate.mean
+        errors.append(math.hypot(mean[0] - s[0], mean[1] - s[1]))
+    print(f"track: {len(errors)} updates, mean error of the last 10 {sum(errors[-10:]) / 10:.3f}")
+    stub.CloseScene(pb.CloseSceneRequest(scene_id="python-example"), metadata=metadata)
+
+
+if __name__ == "__main__":
+    main()
