@@ -1,0 +1,381 @@
+openapi: 3.0.3
+info:
+  title: gantrack prediction service (HTTP/JSON)
+  version: "1"
+  description: |
+    HTTP/JSON face of `gantrack-serve`. Bodies are the protobuf messages of
+    `proto/gantrack/v1/gantrack.proto` as JSON with snake_case field names;
+    absent fields take their defaults. States are per agent, in the components
+    order of `ModelInfo.agents[].components`; trajectory blocks `values` are
+    row-major [horizon, d]. Errors are `{"error": {"code", "message", "field"}}`.
+    With `--auth-token`, every `/v1/*` route needs `Authorization: Bearer <token>`;
+    `/healthz`, `/readyz` and `/metrics` stay open.
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - {}
+  - bearer: []
+paths:
+  /v1/predict:
+    post:
+      summary: One-off prediction from a given history (no state kept)
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/PredictRequest" }
+      responses:
+        "200":
+          description: Sampled futures with summary and representatives
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/PredictResponse" }
+        "400": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "429": { $ref: "#/components/responses/Error" }
+  /v1/scenes:
+    post:
+      summary: Open a tracked scene
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/OpenSceneRequest" }
+      responses:
+        "201":
+          description: The new scene
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/SceneInfo" }
+        "400": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+        "429": { $ref: "#/components/responses/Error" }
+    get:
+      summary: List open scenes (without estimates)
+      responses:
+        "200":
+          description: Scenes
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  scenes: { type: array, items: { $ref: "#/components/schemas/SceneInfo" } }
+  /v1/scenes/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
+    get:
+      summary: Inspect a scene (options, counters, latest estimate)
+      responses:
+        "200":
+          description: The scene
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/SceneInfo" }
+        "404": { $ref: "#/components/responses/Error" }
+    delete:
+      summary: Close a scene
+      responses:
+        "200":
+          description: Closed
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  closed: { type: boolean }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/scenes/{id}/measurements:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
+    post:
+      summary: Send a measurement (the scene is created on its first message) and optionally ask for a prediction
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/TrackRequest" }
+      responses:
+        "200":
+          description: Updated estimate (and prediction when asked)
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/TrackResponse" }
+        "400": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
+        "412": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "429": { $ref: "#/components/responses/Error" }
+  /v1/models:
+    get:
+      summary: Loaded models and the default
+      responses:
+        "200":
+          description: Models
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
+                  default_model: { type: string }
+  /v1/models/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string } }
+    get:
+      summary: One model
+      responses:
+        "200":
+          description: The model
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/ModelInfo" }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/admin/reload:
+    post:
+      summary: Reload every model directory (validated before the swap; on failure the old models keep serving)
+      responses:
+        "200":
+          description: The new model set
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
+                  default_model: { type: string }
+        "412": { $ref: "#/components/responses/Error" }
+  /healthz:
+    get:
+      summary: Liveness (the process answers)
+      security: [{}]
+      responses:
+        "200":
+          description: Alive
+          content:
+            application/json:
+              schema: { type: object, properties: { status: { type: string, enum: [ok] } } }
+  /readyz:
+    get:
+      summary: Readiness (models loaded and not shutting down)
+      security: [{}]
+      responses:
+        "200":
+          description: Ready
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  status: { type: string, enum: [ready] }
+                  models: { type: array, items: { type: string } }
+                  default_model: { type: string }
+        "503":
+          description: Loading models or shutting down
+  /metrics:
+    get:
+      summary: Prometheus metrics (text exposition format 0.0.4)
+      security: [{}]
+      responses:
+        "200":
+          description: Metrics
+          content:
+            text/plain: { schema: { type: string } }
+components:
+  securitySchemes:
+    bearer: { type: http, scheme: bearer }
+  responses:
+    Error:
+      description: An error; `field` names the offending request field (e.g. measurement.agents[1].values[0])
+      content:
+        application/json:
+          schema: { $ref: "#/components/schemas/ErrorBody" }
+  schemas:
+    ErrorBody:
+      type: object
+      properties:
+        error: { $ref: "#/components/schemas/ErrorDetail" }
+    ErrorDetail:
+      type: object
+      properties:
+        code: { type: string, example: INVALID_ARGUMENT }
+        message: { type: string }
+        field: { type: string }
+    AgentObservation:
+      type: object
+      properties:
+        agent_id: { type: string, example: prey }
+        values: { type: array, items: { type: number }, description: "the agent's components in ModelInfo order" }
+        covariance:
+          type: array
+          items: { type: number }
+          description: empty = scene default; d values = diagonal variances; d*d = full row-major covariance
+    Measurement:
+      type: object
+      properties:
+        timestamp: { type: number, description: "required; strictly increasing, on the model's time grid" }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
+        exterior: { type: array, items: { $ref: "#/components/schemas/AgentObservation" }, description: "agents observed but not predicted" }
+    PredictionOptions:
+      type: object
+      properties:
+        horizon: { type: integer, minimum: 0, description: "steps; 0 = no prediction (scene) or the server default (predict)" }
+        num_samples: { type: integer, minimum: 0 }
+        num_representatives: { type: integer, minimum: 0 }
+        quantiles: { type: array, items: { type: number, exclusiveMinimum: true, minimum: 0, exclusiveMaximum: true, maximum: 1 } }
+        omit_samples: { type: boolean }
+        seed: { type: integer, format: uint64 }
+    HistoryStep:
+      type: object
+      properties:
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
+    SceneOptions:
+      type: object
+      properties:
+        model: { type: string }
+        num_particles: { type: integer }
+        max_components: { type: integer }
+        measurement_std: { type: array, items: { type: number } }
+        seed: { type: integer, format: uint64 }
+        initial_history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" } }
+        initial_timestamp: { type: number }
+        initial_spread: { type: array, items: { type: number } }
+    PredictRequest:
+      type: object
+      properties:
+        model: { type: string }
+        history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" }, description: "oldest first, at least ModelInfo.history_len steps, every agent in each" }
+        timestamp: { type: number }
+        options: { $ref: "#/components/schemas/PredictionOptions" }
+    PredictResponse:
+      type: object
+      properties:
+        prediction: { $ref: "#/components/schemas/Prediction" }
+    OpenSceneRequest:
+      type: object
+      properties:
+        scene_id: { type: string }
+        options: { $ref: "#/components/schemas/SceneOptions" }
+    TrackRequest:
+      type: object
+      properties:
+        scene_id: { type: string, description: "optional here (the path names the scene); must match if given" }
+        options: { $ref: "#/components/schemas/SceneOptions" }
+        measurement: { $ref: "#/components/schemas/Measurement" }
+        predict: { $ref: "#/components/schemas/PredictionOptions" }
+    TrackResponse:
+      type: object
+      properties:
+        scene_id: { type: string }
+        sequence: { type: integer }
+        created: { type: boolean }
+        estimate: { $ref: "#/components/schemas/SceneEstimate" }
+        prediction: { $ref: "#/components/schemas/Prediction" }
+        error: { $ref: "#/components/schemas/ErrorDetail" }
+    MixtureComponent:
+      type: object
+      properties:
+        weight: { type: number }
+        mean: { type: array, items: { type: number } }
+        covariance: { type: array, items: { type: number } }
+        effective_sample_size: { type: number }
+        num_particles: { type: integer }
+    AgentDistribution:
+      type: object
+      properties:
+        agent_id: { type: string }
+        mean: { type: array, items: { type: number } }
+        covariance: { type: array, items: { type: number } }
+    SceneEstimate:
+      type: object
+      properties:
+        timestamp: { type: number }
+        step: { type: integer }
+        tracking: { type: boolean, description: "false while the scene collects its first history window" }
+        components: { type: array, items: { $ref: "#/components/schemas/MixtureComponent" } }
+        effective_sample_size: { type: number }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentDistribution" } }
+        num_particles: { type: integer }
+        measurements_needed: { type: integer }
+        measurement_rejected: { type: boolean }
+        log_evidence: { type: number }
+        mean: { type: array, items: { type: number } }
+        covariance: { type: array, items: { type: number } }
+    AgentTrajectory:
+      type: object
+      properties:
+        agent_id: { type: string }
+        values: { type: array, items: { type: number }, description: "row-major [horizon, d]" }
+    JointTrajectory:
+      type: object
+      properties:
+        probability: { type: number }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentTrajectory" } }
+    QuantileBand:
+      type: object
+      properties:
+        level: { type: number }
+        values: { type: array, items: { type: number } }
+    AgentSummary:
+      type: object
+      properties:
+        agent_id: { type: string }
+        mean: { type: array, items: { type: number }, description: "[horizon, d]" }
+        covariance: { type: array, items: { type: number }, description: "[horizon, d, d]" }
+        quantiles: { type: array, items: { $ref: "#/components/schemas/QuantileBand" } }
+    WeightedTrajectory:
+      type: object
+      properties:
+        probability: { type: number }
+        values: { type: array, items: { type: number } }
+    AgentModes:
+      type: object
+      properties:
+        agent_id: { type: string }
+        modes: { type: array, items: { $ref: "#/components/schemas/WeightedTrajectory" } }
+    Prediction:
+      type: object
+      properties:
+        model: { type: string }
+        times: { type: array, items: { type: number } }
+        samples: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
+        summary: { type: array, items: { $ref: "#/components/schemas/AgentSummary" } }
+        representatives: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
+        agent_modes: { type: array, items: { $ref: "#/components/schemas/AgentModes" } }
+        num_samples: { type: integer }
+        seed: { type: integer, format: uint64 }
+    SceneInfo:
+      type: object
+      properties:
+        scene_id: { type: string }
+        model: { type: string }
+        options: { $ref: "#/components/schemas/SceneOptions" }
+        measurements: { type: integer }
+        idle_seconds: { type: number }
+        expires_in_seconds: { type: number }
+        estimate: { $ref: "#/components/schemas/SceneEstimate" }
+    AgentInfo:
+      type: object
+      properties:
+        agent_id: { type: string }
+        components: { type: array, items: { type: string } }
+        state_indices: { type: array, items: { type: integer } }
+    ModelInfo:
+      type: object
+      properties:
+        id: { type: string }
+        name: { type: string }
+        system: { type: string }
+        state_dim: { type: integer }
+        action_dim: { type: integer }
+        noise_dim: { type: integer }
+        history_len: { type: integer }
+        time_step: { type: number }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentInfo" } }
+        state_components: { type: array, items: { type: string } }
+        weights_sha256: { type: string }
+        metrics: { type: object, additionalProperties: { type: number } }
+        notes: { type: array, items: { type: string } }
+        crate_version: { type: string }
+        loaded_at_unix_ms: { type: integer }
