@@ -14,7 +14,9 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 fn main() -> anyhow::Result<()> {
-    for (label, config) in [("toy (S=2, z=16)", ModelConfig::toy()), ("vehicle (S=22, A=7, z=128)", ModelConfig::vehicle(22, 7))] {
+    for (label, config) in
+        [("toy (S=2, z=16)", ModelConfig::toy()), ("vehicle (S=22, A=7, z=128)", ModelConfig::vehicle(22, 7))]
+    {
         let mut rng = StdRng::seed_from_u64(0);
         let params = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
         let weights = GeneratorWeights::from_tensors(&config, &params.detached())?;
@@ -32,7 +34,11 @@ fn main() -> anyhow::Result<()> {
             }
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
-            println!("{label}: {rows} rows: median {:.2} ms per call, {:.1} us per row", median * 1e3, median * 1e6 / rows as f64);
+            println!(
+                "{label}: {rows} rows: median {:.2} ms per call, {:.1} us per row",
+                median * 1e3,
+                median * 1e6 / rows as f64
+            );
         }
     }
     Ok(())

@@ -113,7 +113,9 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
 }
 
 fn loadavg() -> String {
-    std::fs::read_to_string("/proc/loadavg").map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_default()
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -150,7 +152,9 @@ fn scene_states(info: &pb::ModelInfo, seed: u64, steps: usize) -> Vec<Vec<f64>> 
             .state_components
             .iter()
             .enumerate()
-            .map(|(i, name)| plausible(name, i % 5) + rng.random_range(-0.5..0.5) * f64::from(!name.ends_with("present")))
+            .map(|(i, name)| {
+                plausible(name, i % 5) + rng.random_range(-0.5..0.5) * f64::from(!name.ends_with("present"))
+            })
             .collect();
         (0..h + steps)
             .map(|k| {
@@ -163,7 +167,11 @@ fn scene_states(info: &pb::ModelInfo, seed: u64, steps: usize) -> Vec<Vec<f64>> 
     }
 }
 
-fn agents_of(info: &pb::ModelInfo, state: &[f64], noise: Option<(&Normal<f64>, &mut StdRng)>) -> Vec<pb::AgentObservation> {
+fn agents_of(
+    info: &pb::ModelInfo,
+    state: &[f64],
+    noise: Option<(&Normal<f64>, &mut StdRng)>,
+) -> Vec<pb::AgentObservation> {
     let mut noise = noise;
     info.agents
         .iter()
@@ -189,7 +197,9 @@ fn agents_of(info: &pb::ModelInfo, state: &[f64], noise: Option<(&Normal<f64>, &
 async fn start_server(args: &Args, scenes: usize) -> Result<(std::process::Child, String)> {
     let bin = match &args.server_bin {
         Some(b) => b.clone(),
-        None => std::env::current_exe()?.parent().and_then(|p| p.parent()).context("no target dir")?.join("gantrack-serve"),
+        None => {
+            std::env::current_exe()?.parent().and_then(|p| p.parent()).context("no target dir")?.join("gantrack-serve")
+        }
     };
     let mut child = Command::new(&bin)
         .args(["--models-dir", args.models_dir.to_str().context("models dir")?])
@@ -260,7 +270,8 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
     for n in 0..scenes {
         let channel = channels[n % channels.len()].clone();
         let info = info.clone();
-        let (particles, predict_every, horizon, model) = (args.particles, args.predict_every, args.predict_horizon, args.model.clone());
+        let (particles, predict_every, horizon, model) =
+            (args.particles, args.predict_every, args.predict_horizon, args.model.clone());
         tasks.push(tokio::spawn(async move {
             let h = info.history_len as usize;
             let states = scene_states(&info, n as u64, steps);
@@ -295,8 +306,9 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
                         agents: agents_of(&info, &states[h + k], Some((&noise, &mut rng))),
                         exterior: vec![],
                     }),
-                    predict: (predict_every > 0 && k % predict_every == predict_every - 1)
-                        .then(|| pb::PredictionOptions { horizon, num_samples: 20, omit_samples: true, ..Default::default() }),
+                    predict: (predict_every > 0 && k % predict_every == predict_every - 1).then(|| {
+                        pb::PredictionOptions { horizon, num_samples: 20, omit_samples: true, ..Default::default() }
+                    }),
                 };
                 let sent = Instant::now();
                 tx.send(request).await?;
@@ -335,7 +347,7 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
     let _ = Command::new("kill").args(["-TERM", &pid.to_string()]).status();
     let _ = child.wait();
     latencies.sort_by(f64::total_cmp);
-    let wall = t0.elapsed().as_secs_f64() - 0.0;
+    let wall = t0.elapsed().as_secs_f64();
     Ok(RunResult {
         scenes,
         target_rate: scenes as f64 * args.rate_hz,
@@ -364,7 +376,9 @@ async fn main() -> Result<()> {
         args.connections,
         args.predict_every
     );
-    println!("| scenes | target/s | achieved/s | p50 ms | p99 ms | max ms | errors | server peak RSS MB | server CPU (cores) | load 1/5/15 before -> after | sustained |");
+    println!(
+        "| scenes | target/s | achieved/s | p50 ms | p99 ms | max ms | errors | server peak RSS MB | server CPU (cores) | load 1/5/15 before -> after | sustained |"
+    );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for &n in &args.scenes {
         let r = run(&args, n).await?;

@@ -46,12 +46,14 @@ fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
     let addr = server.http.to_string();
     for command in &commands {
         // -f: fail on HTTP errors; the documented address is replaced by the test server's.
-        let command = command.replacen("curl -s", &format!("{} -sf", curl.display()), 1).replace("127.0.0.1:8080", &addr);
+        let command =
+            command.replacen("curl -s", &format!("{} -sf", curl.display()), 1).replace("127.0.0.1:8080", &addr);
         let out = std::process::Command::new("sh").args(["-c", &command]).output().unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "failed: {command}\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
         if !command.contains("/metrics") {
-            let json: serde_json::Value = serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{command}: {e}: {stdout}"));
+            let json: serde_json::Value =
+                serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{command}: {e}: {stdout}"));
             if command.contains("/v1/predict") {
                 let p = &json["prediction"];
                 assert_eq!(p["times"].as_array().unwrap().len(), 10);
