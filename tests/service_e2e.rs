@@ -429,6 +429,16 @@ async fn bad_inputs_get_clear_errors_and_never_break_the_server() {
     assert!(!server.log_text().contains("panicked"));
 }
 
+/// A models directory without a usable model: the server says why and exits non-zero.
+#[test]
+fn a_failed_initial_model_load_exits_non_zero() {
+    let empty = temp_dir("no-models");
+    let mut server = Server::start_with(&empty, &[], false);
+    let code = server.wait_exit(Duration::from_secs(60));
+    assert!(matches!(code, Some(c) if c != 0), "exit {code:?}; log:\n{}", server.log_text());
+    assert!(server.log_text().contains("no model directory"), "{}", server.log_text());
+}
+
 /// Bearer tokens on gRPC and HTTP; health, readiness and metrics stay open.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bearer_token_is_required_when_configured() {

@@ -303,7 +303,12 @@ impl Engine {
     ) -> Result<UpdateOutput, ServiceError> {
         let (slot, created) = self.get_or_create(id, spec, false).await?;
         let span = slot.span.clone();
-        self.run_update(slot, created, measurement, predict).instrument(span).await
+        let result = self.run_update(slot, created, measurement, predict).instrument(span).await;
+        if created && result.is_err() {
+            // A rejected creating message leaves nothing behind.
+            self.remove(id, "its creating message was rejected");
+        }
+        result
     }
 
     async fn run_update(
@@ -492,8 +497,9 @@ mod tests {
         partial.agents.pop();
         let err = e.update_scene("s", Some(&spec(50)), Some(partial), None).await.unwrap_err();
         assert_eq!(err.field, "measurement.agents", "{err}");
-        // The scene exists now (created before the rejected measurement) and is still empty.
-        assert_eq!(e.scene("s").unwrap().measurements, 0);
+        // A rejected creating message leaves no scene behind.
+        assert_eq!(e.scene("s").unwrap_err().kind, ErrorKind::NotFound);
+        e.open_scene("s", &spec(50)).await.unwrap();
         for k in 0..h {
             let out =
                 e.update_scene("s", None, Some(lv(k as f64 * dt, 1.0, 1.0 + 0.01 * k as f64)), None).await.unwrap();
