@@ -14,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-WORK=deploy/.work
+WORK=${TMPDIR:-/tmp}/gantrack-podman-smoke
 BASE_IMAGE=localhost/debian:bookworm-slim
 IMAGE=localhost/gantrack:smoke
 NAME=gantrack-smoke-$$
