@@ -33,6 +33,8 @@ enum Command {
     Export(ExportArgs),
     /// Check that candle's second derivatives are exact in this process.
     Selftest,
+    /// Train the highway vehicle model: pre-train on simulated scenes or fine-tune on the real windows.
+    HighwayTrain(HighwayTrainArgs),
 }
 
 #[derive(Args)]
@@ -119,6 +121,67 @@ struct ExportArgs {
     /// Which weights to export.
     #[arg(long, default_value = "best", value_parser = ["best", "last"])]
     snapshot: String,
+}
+
+/// Which stage of the highway model's training to run.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum HighwayPhase {
+    /// Train from random weights on the simulated training runs.
+    Pretrain,
+    /// Continue from --init-model on the real training windows.
+    Finetune,
+}
+
+#[derive(Args)]
+struct HighwayTrainArgs {
+    /// Pre-training on simulated scenes, or fine-tuning on the real windows.
+    #[arg(long, value_enum)]
+    phase: HighwayPhase,
+    /// Model directory to fine-tune from (the exported pre-trained model).
+    #[arg(long, required_if_eq("phase", "finetune"))]
+    init_model: Option<PathBuf>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Run directory (checkpoint and evaluation log).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Continue the run in --run-dir from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Total iterations of this phase.
+    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    iterations: u64,
+    /// Consensus coefficient γ.
+    #[arg(long, default_value_t = 0.1)]
+    gamma: f64,
+    /// RMSProp learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f32,
+    /// Batch size.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=65_536))]
+    batch_size: u64,
+    /// Seed of initial weights, batches and noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate on the validation set every N iterations.
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
+    eval_every: u64,
+    /// Write a checkpoint every N iterations.
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
+    /// After training, export the model directory here.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// Which weights to export.
+    #[arg(long, default_value = "best", value_parser = ["best", "last"])]
+    snapshot: String,
+    /// Only build the data, print its label counts and the time per training step, then stop.
+    #[arg(long)]
+    dry_run: bool,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
 }
 
 /// A progress bar with iteration, losses, validation MAE and ETA.
@@ -269,6 +332,81 @@ fn export_cmd(args: ExportArgs) -> Result<()> {
     Ok(())
 }
 
+fn highway_train(args: HighwayTrainArgs) -> Result<()> {
+    use gantrack::systems::highway::dataset::{
+        RealDataConfig, SimulatedDataConfig, build_real_data, build_simulated_data, label_table,
+    };
+    use gantrack::train::highway::{
+        HIGHWAY_KIND, HighwayTrainOptions, finetune_trainer, job_data, pretrain_trainer, system_spec, vehicle_config,
+    };
+    check_training_numbers(args.gamma, args.lr)?;
+    ensure_writable_dir(&args.run_dir)?;
+    if let Some(out) = &args.export {
+        ensure_writable_dir(out)?;
+    }
+    let options = HighwayTrainOptions {
+        iterations: args.iterations,
+        batch_size: args.batch_size as usize,
+        learning_rate: args.lr,
+        gamma: args.gamma,
+        seed: args.seed,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        ..HighwayTrainOptions::default()
+    };
+    let started = std::time::Instant::now();
+    let source = match args.phase {
+        HighwayPhase::Pretrain => build_simulated_data(&SimulatedDataConfig::default())?,
+        HighwayPhase::Finetune => build_real_data(&RealDataConfig::with_csv(&args.csv))?,
+    };
+    println!("data built in {:.1} s: {}", started.elapsed().as_secs_f64(), source.description);
+    println!("{}", label_table(&source));
+    let data = job_data(&source);
+    let mut trainer = if args.resume {
+        Trainer::resume(&args.run_dir, &vehicle_config(), &options.settings(), &system_spec())
+            .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    } else {
+        match (args.phase, &args.init_model) {
+            (HighwayPhase::Finetune, Some(dir)) => {
+                let model = gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
+                    .with_context(|| format!("cannot load the model to fine-tune from {}", dir.display()))?;
+                finetune_trainer(&model, &options)?
+            }
+            (HighwayPhase::Finetune, None) => bail!("--phase finetune needs --init-model"),
+            (HighwayPhase::Pretrain, _) => pretrain_trainer(&options, &data)?,
+        }
+    };
+    if args.dry_run {
+        let steps = 5;
+        let t = std::time::Instant::now();
+        for _ in 0..steps {
+            trainer.step(&data.train)?;
+        }
+        println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
+        return Ok(());
+    }
+    let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
+    let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);
+    progress.bar.finish();
+    result?;
+    if let Some(out) = &args.export {
+        let phase = match args.phase {
+            HighwayPhase::Pretrain => "pre-trained on simulated scenes".to_string(),
+            HighwayPhase::Finetune => format!(
+                "fine-tuned on the real training windows from {}",
+                args.init_model.as_deref().map_or("?".into(), |p| p.display().to_string())
+            ),
+        };
+        let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, vec![phase], out)?;
+        println!(
+            "exported {} (test one-step action MAE {:.4})",
+            out.display(),
+            card.metrics.get("test_mae").copied().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -282,6 +420,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
+        Command::HighwayTrain(args) => highway_train(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

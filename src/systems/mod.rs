@@ -39,7 +39,7 @@ pub struct SystemSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum SystemError {
     /// No such kind.
-    #[error("unknown system kind '{0}' (known: lotka-volterra)")]
+    #[error("unknown system kind '{0}' (known: lotka-volterra, highway)")]
     UnknownKind(String),
     /// The settings do not parse or are invalid.
     #[error("invalid settings for system '{kind}': {reason}")]
@@ -56,6 +56,11 @@ impl SystemSpec {
     pub fn lotka_volterra(settings: &lotka_volterra::LvSettings) -> Self {
         Self { kind: "lotka-volterra".into(), settings: serde_json::to_value(settings).unwrap_or_default() }
     }
+
+    /// The spec of the six-car highway scene system.
+    pub fn highway(settings: &highway::scenes::HighwaySceneSettings) -> Self {
+        Self { kind: "highway".into(), settings: serde_json::to_value(settings).unwrap_or_default() }
+    }
 }
 
 /// Builds the system a spec describes.
@@ -68,6 +73,38 @@ pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemE
             settings.validate().map_err(invalid)?;
             Ok(Box::new(lotka_volterra::LotkaVolterra { settings }))
         }
+        "highway" => {
+            let settings: highway::scenes::HighwaySceneSettings =
+                serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
+            Ok(Box::new(highway::scenes::HighwayScene::from_settings(&settings).map_err(invalid)?))
+        }
         other => Err(SystemError::UnknownKind(other.to_string())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use highway::scenes::{ACTION_DIM, HighwaySceneSettings, STATE_DIM, STEP_PERIOD_S};
+
+    #[test]
+    fn highway_spec_round_trips_through_json_and_builds_the_scene() {
+        let spec = SystemSpec::highway(&HighwaySceneSettings::default());
+        let text = serde_json::to_string(&spec).unwrap();
+        let back: SystemSpec = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, spec);
+        let system = build_system(&back).unwrap();
+        assert_eq!((system.state_dim(), system.action_dim()), (STATE_DIM, ACTION_DIM));
+        assert_eq!(system.sample_period(), STEP_PERIOD_S);
+    }
+
+    #[test]
+    fn highway_spec_with_bad_settings_is_rejected() {
+        let spec = SystemSpec::highway(&HighwaySceneSettings { step_period_s: 0.1 });
+        assert!(matches!(build_system(&spec), Err(SystemError::InvalidSettings { .. })));
+        let spec = SystemSpec { kind: "highway".into(), settings: serde_json::json!({"step": 1}) };
+        assert!(matches!(build_system(&spec), Err(SystemError::InvalidSettings { .. })));
+        let spec = SystemSpec { kind: "boat".into(), settings: serde_json::Value::Null };
+        assert!(matches!(build_system(&spec), Err(SystemError::UnknownKind(_))));
     }
 }

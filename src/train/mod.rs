@@ -3,6 +3,7 @@
 
 pub mod dataset;
 pub mod gan_step;
+pub mod highway;
 pub mod job;
 pub mod rmsprop;
 pub mod selftest;

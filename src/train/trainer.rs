@@ -316,6 +316,45 @@ impl Trainer {
         Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
     }
 
+    /// A fresh run that starts from given weights (fine-tuning a pre-trained
+    /// model): the values of `generator` and `discriminator` are copied, the
+    /// optimisers start from their initial slots and `normaliser` is kept as
+    /// given (normally the pre-trained model's, so the networks keep seeing
+    /// inputs on the scale they learned). Iterations count from 0.
+    pub fn from_weights(
+        config: ModelConfig,
+        settings: TrainSettings,
+        system: SystemSpec,
+        normaliser: Normaliser,
+        generator: &ParamSet,
+        discriminator: &ParamSet,
+    ) -> Result<Self, TrainError> {
+        config.validate().map_err(|e| TrainError::InvalidSettings(e.to_string()))?;
+        settings.validate()?;
+        normaliser.validate(config.state_dim, config.action_dim).map_err(TrainError::InvalidSettings)?;
+        let copy = |set: &ParamSet, network: Network| -> Result<ParamSet, TrainError> {
+            let specs = param_specs(&config, network);
+            if set.specs != specs {
+                return Err(TrainError::InvalidSettings(format!(
+                    "the {network:?} weights do not match the model configuration"
+                )));
+            }
+            let tensors = set
+                .to_f32_vecs()?
+                .iter()
+                .zip(&specs)
+                .map(|(v, s)| Tensor::from_slice(v, s.shape.as_slice(), &Device::Cpu))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(ParamSet::from_tensors(specs, &tensors)?)
+        };
+        let (generator, discriminator) =
+            (copy(generator, Network::Generator)?, copy(discriminator, Network::Discriminator)?);
+        if settings.gamma > 0.0 {
+            selftest::check_double_backprop()?;
+        }
+        Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
+    }
+
     fn assemble(
         config: ModelConfig,
         settings: TrainSettings,
@@ -881,5 +920,48 @@ mod tests {
             other => panic!("unexpected error {other}"),
         }
         assert_eq!(std::fs::read(dir.join(CHECKPOINT_FILE)).unwrap(), before);
+    }
+
+    /// Fine-tuning starts from the given weights (not fresh ones), keeps the given
+    /// normalisation, and training then moves the copy without touching the source.
+    #[test]
+    fn from_weights_starts_from_the_given_weights_and_copies_them() {
+        let (train, held, system) = data();
+        let mut source = Trainer::new(tiny_config(), settings(5, 0.0), system.clone(), &train).unwrap();
+        source.run(&train, &held, &temp_run("source"), &mut Silent).unwrap();
+        let before = weights(&source);
+        let mut normaliser = source.normaliser().clone();
+        normaliser.state_mean[0] += 1.0;
+        let mut tuned = Trainer::from_weights(
+            tiny_config(),
+            settings(3, 0.0),
+            system.clone(),
+            normaliser.clone(),
+            source.generator(),
+            source.discriminator(),
+        )
+        .unwrap();
+        assert_eq!(tuned.iteration(), 0);
+        assert_eq!(weights(&tuned), before);
+        assert_eq!(tuned.normaliser(), &normaliser);
+        tuned.run(&train, &held, &temp_run("tuned"), &mut Silent).unwrap();
+        assert_ne!(weights(&tuned), before);
+        assert_eq!(weights(&source), before, "the source weights must not move");
+        assert_eq!(source.generator().to_f32_vecs().unwrap(), source.gen_values);
+        let fresh = Trainer::new(tiny_config(), settings(3, 0.0), system.clone(), &train).unwrap();
+        assert_ne!(weights(&fresh), before);
+        // Weights of another configuration are rejected.
+        let bigger = ModelConfig { lstm_hidden: 32, ..tiny_config() };
+        assert!(matches!(
+            Trainer::from_weights(
+                bigger,
+                settings(3, 0.0),
+                system,
+                normaliser,
+                source.generator(),
+                source.discriminator()
+            ),
+            Err(TrainError::InvalidSettings(_))
+        ));
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod calibration;
 pub mod commonroad;
+pub mod dataset;
 pub mod ngsim;
 pub mod scenes;
 pub mod simulator;

@@ -409,7 +409,8 @@ pub struct ExtractionStats {
 }
 
 impl ExtractionStats {
-    fn merge(&mut self, other: &ExtractionStats) {
+    /// Adds `other`'s counts to these.
+    pub fn merge(&mut self, other: &ExtractionStats) {
         self.candidates += other.candidates;
         self.rejected_lane_outside_mainline += other.rejected_lane_outside_mainline;
         self.rejected_history_lane_change += other.rejected_history_lane_change;
@@ -869,6 +870,45 @@ impl HighwayScene {
     /// The scene system at the 5 Hz case rate.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// The scene system of validated settings.
+    pub fn from_settings(settings: &HighwaySceneSettings) -> Result<Self, String> {
+        settings.validate()?;
+        Ok(Self { step_period_s: settings.step_period_s })
+    }
+
+    /// The settings that rebuild this system (stored in model cards).
+    pub fn settings(&self) -> HighwaySceneSettings {
+        HighwaySceneSettings { step_period_s: self.step_period_s }
+    }
+}
+
+/// Settings of [`HighwayScene`] as stored in a model card (system kind `"highway"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HighwaySceneSettings {
+    /// Time between consecutive scene states (s); must be [`STEP_PERIOD_S`],
+    /// the rate cases are extracted at.
+    pub step_period_s: f64,
+}
+
+impl Default for HighwaySceneSettings {
+    fn default() -> Self {
+        Self { step_period_s: STEP_PERIOD_S }
+    }
+}
+
+impl HighwaySceneSettings {
+    /// Checks the settings: the step period is fixed by the case layout, so
+    /// only [`STEP_PERIOD_S`] is accepted.
+    pub fn validate(&self) -> Result<(), String> {
+        if (self.step_period_s - STEP_PERIOD_S).abs() > 1e-9 {
+            return Err(format!(
+                "step_period_s must be {STEP_PERIOD_S} (the scene case rate), got {}",
+                self.step_period_s
+            ));
+        }
+        Ok(())
     }
 }
 
