@@ -35,6 +35,45 @@ enum Command {
     Selftest,
     /// Train the highway vehicle model: pre-train on simulated scenes or fine-tune on the real windows.
     HighwayTrain(HighwayTrainArgs),
+    /// Regenerate docs/results/lotka-volterra.md (Algorithm 1, violins, gamma study).
+    LvReport(LvReportArgs),
+}
+
+#[derive(Args)]
+struct LvReportArgs {
+    /// The shipped deterministic model.
+    #[arg(long, default_value = "models/lotka-volterra")]
+    model: PathBuf,
+    /// A model trained on the stochastic variant (optional).
+    #[arg(long)]
+    stochastic_model: Option<PathBuf>,
+    /// Gamma-study runs as GAMMA=DIR, DIR holding eval.jsonl (repeatable).
+    #[arg(long = "gamma-run", value_parser = parse_gamma_run)]
+    gamma_runs: Vec<(f64, PathBuf)>,
+    /// Drawn systems m.
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    systems: u64,
+    /// Rollouts per system n.
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    rollouts: u64,
+    /// Predicted steps T.
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    horizon: u64,
+    /// Seed of the evaluation.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Output markdown file (figures go to a sibling lotka-volterra/ directory).
+    #[arg(long, default_value = "docs/results/lotka-volterra.md")]
+    out: PathBuf,
+}
+
+fn parse_gamma_run(s: &str) -> Result<(f64, PathBuf), String> {
+    let (g, dir) = s.split_once('=').ok_or_else(|| format!("expected GAMMA=DIR, got '{s}'"))?;
+    let gamma: f64 = g.parse().map_err(|_| format!("'{g}' is not a number"))?;
+    if !(gamma >= 0.0 && gamma.is_finite()) {
+        return Err(format!("gamma must be non-negative, got {gamma}"));
+    }
+    Ok((gamma, PathBuf::from(dir)))
 }
 
 #[derive(Args)]
@@ -96,6 +135,10 @@ struct TrainArgs {
     /// Write a checkpoint every N iterations.
     #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
     checkpoint_every: u64,
+    /// Start from this model directory's weights and normalisation (fine-tuning)
+    /// instead of a fresh initialisation. Its configuration must match.
+    #[arg(long, conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// After training, export the model directory here.
     #[arg(long)]
     export: Option<PathBuf>,
@@ -292,6 +335,20 @@ fn train(args: TrainArgs) -> Result<()> {
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)
             .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    } else if let Some(dir) = &args.init_from {
+        let model = gantrack::model::load_model(dir, Some(&system.kind))
+            .with_context(|| format!("cannot load the model to fine-tune from {}", dir.display()))?;
+        if model.card.config != config {
+            bail!("the model in {} has another configuration than the one requested", dir.display());
+        }
+        Trainer::from_pretrained(
+            config,
+            settings,
+            system,
+            model.card.normaliser.clone(),
+            &model.generator,
+            &model.discriminator,
+        )?
     } else {
         Trainer::new(config, settings, system, &data.train)?
     };
@@ -407,6 +464,26 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
     Ok(())
 }
 
+fn lv_report(args: LvReportArgs) -> Result<()> {
+    use gantrack::eval::lotka_volterra::{DistributionEvalSettings, ReportInputs, write_report};
+    let inputs = ReportInputs {
+        model_dir: args.model,
+        stochastic_model_dir: args.stochastic_model,
+        gamma_runs: args.gamma_runs.into_iter().map(|(g, d)| (format!("{}", d.display()), g, d)).collect(),
+        eval: DistributionEvalSettings {
+            systems: args.systems as usize,
+            rollouts: args.rollouts as usize,
+            horizon: args.horizon as usize,
+            seed: args.seed,
+            ..DistributionEvalSettings::default()
+        },
+        out: args.out,
+    };
+    write_report(&inputs)?;
+    println!("wrote {}", inputs.out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -421,6 +498,7 @@ fn main() -> Result<()> {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
         Command::HighwayTrain(args) => highway_train(args),
+        Command::LvReport(args) => lv_report(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

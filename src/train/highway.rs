@@ -120,7 +120,7 @@ pub fn finetune_trainer(model: &LoadedModel, options: &HighwayTrainOptions) -> R
             model.dir.display()
         )));
     }
-    Trainer::from_weights(
+    Trainer::from_pretrained(
         model.card.config.clone(),
         options.settings(),
         model.card.system.clone(),

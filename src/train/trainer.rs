@@ -316,12 +316,11 @@ impl Trainer {
         Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
     }
 
-    /// A fresh run that starts from given weights (fine-tuning a pre-trained
-    /// model): the values of `generator` and `discriminator` are copied, the
-    /// optimisers start from their initial slots and `normaliser` is kept as
-    /// given (normally the pre-trained model's, so the networks keep seeing
-    /// inputs on the scale they learned). Iterations count from 0.
-    pub fn from_weights(
+    /// A fine-tuning run: starts from trained weights and keeps their
+    /// normalisation (so the networks see the inputs they were trained on);
+    /// the optimiser state starts fresh. `generator` and `discriminator` must
+    /// follow `config`'s parameter specification.
+    pub fn from_pretrained(
         config: ModelConfig,
         settings: TrainSettings,
         system: SystemSpec,
@@ -331,27 +330,29 @@ impl Trainer {
     ) -> Result<Self, TrainError> {
         config.validate().map_err(|e| TrainError::InvalidSettings(e.to_string()))?;
         settings.validate()?;
-        normaliser.validate(config.state_dim, config.action_dim).map_err(TrainError::InvalidSettings)?;
-        let copy = |set: &ParamSet, network: Network| -> Result<ParamSet, TrainError> {
-            let specs = param_specs(&config, network);
-            if set.specs != specs {
-                return Err(TrainError::InvalidSettings(format!(
-                    "the {network:?} weights do not match the model configuration"
-                )));
-            }
-            let tensors = set
-                .to_f32_vecs()?
-                .iter()
-                .zip(&specs)
-                .map(|(v, s)| Tensor::from_slice(v, s.shape.as_slice(), &Device::Cpu))
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            Ok(ParamSet::from_tensors(specs, &tensors)?)
-        };
-        let (generator, discriminator) =
-            (copy(generator, Network::Generator)?, copy(discriminator, Network::Discriminator)?);
+        normaliser.validate(config.state_dim, config.action_dim).map_err(TrainError::InvalidData)?;
         if settings.gamma > 0.0 {
             selftest::check_double_backprop()?;
         }
+        let copy = |set: &ParamSet, network: Network| -> Result<ParamSet, TrainError> {
+            let specs = param_specs(&config, network);
+            if specs != set.specs {
+                return Err(TrainError::InvalidData(format!(
+                    "pretrained {} parameters do not match the model configuration",
+                    network.prefix()
+                )));
+            }
+            // Fresh variables: training must not write into the caller's tensors.
+            let values = set.to_f32_vecs()?;
+            let ts = values
+                .into_iter()
+                .zip(&specs)
+                .map(|(v, s)| Tensor::from_vec(v, s.shape.as_slice(), &Device::Cpu))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(ParamSet::from_tensors(specs, &ts)?)
+        };
+        let generator = copy(generator, Network::Generator)?;
+        let discriminator = copy(discriminator, Network::Discriminator)?;
         Self::assemble(config, settings, normaliser, system, generator, discriminator, None)
     }
 
@@ -846,6 +847,35 @@ mod tests {
     }
 
     #[test]
+    fn fine_tuning_starts_from_the_given_weights_and_normalisation() {
+        let (train, held, system) = data();
+        let dir = temp_run("pre");
+        let mut t = Trainer::new(tiny_config(), settings(10, 0.0), system.clone(), &train).unwrap();
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let mut odd = t.normaliser().clone();
+        odd.state_mean[0] += 0.5;
+        let mut f = Trainer::from_pretrained(
+            tiny_config(),
+            settings(3, 0.0),
+            system.clone(),
+            odd.clone(),
+            t.generator(),
+            t.discriminator(),
+        )
+        .unwrap();
+        assert_eq!(f.gen_values, t.gen_values);
+        assert_eq!(f.normaliser(), &odd);
+        f.step(&train).unwrap();
+        // The source trainer's weights are untouched by fine-tuning.
+        assert_ne!(f.gen_values, t.gen_values);
+        assert_eq!(t.generator.to_f32_vecs().unwrap(), t.gen_values);
+        let other = ModelConfig { lstm_hidden: 8, ..tiny_config() };
+        assert!(
+            Trainer::from_pretrained(other, settings(3, 0.0), system, odd, t.generator(), t.discriminator()).is_err()
+        );
+    }
+
+    #[test]
     fn resume_rejects_a_different_run() {
         let (train, held, system) = data();
         let dir = temp_run("mismatch");
@@ -920,48 +950,5 @@ mod tests {
             other => panic!("unexpected error {other}"),
         }
         assert_eq!(std::fs::read(dir.join(CHECKPOINT_FILE)).unwrap(), before);
-    }
-
-    /// Fine-tuning starts from the given weights (not fresh ones), keeps the given
-    /// normalisation, and training then moves the copy without touching the source.
-    #[test]
-    fn from_weights_starts_from_the_given_weights_and_copies_them() {
-        let (train, held, system) = data();
-        let mut source = Trainer::new(tiny_config(), settings(5, 0.0), system.clone(), &train).unwrap();
-        source.run(&train, &held, &temp_run("source"), &mut Silent).unwrap();
-        let before = weights(&source);
-        let mut normaliser = source.normaliser().clone();
-        normaliser.state_mean[0] += 1.0;
-        let mut tuned = Trainer::from_weights(
-            tiny_config(),
-            settings(3, 0.0),
-            system.clone(),
-            normaliser.clone(),
-            source.generator(),
-            source.discriminator(),
-        )
-        .unwrap();
-        assert_eq!(tuned.iteration(), 0);
-        assert_eq!(weights(&tuned), before);
-        assert_eq!(tuned.normaliser(), &normaliser);
-        tuned.run(&train, &held, &temp_run("tuned"), &mut Silent).unwrap();
-        assert_ne!(weights(&tuned), before);
-        assert_eq!(weights(&source), before, "the source weights must not move");
-        assert_eq!(source.generator().to_f32_vecs().unwrap(), source.gen_values);
-        let fresh = Trainer::new(tiny_config(), settings(3, 0.0), system.clone(), &train).unwrap();
-        assert_ne!(weights(&fresh), before);
-        // Weights of another configuration are rejected.
-        let bigger = ModelConfig { lstm_hidden: 32, ..tiny_config() };
-        assert!(matches!(
-            Trainer::from_weights(
-                bigger,
-                settings(3, 0.0),
-                system,
-                normaliser,
-                source.generator(),
-                source.discriminator()
-            ),
-            Err(TrainError::InvalidSettings(_))
-        ));
     }
 }
