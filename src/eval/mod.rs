@@ -1,4 +1,6 @@
 //! Evaluation: distribution statistics and the paper's studies.
 
+pub mod highway;
+pub mod highway_report;
 pub mod lotka_volterra;
 pub mod stats;

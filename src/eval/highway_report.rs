@@ -1,0 +1,535 @@
+//! The highway study (paper Section V): builds the data, scores every model on
+//! the real and the simulated test cases ([`super::highway`]), draws Fig. 4,
+//! the smoothing figure and the training curves, tabulates the simulator's
+//! calibration, and writes `docs/results/highway.md` with figures in a sibling
+//! `highway/` directory.
+//!
+//! Only test cases are scored; models were selected on validation sets that
+//! never include a test window or a test simulation run.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+use super::highway::{
+    CaseGroup, HighwayEvalError, ModelScores, ScoringSettings, beats, horizon_table, min_ade_table, sample_futures,
+    score_model, table_one,
+};
+use super::lotka_volterra::read_eval_log;
+use crate::plot::{self, CarMarker, FanOptions, FanPanel, Figure, LinePlotOptions, PlotError, Series};
+use crate::rollout::ActionSampler;
+use crate::systems::DynamicSystem;
+use crate::systems::highway::calibration::{CalibrationOptions, comparison_table, traffic_statistics};
+use crate::systems::highway::commonroad::load_commonroad_csv;
+use crate::systems::highway::dataset::{
+    DatasetError, RealDataConfig, SimulatedDataConfig, SourceData, build_simulated_data, label_table,
+    real_data_from_recordings,
+};
+use crate::systems::highway::scenes::{
+    CURRENT_STEP, HighwayScene, Manoeuvre, NOMINAL_LANE_WIDTH_M, SceneCase, ScenePositions,
+};
+use crate::systems::highway::simulator::{SimulatorConfig, simulate};
+use crate::systems::highway::smoothing::{EkfConfig, SmoothingError, track_figure_data};
+use crate::systems::highway::track::Recording;
+use crate::train::trainer::mix_seed;
+
+/// Errors of the study.
+#[derive(Debug, thiserror::Error)]
+pub enum HighwayStudyError {
+    /// Inputs that cannot make a report.
+    #[error("{0}")]
+    Invalid(String),
+    /// Building the data failed.
+    #[error(transparent)]
+    Data(#[from] DatasetError),
+    /// Scoring failed.
+    #[error(transparent)]
+    Eval(#[from] HighwayEvalError),
+    /// A figure failed.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+    /// Smoothing (for the figure) failed.
+    #[error(transparent)]
+    Smoothing(#[from] SmoothingError),
+    /// Reading a run log failed.
+    #[error(transparent)]
+    Log(#[from] super::lotka_volterra::StudyError),
+    /// Writing the report failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
+    move |source| HighwayStudyError::Io { path: path.display().to_string(), source }
+}
+
+/// A model column of the tables: a name, one sampler for all seeds or one per
+/// seed, and a line describing where it came from.
+pub struct StudyModel {
+    /// Column name.
+    pub name: String,
+    /// Samplers (1, or one per evaluation seed).
+    pub samplers: Vec<Box<dyn ActionSampler>>,
+    /// Provenance for the report.
+    pub description: String,
+}
+
+/// A training run whose validation curve goes into the report.
+#[derive(Debug, Clone)]
+pub struct TrainingCurve {
+    /// Legend label.
+    pub label: String,
+    /// Run directory holding `eval.jsonl`.
+    pub run_dir: PathBuf,
+}
+
+/// Everything the study needs.
+pub struct StudyInputs {
+    /// Models in column order; the first is the proposed model, compared with
+    /// the one named [`StudyInputs::reference`] in the verdict lines.
+    pub models: Vec<StudyModel>,
+    /// Name of the CAM column (the "must beat" reference).
+    pub reference: String,
+    /// Real data configuration.
+    pub real: RealDataConfig,
+    /// Simulated data configuration.
+    pub simulated: SimulatedDataConfig,
+    /// Lane-keeping cases of the simulated test set to score (evenly spaced
+    /// subset; lane changes are all scored), bounding the run time.
+    pub simulated_test_lane_keeping: usize,
+    /// Sampling and scoring.
+    pub scoring: ScoringSettings,
+    /// Evaluation seeds.
+    pub seeds: Vec<u64>,
+    /// Sampled trajectories drawn per Fig. 4 panel.
+    pub fan_samples: usize,
+    /// Training runs whose validation curves are drawn.
+    pub curves: Vec<TrainingCurve>,
+    /// Free-form lines for the "what was run" section (training commands, times).
+    pub provenance: Vec<String>,
+    /// Output markdown path; figures go to a sibling directory `highway/`.
+    pub out: PathBuf,
+}
+
+/// Evenly spaced lane-keeping subset plus every lane change, in original order.
+fn subsample_lane_keeping(cases: &[SceneCase], keep: usize) -> Vec<SceneCase> {
+    let lk: Vec<usize> = (0..cases.len()).filter(|&i| cases[i].label == Manoeuvre::LaneKeeping).collect();
+    let chosen: Vec<usize> = if lk.len() <= keep {
+        lk
+    } else {
+        (0..keep).map(|j| lk[j * lk.len() / keep]).collect()
+    };
+    cases
+        .iter()
+        .enumerate()
+        .filter(|(i, c)| c.label != Manoeuvre::LaneKeeping || chosen.binary_search(i).is_ok())
+        .map(|(_, c)| c.clone())
+        .collect()
+}
+
+/// Scores all models on some cases.
+fn score_all(
+    inputs: &StudyInputs,
+    system: &dyn DynamicSystem,
+    cases: &[SceneCase],
+    what: &str,
+    timings: &mut Vec<String>,
+) -> Result<Vec<ModelScores>, HighwayStudyError> {
+    let mut out = Vec::with_capacity(inputs.models.len());
+    for model in &inputs.models {
+        let started = Instant::now();
+        let samplers: Vec<&dyn ActionSampler> = model.samplers.iter().map(|b| b.as_ref()).collect();
+        out.push(score_model(&model.name, &samplers, system, cases, &inputs.scoring, &inputs.seeds)?);
+        timings.push(format!(
+            "{} on {what}: {} cases x {} seeds in {:.1} s",
+            model.name,
+            cases.len(),
+            inputs.seeds.len(),
+            started.elapsed().as_secs_f64()
+        ));
+    }
+    Ok(out)
+}
+
+fn centre_trajectory(positions: &[ScenePositions]) -> Vec<(f64, f64)> {
+    positions.iter().map(|p| (p.centre.s_m, p.centre.d_m)).collect()
+}
+
+/// Fig. 4 panels of the given cases with the proposed model's sampled fans.
+fn fan_panels(
+    sampler: &dyn ActionSampler,
+    system: &dyn DynamicSystem,
+    cases: &[&SceneCase],
+    samples: usize,
+    seed: u64,
+) -> Result<Vec<FanPanel>, HighwayStudyError> {
+    let owned: Vec<SceneCase> = cases.iter().map(|c| (*c).clone()).collect();
+    let mut rng = StdRng::seed_from_u64(mix_seed(seed, 0x4649_4734));
+    let futures = sample_futures(sampler, system, &owned, samples, &mut rng)?;
+    let mut panels = Vec::with_capacity(cases.len());
+    for (case, f) in owned.iter().zip(&futures) {
+        let now = case.positions[CURRENT_STEP];
+        let start = (now.centre.s_m, now.centre.d_m);
+        let samples = f
+            .samples
+            .iter()
+            .map(|s| std::iter::once(start).chain(centre_trajectory(s)).collect())
+            .collect();
+        let w = f64::from(NOMINAL_LANE_WIDTH_M);
+        let c = case.lane_centre_d_m;
+        let direction = match case.label {
+            Manoeuvre::LaneKeeping => "lane keeping",
+            Manoeuvre::LaneChangeLeft => "lane change left",
+            Manoeuvre::LaneChangeRight => "lane change right",
+        };
+        panels.push(FanPanel {
+            title: format!("{direction}: {} car {}", case.recording, case.centre_vehicle_id),
+            history: centre_trajectory(&case.positions[..=CURRENT_STEP]),
+            truth: centre_trajectory(&case.positions[CURRENT_STEP..]),
+            samples,
+            lane_boundaries: vec![c - 1.5 * w, c - 0.5 * w, c + 0.5 * w, c + 1.5 * w],
+            other_cars: now
+                .surrounding
+                .iter()
+                .flatten()
+                .map(|p| CarMarker { s: p.s_m, d: p.d_m, length: 4.6, width: 1.85 })
+                .collect(),
+        });
+    }
+    Ok(panels)
+}
+
+fn fan_figure(
+    path: &Path,
+    title: &str,
+    panels: &[FanPanel],
+) -> Result<(), HighwayStudyError> {
+    let rows = panels.len().div_ceil(3).max(1) as u32;
+    let figure = Figure::new(title, "s (m, along the road)", "d (m, from the left edge)").with_size(1300, 120 + 300 * rows);
+    let options = FanOptions { columns: 3, flip_lateral: true, ..FanOptions::default() };
+    plot::trajectory_fan(path, &figure, panels, &options)?;
+    Ok(())
+}
+
+/// The smoothing figures of one track: speed and lateral position, raw against smoothed.
+fn smoothing_figures(
+    dir: &Path,
+    prefix: &str,
+    source: &str,
+    recording: &Recording,
+    vehicle: usize,
+) -> Result<Vec<String>, HighwayStudyError> {
+    let track = &recording.tracks[vehicle];
+    let data = track_figure_data(track, recording.sample_period_s, &EkfConfig::default())?;
+    let t0 = data.time_s.first().copied().unwrap_or(0.0);
+    let time: Vec<f64> = data.time_s.iter().map(|t| t - t0).collect();
+    let pairs = |v: &[f64]| time.iter().copied().zip(v.iter().copied()).collect::<Vec<_>>();
+    let optional = |v: &[Option<f64>]| {
+        time.iter().zip(v).filter_map(|(t, x)| x.map(|x| (*t, x))).collect::<Vec<_>>()
+    };
+    let raw_speed: Vec<Option<f64>> = data.raw_speed_mps.clone();
+    let speed = [
+        Series::new("measured speed", optional(&raw_speed)),
+        Series::new("finite difference of measured s", optional(&data.finite_difference_speed_mps)),
+        Series::new("EKF + RTS smoothed", pairs(&data.smoothed_speed_mps)),
+    ];
+    let lateral = [
+        Series::new("measured d", pairs(&data.raw_d_m)),
+        Series::new("EKF + RTS smoothed", pairs(&data.smoothed_d_m)),
+    ];
+    let accel = [
+        Series::new("measured acceleration", optional(&data.raw_accel_mps2)),
+        Series::new("second difference of measured s", optional(&data.finite_difference_accel_mps2)),
+        Series::new("EKF + RTS smoothed", pairs(&data.smoothed_accel_mps2)),
+    ];
+    let mut files = Vec::new();
+    for (name, series, y) in [
+        ("speed", &speed[..], "speed (m/s)"),
+        ("lateral", &lateral[..], "d (m)"),
+        ("accel", &accel[..], "acceleration (m/s²)"),
+    ] {
+        let file = format!("{prefix}-{name}.svg");
+        let title = format!("{source}, vehicle {}: {name}, raw vs smoothed", data.vehicle_id);
+        plot::line_plot(dir.join(&file), &Figure::new(title, "time (s)", y), series, &LinePlotOptions::default())?;
+        files.push(file);
+    }
+    Ok(files)
+}
+
+/// Index of the longest track of a recording with a debounced lane change
+/// (or the longest track when none changes lane).
+fn figure_track(recording: &Recording) -> Option<usize> {
+    let changes = |i: usize| !recording.tracks[i].lane_changes(5, 1..=5).is_empty();
+    let by_length = |i: &usize| recording.tracks[*i].points.len();
+    (0..recording.tracks.len())
+        .filter(|&i| changes(i))
+        .max_by_key(by_length)
+        .or_else(|| (0..recording.tracks.len()).max_by_key(by_length))
+}
+
+fn write_tables(md: &mut String, title: &str, scores: &[ModelScores]) {
+    let main_groups = [CaseGroup::LaneKeeping, CaseGroup::LaneChange];
+    let split_groups = [CaseGroup::LaneChangeLeft, CaseGroup::LaneChangeRight];
+    let _ = writeln!(md, "### {title}: Table I (MAE, centre / surrounding)\n");
+    md.push_str(&table_one(scores, &main_groups, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
+    let _ = writeln!(md, "\nLane changes by direction:\n");
+    md.push_str(&table_one(scores, &split_groups, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
+    let _ = writeln!(md, "\n### {title}: RMSE (centre / surrounding)\n");
+    md.push_str(&table_one(scores, &main_groups, |g| g.centre_rmse_m, |g| g.surrounding_rmse_m));
+    let _ = writeln!(md, "\n### {title}: centre MAE split into longitudinal / lateral\n");
+    md.push_str(&table_one(scores, &main_groups, |g| g.centre_longitudinal_mae_m, |g| g.centre_lateral_mae_m));
+    let _ = writeln!(md, "\n### {title}: minADE / minFDE over K = 20 samples (5 s)\n");
+    md.push_str(&min_ade_table(scores, &main_groups));
+    let _ = writeln!(md, "\n### {title}: KDE negative log-likelihood of the centre car's true position\n");
+    md.push_str(&horizon_table(scores, &main_groups, |g| g.centre_kde_nll, "nats"));
+    md.push('\n');
+}
+
+fn verdict(md: &mut String, scores: &[ModelScores], reference: &str) {
+    let Some(proposed) = scores.first() else { return };
+    let groups = [CaseGroup::LaneKeeping, CaseGroup::LaneChange];
+    if let Some(cam) = scores.iter().find(|m| m.name == reference) {
+        let rows = beats(proposed, cam, &groups);
+        let failing: Vec<String> = rows
+            .iter()
+            .filter(|r| !(r.2 && r.3))
+            .map(|r| format!("{} {} s ({})", r.0.name(), r.1, if r.2 { "surrounding" } else if r.3 { "centre" } else { "both" }))
+            .collect();
+        if failing.is_empty() {
+            let _ = writeln!(md, "- {} beats {reference} at every horizon for both case types, centre and surrounding (means over seeds).", proposed.name);
+        } else {
+            let _ = writeln!(md, "- {} does **not** beat {reference} at: {}.", proposed.name, failing.join(", "));
+        }
+    }
+    for (hi, h) in super::highway::HORIZONS_S.iter().enumerate() {
+        for (part, f) in [
+            ("centre", (|g: &super::highway::GroupScores, i: usize| g.centre_mae_m[i]) as fn(&_, usize) -> f64),
+            ("surrounding", |g, i| g.surrounding_mae_m[i]),
+        ] {
+            let values: Vec<(String, f64)> = scores
+                .iter()
+                .filter_map(|m| m.stat(CaseGroup::LaneChange, |g| f(g, hi)).map(|(v, _)| (m.name.clone(), v)))
+                .collect();
+            if let Some((best, _)) = values.iter().min_by(|a, b| a.1.total_cmp(&b.1))
+                && best != &proposed.name
+            {
+                let _ = writeln!(md, "- Lane change, {h} s, {part}: best is {best}, not {}.", proposed.name);
+            }
+        }
+    }
+}
+
+/// Runs the study and writes the report; returns the markdown.
+pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudyError> {
+    if inputs.models.is_empty() || inputs.seeds.is_empty() {
+        return Err(HighwayStudyError::Invalid("the study needs at least one model and one seed".into()));
+    }
+    let started = Instant::now();
+    let out_dir = inputs.out.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
+    let fig_dir = out_dir.join("highway");
+    std::fs::create_dir_all(&fig_dir).map_err(io(&fig_dir))?;
+    let system = HighwayScene::new();
+    let mut timings = Vec::new();
+
+    let raw_real = load_commonroad_csv(&inputs.real.csv_path).map_err(DatasetError::from)?;
+    let real = real_data_from_recordings(&raw_real, &inputs.real)?;
+    let t = Instant::now();
+    let simulated = build_simulated_data(&inputs.simulated)?;
+    timings.push(format!("simulated data built in {:.1} s", t.elapsed().as_secs_f64()));
+    let sim_test = subsample_lane_keeping(&simulated.cases.test, inputs.simulated_test_lane_keeping);
+
+    let real_scores = score_all(inputs, &system, &real.cases.test, "real test", &mut timings)?;
+    let sim_scores = score_all(inputs, &system, &sim_test, "simulated test", &mut timings)?;
+
+    let mut md = String::new();
+    let _ = writeln!(md, "# Highway study: real NGSIM US-101 windows and simulated traffic (paper Section V)\n");
+    let _ = writeln!(
+        md,
+        "Regenerate with `gantrack-train highway-study` (see the command at the end). Every number below was measured by that command; nothing is copied from the paper.\n"
+    );
+    md.push_str(SCORING_TEXT);
+    let _ = writeln!(
+        md,
+        "\nSamples per case K = {}, minADE/minFDE over the first {}, KDE bandwidth floor {} m; evaluation seeds {:?} (the spread `±` is the standard deviation over seeds).\n",
+        inputs.scoring.samples, inputs.scoring.min_k, inputs.scoring.kde_floor_m, inputs.seeds
+    );
+    let _ = writeln!(md, "## Models\n");
+    for m in &inputs.models {
+        let _ = writeln!(md, "- **{}**: {}", m.name, m.description);
+    }
+    let _ = writeln!(md, "\n## Data\n");
+    data_section(&mut md, &real, &simulated, sim_test.len(), inputs.simulated_test_lane_keeping);
+
+    let _ = writeln!(md, "## Results on the REAL test windows ({} windows)\n", real.cases.test_recordings.len());
+    let lc = real.cases.test.iter().filter(|c| c.label != Manoeuvre::LaneKeeping).count();
+    let _ = writeln!(
+        md,
+        "With only {lc} real lane-change test cases (from {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
+        real.cases.test_recordings.len()
+    );
+    verdict(&mut md, &real_scores, &inputs.reference);
+    md.push('\n');
+    write_tables(&mut md, "Real test", &real_scores);
+
+    let _ = writeln!(md, "## Results on the SIMULATED test runs\n");
+    verdict(&mut md, &sim_scores, &inputs.reference);
+    md.push('\n');
+    write_tables(&mut md, "Simulated test", &sim_scores);
+
+    // Fig. 4.
+    let _ = writeln!(md, "## Fig. 4: predicted fans of lane-change test cases\n");
+    let proposed = inputs.models[0].samplers[0].as_ref();
+    let pick = |cases: &[SceneCase], label: Manoeuvre, n: usize| -> Vec<SceneCase> {
+        cases.iter().filter(|c| c.label == label).take(n).cloned().collect()
+    };
+    for (source, cases, file) in [
+        ("real test windows", &real.cases.test, "fig4-real.svg"),
+        ("simulated test runs", &sim_test, "fig4-simulated.svg"),
+    ] {
+        let mut chosen = pick(cases, Manoeuvre::LaneChangeLeft, 3);
+        chosen.extend(pick(cases, Manoeuvre::LaneChangeRight, 3));
+        if chosen.is_empty() {
+            continue;
+        }
+        let refs: Vec<&SceneCase> = chosen.iter().collect();
+        let panels = fan_panels(proposed, &system, &refs, inputs.fan_samples, inputs.seeds[0])?;
+        fan_figure(&fig_dir.join(file), &format!("{}: lane changes, {}", inputs.models[0].name, source), &panels)?;
+        let _ = writeln!(
+            md,
+            "![Fig. 4, {source}](highway/{file})\n\n{} sampled centre-car futures (blue) of {}, ground truth dashed, history solid, surrounding cars at the prediction time as boxes (nominal 4.6 x 1.85 m), lane lines at the nominal {NOMINAL_LANE_WIDTH_M} m width around the start lane; road coordinates, d grows to the right (drawn downwards). Lane change left first, then right.\n",
+            inputs.fan_samples, source
+        );
+    }
+
+    // Smoothing figure.
+    let _ = writeln!(md, "## EKF smoothing (raw against smoothed signals of one track)\n");
+    let sim_raw = simulate(&SimulatorConfig { seed: 0, duration_s: 120.0, ..inputs.simulated.simulator.clone() })
+        .map_err(|source| DatasetError::Simulation { seed: 0, source })?
+        .recording;
+    for (source, recording, prefix) in
+        [("simulated (sensor noise on)", &sim_raw, "smoothing-sim"), ("real CommonRoad window", &raw_real[0], "smoothing-real")]
+    {
+        if let Some(v) = figure_track(recording) {
+            let files = smoothing_figures(&fig_dir, prefix, source, recording, v)?;
+            let _ = writeln!(md, "{source}, {}:\n", recording.name);
+            for f in files {
+                let _ = writeln!(md, "![{f}](highway/{f})");
+            }
+            md.push('\n');
+        }
+    }
+    let _ = writeln!(
+        md,
+        "The simulated track carries the simulator's sensor noise (0.15 m in s, 0.10 m in d, 0.3 m/s speed, 0.5 m/s² acceleration); the CommonRoad values are already processed upstream, so the EKF changes them little.\n"
+    );
+
+    // Calibration.
+    let _ = writeln!(md, "## Simulator calibration (simulated training runs against the 22 real windows)\n");
+    let calibration_runs: Vec<Recording> = (0..3)
+        .map(|seed| {
+            simulate(&SimulatorConfig { seed, ..inputs.simulated.simulator.clone() })
+                .map(|o| o.recording)
+                .map_err(|source| DatasetError::Simulation { seed, source })
+        })
+        .collect::<Result<_, _>>()?;
+    let options = CalibrationOptions::default();
+    md.push_str(&comparison_table(&traffic_statistics(&calibration_runs, &options), &traffic_statistics(&raw_real, &options)));
+    let _ = writeln!(md, "\nSimulated: seeds 0-2 of the training configuration, {:.0} s recorded each, raw (noisy) tracks; real: all 22 windows as loaded.\n", inputs.simulated.simulator.duration_s);
+
+    // Training curves.
+    if !inputs.curves.is_empty() {
+        let _ = writeln!(md, "## Training curves\n");
+        let mut series = Vec::new();
+        for c in &inputs.curves {
+            let history = read_eval_log(&c.run_dir)?;
+            series.push(Series::new(
+                c.label.clone(),
+                history.iter().map(|r| (r.iteration as f64, r.heldout_mae)).collect(),
+            ));
+        }
+        let file = "training-curves.svg";
+        plot::line_plot(
+            fig_dir.join(file),
+            &Figure::new("Validation MAE of the next action (one draw)", "iteration", "MAE (m, m/s)"),
+            &series,
+            &LinePlotOptions::default(),
+        )?;
+        let _ = writeln!(md, "![training curves](highway/{file})\n");
+    }
+
+    let _ = writeln!(md, "## What was run\n");
+    for line in &inputs.provenance {
+        let _ = writeln!(md, "- {line}");
+    }
+    for line in &timings {
+        let _ = writeln!(md, "- {line}");
+    }
+    let _ = writeln!(md, "- whole study: {:.0} s", started.elapsed().as_secs_f64());
+
+    let json = serde_json::json!({ "real_test": real_scores, "simulated_test": sim_scores });
+    let json_path = fig_dir.join("scores.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&json).unwrap_or_default()).map_err(io(&json_path))?;
+    std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
+    Ok(md)
+}
+
+fn data_section(md: &mut String, real: &SourceData, simulated: &SourceData, sim_scored: usize, sim_lk: usize) {
+    let _ = writeln!(md, "Real: {}.\n", real.description);
+    md.push_str(&label_table(real));
+    let _ = writeln!(md, "\nTest windows: {}.\n", real.cases.test_recordings.join(", "));
+    let _ = writeln!(md, "Simulated: {}.\n", simulated.description);
+    md.push_str(&label_table(simulated));
+    let _ = writeln!(
+        md,
+        "\nThe simulated test rows below score {sim_scored} cases: every lane change of the simulated test split and {sim_lk} evenly spaced lane-keeping cases (to bound the run time).\n"
+    );
+}
+
+/// How the numbers are defined (copied into the report).
+const SCORING_TEXT: &str = "\
+**How predictions are scored.** Each model sees the true 2-s history (10 states at 5 Hz, the last `history_len` of them) and samples K futures of 25 steps (5 s) by the same sliding-window autoregressive rollout. The six cars' absolute road positions `(s, d)` follow from the sampled states, anchored at the centre car's true position at the prediction time. The point prediction is the **mean of the K samples** of each car's position. *Centre MAE*: Euclidean `(s, d)` distance between that mean and the truth, at 1-5 s, averaged over cases. *Surrounding MAE*: `|Δs|` of the mean, averaged over the present surrounding cars of a case (the leader is always present; absent slots are skipped), then over cases. *RMSE*: square root of the case mean of the squared errors. *minADE/minFDE* over the first 20 samples, on `(s, d)` of all present cars over 5 s: joint = the best single sample per scene (mean over its cars), marginal = the best sample per car, averaged over cars. *KDE NLL*: negative log-likelihood (nats) of the centre car's true `(s, d)` under a Gaussian KDE (Scott's rule, bandwidth floor) of the K sampled positions. Best means are bold.
+";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::systems::highway::scenes::CarPosition;
+
+    fn case(label: Manoeuvre, id: u64) -> SceneCase {
+        let p = ScenePositions { centre: CarPosition { s_m: 0.0, d_m: 0.0 }, surrounding: [None; 5] };
+        SceneCase {
+            recording: "r".into(),
+            centre_vehicle_id: id,
+            start_frame: 0,
+            frames_per_step: 2,
+            label,
+            lane_change_step: None,
+            start_lane: 2,
+            lane_centre_d_m: 0.0,
+            neighbour_ids: [None; 5],
+            present: [false; 5],
+            surrounding_lane_change: false,
+            states: Vec::new(),
+            positions: vec![p],
+        }
+    }
+
+    #[test]
+    fn lane_keeping_subsample_is_even_and_keeps_every_lane_change() {
+        let mut cases: Vec<SceneCase> = (0..10).map(|i| case(Manoeuvre::LaneKeeping, i)).collect();
+        cases.insert(3, case(Manoeuvre::LaneChangeLeft, 100));
+        cases.push(case(Manoeuvre::LaneChangeRight, 101));
+        let kept = subsample_lane_keeping(&cases, 5);
+        let ids: Vec<u64> = kept.iter().map(|c| c.centre_vehicle_id).collect();
+        assert_eq!(ids, vec![0, 2, 100, 4, 6, 8, 101]);
+        assert_eq!(subsample_lane_keeping(&cases, 50).len(), cases.len());
+    }
+}
