@@ -277,7 +277,7 @@ fn m_step(
     for c in 0..k {
         let r = resp.column(c);
         let nk: f64 = r.sum();
-        if !(nk >= MIN_COMPONENT_COUNT) {
+        if nk.is_nan() || nk < MIN_COMPONENT_COUNT {
             *reseeded += 1;
             if *reseeded > MAX_RESEEDS_PER_COMPONENT * k {
                 return Err(BaselineError::Fit(format!(

@@ -21,6 +21,7 @@
 pub mod cam;
 pub mod gmm;
 pub mod gmr;
+pub mod job;
 pub mod pnet;
 pub mod supervised;
 

@@ -76,7 +76,10 @@ pub struct PNetConfig {
 
 impl PNetConfig {
     /// The paper's sizes for the highway scene: 10-state windows, five hidden
-    /// layers of 128, input noise 0.05 (normalised units).
+    /// layers of 128, input noise 0.01 (normalised units; the paper gives no
+    /// value). The noise moves an input velocity by about 0.05 m/s, the size of a
+    /// typical one-step velocity change: much more would make every sampled
+    /// step a random jump larger than the motion it predicts.
     pub fn highway(architecture: Architecture) -> Self {
         Self {
             architecture,
@@ -85,7 +88,7 @@ impl PNetConfig {
             history_len: HISTORY_STEPS,
             width: 128,
             hidden_layers: 5,
-            input_noise_std: 0.05,
+            input_noise_std: 0.01,
         }
     }
 
