@@ -136,7 +136,7 @@ pub fn train_baseline(
     }
     metrics.insert("job_wall_s".into(), started.elapsed().as_secs_f64());
     let training = serde_json::json!({ "options": options, "stages": training });
-    save(out, &model, TrainingRecord { system: "highway-scene".into(), training, metrics, notes })
+    save(out, &model, TrainingRecord { system: crate::train::highway::HIGHWAY_KIND.into(), training, metrics, notes })
 }
 
 fn train_gmr(

@@ -171,7 +171,7 @@ pub struct BaselineCard {
     pub kind: BaselineKind,
     /// Version of gantrack that wrote it.
     pub crate_version: String,
-    /// Name of the [`DynamicSystem`] it predicts for (e.g. `highway-scene`).
+    /// Name of the [`DynamicSystem`] it predicts for (e.g. `highway`, the model cards' system kind).
     pub system: String,
     /// State components per step.
     pub state_dim: usize,
@@ -196,7 +196,7 @@ pub struct BaselineCard {
 /// Training provenance written into a card by [`save`].
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TrainingRecord {
-    /// Name of the system (e.g. `highway-scene`).
+    /// Name of the system (e.g. `highway`, the model cards' system kind).
     pub system: String,
     /// Training settings and what was run.
     pub training: serde_json::Value,

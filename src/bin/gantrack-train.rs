@@ -35,6 +35,45 @@ enum Command {
     Selftest,
     /// Train the highway vehicle model: pre-train on simulated scenes or fine-tune on the real windows.
     HighwayTrain(HighwayTrainArgs),
+    /// Train highway baselines (CAM, GMR, P-MLP, P-LSTM): simulated pre-training, real fine-tuning, export.
+    TrainBaseline(TrainBaselineArgs),
+}
+
+#[derive(Args)]
+struct TrainBaselineArgs {
+    /// Baselines to train, in order (the data is built once): cam, gmr, p-mlp, p-lstm.
+    #[arg(long, required = true, value_delimiter = ',')]
+    kind: Vec<gantrack::baselines::BaselineKind>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Run state (checkpoints) goes to <run-dir>/<kind>; an existing checkpoint is resumed.
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Baseline directories are written to <out>/<kind>.
+    #[arg(long)]
+    out: PathBuf,
+    /// Supervised iterations on the simulated scenes (P-MLP, P-LSTM).
+    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    pretrain_iterations: u64,
+    /// Supervised iterations on the real training windows (0 = no fine-tuning).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(0..=100_000_000))]
+    finetune_iterations: u64,
+    /// Standard deviation of the P-MLP / P-LSTM input noise (normalised units).
+    #[arg(long, default_value_t = 0.01)]
+    input_noise: f32,
+    /// GMR mixture components.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    gmr_components: u64,
+    /// Seed of weights, batches, noise and the EM initialisation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Validate every N iterations.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    eval_every: u64,
+    /// Checkpoint every N iterations.
+    #[arg(long, default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
 }
 
 #[derive(Args)]
@@ -407,6 +446,63 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// Prints each validation of a baseline run.
+struct BaselineProgress(String);
+
+impl gantrack::baselines::supervised::SupervisedObserver for BaselineProgress {
+    fn on_eval(&mut self, r: &gantrack::baselines::supervised::SupervisedEval) {
+        println!(
+            "{} it {:>7}  train MSE {}  val MSE {:.5}  val MAE {:.4}  {:.0}s",
+            self.0,
+            r.iteration,
+            r.train_loss.map_or("-".into(), |v| format!("{v:.5}")),
+            r.validation_mse,
+            r.validation_mae,
+            r.elapsed_s
+        );
+    }
+}
+
+fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
+    use gantrack::baselines::job::{BaselineTrainOptions, Stage, train_baseline as run_job};
+    use gantrack::systems::highway::dataset::{
+        RealDataConfig, SimulatedDataConfig, build_real_data, build_simulated_data, label_table,
+    };
+    if !(args.input_noise >= 0.0 && args.input_noise.is_finite()) {
+        bail!("--input-noise must be a non-negative number, got {}", args.input_noise);
+    }
+    let mut options = BaselineTrainOptions {
+        seed: args.seed,
+        pretrain_iterations: args.pretrain_iterations,
+        finetune_iterations: args.finetune_iterations,
+        input_noise_std: args.input_noise,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        ..BaselineTrainOptions::default()
+    };
+    options.gmr.em.components = args.gmr_components as usize;
+    let started = std::time::Instant::now();
+    let simulated = build_simulated_data(&SimulatedDataConfig::default())?;
+    let real = build_real_data(&RealDataConfig::with_csv(&args.csv))?;
+    println!("data built in {:.1} s", started.elapsed().as_secs_f64());
+    for source in [&simulated, &real] {
+        println!("{}\n{}", source.description, label_table(source));
+    }
+    let sim_stage =
+        Stage { train: &simulated.train, validation: &simulated.validation, description: &simulated.description };
+    let real_stage = Stage { train: &real.train, validation: &real.validation, description: &real.description };
+    for kind in args.kind {
+        let (run_dir, out) = (args.run_dir.join(kind.name()), args.out.join(kind.name()));
+        ensure_writable_dir(&run_dir)?;
+        ensure_writable_dir(&out)?;
+        let mut progress = BaselineProgress(kind.name().to_string());
+        let card = run_job(kind, &options, sim_stage, Some(real_stage), &run_dir, &out, &mut progress)
+            .with_context(|| format!("training {kind}"))?;
+        println!("{kind}: exported {} with metrics {:?}", out.display(), card.metrics);
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -421,6 +517,7 @@ fn main() -> Result<()> {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
         Command::HighwayTrain(args) => highway_train(args),
+        Command::TrainBaseline(args) => train_baseline(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");
