@@ -39,6 +39,59 @@ enum Command {
     LvReport(LvReportArgs),
     /// Train highway baselines (CAM, GMR, P-MLP, P-LSTM): simulated pre-training, real fine-tuning, export.
     TrainBaseline(TrainBaselineArgs),
+    /// Regenerate docs/results/highway.md (Table I on real and simulated test cases, Fig. 4, smoothing, calibration).
+    HighwayStudy(HighwayStudyArgs),
+}
+
+#[derive(Args)]
+struct HighwayStudyArgs {
+    /// The proposed model (fine-tuned on the real training windows).
+    #[arg(long, default_value = "models/highway")]
+    model: PathBuf,
+    /// The proposed model before fine-tuning (simulated scenes only), scored as an extra column.
+    #[arg(long)]
+    pretrained_model: Option<PathBuf>,
+    /// A baseline directory as KIND=DIR (cam, gmr, p-mlp, p-lstm); repeat a kind with one
+    /// directory per evaluation seed to score one trained model per seed.
+    #[arg(long = "baseline", value_parser = parse_baseline)]
+    baselines: Vec<(gantrack::baselines::BaselineKind, PathBuf)>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Evaluation seeds (comma separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Samples per case for the point prediction and the KDE.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    samples: u64,
+    /// Samples for minADE / minFDE.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    min_k: u64,
+    /// Lane-keeping cases of the simulated test split to score (all lane changes are scored).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    sim_test_lane_keeping: u64,
+    /// Sampled trajectories per Fig. 4 panel.
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    fan_samples: u64,
+    /// A training run's validation curve as LABEL=RUN_DIR (repeatable).
+    #[arg(long = "curve", value_parser = parse_labelled_dir)]
+    curves: Vec<(String, PathBuf)>,
+    /// A line for the report's "what was run" section (repeatable).
+    #[arg(long = "note")]
+    notes: Vec<String>,
+    /// Output markdown file (figures go to a sibling highway/ directory).
+    #[arg(long, default_value = "docs/results/highway.md")]
+    out: PathBuf,
+}
+
+fn parse_baseline(s: &str) -> Result<(gantrack::baselines::BaselineKind, PathBuf), String> {
+    let (kind, dir) = s.split_once('=').ok_or_else(|| format!("expected KIND=DIR, got '{s}'"))?;
+    Ok((kind.parse().map_err(|e: gantrack::baselines::BaselineError| e.to_string())?, PathBuf::from(dir)))
+}
+
+fn parse_labelled_dir(s: &str) -> Result<(String, PathBuf), String> {
+    let (label, dir) = s.split_once('=').ok_or_else(|| format!("expected LABEL=DIR, got '{s}'"))?;
+    Ok((label.to_string(), PathBuf::from(dir)))
 }
 
 #[derive(Args)]
@@ -580,6 +633,89 @@ fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
     Ok(())
 }
 
+fn highway_study(args: HighwayStudyArgs) -> Result<()> {
+    use gantrack::baselines::BaselineKind;
+    use gantrack::eval::highway::ScoringSettings;
+    use gantrack::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack::rollout::ActionSampler;
+    use gantrack::systems::highway::dataset::{RealDataConfig, SimulatedDataConfig};
+    use gantrack::train::highway::HIGHWAY_KIND;
+    if args.min_k > args.samples {
+        bail!("--min-k ({}) must not exceed --samples ({})", args.min_k, args.samples);
+    }
+    let load = |dir: &Path| {
+        gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
+    };
+    let describe = |card: &gantrack::model::ModelCard, dir: &Path| {
+        format!(
+            "{} ({}; {} iterations, snapshot {}, {:.0} s of training; {})",
+            dir.display(),
+            card.notes.join("; "),
+            card.training.get("iterations_run").and_then(|v| v.as_u64()).unwrap_or(0),
+            card.training.get("snapshot_iteration").and_then(|v| v.as_u64()).unwrap_or(0),
+            card.training.get("wall_time_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
+            card.training.get("data").and_then(|v| v.as_str()).unwrap_or("?"),
+        )
+    };
+    let proposed = load(&args.model)?;
+    let mut models = vec![StudyModel {
+        name: "Proposed".into(),
+        description: describe(&proposed.card, &args.model),
+        samplers: vec![Box::new(proposed.predictor) as Box<dyn ActionSampler>],
+    }];
+    // The paper's column order: Proposed, GMR, P-MLP, P-LSTM, CAM.
+    for kind in [BaselineKind::Gmr, BaselineKind::PMlp, BaselineKind::PLstm, BaselineKind::Cam] {
+        let dirs: Vec<&PathBuf> = args.baselines.iter().filter(|(k, _)| *k == kind).map(|(_, d)| d).collect();
+        if dirs.is_empty() {
+            continue;
+        }
+        let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
+        let mut notes = Vec::new();
+        for dir in &dirs {
+            let loaded = gantrack::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+            if loaded.model.kind() != kind {
+                bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
+            }
+            notes.push(format!("{} ({})", dir.display(), loaded.card.notes.join("; ")));
+            samplers.push(Box::new(loaded.model));
+        }
+        models.push(StudyModel { name: kind.display_name().into(), description: notes.join(", "), samplers });
+    }
+    if let Some(dir) = &args.pretrained_model {
+        let pre = load(dir)?;
+        models.push(StudyModel {
+            name: "Proposed (sim only)".into(),
+            description: describe(&pre.card, dir),
+            samplers: vec![Box::new(pre.predictor)],
+        });
+    }
+    let mut provenance = args.notes.clone();
+    provenance.push(format!(
+        "command: gantrack-train highway-study {}",
+        std::env::args().skip(2).collect::<Vec<_>>().join(" ")
+    ));
+    let inputs = StudyInputs {
+        models,
+        reference: BaselineKind::Cam.display_name().into(),
+        real: RealDataConfig::with_csv(&args.csv),
+        simulated: SimulatedDataConfig::default(),
+        simulated_test_lane_keeping: args.sim_test_lane_keeping as usize,
+        scoring: ScoringSettings {
+            samples: args.samples as usize,
+            min_k: args.min_k as usize,
+            ..ScoringSettings::default()
+        },
+        seeds: args.seeds,
+        fan_samples: args.fan_samples as usize,
+        curves: args.curves.into_iter().map(|(label, run_dir)| TrainingCurve { label, run_dir }).collect(),
+        provenance,
+        out: args.out,
+    };
+    write_highway_report(&inputs)?;
+    println!("wrote {}", inputs.out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -596,6 +732,7 @@ fn main() -> Result<()> {
         Command::HighwayTrain(args) => highway_train(args),
         Command::LvReport(args) => lv_report(args),
         Command::TrainBaseline(args) => train_baseline(args),
+        Command::HighwayStudy(args) => highway_study(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

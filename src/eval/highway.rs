@@ -387,7 +387,8 @@ pub fn score_case(
     }
     let n_cars = cars.len() as f64;
     let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
-    let joint = |m: &[Vec<f64>]| min(&(0..min_k).map(|s| m.iter().map(|c| c[s]).sum::<f64>() / n_cars).collect::<Vec<_>>());
+    let joint =
+        |m: &[Vec<f64>]| min(&(0..min_k).map(|s| m.iter().map(|c| c[s]).sum::<f64>() / n_cars).collect::<Vec<_>>());
     scores.min_ade_joint_m = joint(&ade);
     scores.min_fde_joint_m = joint(&fde);
     scores.min_ade_marginal_m = ade.iter().map(|c| min(c)).sum::<f64>() / n_cars;
@@ -463,8 +464,11 @@ pub fn mean_std(values: &[f64]) -> (f64, f64) {
         return (f64::NAN, f64::NAN);
     }
     let mean = values.iter().sum::<f64>() / n;
-    let std =
-        if values.len() < 2 { 0.0 } else { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() };
+    let std = if values.len() < 2 {
+        0.0
+    } else {
+        (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    };
     (mean, std)
 }
 
@@ -503,7 +507,12 @@ pub type HorizonStat = fn(&GroupScores) -> [f64; 5];
 /// Table I layout: one row per group and horizon, one column per model with
 /// `centre / surrounding` (mean ± spread over seeds); the best mean of each
 /// part in a row is bold.
-pub fn table_one(models: &[ModelScores], groups: &[CaseGroup], centre: HorizonStat, surrounding: HorizonStat) -> String {
+pub fn table_one(
+    models: &[ModelScores],
+    groups: &[CaseGroup],
+    centre: HorizonStat,
+    surrounding: HorizonStat,
+) -> String {
     let mut out = String::new();
     let _ = write!(out, "| Cases | Horizon (s) |");
     for m in models {
@@ -633,7 +642,7 @@ mod tests {
     use rand::Rng;
 
     /// Keeps every velocity and the lateral offset of the last state, plus
-    /// optional Gaussian-free uniform jitter on the centre velocity.
+    /// optional uniform jitter in `[-jitter, jitter]` on the centre velocity.
     struct ConstantVelocity {
         jitter: f32,
     }
@@ -715,7 +724,9 @@ mod tests {
         let system = HighwayScene::new();
         let case = constant_speed_case(Manoeuvre::LaneKeeping, 20.0);
         let settings = ScoringSettings { samples: 4, min_k: 2, kde_floor_m: 0.1 };
-        let exact = score_cases("cv", &ConstantVelocity { jitter: 0.0 }, &system, &[case.clone()], &settings, 1).unwrap();
+        let exact =
+            score_cases("cv", &ConstantVelocity { jitter: 0.0 }, &system, std::slice::from_ref(&case), &settings, 1)
+                .unwrap();
         let s = exact[0];
         for h in 0..5 {
             assert!(s.centre_m[h] < 1e-3, "{:?}", s.centre_m);
@@ -747,7 +758,8 @@ mod tests {
     #[test]
     fn sampling_noise_spreads_the_samples_and_min_over_samples_is_no_worse_than_the_mean() {
         let system = HighwayScene::new();
-        let cases = [constant_speed_case(Manoeuvre::LaneKeeping, 15.0), constant_speed_case(Manoeuvre::LaneChangeLeft, 25.0)];
+        let cases =
+            [constant_speed_case(Manoeuvre::LaneKeeping, 15.0), constant_speed_case(Manoeuvre::LaneChangeLeft, 25.0)];
         let settings = ScoringSettings { samples: 50, min_k: 50, kde_floor_m: 0.01 };
         let noisy = ConstantVelocity { jitter: 2.0 };
         let scores = score_cases("noisy", &noisy, &system, &cases, &settings, 3).unwrap();
@@ -762,7 +774,9 @@ mod tests {
         }
         let model = ModelScores {
             name: "noisy".into(),
-            per_seed: vec![CaseGroup::ALL.iter().filter_map(|&g| GroupScores::of(&scores, g).map(|x| (g, x))).collect()],
+            per_seed: vec![
+                CaseGroup::ALL.iter().filter_map(|&g| GroupScores::of(&scores, g).map(|x| (g, x))).collect(),
+            ],
         };
         assert_eq!(model.cases(CaseGroup::LaneKeeping), 1);
         assert_eq!(model.cases(CaseGroup::LaneChange), 1);
@@ -795,14 +809,24 @@ mod tests {
 
     #[test]
     fn tables_bold_the_best_mean_and_show_the_spread() {
-        let group = |c: f64, s: f64| GroupScores { cases: 3, centre_mae_m: [c; 5], surrounding_mae_m: [s; 5], ..Default::default() };
+        let group = |c: f64, s: f64| GroupScores {
+            cases: 3,
+            centre_mae_m: [c; 5],
+            surrounding_mae_m: [s; 5],
+            ..Default::default()
+        };
         let model = |name: &str, seeds: &[(f64, f64)]| ModelScores {
             name: name.into(),
             per_seed: seeds.iter().map(|&(c, s)| BTreeMap::from([(CaseGroup::LaneKeeping, group(c, s))])).collect(),
         };
         let a = model("A", &[(1.0, 3.0), (1.2, 3.0)]);
         let b = model("B", &[(2.0, 1.0), (2.0, 1.0)]);
-        let table = table_one(&[a.clone(), b.clone()], &[CaseGroup::LaneKeeping, CaseGroup::LaneChange], |g| g.centre_mae_m, |g| g.surrounding_mae_m);
+        let table = table_one(
+            &[a.clone(), b.clone()],
+            &[CaseGroup::LaneKeeping, CaseGroup::LaneChange],
+            |g| g.centre_mae_m,
+            |g| g.surrounding_mae_m,
+        );
         assert!(table.contains("**1.10 ± 0.14** / 3.00 ± 0.00"), "{table}");
         assert!(table.contains("2.00 ± 0.00 / **1.00 ± 0.00**"), "{table}");
         assert!(!table.contains("Lane change"), "groups without cases are left out");
@@ -818,7 +842,7 @@ mod tests {
         let case = constant_speed_case(Manoeuvre::LaneKeeping, 20.0);
         let cv = ConstantVelocity { jitter: 0.0 };
         let bad = ScoringSettings { samples: 4, min_k: 5, kde_floor_m: 0.1 };
-        assert!(score_cases("cv", &cv, &system, &[case.clone()], &bad, 1).is_err());
+        assert!(score_cases("cv", &cv, &system, std::slice::from_ref(&case), &bad, 1).is_err());
         let mut short = case;
         short.states.truncate(STATE_DIM);
         assert!(score_cases("cv", &cv, &system, &[short], &ScoringSettings::default(), 1).is_err());

@@ -122,11 +122,7 @@ pub struct StudyInputs {
 /// Evenly spaced lane-keeping subset plus every lane change, in original order.
 fn subsample_lane_keeping(cases: &[SceneCase], keep: usize) -> Vec<SceneCase> {
     let lk: Vec<usize> = (0..cases.len()).filter(|&i| cases[i].label == Manoeuvre::LaneKeeping).collect();
-    let chosen: Vec<usize> = if lk.len() <= keep {
-        lk
-    } else {
-        (0..keep).map(|j| lk[j * lk.len() / keep]).collect()
-    };
+    let chosen: Vec<usize> = if lk.len() <= keep { lk } else { (0..keep).map(|j| lk[j * lk.len() / keep]).collect() };
     cases
         .iter()
         .enumerate()
@@ -178,11 +174,7 @@ fn fan_panels(
     for (case, f) in owned.iter().zip(&futures) {
         let now = case.positions[CURRENT_STEP];
         let start = (now.centre.s_m, now.centre.d_m);
-        let samples = f
-            .samples
-            .iter()
-            .map(|s| std::iter::once(start).chain(centre_trajectory(s)).collect())
-            .collect();
+        let samples = f.samples.iter().map(|s| std::iter::once(start).chain(centre_trajectory(s)).collect()).collect();
         let w = f64::from(NOMINAL_LANE_WIDTH_M);
         let c = case.lane_centre_d_m;
         let direction = match case.label {
@@ -207,13 +199,10 @@ fn fan_panels(
     Ok(panels)
 }
 
-fn fan_figure(
-    path: &Path,
-    title: &str,
-    panels: &[FanPanel],
-) -> Result<(), HighwayStudyError> {
+fn fan_figure(path: &Path, title: &str, panels: &[FanPanel]) -> Result<(), HighwayStudyError> {
     let rows = panels.len().div_ceil(3).max(1) as u32;
-    let figure = Figure::new(title, "s (m, along the road)", "d (m, from the left edge)").with_size(1300, 120 + 300 * rows);
+    let figure =
+        Figure::new(title, "s (m, along the road)", "d (m, from the left edge)").with_size(1300, 120 + 300 * rows);
     let options = FanOptions { columns: 3, flip_lateral: true, ..FanOptions::default() };
     plot::trajectory_fan(path, &figure, panels, &options)?;
     Ok(())
@@ -232,19 +221,15 @@ fn smoothing_figures(
     let t0 = data.time_s.first().copied().unwrap_or(0.0);
     let time: Vec<f64> = data.time_s.iter().map(|t| t - t0).collect();
     let pairs = |v: &[f64]| time.iter().copied().zip(v.iter().copied()).collect::<Vec<_>>();
-    let optional = |v: &[Option<f64>]| {
-        time.iter().zip(v).filter_map(|(t, x)| x.map(|x| (*t, x))).collect::<Vec<_>>()
-    };
+    let optional = |v: &[Option<f64>]| time.iter().zip(v).filter_map(|(t, x)| x.map(|x| (*t, x))).collect::<Vec<_>>();
     let raw_speed: Vec<Option<f64>> = data.raw_speed_mps.clone();
     let speed = [
         Series::new("measured speed", optional(&raw_speed)),
         Series::new("finite difference of measured s", optional(&data.finite_difference_speed_mps)),
         Series::new("EKF + RTS smoothed", pairs(&data.smoothed_speed_mps)),
     ];
-    let lateral = [
-        Series::new("measured d", pairs(&data.raw_d_m)),
-        Series::new("EKF + RTS smoothed", pairs(&data.smoothed_d_m)),
-    ];
+    let lateral =
+        [Series::new("measured d", pairs(&data.raw_d_m)), Series::new("EKF + RTS smoothed", pairs(&data.smoothed_d_m))];
     let accel = [
         Series::new("measured acceleration", optional(&data.raw_accel_mps2)),
         Series::new("second difference of measured s", optional(&data.finite_difference_accel_mps2)),
@@ -301,10 +286,27 @@ fn verdict(md: &mut String, scores: &[ModelScores], reference: &str) {
         let failing: Vec<String> = rows
             .iter()
             .filter(|r| !(r.2 && r.3))
-            .map(|r| format!("{} {} s ({})", r.0.name(), r.1, if r.2 { "surrounding" } else if r.3 { "centre" } else { "both" }))
+            .map(|r| {
+                format!(
+                    "{} {} s ({})",
+                    r.0.name(),
+                    r.1,
+                    if r.2 {
+                        "surrounding"
+                    } else if r.3 {
+                        "centre"
+                    } else {
+                        "both"
+                    }
+                )
+            })
             .collect();
         if failing.is_empty() {
-            let _ = writeln!(md, "- {} beats {reference} at every horizon for both case types, centre and surrounding (means over seeds).", proposed.name);
+            let _ = writeln!(
+                md,
+                "- {} beats {reference} at every horizon for both case types, centre and surrounding (means over seeds).",
+                proposed.name
+            );
         } else {
             let _ = writeln!(md, "- {} does **not** beat {reference} at: {}.", proposed.name, failing.join(", "));
         }
@@ -411,12 +413,15 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
 
     // Smoothing figure.
     let _ = writeln!(md, "## EKF smoothing (raw against smoothed signals of one track)\n");
-    let sim_raw = simulate(&SimulatorConfig { seed: 0, duration_s: 120.0, ..inputs.simulated.simulator.clone() })
-        .map_err(|source| DatasetError::Simulation { seed: 0, source })?
-        .recording;
-    for (source, recording, prefix) in
-        [("simulated (sensor noise on)", &sim_raw, "smoothing-sim"), ("real CommonRoad window", &raw_real[0], "smoothing-real")]
-    {
+    let sim_config = &inputs.simulated.simulator;
+    let sim_raw =
+        simulate(&SimulatorConfig { seed: 0, duration_s: sim_config.duration_s.min(120.0), ..sim_config.clone() })
+            .map_err(|source| DatasetError::Simulation { seed: 0, source })?
+            .recording;
+    for (source, recording, prefix) in [
+        ("simulated (sensor noise on)", &sim_raw, "smoothing-sim"),
+        ("real CommonRoad window", &raw_real[0], "smoothing-real"),
+    ] {
         if let Some(v) = figure_track(recording) {
             let files = smoothing_figures(&fig_dir, prefix, source, recording, v)?;
             let _ = writeln!(md, "{source}, {}:\n", recording.name);
@@ -441,8 +446,16 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
         })
         .collect::<Result<_, _>>()?;
     let options = CalibrationOptions::default();
-    md.push_str(&comparison_table(&traffic_statistics(&calibration_runs, &options), &traffic_statistics(&raw_real, &options)));
-    let _ = writeln!(md, "\nSimulated: seeds 0-2 of the training configuration, {:.0} s recorded each, raw (noisy) tracks; real: all 22 windows as loaded.\n", inputs.simulated.simulator.duration_s);
+    md.push_str(&comparison_table(
+        &traffic_statistics(&calibration_runs, &options),
+        &traffic_statistics(&raw_real, &options),
+    ));
+    let _ = writeln!(
+        md,
+        "\nSimulated: seeds 0-2 of the training configuration, {:.0} s recorded each, raw (noisy) tracks; real: all {} windows as loaded.\n",
+        inputs.simulated.simulator.duration_s,
+        raw_real.len()
+    );
 
     // Training curves.
     if !inputs.curves.is_empty() {
@@ -520,6 +533,67 @@ mod tests {
             states: Vec::new(),
             positions: vec![p],
         }
+    }
+
+    /// The whole report on small simulated data with an untrained tiny network
+    /// and CAM-like extrapolation: every section and figure is written.
+    #[test]
+    fn the_report_is_written_with_every_section() {
+        use crate::config::ModelConfig;
+        use crate::model::normaliser::Normaliser;
+        use crate::nn::inference::GeneratorWeights;
+        use crate::nn::params::{Network, ParamSet};
+        use crate::rollout::Predictor;
+        use crate::systems::highway::dataset::DEFAULT_REAL_CSV;
+        use crate::systems::highway::scenes::{ACTION_DIM, HISTORY_STEPS, STATE_DIM};
+        if !Path::new(DEFAULT_REAL_CSV).exists() {
+            eprintln!("skipping: {DEFAULT_REAL_CSV} not present");
+            return;
+        }
+        let config = ModelConfig {
+            state_dim: STATE_DIM,
+            action_dim: ACTION_DIM,
+            noise_dim: 2,
+            history_len: HISTORY_STEPS,
+            lstm_hidden: 4,
+            fc_width: 4,
+            fc_layers: 2,
+            noise: crate::config::NoiseKind::Normal,
+        };
+        let mut rng = StdRng::seed_from_u64(5);
+        let params = ParamSet::init(&config, Network::Generator, candle_core::DType::F32, &mut rng).unwrap();
+        let weights = GeneratorWeights::from_tensors(&config, &params.detached()).unwrap();
+        let predictor = Predictor::new(config, weights, Normaliser::identity(STATE_DIM, ACTION_DIM)).unwrap();
+        let dir = std::env::temp_dir().join(format!("gantrack-hw-report-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let inputs = StudyInputs {
+            models: vec![StudyModel {
+                name: "Tiny".into(),
+                samplers: vec![Box::new(predictor)],
+                description: "untrained".into(),
+            }],
+            reference: "CAM".into(),
+            real: RealDataConfig::default(),
+            simulated: SimulatedDataConfig::small(20, 2),
+            simulated_test_lane_keeping: 5,
+            scoring: ScoringSettings { samples: 3, min_k: 2, kde_floor_m: 0.1 },
+            seeds: vec![1, 2],
+            fan_samples: 3,
+            curves: Vec::new(),
+            provenance: vec!["test".into()],
+            out: dir.join("highway.md"),
+        };
+        let md = write_highway_report(&inputs).unwrap();
+        for needle in
+            ["REAL test windows", "SIMULATED test runs", "Table I", "minADE", "KDE", "calibration", "fig4-real.svg"]
+        {
+            assert!(md.contains(needle), "missing {needle}");
+        }
+        for file in ["fig4-real.svg", "smoothing-sim-speed.svg", "smoothing-real-lateral.svg", "scores.json"] {
+            assert!(dir.join("highway").join(file).exists(), "missing {file}");
+        }
+        assert_eq!(std::fs::read_to_string(dir.join("highway.md")).unwrap(), md);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
