@@ -249,6 +249,28 @@ fn smoothing_figures(
     Ok(files)
 }
 
+/// Up to `n` cases of `label` for Fig. 4, one per centre vehicle (in order of
+/// first appearance): of a vehicle's cases, the one whose lane crossing is
+/// closest to 2.4 s into the prediction, so the fan shows the manoeuvre.
+fn figure_cases(cases: &[SceneCase], label: Manoeuvre, n: usize) -> Vec<SceneCase> {
+    let target = CURRENT_STEP + 12;
+    let distance = |c: &SceneCase| c.lane_change_step.map_or(usize::MAX, |k| k.abs_diff(target));
+    let mut chosen: Vec<&SceneCase> = Vec::new();
+    for case in cases.iter().filter(|c| c.label == label) {
+        let same = |c: &&SceneCase| c.recording == case.recording && c.centre_vehicle_id == case.centre_vehicle_id;
+        match chosen.iter().position(same) {
+            Some(i) => {
+                if distance(case) < distance(chosen[i]) {
+                    chosen[i] = case;
+                }
+            }
+            None if chosen.len() < n => chosen.push(case),
+            None => {}
+        }
+    }
+    chosen.into_iter().cloned().collect()
+}
+
 /// Index of the longest track of a recording with a debounced lane change
 /// (or the longest track when none changes lane).
 fn figure_track(recording: &Recording) -> Option<usize> {
@@ -389,15 +411,12 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
     // Fig. 4.
     let _ = writeln!(md, "## Fig. 4: predicted fans of lane-change test cases\n");
     let proposed = inputs.models[0].samplers[0].as_ref();
-    let pick = |cases: &[SceneCase], label: Manoeuvre, n: usize| -> Vec<SceneCase> {
-        cases.iter().filter(|c| c.label == label).take(n).cloned().collect()
-    };
     for (source, cases, file) in [
         ("real test windows", &real.cases.test, "fig4-real.svg"),
         ("simulated test runs", &sim_test, "fig4-simulated.svg"),
     ] {
-        let mut chosen = pick(cases, Manoeuvre::LaneChangeLeft, 3);
-        chosen.extend(pick(cases, Manoeuvre::LaneChangeRight, 3));
+        let mut chosen = figure_cases(cases, Manoeuvre::LaneChangeLeft, 3);
+        chosen.extend(figure_cases(cases, Manoeuvre::LaneChangeRight, 3));
         if chosen.is_empty() {
             continue;
         }
@@ -418,11 +437,18 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
         simulate(&SimulatorConfig { seed: 0, duration_s: sim_config.duration_s.min(120.0), ..sim_config.clone() })
             .map_err(|source| DatasetError::Simulation { seed: 0, source })?
             .recording;
-    for (source, recording, prefix) in [
-        ("simulated (sensor noise on)", &sim_raw, "smoothing-sim"),
-        ("real CommonRoad window", &raw_real[0], "smoothing-real"),
+    // The real window whose longest lane-changing track is longest.
+    let real_pick = raw_real
+        .iter()
+        .filter_map(|r| figure_track(r).map(|v| (r, v)))
+        .filter(|(r, v)| !r.tracks[*v].lane_changes(5, 1..=5).is_empty())
+        .max_by_key(|(r, v)| r.tracks[*v].points.len());
+    let sim_pick = figure_track(&sim_raw).map(|v| (&sim_raw, v));
+    for (source, pick, prefix) in [
+        ("simulated (sensor noise on)", sim_pick, "smoothing-sim"),
+        ("real CommonRoad window", real_pick, "smoothing-real"),
     ] {
-        if let Some(v) = figure_track(recording) {
+        if let Some((recording, v)) = pick {
             let files = smoothing_figures(&fig_dir, prefix, source, recording, v)?;
             let _ = writeln!(md, "{source}, {}:\n", recording.name);
             for f in files {
@@ -594,6 +620,25 @@ mod tests {
         }
         assert_eq!(std::fs::read_to_string(dir.join("highway.md")).unwrap(), md);
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn figure_cases_take_one_case_per_vehicle_closest_to_a_mid_prediction_crossing() {
+        let with_step =
+            |id: u64, step: usize| SceneCase { lane_change_step: Some(step), ..case(Manoeuvre::LaneChangeLeft, id) };
+        let cases = vec![
+            with_step(1, 12),
+            with_step(1, 21),
+            with_step(1, 30),
+            case(Manoeuvre::LaneKeeping, 2),
+            with_step(3, 15),
+            with_step(4, 20),
+        ];
+        let chosen = figure_cases(&cases, Manoeuvre::LaneChangeLeft, 2);
+        let picked: Vec<(u64, Option<usize>)> =
+            chosen.iter().map(|c| (c.centre_vehicle_id, c.lane_change_step)).collect();
+        assert_eq!(picked, vec![(1, Some(21)), (3, Some(15))]);
+        assert!(figure_cases(&cases, Manoeuvre::LaneChangeRight, 3).is_empty());
     }
 
     #[test]
