@@ -259,11 +259,8 @@ fn figure_cases(cases: &[SceneCase], label: Manoeuvre, n: usize) -> Vec<SceneCas
     for case in cases.iter().filter(|c| c.label == label) {
         let same = |c: &&SceneCase| c.recording == case.recording && c.centre_vehicle_id == case.centre_vehicle_id;
         match chosen.iter().position(same) {
-            Some(i) => {
-                if distance(case) < distance(chosen[i]) {
-                    chosen[i] = case;
-                }
-            }
+            Some(i) if distance(case) < distance(chosen[i]) => chosen[i] = case,
+            Some(_) => {}
             None if chosen.len() < n => chosen.push(case),
             None => {}
         }
