@@ -79,6 +79,9 @@ struct HighwayStudyArgs {
     /// A line for the report's "what was run" section (repeatable).
     #[arg(long = "note")]
     notes: Vec<String>,
+    /// Score the validation splits instead of the test splits (for choosing settings).
+    #[arg(long)]
+    on_validation: bool,
     /// Output markdown file (figures go to a sibling highway/ directory).
     #[arg(long, default_value = "docs/results/highway.md")]
     out: PathBuf,
@@ -272,7 +275,9 @@ struct HighwayTrainArgs {
     /// Pre-training on simulated scenes, or fine-tuning on the real windows.
     #[arg(long, value_enum)]
     phase: HighwayPhase,
-    /// Model directory to fine-tune from (the exported pre-trained model).
+    /// Model directory to continue from: required for fine-tuning (the exported
+    /// pre-trained model); with pretrain, continues on the simulated scenes with
+    /// fresh optimiser state (e.g. a second stage at a lower learning rate).
     #[arg(long, required_if_eq("phase", "finetune"))]
     init_model: Option<PathBuf>,
     /// The real US-101 windows (CommonRoad-derived CSV).
@@ -516,13 +521,13 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
             .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
     } else {
         match (args.phase, &args.init_model) {
-            (HighwayPhase::Finetune, Some(dir)) => {
+            (_, Some(dir)) => {
                 let model = gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
-                    .with_context(|| format!("cannot load the model to fine-tune from {}", dir.display()))?;
+                    .with_context(|| format!("cannot load the model to continue from {}", dir.display()))?;
                 finetune_trainer(&model, &options)?
             }
             (HighwayPhase::Finetune, None) => bail!("--phase finetune needs --init-model"),
-            (HighwayPhase::Pretrain, _) => pretrain_trainer(&options, &data)?,
+            (HighwayPhase::Pretrain, None) => pretrain_trainer(&options, &data)?,
         }
     };
     if args.dry_run {
@@ -539,13 +544,12 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
     progress.bar.finish();
     result?;
     if let Some(out) = &args.export {
+        let from = args.init_model.as_deref().map(|p| format!(" from {}", p.display())).unwrap_or_default();
         let phase = match args.phase {
-            HighwayPhase::Pretrain => "pre-trained on simulated scenes".to_string(),
-            HighwayPhase::Finetune => format!(
-                "fine-tuned on the real training windows from {}",
-                args.init_model.as_deref().map_or("?".into(), |p| p.display().to_string())
-            ),
+            HighwayPhase::Pretrain => format!("trained on simulated scenes{from}"),
+            HighwayPhase::Finetune => format!("fine-tuned on the real training windows{from}"),
         };
+        let phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
         let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, vec![phase], out)?;
         println!(
             "exported {} (test one-step action MAE {:.4})",
@@ -709,6 +713,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
         fan_samples: args.fan_samples as usize,
         curves: args.curves.into_iter().map(|(label, run_dir)| TrainingCurve { label, run_dir }).collect(),
         provenance,
+        on_validation: args.on_validation,
         out: args.out,
     };
     write_highway_report(&inputs)?;

@@ -41,8 +41,9 @@ use crate::eval::stats::{BandwidthRule, GaussianKde, StatsError};
 use crate::rollout::{ActionSampler, RolloutError};
 use crate::systems::DynamicSystem;
 use crate::systems::highway::scenes::{
-    CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS, Manoeuvre, NUM_SURROUNDING, STATE_DIM, STEP_PERIOD_S, SceneCase,
-    SceneError, ScenePositions, absolute_positions,
+    ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, CURRENT_STEP,
+    FUTURE_STEPS, HISTORY_STEPS, Manoeuvre, NUM_SURROUNDING, STATE_DIM, STEP_PERIOD_S, SceneCase, SceneError,
+    ScenePositions, absolute_positions,
 };
 use crate::train::trainer::mix_seed;
 
@@ -422,6 +423,70 @@ pub fn score_cases(
     Ok(out)
 }
 
+/// Errors of the first predicted action (the mean of `k` draws) against the
+/// true next action, per action part, averaged over cases: a diagnostic of the
+/// one-step accuracy that the rollout errors build on.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct OneStepScores {
+    /// Cases scored.
+    pub cases: usize,
+    /// Centre car's lateral offset (m).
+    pub centre_lateral_m: f64,
+    /// Centre car's velocity (m/s).
+    pub centre_velocity_mps: f64,
+    /// Velocities of the present surrounding cars (m/s).
+    pub surrounding_velocity_mps: f64,
+}
+
+/// One-step errors of a sampler on the first prediction step of each case.
+pub fn one_step_scores(
+    sampler: &dyn ActionSampler,
+    cases: &[SceneCase],
+    k: usize,
+    seed: u64,
+) -> Result<OneStepScores, HighwayEvalError> {
+    if k == 0 || cases.is_empty() {
+        return Err(HighwayEvalError::Invalid("one-step scores need cases and at least one draw".into()));
+    }
+    if sampler.state_dim() != STATE_DIM || sampler.action_dim() != ACTION_DIM {
+        return Err(HighwayEvalError::Invalid("the sampler is not a six-car scene model".into()));
+    }
+    let h = sampler.history_len();
+    let mut histories = Vec::with_capacity(cases.len() * k * h * STATE_DIM);
+    for case in cases {
+        let history = case_history(case, h)?;
+        for _ in 0..k {
+            histories.extend_from_slice(history);
+        }
+    }
+    let rows = cases.len() * k;
+    let mut actions = vec![0.0f32; rows * ACTION_DIM];
+    let mut rng = StdRng::seed_from_u64(mix_seed(seed, 0x4f4e_4553));
+    sampler.sample_actions(&histories, rows, &mut rng, &mut actions)?;
+    let mut out = OneStepScores { cases: cases.len(), ..OneStepScores::default() };
+    let mut surrounding_count = 0usize;
+    for (ci, case) in cases.iter().enumerate() {
+        let truth = case.action(CURRENT_STEP);
+        let mean = |j: usize| (0..k).map(|r| f64::from(actions[(ci * k + r) * ACTION_DIM + j])).sum::<f64>() / k as f64;
+        out.centre_lateral_m +=
+            (mean(ACTION_CENTRE_LATERAL_OFFSET) - f64::from(truth[ACTION_CENTRE_LATERAL_OFFSET])).abs();
+        out.centre_velocity_mps += (mean(ACTION_CENTRE_VELOCITY) - f64::from(truth[ACTION_CENTRE_VELOCITY])).abs();
+        for slot in (0..NUM_SURROUNDING).filter(|&i| case.present[i]) {
+            let j = ACTION_SURROUNDING_VELOCITY[slot];
+            out.surrounding_velocity_mps += (mean(j) - f64::from(truth[j])).abs();
+            surrounding_count += 1;
+        }
+    }
+    let n = cases.len() as f64;
+    out.centre_lateral_m /= n;
+    out.centre_velocity_mps /= n;
+    out.surrounding_velocity_mps /= surrounding_count.max(1) as f64;
+    if ![out.centre_lateral_m, out.centre_velocity_mps, out.surrounding_velocity_mps].iter().all(|v| v.is_finite()) {
+        return Err(HighwayEvalError::NonFinite { model: "one-step".into(), case: 0 });
+    }
+    Ok(out)
+}
+
 /// A model's group scores for each evaluation seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelScores {
@@ -635,8 +700,7 @@ pub fn beats(a: &ModelScores, b: &ModelScores, groups: &[CaseGroup]) -> Vec<(Cas
 mod tests {
     use super::*;
     use crate::systems::highway::scenes::{
-        ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, CASE_STEPS,
-        CarPosition, HighwayScene, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_PRESENT,
+        CASE_STEPS, CarPosition, HighwayScene, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_PRESENT,
         STATE_SURROUNDING_VELOCITY,
     };
     use rand::Rng;
@@ -781,6 +845,23 @@ mod tests {
         assert_eq!(model.cases(CaseGroup::LaneKeeping), 1);
         assert_eq!(model.cases(CaseGroup::LaneChange), 1);
         assert_eq!(model.cases(CaseGroup::LaneChangeRight), 0);
+    }
+
+    #[test]
+    fn one_step_scores_measure_the_first_action_error_per_part() {
+        let case = constant_speed_case(Manoeuvre::LaneKeeping, 20.0);
+        let exact = one_step_scores(&ConstantVelocity { jitter: 0.0 }, std::slice::from_ref(&case), 3, 1).unwrap();
+        assert!(
+            exact.centre_velocity_mps < 1e-6 && exact.surrounding_velocity_mps < 1e-6 && exact.centre_lateral_m < 1e-6
+        );
+        // Truth 0.5 m/s faster for the centre from the first prediction step on.
+        let mut faster = case.clone();
+        let next = CURRENT_STEP + 1;
+        faster.states[next * STATE_DIM + STATE_CENTRE_VELOCITY] += 0.5;
+        let biased = one_step_scores(&ConstantVelocity { jitter: 0.0 }, &[faster], 3, 1).unwrap();
+        assert!((biased.centre_velocity_mps - 0.5).abs() < 1e-5);
+        assert!(biased.surrounding_velocity_mps < 1e-6);
+        assert!(one_step_scores(&ConstantVelocity { jitter: 0.0 }, &[], 3, 1).is_err());
     }
 
     #[test]

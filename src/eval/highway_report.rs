@@ -15,8 +15,8 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 use super::highway::{
-    CaseGroup, HighwayEvalError, ModelScores, ScoringSettings, beats, horizon_table, min_ade_table, sample_futures,
-    score_model, table_one,
+    CaseGroup, HighwayEvalError, ModelScores, ScoringSettings, beats, horizon_table, min_ade_table, one_step_scores,
+    sample_futures, score_model, table_one,
 };
 use super::lotka_volterra::read_eval_log;
 use crate::plot::{self, CarMarker, FanOptions, FanPanel, Figure, LinePlotOptions, PlotError, Series};
@@ -115,6 +115,9 @@ pub struct StudyInputs {
     pub curves: Vec<TrainingCurve>,
     /// Free-form lines for the "what was run" section (training commands, times).
     pub provenance: Vec<String>,
+    /// Score the validation splits instead of the test splits (for choosing
+    /// training settings without looking at test data); the report says so.
+    pub on_validation: bool,
     /// Output markdown path; figures go to a sibling directory `highway/`.
     pub out: PathBuf,
 }
@@ -279,6 +282,22 @@ fn figure_track(recording: &Recording) -> Option<usize> {
         .or_else(|| (0..recording.tracks.len()).max_by_key(by_length))
 }
 
+/// One-step errors of every model on some cases (first sampler, first seed).
+fn one_step_table(inputs: &StudyInputs, cases: &[SceneCase]) -> Result<String, HighwayStudyError> {
+    let mut out = String::from(
+        "| Model | centre lateral offset (m) | centre velocity (m/s) | surrounding velocities (m/s) |\n|---|---|---|---|\n",
+    );
+    for m in &inputs.models {
+        let s = one_step_scores(m.samplers[0].as_ref(), cases, inputs.scoring.samples, inputs.seeds[0])?;
+        let _ = writeln!(
+            out,
+            "| {} | {:.3} | {:.3} | {:.3} |",
+            m.name, s.centre_lateral_m, s.centre_velocity_mps, s.surrounding_velocity_mps
+        );
+    }
+    Ok(out)
+}
+
 fn write_tables(md: &mut String, title: &str, scores: &[ModelScores]) {
     let main_groups = [CaseGroup::LaneKeeping, CaseGroup::LaneChange];
     let split_groups = [CaseGroup::LaneChangeLeft, CaseGroup::LaneChangeRight];
@@ -365,10 +384,15 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
     let t = Instant::now();
     let simulated = build_simulated_data(&inputs.simulated)?;
     timings.push(format!("simulated data built in {:.1} s", t.elapsed().as_secs_f64()));
-    let sim_test = subsample_lane_keeping(&simulated.cases.test, inputs.simulated_test_lane_keeping);
+    let (split, real_cases, real_windows, sim_cases) = if inputs.on_validation {
+        ("validation", &real.cases.validation, &real.cases.validation_recordings, &simulated.cases.validation)
+    } else {
+        ("test", &real.cases.test, &real.cases.test_recordings, &simulated.cases.test)
+    };
+    let sim_test = subsample_lane_keeping(sim_cases, inputs.simulated_test_lane_keeping);
 
-    let real_scores = score_all(inputs, &system, &real.cases.test, "real test", &mut timings)?;
-    let sim_scores = score_all(inputs, &system, &sim_test, "simulated test", &mut timings)?;
+    let real_scores = score_all(inputs, &system, real_cases, &format!("real {split}"), &mut timings)?;
+    let sim_scores = score_all(inputs, &system, &sim_test, &format!("simulated {split}"), &mut timings)?;
 
     let mut md = String::new();
     let _ = writeln!(md, "# Highway study: real NGSIM US-101 windows and simulated traffic (paper Section V)\n");
@@ -387,30 +411,39 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
         let _ = writeln!(md, "- **{}**: {}", m.name, m.description);
     }
     let _ = writeln!(md, "\n## Data\n");
-    data_section(&mut md, &real, &simulated, sim_test.len(), inputs.simulated_test_lane_keeping);
+    data_section(&mut md, &real, &simulated, split, sim_test.len(), inputs.simulated_test_lane_keeping);
 
-    let _ = writeln!(md, "## Results on the REAL test windows ({} windows)\n", real.cases.test_recordings.len());
-    let lc = real.cases.test.iter().filter(|c| c.label != Manoeuvre::LaneKeeping).count();
+    if inputs.on_validation {
+        let _ = writeln!(md, "**This report scores the VALIDATION splits, not the test splits.**\n");
+    }
+    let _ = writeln!(md, "## Results on the REAL {split} windows ({} windows)\n", real_windows.len());
+    let lc = real_cases.iter().filter(|c| c.label != Manoeuvre::LaneKeeping).count();
     let _ = writeln!(
         md,
-        "With only {lc} real lane-change test cases (from {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
-        real.cases.test_recordings.len()
+        "With only {lc} real lane-change {split} cases (from {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
+        real_windows.len()
     );
     verdict(&mut md, &real_scores, &inputs.reference);
     md.push('\n');
-    write_tables(&mut md, "Real test", &real_scores);
+    write_tables(&mut md, &format!("Real {split}"), &real_scores);
+    let _ = writeln!(md, "### Real {split}: error of the first predicted action (mean of K draws; all cases)\n");
+    md.push_str(&one_step_table(inputs, real_cases)?);
+    md.push('\n');
 
-    let _ = writeln!(md, "## Results on the SIMULATED test runs\n");
+    let _ = writeln!(md, "## Results on the SIMULATED {split} runs\n");
     verdict(&mut md, &sim_scores, &inputs.reference);
     md.push('\n');
-    write_tables(&mut md, "Simulated test", &sim_scores);
+    write_tables(&mut md, &format!("Simulated {split}"), &sim_scores);
+    let _ = writeln!(md, "### Simulated {split}: error of the first predicted action (mean of K draws; all cases)\n");
+    md.push_str(&one_step_table(inputs, &sim_test)?);
+    md.push('\n');
 
     // Fig. 4.
-    let _ = writeln!(md, "## Fig. 4: predicted fans of lane-change test cases\n");
+    let _ = writeln!(md, "## Fig. 4: predicted fans of lane-change {split} cases\n");
     let proposed = inputs.models[0].samplers[0].as_ref();
     for (source, cases, file) in [
-        ("real test windows", &real.cases.test, "fig4-real.svg"),
-        ("simulated test runs", &sim_test, "fig4-simulated.svg"),
+        (format!("real {split} windows"), real_cases, "fig4-real.svg"),
+        (format!("simulated {split} runs"), &sim_test, "fig4-simulated.svg"),
     ] {
         let mut chosen = figure_cases(cases, Manoeuvre::LaneChangeLeft, 3);
         chosen.extend(figure_cases(cases, Manoeuvre::LaneChangeRight, 3));
@@ -510,22 +543,30 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
     }
     let _ = writeln!(md, "- whole study: {:.0} s", started.elapsed().as_secs_f64());
 
-    let json = serde_json::json!({ "real_test": real_scores, "simulated_test": sim_scores });
+    let json = serde_json::json!({ "split": split, "real": real_scores, "simulated": sim_scores });
     let json_path = fig_dir.join("scores.json");
     std::fs::write(&json_path, serde_json::to_string_pretty(&json).unwrap_or_default()).map_err(io(&json_path))?;
     std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
     Ok(md)
 }
 
-fn data_section(md: &mut String, real: &SourceData, simulated: &SourceData, sim_scored: usize, sim_lk: usize) {
+fn data_section(
+    md: &mut String,
+    real: &SourceData,
+    simulated: &SourceData,
+    split: &str,
+    sim_scored: usize,
+    sim_lk: usize,
+) {
     let _ = writeln!(md, "Real: {}.\n", real.description);
     md.push_str(&label_table(real));
     let _ = writeln!(md, "\nTest windows: {}.\n", real.cases.test_recordings.join(", "));
+    let _ = writeln!(md, "Validation windows: {}.\n", real.cases.validation_recordings.join(", "));
     let _ = writeln!(md, "Simulated: {}.\n", simulated.description);
     md.push_str(&label_table(simulated));
     let _ = writeln!(
         md,
-        "\nThe simulated test rows below score {sim_scored} cases: every lane change of the simulated test split and {sim_lk} evenly spaced lane-keeping cases (to bound the run time).\n"
+        "\nThe simulated {split} rows below score {sim_scored} cases: every lane change of the simulated {split} split and (at most) {sim_lk} evenly spaced lane-keeping cases (to bound the run time).\n"
     );
 }
 
@@ -604,12 +645,20 @@ mod tests {
             fan_samples: 3,
             curves: Vec::new(),
             provenance: vec!["test".into()],
+            on_validation: false,
             out: dir.join("highway.md"),
         };
         let md = write_highway_report(&inputs).unwrap();
-        for needle in
-            ["REAL test windows", "SIMULATED test runs", "Table I", "minADE", "KDE", "calibration", "fig4-real.svg"]
-        {
+        for needle in [
+            "REAL test windows",
+            "SIMULATED test runs",
+            "Table I",
+            "minADE",
+            "KDE",
+            "calibration",
+            "fig4-real.svg",
+            "first predicted action",
+        ] {
             assert!(md.contains(needle), "missing {needle}");
         }
         for file in ["fig4-real.svg", "smoothing-sim-speed.svg", "smoothing-real-lateral.svg", "scores.json"] {

@@ -104,8 +104,10 @@ pub fn pretrain_trainer(options: &HighwayTrainOptions, data: &JobData) -> Result
     Trainer::new(vehicle_config(), options.settings(), system_spec(), &data.train)
 }
 
-/// A fine-tuning run starting from a loaded highway model: its weights and
-/// normalisation, fresh optimiser slots, iterations from 0.
+/// A run continuing from a loaded highway model: its weights and
+/// normalisation, fresh optimiser slots, iterations from 0. Used for
+/// fine-tuning on the real windows and for a further stage on the simulated
+/// scenes (e.g. at a lower learning rate).
 pub fn finetune_trainer(model: &LoadedModel, options: &HighwayTrainOptions) -> Result<Trainer, TrainError> {
     if model.card.system.kind != HIGHWAY_KIND {
         return Err(TrainError::InvalidSettings(format!(
