@@ -316,6 +316,9 @@ struct HighwayTrainArgs {
     /// Which weights to export.
     #[arg(long, default_value = "best", value_parser = ["best", "last"])]
     snapshot: String,
+    /// An extra note for the exported model card (repeatable), e.g. the stages run before.
+    #[arg(long = "card-note")]
+    card_notes: Vec<String>,
     /// Only build the data, print its label counts and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
@@ -550,7 +553,8 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
             HighwayPhase::Finetune => format!("fine-tuned on the real training windows{from}"),
         };
         let phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
-        let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, vec![phase], out)?;
+        let notes = std::iter::once(phase).chain(args.card_notes.iter().cloned()).collect();
+        let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, notes, out)?;
         println!(
             "exported {} (test one-step action MAE {:.4})",
             out.display(),
