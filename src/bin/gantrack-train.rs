@@ -36,11 +36,71 @@ enum Command {
     Export(ExportArgs),
     /// Check that candle's second derivatives are exact in this process.
     Selftest,
+    /// Train the highway vehicle model: pre-train on simulated scenes or fine-tune on the real windows.
+    HighwayTrain(HighwayTrainArgs),
     /// Regenerate docs/results/lotka-volterra.md (Algorithm 1, violins, gamma study).
     #[command(allow_negative_numbers = true)]
     LvReport(LvReportArgs),
     /// Regenerate docs/results/tracking.md (Fig. 2d and the ambiguous-start experiment).
     TrackingStudy(TrackingStudyArgs),
+    /// Train highway baselines (CAM, GMR, P-MLP, P-LSTM): simulated pre-training, real fine-tuning, export.
+    TrainBaseline(TrainBaselineArgs),
+    /// Regenerate docs/results/highway.md (Table I on real and simulated test cases, Fig. 4, smoothing, calibration).
+    HighwayStudy(HighwayStudyArgs),
+}
+
+#[derive(Args)]
+struct HighwayStudyArgs {
+    /// The proposed model (fine-tuned on the real training windows).
+    #[arg(long, default_value = "models/highway")]
+    model: PathBuf,
+    /// The proposed model before fine-tuning (simulated scenes only), scored as an extra column.
+    #[arg(long)]
+    pretrained_model: Option<PathBuf>,
+    /// A baseline directory as KIND=DIR (cam, gmr, p-mlp, p-lstm); repeat a kind with one
+    /// directory per evaluation seed to score one trained model per seed.
+    #[arg(long = "baseline", value_parser = parse_baseline)]
+    baselines: Vec<(gantrack::baselines::BaselineKind, PathBuf)>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Evaluation seeds (comma separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Samples per case for the point prediction and the KDE.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    samples: u64,
+    /// Samples for minADE / minFDE.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    min_k: u64,
+    /// Lane-keeping cases of the simulated test split to score (all lane changes are scored).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    sim_test_lane_keeping: u64,
+    /// Sampled trajectories per Fig. 4 panel.
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    fan_samples: u64,
+    /// A training run's validation curve as LABEL=RUN_DIR (repeatable).
+    #[arg(long = "curve", value_parser = parse_labelled_dir)]
+    curves: Vec<(String, PathBuf)>,
+    /// A line for the report's "what was run" section (repeatable).
+    #[arg(long = "note")]
+    notes: Vec<String>,
+    /// Score the validation splits instead of the test splits (for choosing settings).
+    #[arg(long)]
+    on_validation: bool,
+    /// Output markdown file (figures go to a sibling highway/ directory).
+    #[arg(long, default_value = "docs/results/highway.md")]
+    out: PathBuf,
+}
+
+fn parse_baseline(s: &str) -> Result<(gantrack::baselines::BaselineKind, PathBuf), String> {
+    let (kind, dir) = s.split_once('=').ok_or_else(|| format!("expected KIND=DIR, got '{s}'"))?;
+    Ok((kind.parse().map_err(|e: gantrack::baselines::BaselineError| e.to_string())?, PathBuf::from(dir)))
+}
+
+fn parse_labelled_dir(s: &str) -> Result<(String, PathBuf), String> {
+    let (label, dir) = s.split_once('=').ok_or_else(|| format!("expected LABEL=DIR, got '{s}'"))?;
+    Ok((label.to_string(), PathBuf::from(dir)))
 }
 
 #[derive(Args)]
@@ -121,6 +181,43 @@ struct TrackingStudyArgs {
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+}
+
+#[derive(Args)]
+struct TrainBaselineArgs {
+    /// Baselines to train, in order (the data is built once): cam, gmr, p-mlp, p-lstm.
+    #[arg(long, required = true, value_delimiter = ',')]
+    kind: Vec<gantrack::baselines::BaselineKind>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Run state (checkpoints) goes to <run-dir>/<kind>; an existing checkpoint is resumed.
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Baseline directories are written to <out>/<kind>.
+    #[arg(long)]
+    out: PathBuf,
+    /// Supervised iterations on the simulated scenes (P-MLP, P-LSTM).
+    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    pretrain_iterations: u64,
+    /// Supervised iterations on the real training windows (0 = no fine-tuning).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(0..=100_000_000))]
+    finetune_iterations: u64,
+    /// Standard deviation of the P-MLP / P-LSTM input noise (normalised units).
+    #[arg(long, default_value_t = 0.01)]
+    input_noise: f32,
+    /// GMR mixture components.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    gmr_components: u64,
+    /// Seed of weights, batches, noise and the EM initialisation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Validate every N iterations.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    eval_every: u64,
+    /// Checkpoint every N iterations.
+    #[arg(long, default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
 }
 
 #[derive(Args)]
@@ -211,6 +308,72 @@ struct ExportArgs {
     /// Which weights to export.
     #[arg(long, default_value = "best", value_parser = ["best", "last"])]
     snapshot: String,
+}
+
+/// Which stage of the highway model's training to run.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum HighwayPhase {
+    /// Train from random weights on the simulated training runs.
+    Pretrain,
+    /// Continue from --init-model on the real training windows.
+    Finetune,
+}
+
+#[derive(Args)]
+struct HighwayTrainArgs {
+    /// Pre-training on simulated scenes, or fine-tuning on the real windows.
+    #[arg(long, value_enum)]
+    phase: HighwayPhase,
+    /// Model directory to continue from: required for fine-tuning (the exported
+    /// pre-trained model); with pretrain, continues on the simulated scenes with
+    /// fresh optimiser state (e.g. a second stage at a lower learning rate).
+    #[arg(long, required_if_eq("phase", "finetune"))]
+    init_model: Option<PathBuf>,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    /// Run directory (checkpoint and evaluation log).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Continue the run in --run-dir from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Total iterations of this phase.
+    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+    iterations: u64,
+    /// Consensus coefficient γ.
+    #[arg(long, default_value_t = 0.1)]
+    gamma: f64,
+    /// RMSProp learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f32,
+    /// Batch size.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=65_536))]
+    batch_size: u64,
+    /// Seed of initial weights, batches and noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate on the validation set every N iterations.
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
+    eval_every: u64,
+    /// Write a checkpoint every N iterations.
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..))]
+    checkpoint_every: u64,
+    /// After training, export the model directory here.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// Which weights to export.
+    #[arg(long, default_value = "best", value_parser = ["best", "last"])]
+    snapshot: String,
+    /// An extra note for the exported model card (repeatable), e.g. the stages run before.
+    #[arg(long = "card-note")]
+    card_notes: Vec<String>,
+    /// Only build the data, print its label counts and the time per training step, then stop.
+    #[arg(long)]
+    dry_run: bool,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
 }
 
 /// A progress bar with iteration, losses, validation MAE and ETA.
@@ -375,6 +538,81 @@ fn export_cmd(args: ExportArgs) -> Result<()> {
     Ok(())
 }
 
+fn highway_train(args: HighwayTrainArgs) -> Result<()> {
+    use gantrack::systems::highway::dataset::{
+        RealDataConfig, SimulatedDataConfig, build_real_data, build_simulated_data, label_table,
+    };
+    use gantrack::train::highway::{
+        HIGHWAY_KIND, HighwayTrainOptions, finetune_trainer, job_data, pretrain_trainer, system_spec, vehicle_config,
+    };
+    check_training_numbers(args.gamma, args.lr)?;
+    ensure_writable_dir(&args.run_dir)?;
+    if let Some(out) = &args.export {
+        ensure_writable_dir(out)?;
+    }
+    let options = HighwayTrainOptions {
+        iterations: args.iterations,
+        batch_size: args.batch_size as usize,
+        learning_rate: args.lr,
+        gamma: args.gamma,
+        seed: args.seed,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        ..HighwayTrainOptions::default()
+    };
+    let started = std::time::Instant::now();
+    let source = match args.phase {
+        HighwayPhase::Pretrain => build_simulated_data(&SimulatedDataConfig::default())?,
+        HighwayPhase::Finetune => build_real_data(&RealDataConfig::with_csv(&args.csv))?,
+    };
+    println!("data built in {:.1} s: {}", started.elapsed().as_secs_f64(), source.description);
+    println!("{}", label_table(&source));
+    let data = job_data(&source);
+    let mut trainer = if args.resume {
+        Trainer::resume(&args.run_dir, &vehicle_config(), &options.settings(), &system_spec())
+            .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    } else {
+        match (args.phase, &args.init_model) {
+            (_, Some(dir)) => {
+                let model = gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
+                    .with_context(|| format!("cannot load the model to continue from {}", dir.display()))?;
+                finetune_trainer(&model, &options)?
+            }
+            (HighwayPhase::Finetune, None) => bail!("--phase finetune needs --init-model"),
+            (HighwayPhase::Pretrain, None) => pretrain_trainer(&options, &data)?,
+        }
+    };
+    if args.dry_run {
+        let steps = 5;
+        let t = std::time::Instant::now();
+        for _ in 0..steps {
+            trainer.step(&data.train)?;
+        }
+        println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
+        return Ok(());
+    }
+    let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
+    let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);
+    progress.bar.finish();
+    result?;
+    if let Some(out) = &args.export {
+        let from = args.init_model.as_deref().map(|p| format!(" from {}", p.display())).unwrap_or_default();
+        let phase = match args.phase {
+            HighwayPhase::Pretrain => format!("trained on simulated scenes{from}"),
+            HighwayPhase::Finetune => format!("fine-tuned on the real training windows{from}"),
+        };
+        let phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
+        let notes = std::iter::once(phase).chain(args.card_notes.iter().cloned()).collect();
+        let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, notes, out)?;
+        println!(
+            "exported {} (test one-step action MAE {:.4})",
+            out.display(),
+            card.metrics.get("test_mae").copied().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
+
 fn lv_report(args: LvReportArgs) -> Result<()> {
     use gantrack::eval::lotka_volterra::{DistributionEvalSettings, ReportInputs, write_report};
     let inputs = ReportInputs {
@@ -421,6 +659,147 @@ fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
     Ok(())
 }
 
+/// Prints each validation of a baseline run.
+struct BaselineProgress(String);
+
+impl gantrack::baselines::supervised::SupervisedObserver for BaselineProgress {
+    fn on_eval(&mut self, r: &gantrack::baselines::supervised::SupervisedEval) {
+        println!(
+            "{} it {:>7}  train MSE {}  val MSE {:.5}  val MAE {:.4}  {:.0}s",
+            self.0,
+            r.iteration,
+            r.train_loss.map_or("-".into(), |v| format!("{v:.5}")),
+            r.validation_mse,
+            r.validation_mae,
+            r.elapsed_s
+        );
+    }
+}
+
+fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
+    use gantrack::baselines::job::{BaselineTrainOptions, Stage, train_baseline as run_job};
+    use gantrack::systems::highway::dataset::{
+        RealDataConfig, SimulatedDataConfig, build_real_data, build_simulated_data, label_table,
+    };
+    if !(args.input_noise >= 0.0 && args.input_noise.is_finite()) {
+        bail!("--input-noise must be a non-negative number, got {}", args.input_noise);
+    }
+    let mut options = BaselineTrainOptions {
+        seed: args.seed,
+        pretrain_iterations: args.pretrain_iterations,
+        finetune_iterations: args.finetune_iterations,
+        input_noise_std: args.input_noise,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        ..BaselineTrainOptions::default()
+    };
+    options.gmr.em.components = args.gmr_components as usize;
+    let started = std::time::Instant::now();
+    let simulated = build_simulated_data(&SimulatedDataConfig::default())?;
+    let real = build_real_data(&RealDataConfig::with_csv(&args.csv))?;
+    println!("data built in {:.1} s", started.elapsed().as_secs_f64());
+    for source in [&simulated, &real] {
+        println!("{}\n{}", source.description, label_table(source));
+    }
+    let sim_stage =
+        Stage { train: &simulated.train, validation: &simulated.validation, description: &simulated.description };
+    let real_stage = Stage { train: &real.train, validation: &real.validation, description: &real.description };
+    for kind in args.kind {
+        let (run_dir, out) = (args.run_dir.join(kind.name()), args.out.join(kind.name()));
+        ensure_writable_dir(&run_dir)?;
+        ensure_writable_dir(&out)?;
+        let mut progress = BaselineProgress(kind.name().to_string());
+        let card = run_job(kind, &options, sim_stage, Some(real_stage), &run_dir, &out, &mut progress)
+            .with_context(|| format!("training {kind}"))?;
+        println!("{kind}: exported {} with metrics {:?}", out.display(), card.metrics);
+    }
+    Ok(())
+}
+
+fn highway_study(args: HighwayStudyArgs) -> Result<()> {
+    use gantrack::baselines::BaselineKind;
+    use gantrack::eval::highway::ScoringSettings;
+    use gantrack::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack::rollout::ActionSampler;
+    use gantrack::systems::highway::dataset::{RealDataConfig, SimulatedDataConfig};
+    use gantrack::train::highway::HIGHWAY_KIND;
+    if args.min_k > args.samples {
+        bail!("--min-k ({}) must not exceed --samples ({})", args.min_k, args.samples);
+    }
+    let load = |dir: &Path| {
+        gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
+    };
+    let describe = |card: &gantrack::model::ModelCard, dir: &Path| {
+        format!(
+            "{} ({}; {} iterations, snapshot {}, {:.0} s of training; {})",
+            dir.display(),
+            card.notes.join("; "),
+            card.training.get("iterations_run").and_then(|v| v.as_u64()).unwrap_or(0),
+            card.training.get("snapshot_iteration").and_then(|v| v.as_u64()).unwrap_or(0),
+            card.training.get("wall_time_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
+            card.training.get("data").and_then(|v| v.as_str()).unwrap_or("?"),
+        )
+    };
+    let proposed = load(&args.model)?;
+    let mut models = vec![StudyModel {
+        name: "Proposed".into(),
+        description: describe(&proposed.card, &args.model),
+        samplers: vec![Box::new(proposed.predictor) as Box<dyn ActionSampler>],
+    }];
+    // The paper's column order: Proposed, GMR, P-MLP, P-LSTM, CAM.
+    for kind in [BaselineKind::Gmr, BaselineKind::PMlp, BaselineKind::PLstm, BaselineKind::Cam] {
+        let dirs: Vec<&PathBuf> = args.baselines.iter().filter(|(k, _)| *k == kind).map(|(_, d)| d).collect();
+        if dirs.is_empty() {
+            continue;
+        }
+        let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
+        let mut notes = Vec::new();
+        for dir in &dirs {
+            let loaded = gantrack::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+            if loaded.model.kind() != kind {
+                bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
+            }
+            notes.push(format!("{} ({})", dir.display(), loaded.card.notes.join("; ")));
+            samplers.push(Box::new(loaded.model));
+        }
+        models.push(StudyModel { name: kind.display_name().into(), description: notes.join(", "), samplers });
+    }
+    if let Some(dir) = &args.pretrained_model {
+        let pre = load(dir)?;
+        models.push(StudyModel {
+            name: "Proposed (sim only)".into(),
+            description: describe(&pre.card, dir),
+            samplers: vec![Box::new(pre.predictor)],
+        });
+    }
+    let mut provenance = args.notes.clone();
+    provenance.push(format!(
+        "command: gantrack-train highway-study {}",
+        std::env::args().skip(2).collect::<Vec<_>>().join(" ")
+    ));
+    let inputs = StudyInputs {
+        models,
+        reference: BaselineKind::Cam.display_name().into(),
+        real: RealDataConfig::with_csv(&args.csv),
+        simulated: SimulatedDataConfig::default(),
+        simulated_test_lane_keeping: args.sim_test_lane_keeping as usize,
+        scoring: ScoringSettings {
+            samples: args.samples as usize,
+            min_k: args.min_k as usize,
+            ..ScoringSettings::default()
+        },
+        seeds: args.seeds,
+        fan_samples: args.fan_samples as usize,
+        curves: args.curves.into_iter().map(|(label, run_dir)| TrainingCurve { label, run_dir }).collect(),
+        provenance,
+        on_validation: args.on_validation,
+        out: args.out,
+    };
+    write_highway_report(&inputs)?;
+    println!("wrote {}", inputs.out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // SAFETY: called first thing in main, before any other thread exists, so no
     // concurrent reader of the environment can observe the change.
@@ -434,8 +813,11 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
+        Command::HighwayTrain(args) => highway_train(args),
         Command::LvReport(args) => lv_report(args),
         Command::TrackingStudy(args) => tracking_study(args),
+        Command::TrainBaseline(args) => train_baseline(args),
+        Command::HighwayStudy(args) => highway_study(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");
