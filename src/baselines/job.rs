@@ -102,6 +102,72 @@ pub fn one_step_mae(model: &dyn ActionSampler, data: &WindowedDataset, seed: u64
     Ok(total / (n * a) as f64)
 }
 
+/// One-step MAE of the highway scene's parts, one sample per window from
+/// `seed`'s draws: the centre's lateral offset (m), its velocity (m/s), and the
+/// surrounding velocities of present slots only (absent slots' action values
+/// are placeholders the scene update ignores).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HighwayOneStep {
+    /// Centre lateral offset MAE (m).
+    pub centre_lateral: f64,
+    /// Centre velocity MAE (m/s).
+    pub centre_velocity: f64,
+    /// Surrounding velocity MAE over present slots (m/s).
+    pub surrounding_velocity: f64,
+}
+
+/// [`HighwayOneStep`] of `model` on highway windows.
+pub fn highway_one_step(
+    model: &dyn ActionSampler,
+    data: &WindowedDataset,
+    seed: u64,
+) -> Result<HighwayOneStep, BaselineError> {
+    use crate::systems::highway::scenes::{
+        ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, STATE_DIM,
+        STATE_PRESENT,
+    };
+    let n = data.len();
+    if n == 0 || data.state_dim != STATE_DIM || data.action_dim != ACTION_DIM || model.action_dim() != ACTION_DIM {
+        return Err(BaselineError::InvalidData("not highway-scene windows, or empty".into()));
+    }
+    let mut out = vec![0.0f32; n * ACTION_DIM];
+    let mut rng = StdRng::seed_from_u64(mix_seed(seed, u64::MAX - 2));
+    model.sample_actions(&data.histories, n, &mut rng, &mut out)?;
+    let (mut lateral, mut velocity, mut surrounding, mut present) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    for i in 0..n {
+        let (pred, truth) = (&out[i * ACTION_DIM..(i + 1) * ACTION_DIM], data.action(i));
+        let err = |j: usize| f64::from(pred[j] - truth[j]).abs();
+        lateral += err(ACTION_CENTRE_LATERAL_OFFSET);
+        velocity += err(ACTION_CENTRE_VELOCITY);
+        let last = &data.history(i)[(data.history_len - 1) * STATE_DIM..];
+        for (slot, &j) in ACTION_SURROUNDING_VELOCITY.iter().enumerate() {
+            if last[STATE_PRESENT[slot]] > 0.5 {
+                surrounding += err(j);
+                present += 1;
+            }
+        }
+    }
+    Ok(HighwayOneStep {
+        centre_lateral: lateral / n as f64,
+        centre_velocity: velocity / n as f64,
+        surrounding_velocity: surrounding / present.max(1) as f64,
+    })
+}
+
+fn highway_breakdown(
+    model: &dyn ActionSampler,
+    data: &WindowedDataset,
+    seed: u64,
+    prefix: &str,
+    metrics: &mut BTreeMap<String, f64>,
+) -> Result<(), BaselineError> {
+    let parts = highway_one_step(model, data, seed)?;
+    metrics.insert(format!("{prefix}_mae_centre_lateral_m"), parts.centre_lateral);
+    metrics.insert(format!("{prefix}_mae_centre_velocity_mps"), parts.centre_velocity);
+    metrics.insert(format!("{prefix}_mae_surrounding_velocity_mps"), parts.surrounding_velocity);
+    Ok(())
+}
+
 /// Trains (or resumes) `kind` on the simulated stage then the real one, and
 /// writes the baseline directory `out`. Run state goes under `run_dir`.
 pub fn train_baseline(
@@ -131,8 +197,10 @@ pub fn train_baseline(
         }
     };
     metrics.insert("simulated_validation_mae".into(), one_step_mae(&model, simulated.validation, options.seed)?);
+    highway_breakdown(&model, simulated.validation, options.seed, "simulated_validation", &mut metrics)?;
     if let Some(r) = &real {
         metrics.insert("real_validation_mae".into(), one_step_mae(&model, r.validation, options.seed)?);
+        highway_breakdown(&model, r.validation, options.seed, "real_validation", &mut metrics)?;
     }
     metrics.insert("job_wall_s".into(), started.elapsed().as_secs_f64());
     let training = serde_json::json!({ "options": options, "stages": training });
@@ -309,6 +377,7 @@ mod tests {
             let out = test_support::temp_dir(&format!("job-out-{kind}"));
             let card = train_baseline(kind, &options, sim, Some(real), &run, &out, &mut Quiet).unwrap();
             assert!(card.metrics["real_validation_mae"].is_finite(), "{kind}");
+            assert!(card.metrics["real_validation_mae_centre_velocity_mps"].is_finite(), "{kind}");
             let loaded = load(&out).unwrap();
             assert_eq!(loaded.model.kind(), kind);
             if matches!(kind, BaselineKind::PMlp | BaselineKind::PLstm) {
