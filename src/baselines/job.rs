@@ -12,8 +12,12 @@
 //! - CAM: nothing to fit; the card gets its validation errors.
 //!
 //! Every card carries the one-step validation MAE (physical units, averaged
-//! over action components, one sample per window) of each stage, so the four
-//! baselines and the GAN can be compared before any rollout.
+//! over action components, one sample per window) of each stage, and its
+//! highway parts ([`HighwayOneStep`]), so the four baselines and the GAN can be
+//! compared before any rollout. `job_wall_s` is the wall time of the invocation
+//! that wrote the card: a job resumed from finished checkpoints reports seconds;
+//! the training time of each stage is `training.stages.*.elapsed_s` (and
+//! `ms_per_step`), accumulated across resumes.
 
 use std::collections::BTreeMap;
 use std::path::Path;

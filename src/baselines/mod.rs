@@ -58,8 +58,7 @@ pub enum BaselineKind {
 }
 
 impl BaselineKind {
-    /// All kinds, in Table I order (GMR, P-MLP, P-LSTM, CAM are the paper's
-    /// columns; this is alphabetical by name for stable iteration).
+    /// All kinds, alphabetical by name (Table I's columns are GMR, P-MLP, P-LSTM, CAM).
     pub const ALL: [BaselineKind; 4] = [BaselineKind::Cam, BaselineKind::Gmr, BaselineKind::PMlp, BaselineKind::PLstm];
 
     /// Machine name: `cam`, `gmr`, `p-mlp` or `p-lstm`.
