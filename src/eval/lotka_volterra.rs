@@ -342,18 +342,29 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
     // Gamma study.
     let _ = writeln!(md, "## Gamma study (Fig. 2c)\n");
     let mut series = Vec::new();
+    let histories =
+        inputs.gamma_runs.iter().map(|(_, _, dir)| read_eval_log(dir)).collect::<Result<Vec<_>, _>>()?;
+    // Runs of different lengths are compared over the iterations all of them reached.
+    let common = histories.iter().filter_map(|h| h.last().map(|r| r.iteration)).min().unwrap_or(0);
     let _ = writeln!(
         md,
-        "| run | iterations | best validation MAE (iteration) | median MAE, last fifth | final MAE | ms / iteration |"
+        "| run | iterations | best validation MAE (iteration) | best MAE up to iteration {common} (all runs) | median MAE, last fifth | final MAE | ms / iteration |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|");
-    for (label, gamma, dir) in &inputs.gamma_runs {
-        let history = read_eval_log(dir)?;
-        if let Some(s) = summarize_run(&history) {
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    for ((label, gamma, _), history) in inputs.gamma_runs.iter().zip(histories) {
+        let capped: Vec<EvalRecord> = history.iter().filter(|r| r.iteration <= common).cloned().collect();
+        if let (Some(s), Some(c)) = (summarize_run(&history), summarize_run(&capped)) {
             let _ = writeln!(
                 md,
-                "| {label} (γ = {gamma}) | {} | {:.4} ({}) | {:.4} | {:.4} | {:.0} |",
-                s.iterations, s.best, s.best_iteration, s.median_last_fifth, s.last, s.ms_per_iteration
+                "| {label} (γ = {gamma}) | {} | {:.4} ({}) | {:.4} ({}) | {:.4} | {:.4} | {:.0} |",
+                s.iterations,
+                s.best,
+                s.best_iteration,
+                c.best,
+                c.best_iteration,
+                s.median_last_fifth,
+                s.last,
+                s.ms_per_iteration
             );
         }
         series.push(Series {
