@@ -342,8 +342,7 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
     // Gamma study.
     let _ = writeln!(md, "## Gamma study (Fig. 2c)\n");
     let mut series = Vec::new();
-    let histories =
-        inputs.gamma_runs.iter().map(|(_, _, dir)| read_eval_log(dir)).collect::<Result<Vec<_>, _>>()?;
+    let histories = inputs.gamma_runs.iter().map(|(_, _, dir)| read_eval_log(dir)).collect::<Result<Vec<_>, _>>()?;
     // Runs of different lengths are compared over the iterations all of them reached.
     let common = histories.iter().filter_map(|h| h.last().map(|r| r.iteration)).min().unwrap_or(0);
     let _ = writeln!(

@@ -11,9 +11,18 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// The shipped model directory of the repository.
+/// A models directory holding only the shipped Lotka-Volterra model (copied once
+/// per test process), so the tests' expectations (one model, its agents and
+/// sizes) do not change when other models are added to `models/`.
 pub fn shipped_models() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models")
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = temp_dir("shipped-lotka-volterra");
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("lotka-volterra");
+        copy_dir(&shipped, &dir.join("lotka-volterra"));
+        dir
+    })
+    .clone()
 }
 
 /// A fresh temporary directory.
@@ -24,7 +33,7 @@ pub fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
-/// Copies a directory tree (model directories are flat: files only, one level of sub-directories).
+/// Copies a directory tree (recursively).
 pub fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap() {
