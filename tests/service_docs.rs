@@ -1,4 +1,4 @@
-//! Runs every `curl` example of docs/service.md (the README's service sections)
+//! Runs every `curl` example of the README's service section
 //! against the real server with the shipped model, in document order, and checks
 //! that each succeeds (HTTP 2xx) and returns the JSON its route promises.
 
@@ -33,14 +33,23 @@ fn curl_commands(doc: &str) -> Vec<String> {
     commands
 }
 
+/// The README's service section: from its `## The prediction service` heading to
+/// the next second-level heading.
+fn service_section(readme: &str) -> &str {
+    let start = readme.find("\n## The prediction service").expect("README has a service section");
+    let rest = &readme[start + 1..];
+    let end = rest[3..].find("\n## ").map_or(rest.len(), |i| i + 3);
+    &rest[..end]
+}
+
 #[test]
 fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
     let Some(curl) = which("curl") else {
         eprintln!("SKIPPED: no curl binary");
         return;
     };
-    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/service.md")).unwrap();
-    let commands = curl_commands(&doc);
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let commands = curl_commands(service_section(&readme));
     assert!(commands.len() >= 12, "found only {} curl examples", commands.len());
     let server = Server::start(&shipped_models(), &[]);
     let addr = server.http.to_string();
