@@ -774,8 +774,8 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     let mut provenance = args.notes.clone();
     provenance.push(format!(
-        "command: gantrack-train highway-study {}",
-        std::env::args().skip(2).collect::<Vec<_>>().join(" ")
+        "command: `gantrack-train highway-study {}`",
+        std::env::args().skip(2).map(|a| shell_quoted(&a)).collect::<Vec<_>>().join(" ")
     ));
     let inputs = StudyInputs {
         models,
@@ -824,4 +824,11 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `arg` as a POSIX shell word: unchanged when it needs no quoting, otherwise in
+/// single quotes, so a recorded command line can be pasted back into a shell.
+fn shell_quoted(arg: &str) -> String {
+    let plain = !arg.is_empty() && arg.chars().all(|c| c.is_ascii_alphanumeric() || "_./=,:+-".contains(c));
+    if plain { arg.to_string() } else { format!("'{}'", arg.replace('\'', "'\\''")) }
 }
