@@ -11,44 +11,18 @@
 //! alike. Prints a table and, with `--json FILE`, writes the medians.
 //! Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
+mod common;
+use common::AddToFirst;
 use std::time::Instant;
 
 use gantrack::config::ModelConfig;
 use gantrack::rollout::{Predictor, RolloutMode};
-use gantrack::systems::{DynamicSystem, SystemSpec};
+use gantrack::systems::SystemSpec;
 use gantrack::train::dataset::WindowedDataset;
 use gantrack::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack::train::trainer::{TrainSettings, Trainer};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-
-/// Adds the action to the first `action_dim` state components (timing only, as
-/// the PyTorch reference does for the vehicle sizes).
-struct AddToFirst {
-    state_dim: usize,
-    action_dim: usize,
-}
-
-impl DynamicSystem for AddToFirst {
-    fn name(&self) -> &str {
-        "bench-additive"
-    }
-    fn state_dim(&self) -> usize {
-        self.state_dim
-    }
-    fn action_dim(&self) -> usize {
-        self.action_dim
-    }
-    fn sample_period(&self) -> f64 {
-        1.0
-    }
-    fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
-        next.copy_from_slice(state);
-        for (n, a) in next.iter_mut().zip(action) {
-            *n += a;
-        }
-    }
-}
 
 struct Size {
     name: &'static str,

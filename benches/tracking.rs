@@ -14,6 +14,8 @@
 //! round) so machine load hits them alike. Prints a table and, with `--json FILE`, writes the
 //! medians. Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
+mod common;
+use common::AddToFirst;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -24,40 +26,12 @@ use gantrack::model::normaliser::Normaliser;
 use gantrack::nn::inference::GeneratorWeights;
 use gantrack::nn::params::{Network, ParamSet};
 use gantrack::rollout::Predictor;
-use gantrack::systems::DynamicSystem;
 use gantrack::tracking::{
     ClusteringOptions, Exterior, FilterOptions, GaussianMeasurement, GeneratorProposal, InitialBelief, Measurement,
     MixtureFilter, Proposal, TrackingError,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-
-/// Adds the action to the first `action_dim` state components (timing only, as benches/core.rs).
-struct AddToFirst {
-    state_dim: usize,
-    action_dim: usize,
-}
-
-impl DynamicSystem for AddToFirst {
-    fn name(&self) -> &str {
-        "bench-additive"
-    }
-    fn state_dim(&self) -> usize {
-        self.state_dim
-    }
-    fn action_dim(&self) -> usize {
-        self.action_dim
-    }
-    fn sample_period(&self) -> f64 {
-        1.0
-    }
-    fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
-        next.copy_from_slice(state);
-        for (n, a) in next.iter_mut().zip(action) {
-            *n += a;
-        }
-    }
-}
 
 /// Accumulates the wall time spent in the wrapped proposal's `propagate`.
 struct Timed {

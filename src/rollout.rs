@@ -83,6 +83,17 @@ pub trait ActionSampler: Send + Sync {
     }
 }
 
+/// Checks the `[rows, A]` output buffer of [`ActionSampler::sample_actions`].
+pub fn check_actions_out(out: &[f32], rows: usize, action_dim: usize) -> Result<(), RolloutError> {
+    if out.len() != rows * action_dim {
+        return Err(RolloutError::InvalidInput(format!(
+            "action buffer has {} values, expected {rows} x {action_dim}",
+            out.len()
+        )));
+    }
+    Ok(())
+}
+
 /// Checks a `[rows, H, S]` history buffer.
 pub fn check_histories(
     histories: &[f32],
@@ -319,13 +330,7 @@ impl ActionSampler for Predictor {
     ) -> Result<(), RolloutError> {
         let (h, s, a) = (self.config.history_len, self.config.state_dim, self.config.action_dim);
         check_histories(histories, rows, h, s)?;
-        if out.len() != rows * a {
-            return Err(RolloutError::InvalidInput(format!(
-                "action buffer has {} values, expected {}",
-                out.len(),
-                rows * a
-            )));
-        }
+        check_actions_out(out, rows, a)?;
         let g = 4 * self.config.lstm_hidden;
         let mut inputs = Vec::new();
         let mut all_inputs = Vec::new();

@@ -27,8 +27,8 @@ use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::{BaselineError, check_out};
-use crate::rollout::{ActionSampler, RolloutError, check_histories};
+use super::BaselineError;
+use crate::rollout::{ActionSampler, RolloutError, check_actions_out, check_histories};
 use crate::systems::highway::scenes::{
     ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, HISTORY_STEPS,
     NUM_SURROUNDING, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_DIM, STATE_SURROUNDING_VELOCITY,
@@ -239,7 +239,7 @@ impl ActionSampler for Cam {
     ) -> Result<(), RolloutError> {
         let (h, s, a) = (self.config.history_len, self.config.state_dim, self.config.action_dim);
         check_histories(histories, rows, h, s)?;
-        check_out(out, rows, a)?;
+        check_actions_out(out, rows, a)?;
         let noisy = self.config.noise_std.iter().any(|&v| v > 0.0);
         for r in 0..rows {
             let dest = &mut out[r * a..(r + 1) * a];

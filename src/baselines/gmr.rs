@@ -38,10 +38,10 @@ use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use super::BaselineError;
 use super::gmm::{self, EmConfig, EmReport, GaussianMixture, log_sum_exp};
-use super::{BaselineError, check_out};
 use crate::model::tensor_file::NamedTensor;
-use crate::rollout::{ActionSampler, RolloutError, check_histories};
+use crate::rollout::{ActionSampler, RolloutError, check_actions_out, check_histories};
 use crate::systems::highway::scenes::{
     ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, HISTORY_STEPS,
     NUM_SURROUNDING, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_DIM, STATE_PRESENT,
@@ -503,7 +503,7 @@ impl ActionSampler for Gmr {
         let config = &self.description.config;
         let (h, s, q, p) = (config.history_len, config.state_dim, config.action_dim, config.feature_dim());
         check_histories(histories, rows, h, s)?;
-        check_out(out, rows, q)?;
+        check_actions_out(out, rows, q)?;
         if rows == 0 {
             return Ok(());
         }

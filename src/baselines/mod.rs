@@ -287,17 +287,6 @@ impl ActionSampler for Baseline {
     }
 }
 
-/// Checks the output buffer of [`ActionSampler::sample_actions`].
-pub(crate) fn check_out(out: &[f32], rows: usize, action_dim: usize) -> Result<(), RolloutError> {
-    if out.len() != rows * action_dim {
-        return Err(RolloutError::InvalidInput(format!(
-            "action buffer has {} values, expected {rows} x {action_dim}",
-            out.len()
-        )));
-    }
-    Ok(())
-}
-
 fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }

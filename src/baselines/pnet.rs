@@ -32,14 +32,14 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::{BaselineError, BaselineKind, check_out};
+use super::{BaselineError, BaselineKind};
 use crate::config::{ModelConfig, NoiseKind};
 use crate::model::normaliser::Normaliser;
 use crate::model::tensor_file::NamedTensor;
 use crate::nn::gan;
 use crate::nn::inference::{GeneratorWeights, matmul};
 use crate::nn::params::{ParamSet, ParamSpec};
-use crate::rollout::{ActionSampler, RolloutError, check_histories};
+use crate::rollout::{ActionSampler, RolloutError, check_actions_out, check_histories};
 use crate::systems::highway::scenes::{ACTION_DIM, HISTORY_STEPS, STATE_DIM};
 
 /// Windows processed together at inference (bounds the buffers).
@@ -452,7 +452,7 @@ impl ActionSampler for PNet {
         let config = &self.description.config;
         let (h, s, a) = (config.history_len, config.state_dim, config.action_dim);
         check_histories(histories, rows, h, s)?;
-        check_out(out, rows, a)?;
+        check_actions_out(out, rows, a)?;
         let mut inputs = Vec::new();
         let mut first = 0;
         while first < rows {
