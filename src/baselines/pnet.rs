@@ -20,8 +20,8 @@
 //! Parameters are ordered and named like [`crate::nn::params`] (`pmlp.fc0.weight`,
 //! `plstm.lstm.weight_ih_l0`, ...), PyTorch layouts, PyTorch-style seeded
 //! initialisation. Training uses the autograd forward [`forward`] (built on
-//! [`crate::nn::gan`]); sampling uses a graph-free `f32` path (dense layers on
-//! [`crate::nn::inference::matmul`], the LSTM through
+//! [`crate::nn::gan`]); sampling uses a graph-free `f32` path (the MLP through
+//! [`crate::nn::inference::DenseStack`], the LSTM through
 //! [`crate::nn::inference::GeneratorWeights`]), checked against each other in the tests.
 
 use std::collections::BTreeMap;
@@ -37,7 +37,7 @@ use crate::config::{ModelConfig, NoiseKind};
 use crate::model::normaliser::Normaliser;
 use crate::model::tensor_file::NamedTensor;
 use crate::nn::gan;
-use crate::nn::inference::{GeneratorWeights, matmul};
+use crate::nn::inference::{DenseStack, GeneratorWeights};
 use crate::nn::params::{ParamSet, ParamSpec};
 use crate::rollout::{ActionSampler, RolloutError, check_actions_out, check_histories};
 use crate::systems::highway::scenes::{ACTION_DIM, HISTORY_STEPS, STATE_DIM};
@@ -253,19 +253,9 @@ pub(crate) fn network_inputs(
     }
 }
 
-/// One dense layer in inference layout.
-#[derive(Debug, Clone)]
-struct Dense {
-    /// `[in, out]` (transposed PyTorch weight).
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    inputs: usize,
-    outputs: usize,
-}
-
 #[derive(Debug, Clone)]
 enum InferenceNet {
-    Mlp(Vec<Dense>),
+    Mlp(DenseStack),
     Lstm(GeneratorWeights),
 }
 
@@ -316,17 +306,12 @@ impl PNet {
         }
         let net = match config.architecture {
             Architecture::Mlp => {
-                let mut layers = Vec::new();
+                let mut layers = DenseStack::default();
                 for (k, pair) in specs.chunks_exact(2).enumerate() {
                     let (outputs, inputs) = (pair[0].shape[0], pair[0].shape[1]);
-                    let w = &values[2 * k];
-                    let mut weight = vec![0.0f32; inputs * outputs];
-                    for o in 0..outputs {
-                        for i in 0..inputs {
-                            weight[i * outputs + o] = w[o * inputs + i];
-                        }
-                    }
-                    layers.push(Dense { weight, bias: values[2 * k + 1].clone(), inputs, outputs });
+                    layers
+                        .push_pytorch(&values[2 * k], values[2 * k + 1].clone(), inputs, outputs)
+                        .map_err(|e| BaselineError::InvalidData(e.to_string()))?;
                 }
                 InferenceNet::Mlp(layers)
             }
@@ -406,23 +391,7 @@ impl PNet {
     fn forward_rows(&self, inputs: &[f32], rows: usize, out: &mut [f32]) -> Result<(), RolloutError> {
         let config = &self.description.config;
         match &self.net {
-            InferenceNet::Mlp(layers) => {
-                let mut x = inputs.to_vec();
-                let mut y = Vec::new();
-                let last = layers.len() - 1;
-                for (k, layer) in layers.iter().enumerate() {
-                    y.clear();
-                    for _ in 0..rows {
-                        y.extend_from_slice(&layer.bias);
-                    }
-                    matmul((rows, layer.inputs, layer.outputs), &x, &layer.weight, &mut y, true)?;
-                    if k < last {
-                        y.iter_mut().for_each(|v| *v = v.max(0.0));
-                    }
-                    std::mem::swap(&mut x, &mut y);
-                }
-                out.copy_from_slice(&x);
-            }
+            InferenceNet::Mlp(layers) => layers.forward(inputs, rows, out, &mut Vec::new(), &mut Vec::new())?,
             InferenceNet::Lstm(weights) => weights.forward(inputs, config.history_len, rows, out)?,
         }
         Ok(())

@@ -93,6 +93,68 @@ struct Dense {
     outputs: usize,
 }
 
+/// Fully connected layers with ReLU between them (none after the last), in
+/// inference layout: the generator's head and the P-MLP baseline.
+#[derive(Debug, Clone, Default)]
+pub struct DenseStack {
+    layers: Vec<Dense>,
+}
+
+impl DenseStack {
+    /// Appends a layer given in PyTorch layout: `weight [outputs, inputs]`
+    /// row-major and `bias [outputs]`.
+    pub fn push_pytorch(
+        &mut self,
+        weight: &[f32],
+        bias: Vec<f32>,
+        inputs: usize,
+        outputs: usize,
+    ) -> Result<(), InferenceError> {
+        check("dense weight", weight.len(), inputs * outputs)?;
+        check("dense bias", bias.len(), outputs)?;
+        let mut transposed = vec![0.0f32; inputs * outputs];
+        for o in 0..outputs {
+            for i in 0..inputs {
+                transposed[i * outputs + o] = weight[o * inputs + i];
+            }
+        }
+        self.layers.push(Dense { weight: transposed, bias, inputs, outputs });
+        Ok(())
+    }
+
+    /// Applies the layers to `x [rows, in]`, writing `out [rows, out]`;
+    /// `layer_in` and `layer_out` are reusable scratch buffers.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        rows: usize,
+        out: &mut [f32],
+        layer_in: &mut Vec<f32>,
+        layer_out: &mut Vec<f32>,
+    ) -> Result<(), InferenceError> {
+        layer_in.clear();
+        layer_in.extend_from_slice(x);
+        let last = self.layers.len().saturating_sub(1);
+        for (k, layer) in self.layers.iter().enumerate() {
+            check("dense input", layer_in.len(), rows * layer.inputs)?;
+            layer_out.resize(rows * layer.outputs, 0.0);
+            for row in layer_out.chunks_exact_mut(layer.outputs) {
+                row.copy_from_slice(&layer.bias);
+            }
+            matmul((rows, layer.inputs, layer.outputs), layer_in, &layer.weight, layer_out, true)?;
+            if k < last {
+                for v in layer_out.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+            std::mem::swap(layer_in, layer_out);
+        }
+        check("dense output", out.len(), layer_in.len())?;
+        out.copy_from_slice(layer_in);
+        Ok(())
+    }
+}
+
 /// The generator's weights laid out for [`matmul`].
 #[derive(Debug, Clone)]
 pub struct GeneratorWeights {
@@ -105,7 +167,7 @@ pub struct GeneratorWeights {
     bias: Vec<f32>,
     /// `[H, 4H]`.
     w_recurrent: Vec<f32>,
-    head: Vec<Dense>,
+    head: DenseStack,
 }
 
 fn transposed(t: &Tensor) -> Result<(Vec<f32>, usize, usize), InferenceError> {
@@ -129,12 +191,12 @@ impl GeneratorWeights {
         check("bias_ih", b_ih.len(), 4 * h)?;
         check("bias_hh", b_hh.len(), 4 * h)?;
         let bias = b_ih.iter().zip(&b_hh).map(|(a, b)| a + b).collect();
-        let mut head = Vec::with_capacity(config.fc_layers);
+        let mut head = DenseStack::default();
         for k in 0..config.fc_layers {
             let (weight, inputs, outputs) = transposed(&params[4 + 2 * k])?;
             let bias = params[5 + 2 * k].to_dtype(DType::F32)?.to_vec1::<f32>()?;
             check("fc bias", bias.len(), outputs)?;
-            head.push(Dense { weight, bias, inputs, outputs });
+            head.layers.push(Dense { weight, bias, inputs, outputs });
         }
         Ok(Self { input_dim, hidden: h, action_dim: config.action_dim, w_input, bias, w_recurrent, head })
     }
@@ -221,30 +283,7 @@ impl GeneratorWeights {
         scratch: &mut RecurScratch,
     ) -> Result<(), InferenceError> {
         check("head output", out.len(), rows * self.action_dim)?;
-        scratch.layer_in.clear();
-        scratch.layer_in.extend_from_slice(h);
-        let last = self.head.len().saturating_sub(1);
-        for (k, layer) in self.head.iter().enumerate() {
-            scratch.layer_out.resize(rows * layer.outputs, 0.0);
-            for row in scratch.layer_out.chunks_exact_mut(layer.outputs) {
-                row.copy_from_slice(&layer.bias);
-            }
-            matmul(
-                (rows, layer.inputs, layer.outputs),
-                &scratch.layer_in,
-                &layer.weight,
-                &mut scratch.layer_out,
-                true,
-            )?;
-            if k < last {
-                for v in scratch.layer_out.iter_mut() {
-                    *v = v.max(0.0);
-                }
-            }
-            std::mem::swap(&mut scratch.layer_in, &mut scratch.layer_out);
-        }
-        out.copy_from_slice(&scratch.layer_in);
-        Ok(())
+        self.head.forward(h, rows, out, &mut scratch.layer_in, &mut scratch.layer_out)
     }
 
     /// Full generator on `rows` windows of `steps` input rows each, time-major
