@@ -38,6 +38,13 @@ pub struct ModelConfig {
     pub fc_layers: usize,
     /// Noise distribution.
     pub noise: NoiseKind,
+    /// Whether each step's input also carries the change of the state since
+    /// the previous window position, scaled by `Normaliser::delta_std` (zero
+    /// at the window's first position). Not in the paper: it hands the LSTM
+    /// the small velocity changes it otherwise has to resolve as differences
+    /// of large normalised values. Off for the paper's configuration.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub input_deltas: bool,
 }
 
 /// A configuration value that cannot build a model.
@@ -57,6 +64,7 @@ impl ModelConfig {
             fc_width: 64,
             fc_layers: 4,
             noise: NoiseKind::Normal,
+            input_deltas: false,
         }
     }
 
@@ -88,9 +96,15 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// Input width of the generator's LSTM: state plus noise.
+    /// Width of one encoded state: the normalised state, then its change if
+    /// `input_deltas` is on.
+    pub fn encoded_state_dim(&self) -> usize {
+        if self.input_deltas { 2 * self.state_dim } else { self.state_dim }
+    }
+
+    /// Input width of the generator's LSTM: encoded state plus noise.
     pub fn generator_input_dim(&self) -> usize {
-        self.state_dim + self.noise_dim
+        self.encoded_state_dim() + self.noise_dim
     }
 
     /// Input width of the discriminator's head: LSTM output plus action.
@@ -126,5 +140,10 @@ mod tests {
         assert!(text.contains("\"uniform\""));
         let back: ModelConfig = serde_json::from_str(&text).unwrap();
         assert_eq!(back, c);
+        // Cards of models without state-change inputs keep their old form.
+        assert!(!text.contains("input_deltas"));
+        let with = ModelConfig { input_deltas: true, ..c };
+        let text = serde_json::to_string(&with).unwrap();
+        assert_eq!(serde_json::from_str::<ModelConfig>(&text).unwrap().encoded_state_dim(), 4);
     }
 }

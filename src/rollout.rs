@@ -181,7 +181,7 @@ pub struct Predictor {
 impl Predictor {
     /// Combines weights and normalisation; checks that their sizes agree.
     pub fn new(config: ModelConfig, weights: GeneratorWeights, normaliser: Normaliser) -> Result<Self, RolloutError> {
-        normaliser.validate(config.state_dim, config.action_dim).map_err(RolloutError::InvalidInput)?;
+        normaliser.validate_for(&config).map_err(RolloutError::InvalidInput)?;
         if weights.input_dim() != config.generator_input_dim() || weights.action_dim() != config.action_dim {
             return Err(RolloutError::InvalidInput("generator weights do not match the model configuration".into()));
         }
@@ -198,17 +198,36 @@ impl Predictor {
         &self.normaliser
     }
 
-    /// Writes `[norm(state), noise]` rows for one window position of `rows` rows.
-    fn input_rows<'a>(&self, states: impl Iterator<Item = &'a [f32]>, rng: &mut StdRng, out: &mut Vec<f32>) {
-        let (s, z) = (self.config.state_dim, self.config.noise_dim);
+    /// Writes `[encoded state, noise]` rows for one window position of `rows`
+    /// rows; each state comes with the one before it in its window, if any.
+    fn input_rows<'a>(
+        &self,
+        states: impl Iterator<Item = (&'a [f32], Option<&'a [f32]>)>,
+        rng: &mut StdRng,
+        out: &mut Vec<f32>,
+    ) {
+        let (f, z) = (self.config.encoded_state_dim(), self.config.noise_dim);
         out.clear();
-        for state in states {
+        for (state, previous) in states {
             let start = out.len();
-            out.extend_from_slice(state);
-            self.normaliser.normalise_state(&mut out[start..start + s]);
-            out.resize(start + s + z, 0.0);
-            fill_noise(self.config.noise, rng, &mut out[start + s..]);
+            self.normaliser.encode_state(state, previous, out);
+            out.resize(start + f + z, 0.0);
+            fill_noise(self.config.noise, rng, &mut out[start + f..]);
         }
+    }
+
+    /// The states of window position `k` of `rows` windows, each with its predecessor.
+    fn window_position<'a>(
+        &self,
+        histories: &'a [f32],
+        rows: std::ops::Range<usize>,
+        k: usize,
+    ) -> impl Iterator<Item = (&'a [f32], Option<&'a [f32]>)> + 'a {
+        let (h, s) = (self.config.history_len, self.config.state_dim);
+        rows.map(move |r| {
+            let at = |j: usize| &histories[(r * h + j) * s..(r * h + j + 1) * s];
+            (at(k), k.checked_sub(1).map(at))
+        })
     }
 
     /// Denormalises `[rows, A]` actions given the `[rows, S]` states they follow.
@@ -260,10 +279,19 @@ impl Predictor {
         let step_len = rows * g;
         // Projection ring: slot (oldest + k) % h holds window position k.
         let mut ring = vec![0.0f32; h * step_len];
+        // With state changes as inputs the oldest window position must see a
+        // zero change, as in training: `delta_ring` holds each slot's change
+        // contribution, taken off the slot while it is the oldest.
+        let deltas = self.config.input_deltas;
+        let mut delta_ring = vec![0.0f32; if deltas { h * step_len } else { 0 }];
+        let mut oldest_proj = vec![0.0f32; if deltas { step_len } else { 0 }];
         let mut inputs = Vec::new();
         for k in 0..h {
-            self.input_rows((0..rows).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]), rng, &mut inputs);
+            self.input_rows(self.window_position(histories, 0..rows, k), rng, &mut inputs);
             self.weights.project_inputs(&inputs, rows, &mut ring[k * step_len..(k + 1) * step_len])?;
+            if deltas {
+                self.weights.project_deltas(&inputs, rows, s, &mut delta_ring[k * step_len..(k + 1) * step_len])?;
+            }
         }
         let mut oldest = 0;
         let mut current: Vec<f32> =
@@ -276,8 +304,16 @@ impl Predictor {
         for t in 0..horizon {
             match mode {
                 RolloutMode::SlidingWindow => {
-                    let order = (0..h).map(|k| &ring[((oldest + k) % h) * step_len..((oldest + k) % h + 1) * step_len]);
-                    self.weights.recur(order, rows, &mut hidden_out, &mut scratch)?;
+                    let slot = |k: usize| ((oldest + k) % h) * step_len..((oldest + k) % h + 1) * step_len;
+                    if deltas {
+                        for ((o, p), d) in oldest_proj.iter_mut().zip(&ring[slot(0)]).zip(&delta_ring[slot(0)]) {
+                            *o = p - d;
+                        }
+                        let order = std::iter::once(&oldest_proj[..]).chain((1..h).map(|k| &ring[slot(k)]));
+                        self.weights.recur(order, rows, &mut hidden_out, &mut scratch)?;
+                    } else {
+                        self.weights.recur((0..h).map(|k| &ring[slot(k)]), rows, &mut hidden_out, &mut scratch)?;
+                    }
                 }
                 RolloutMode::Carried if t == 0 => {
                     self.weights.recur(ring.chunks_exact(step_len), rows, &mut hidden_out, &mut scratch)?;
@@ -296,10 +332,15 @@ impl Predictor {
             }
             std::mem::swap(&mut current, &mut next);
             if t + 1 < horizon {
-                self.input_rows(current.chunks_exact(s), rng, &mut inputs);
+                // `next` now holds the states `current` followed.
+                self.input_rows(current.chunks_exact(s).zip(next.chunks_exact(s).map(Some)), rng, &mut inputs);
                 self.weights.project_inputs(&inputs, rows, &mut proj)?;
                 if mode == RolloutMode::SlidingWindow {
                     ring[oldest * step_len..(oldest + 1) * step_len].copy_from_slice(&proj);
+                    if deltas {
+                        let dest = &mut delta_ring[oldest * step_len..(oldest + 1) * step_len];
+                        self.weights.project_deltas(&inputs, rows, s, dest)?;
+                    }
                     oldest = (oldest + 1) % h;
                 }
             }
@@ -341,8 +382,7 @@ impl ActionSampler for Predictor {
             // Time-major inputs of this chunk, projected in one call.
             all_inputs.clear();
             for k in 0..h {
-                let states = (first..first + n).map(|r| &histories[(r * h + k) * s..(r * h + k + 1) * s]);
-                self.input_rows(states, rng, &mut inputs);
+                self.input_rows(self.window_position(histories, first..first + n, k), rng, &mut inputs);
                 all_inputs.extend_from_slice(&inputs);
             }
             let mut proj = vec![0.0f32; h * n * g];
@@ -402,7 +442,19 @@ mod tests {
     }
 
     fn predictor(seed: u64) -> Predictor {
-        let config = ModelConfig { noise_dim: 4, history_len: 5, lstm_hidden: 16, fc_width: 8, ..ModelConfig::toy() };
+        predictor_with(seed, false)
+    }
+
+    /// A small random predictor; `deltas` also feeds the state changes.
+    fn predictor_with(seed: u64, deltas: bool) -> Predictor {
+        let config = ModelConfig {
+            noise_dim: 4,
+            history_len: 5,
+            lstm_hidden: 16,
+            fc_width: 8,
+            input_deltas: deltas,
+            ..ModelConfig::toy()
+        };
         let mut rng = StdRng::seed_from_u64(seed);
         let params = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng).unwrap();
         let weights = GeneratorWeights::from_tensors(&config, &params.detached()).unwrap();
@@ -412,6 +464,7 @@ mod tests {
             action_mean: vec![0.1, -0.1],
             action_std: vec![0.3, 0.2],
             action_reference: Vec::new(),
+            delta_std: if deltas { vec![0.2, 0.7] } else { Vec::new() },
         };
         Predictor::new(config, weights, normaliser).unwrap()
     }
@@ -426,7 +479,18 @@ mod tests {
     /// position explicitly.
     #[test]
     fn cached_sliding_rollout_matches_explicit_window_rollout() {
-        let p = predictor(1);
+        sliding_rollout_matches_explicit_windows(false);
+    }
+
+    /// With state changes as inputs the cache must still give every window's
+    /// oldest position a zero change, as a window built from scratch has.
+    #[test]
+    fn cached_sliding_rollout_with_state_changes_matches_explicit_window_rollout() {
+        sliding_rollout_matches_explicit_windows(true);
+    }
+
+    fn sliding_rollout_matches_explicit_windows(deltas: bool) {
+        let p = predictor_with(1, deltas);
         let (rows, h, horizon, s) = (3, p.config.history_len, 6, 2);
         let hist = histories(rows, h);
         let fast = p
@@ -455,12 +519,11 @@ mod tests {
         for t in 0..horizon {
             // Build time-major inputs with explicit noise and run the plain forward.
             let mut inputs = Vec::new();
-            for k in 0..h {
+            for (k, slot_noise) in noise.iter().enumerate() {
                 for r in 0..rows {
-                    let mut st = windows[(r * h + k) * s..(r * h + k + 1) * s].to_vec();
-                    p.normaliser.normalise_state(&mut st);
-                    inputs.extend_from_slice(&st);
-                    inputs.extend_from_slice(&noise[k][r * z..(r + 1) * z]);
+                    let at = |j: usize| &windows[(r * h + j) * s..(r * h + j + 1) * s];
+                    p.normaliser.encode_state(at(k), k.checked_sub(1).map(at), &mut inputs);
+                    inputs.extend_from_slice(&slot_noise[r * z..(r + 1) * z]);
                 }
             }
             let mut actions = vec![0.0f32; rows * 2];

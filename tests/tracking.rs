@@ -33,6 +33,7 @@ fn tiny_predictor() -> Predictor {
         action_mean: vec![0.0, 0.0],
         action_std: vec![0.02, 0.02],
         action_reference: Vec::new(),
+        delta_std: Vec::new(),
     };
     Predictor::new(config, weights, normaliser).unwrap()
 }

@@ -191,6 +191,7 @@ impl PNetConfig {
             fc_width: self.width,
             fc_layers: self.fc_layers(),
             noise: NoiseKind::Normal,
+            input_deltas: false,
         }
     }
 }
@@ -483,6 +484,7 @@ mod tests {
             action_mean: vec![0.3, -0.1],
             action_std: vec![1.5, 0.7],
             action_reference: Vec::new(),
+            delta_std: Vec::new(),
         }
     }
 

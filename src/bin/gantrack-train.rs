@@ -368,6 +368,11 @@ struct HighwayTrainArgs {
     /// An extra note for the exported model card (repeatable), e.g. the stages run before.
     #[arg(long = "card-note")]
     card_notes: Vec<String>,
+    /// Feed each step's state change as extra network inputs (not in the
+    /// paper; see ModelConfig::input_deltas). For fresh pre-training runs;
+    /// runs from --init-model keep that model's setting.
+    #[arg(long)]
+    input_deltas: bool,
     /// Only build the data, print its label counts and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
@@ -543,7 +548,7 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         RealDataConfig, SimulatedDataConfig, build_real_data, build_simulated_data, label_table,
     };
     use gantrack::train::highway::{
-        HIGHWAY_KIND, HighwayTrainOptions, finetune_trainer, job_data, pretrain_trainer, system_spec, vehicle_config,
+        HIGHWAY_KIND, HighwayTrainOptions, finetune_trainer, job_data, pretrain_trainer, system_spec,
     };
     check_training_numbers(args.gamma, args.lr)?;
     ensure_writable_dir(&args.run_dir)?;
@@ -558,7 +563,15 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         seed: args.seed,
         eval_every: args.eval_every,
         checkpoint_every: args.checkpoint_every,
+        input_deltas: args.input_deltas,
         ..HighwayTrainOptions::default()
+    };
+    let init_model = match &args.init_model {
+        Some(dir) => Some(
+            gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
+                .with_context(|| format!("cannot load the model to continue from {}", dir.display()))?,
+        ),
+        None => None,
     };
     let started = std::time::Instant::now();
     let source = match args.phase {
@@ -569,15 +582,12 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
     println!("{}", label_table(&source));
     let data = job_data(&source);
     let mut trainer = if args.resume {
-        Trainer::resume(&args.run_dir, &vehicle_config(), &options.settings(), &system_spec())
+        let config = init_model.as_ref().map_or_else(|| options.model_config(), |m| m.card.config.clone());
+        Trainer::resume(&args.run_dir, &config, &options.settings(), &system_spec())
             .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
     } else {
-        match (args.phase, &args.init_model) {
-            (_, Some(dir)) => {
-                let model = gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
-                    .with_context(|| format!("cannot load the model to continue from {}", dir.display()))?;
-                finetune_trainer(&model, &options)?
-            }
+        match (args.phase, &init_model) {
+            (_, Some(model)) => finetune_trainer(model, &options)?,
             (HighwayPhase::Finetune, None) => bail!("--phase finetune needs --init-model"),
             (HighwayPhase::Pretrain, None) => pretrain_trainer(&options, &data)?,
         }

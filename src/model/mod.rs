@@ -177,7 +177,7 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
         return Err(bad(format!("format '{}' is not supported (expected '{MODEL_FORMAT}')", card.format)));
     }
     card.config.validate().map_err(|e| bad(e.to_string()))?;
-    card.normaliser.validate(card.config.state_dim, card.config.action_dim).map_err(bad)?;
+    card.normaliser.validate_for(&card.config).map_err(bad)?;
     if card.weights_file.contains('/') || card.weights_file.contains('\\') || card.weights_file.starts_with('.') {
         return Err(bad(format!("weights file name '{}' must be a plain file name", card.weights_file)));
     }

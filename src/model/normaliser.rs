@@ -33,6 +33,11 @@ pub struct Normaliser {
     /// (empty: every action absolute). Statistics above are of the differences.
     #[serde(default)]
     pub action_reference: Vec<Option<usize>>,
+    /// Root-mean-square change of each state component between consecutive
+    /// window positions; empty when the model does not take state changes as
+    /// inputs (see `ModelConfig::input_deltas`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub delta_std: Vec<f32>,
 }
 
 fn mean_std(values: impl Iterator<Item = f32> + Clone, dim: usize, index: usize) -> (f32, f32) {
@@ -63,6 +68,7 @@ impl Normaliser {
             action_mean: vec![0.0; action_dim],
             action_std: vec![1.0; action_dim],
             action_reference: Vec::new(),
+            delta_std: Vec::new(),
         }
     }
 
@@ -83,6 +89,7 @@ impl Normaliser {
             action_mean: vec![0.0; a],
             action_std: vec![1.0; a],
             action_reference: reference,
+            delta_std: Vec::new(),
         };
         let mut offsets = Vec::with_capacity(data.actions.len());
         for i in 0..data.len() {
@@ -95,6 +102,59 @@ impl Normaliser {
         shell.action_mean = action_mean;
         shell.action_std = action_std;
         shell
+    }
+
+    /// Adds the scale of state changes between consecutive window positions
+    /// of `data` (root mean square, so a zero change stays zero).
+    pub fn with_deltas(mut self, data: &WindowedDataset) -> Self {
+        let (s, h) = (data.state_dim, data.history_len);
+        let mut sum_sq = vec![0f64; s];
+        let mut count = 0f64;
+        for i in 0..data.len() {
+            let window = data.history(i);
+            for k in 1..h {
+                for (j, acc) in sum_sq.iter_mut().enumerate() {
+                    let d = (window[k * s + j] - window[(k - 1) * s + j]) as f64;
+                    *acc += d * d;
+                }
+                count += 1.0;
+            }
+        }
+        self.delta_std = sum_sq
+            .iter()
+            .map(|&q| {
+                let rms = if count > 0.0 { (q / count).sqrt() as f32 } else { 0.0 };
+                if rms < MIN_STD { 1.0 } else { rms }
+            })
+            .collect();
+        self
+    }
+
+    /// Whether encoded states carry their change (`delta_std` is set).
+    pub fn has_deltas(&self) -> bool {
+        !self.delta_std.is_empty()
+    }
+
+    /// Width of one encoded state.
+    pub fn encoded_dim(&self) -> usize {
+        if self.has_deltas() { 2 * self.state_dim() } else { self.state_dim() }
+    }
+
+    /// Appends the network's encoding of `state` to `out`: the normalised
+    /// state, then (with deltas) its change since `previous` scaled by
+    /// `delta_std`, zero when there is no previous position in the window.
+    pub fn encode_state(&self, state: &[f32], previous: Option<&[f32]>, out: &mut Vec<f32>) {
+        let start = out.len();
+        out.extend_from_slice(state);
+        self.normalise_state(&mut out[start..]);
+        if self.has_deltas() {
+            match previous {
+                Some(prev) => {
+                    out.extend(state.iter().zip(prev).zip(&self.delta_std).map(|((v, p), d)| (v - p) / d));
+                }
+                None => out.resize(start + 2 * state.len(), 0.0),
+            }
+        }
     }
 
     /// The value action component `k` is taken relative to (0 when absolute).
@@ -115,6 +175,19 @@ impl Normaliser {
         self.action_mean.len()
     }
 
+    /// [`Normaliser::validate`] against a generator configuration, which also
+    /// fixes whether state changes are part of the input.
+    pub fn validate_for(&self, config: &crate::config::ModelConfig) -> Result<(), String> {
+        self.validate(config.state_dim, config.action_dim)?;
+        match (config.input_deltas, self.has_deltas()) {
+            (true, false) => {
+                Err("the model takes state changes as inputs but the normalisation has no delta_std".into())
+            }
+            (false, true) => Err("the normalisation has delta_std but the model does not take state changes".into()),
+            _ => Ok(()),
+        }
+    }
+
     /// Checks sizes and that every value is finite and every std positive.
     pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), String> {
         if self.state_mean.len() != state_dim || self.state_std.len() != state_dim {
@@ -129,11 +202,23 @@ impl Normaliser {
                 self.action_mean.len()
             ));
         }
-        let all = self.state_mean.iter().chain(&self.state_std).chain(&self.action_mean).chain(&self.action_std);
+        if !self.delta_std.is_empty() && self.delta_std.len() != state_dim {
+            return Err(format!(
+                "state-change normalisation has {} components, model expects {state_dim}",
+                self.delta_std.len()
+            ));
+        }
+        let all = self
+            .state_mean
+            .iter()
+            .chain(&self.state_std)
+            .chain(&self.action_mean)
+            .chain(&self.action_std)
+            .chain(&self.delta_std);
         if all.clone().any(|v| !v.is_finite()) {
             return Err("normalisation contains a non-finite value".into());
         }
-        if self.state_std.iter().chain(&self.action_std).any(|&v| v <= 0.0) {
+        if self.state_std.iter().chain(&self.action_std).chain(&self.delta_std).any(|&v| v <= 0.0) {
             return Err("normalisation has a non-positive standard deviation".into());
         }
         if !self.action_reference.is_empty() && self.action_reference.len() != action_dim {
@@ -192,6 +277,35 @@ mod tests {
         assert!((a[0] - 20.0).abs() < 1e-5);
         assert!(n.validate(2, 1).is_ok());
         assert!(n.validate(3, 1).is_err());
+    }
+
+    #[test]
+    fn state_changes_are_scaled_by_their_rms_and_zero_at_the_window_start() {
+        // Component 0 moves by +2 per position, component 1 never moves.
+        let mut data = WindowedDataset::new(2, 1, 3);
+        data.push(&[0.0, 5.0, 2.0, 5.0, 4.0, 5.0], &[6.0]);
+        let n = Normaliser::fit(&data).with_deltas(&data);
+        assert!((n.delta_std[0] - 2.0).abs() < 1e-6, "{:?}", n.delta_std);
+        assert_eq!(n.delta_std[1], 1.0);
+        assert_eq!(n.encoded_dim(), 4);
+        let mut out = Vec::new();
+        n.encode_state(&[4.0, 5.0], Some(&[2.0, 5.0]), &mut out);
+        n.encode_state(&[4.0, 5.0], None, &mut out);
+        assert_eq!(&out[2..4], &[1.0, 0.0]);
+        assert_eq!(&out[6..8], &[0.0, 0.0]);
+        assert_eq!(out[0], out[4]);
+
+        let with = crate::config::ModelConfig {
+            state_dim: 2,
+            action_dim: 1,
+            input_deltas: true,
+            ..crate::config::ModelConfig::toy()
+        };
+        assert!(n.validate_for(&with).is_ok());
+        assert!(Normaliser::fit(&data).validate_for(&with).is_err());
+        let without = crate::config::ModelConfig { input_deltas: false, ..with };
+        assert!(n.validate_for(&without).is_err());
+        assert!(Normaliser { delta_std: vec![1.0], ..n }.validate(2, 1).is_err());
     }
 
     #[test]

@@ -227,6 +227,31 @@ impl GeneratorWeights {
         matmul((rows, self.input_dim, g), x, &self.w_input, out, true)
     }
 
+    /// The part of the input projection that comes from the state-change
+    /// columns `[state_dim, 2 state_dim)` of `rows` input rows `x [rows,
+    /// input_dim]`, without bias, into `out [rows, 4H]` (models with
+    /// `ModelConfig::input_deltas`).
+    pub fn project_deltas(
+        &self,
+        x: &[f32],
+        rows: usize,
+        state_dim: usize,
+        out: &mut [f32],
+    ) -> Result<(), InferenceError> {
+        let g = 4 * self.hidden;
+        check("input rows", x.len(), rows * self.input_dim)?;
+        if 2 * state_dim > self.input_dim {
+            return Err(InferenceError::BadLength {
+                what: "state-change columns",
+                got: 2 * state_dim,
+                expected: self.input_dim,
+            });
+        }
+        let deltas: Vec<f32> =
+            x.chunks_exact(self.input_dim).flat_map(|row| row[state_dim..2 * state_dim].iter().copied()).collect();
+        matmul((rows, state_dim, g), &deltas, &self.w_input[state_dim * g..2 * state_dim * g], out, false)
+    }
+
     /// Runs the recurrence over already projected steps (oldest first, each
     /// `[rows, 4H]`) from a zero state and writes the last hidden output into
     /// `h` `[rows, H]`. `scratch` is resized as needed and can be reused.

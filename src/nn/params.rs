@@ -47,7 +47,7 @@ pub fn param_specs(config: &ModelConfig, network: Network) -> Vec<ParamSpec> {
     let h = config.lstm_hidden;
     let (lstm_in, head_in, out) = match network {
         Network::Generator => (config.generator_input_dim(), h, config.action_dim),
-        Network::Discriminator => (config.state_dim, config.discriminator_head_input_dim(), 1),
+        Network::Discriminator => (config.encoded_state_dim(), config.discriminator_head_input_dim(), 1),
     };
     let p = network.prefix();
     let mut specs = vec![

@@ -54,6 +54,10 @@ pub struct HighwayTrainOptions {
     pub checkpoint_every: u64,
     /// Noise draws per validation example.
     pub eval_draws: usize,
+    /// Feed the state changes as extra inputs (`ModelConfig::input_deltas`;
+    /// not in the paper). Used by fresh runs; continued runs keep their model's.
+    #[serde(default)]
+    pub input_deltas: bool,
 }
 
 impl Default for HighwayTrainOptions {
@@ -68,11 +72,17 @@ impl Default for HighwayTrainOptions {
             eval_every: 500,
             checkpoint_every: 500,
             eval_draws: 4,
+            input_deltas: false,
         }
     }
 }
 
 impl HighwayTrainOptions {
+    /// The model configuration of a fresh run with these options.
+    pub fn model_config(&self) -> ModelConfig {
+        ModelConfig { input_deltas: self.input_deltas, ..vehicle_config() }
+    }
+
     /// The trainer settings of these options.
     pub fn settings(&self) -> TrainSettings {
         TrainSettings {
@@ -101,7 +111,7 @@ pub fn job_data(source: &SourceData) -> JobData {
 
 /// A fresh pre-training run on `data.train` (normalisation fitted there).
 pub fn pretrain_trainer(options: &HighwayTrainOptions, data: &JobData) -> Result<Trainer, TrainError> {
-    Trainer::new(vehicle_config(), options.settings(), system_spec(), &data.train)
+    Trainer::new(options.model_config(), options.settings(), system_spec(), &data.train)
 }
 
 /// A run continuing from a loaded highway model: its weights and
@@ -116,7 +126,7 @@ pub fn finetune_trainer(model: &LoadedModel, options: &HighwayTrainOptions) -> R
             model.card.system.kind
         )));
     }
-    if model.card.config != vehicle_config() {
+    if (ModelConfig { input_deltas: false, ..model.card.config.clone() }) != vehicle_config() {
         return Err(TrainError::InvalidSettings(format!(
             "model in {} has other sizes than the vehicle model",
             model.dir.display()

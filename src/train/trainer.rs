@@ -311,7 +311,10 @@ impl Trainer {
         }
         // Actions that continue a state component are learnt as changes of it.
         let reference = crate::systems::build_system(&system).map(|s| s.action_reference()).unwrap_or_default();
-        let normaliser = Normaliser::fit_with_reference(train, reference);
+        let mut normaliser = Normaliser::fit_with_reference(train, reference);
+        if config.input_deltas {
+            normaliser = normaliser.with_deltas(train);
+        }
         let mut rng = StdRng::seed_from_u64(mix_seed(settings.seed, u64::MAX));
         let generator = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng)?;
         let discriminator = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng)?;
@@ -332,7 +335,7 @@ impl Trainer {
     ) -> Result<Self, TrainError> {
         config.validate().map_err(|e| TrainError::InvalidSettings(e.to_string()))?;
         settings.validate()?;
-        normaliser.validate(config.state_dim, config.action_dim).map_err(TrainError::InvalidData)?;
+        normaliser.validate_for(&config).map_err(TrainError::InvalidData)?;
         if settings.gamma > 0.0 {
             selftest::check_double_backprop()?;
         }
@@ -541,14 +544,18 @@ impl Trainer {
         let mut rng = StdRng::seed_from_u64(mix_seed(self.settings.seed, iteration));
         let c = &self.config;
         let (b, t, s, z, a) = (self.settings.batch_size, c.history_len, c.state_dim, c.noise_dim, c.action_dim);
+        let f = c.encoded_state_dim();
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..train.len())).collect();
-        let mut gen_inputs = Vec::with_capacity(t * b * (s + z + 1));
-        let mut disc_inputs = Vec::with_capacity(t * b * (s + 1));
+        let mut gen_inputs = Vec::with_capacity(t * b * (f + z + 1));
+        let mut disc_inputs = Vec::with_capacity(t * b * (f + 1));
         let mut noise = vec![0.0f32; z];
+        let mut state = Vec::with_capacity(f);
         for k in 0..t {
             for &i in &picks {
-                let mut state = train.history(i)[k * s..(k + 1) * s].to_vec();
-                self.normaliser.normalise_state(&mut state);
+                let window = train.history(i);
+                let previous = k.checked_sub(1).map(|p| &window[p * s..(p + 1) * s]);
+                state.clear();
+                self.normaliser.encode_state(&window[k * s..(k + 1) * s], previous, &mut state);
                 fill_noise(c.noise, &mut rng, &mut noise);
                 gen_inputs.extend_from_slice(&state);
                 gen_inputs.extend_from_slice(&noise);
@@ -565,8 +572,8 @@ impl Trainer {
         }
         let dev = Device::Cpu;
         Ok(GanBatch {
-            gen_inputs: Tensor::from_vec(gen_inputs, (t, b, s + z + 1), &dev)?,
-            disc_inputs: Tensor::from_vec(disc_inputs, (t, b, s + 1), &dev)?,
+            gen_inputs: Tensor::from_vec(gen_inputs, (t, b, f + z + 1), &dev)?,
+            disc_inputs: Tensor::from_vec(disc_inputs, (t, b, f + 1), &dev)?,
             real_actions: Tensor::from_vec(actions, (b, a), &dev)?,
         })
     }
