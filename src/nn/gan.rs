@@ -21,12 +21,13 @@ pub fn lstm_last_output(params: &[Tensor], inputs: &Tensor, hidden: usize) -> ca
     lstm_sequence(inputs, &combined_lstm_weight(params)?, hidden)
 }
 
-/// `[W_ihᵀ; b_ih + b_hh; W_hhᵀ]` (`[in + 1 + H, 4H]`): input rows, the bias row
-/// (matched by the inputs' ones column), then the recurrent rows.
+/// `[W_ih | b_ih + b_hh | W_hh]` (`[4H, in + 1 + H]`, PyTorch's row layout):
+/// input columns, the bias column (matched by the inputs' ones column), then
+/// the recurrent columns. No transposed copy: the fused op transposes inside.
 pub fn combined_lstm_weight(params: &[Tensor]) -> candle_core::Result<Tensor> {
     let (w_ih, w_hh, b_ih, b_hh) = (&params[0], &params[1], &params[2], &params[3]);
     let bias = (b_ih + b_hh)?.unsqueeze(1)?;
-    Tensor::cat(&[w_ih, &bias, w_hh], 1)?.t()?.contiguous()
+    Tensor::cat(&[w_ih, &bias, w_hh], 1)
 }
 
 /// Fully connected stack: `(weight, bias)` pairs, ReLU after all but the last.

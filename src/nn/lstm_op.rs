@@ -10,9 +10,22 @@
 //! with candle's autograd, so second derivatives stay exact without a second
 //! hand derivation.
 //!
+//! The forward keeps its per-step records (`P_t`, `Z_t`) in the op, so the
+//! backward of the same application does not recompute the recurrence. This
+//! relies on the op's inputs staying unchanged between forward and backward,
+//! which holds for candle tensors (immutable) as long as no `Var` passed in
+//! directly is `set` in between; the trainer only ever passes freshly built
+//! combined weights.
+//!
 //! Layout: inputs `X [T, B, F + 1]` are data (last column ones, never tracked:
-//! the op gives no gradient to them), the combined weight is
-//! `W [F + 1 + H, 4H]` = `[W_ihᵀ; bias; W_hhᵀ]` and the output is `h_T [B, H]`.
+//! the op gives no gradient to them), the combined weight is given in
+//! PyTorch's row layout `W' [4H, F + 1 + H]` = `[W_ih | bias | W_hh]` (one cheap
+//! concatenation of the parameters, no transposed copy in the graph) and the
+//! output is `h_T [B, H]`. Inside, the op works on `W = W'ᵀ` `[F + 1 + H, 4H]`,
+//! transposed once per forward and kept in the record.
+
+use std::any::Any;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 
@@ -85,9 +98,10 @@ struct Dims {
 }
 
 impl Dims {
+    /// Sizes of inputs `x` and a row-layout weight `w` (`[4H, F + 1 + H]`).
     fn of(x: &Layout, w: &Layout, hidden: usize) -> candle_core::Result<Self> {
         let (steps, batch, input) = x.shape().dims3()?;
-        let (rows, cols) = w.shape().dims2()?;
+        let (cols, rows) = w.shape().dims2()?;
         if rows != input + hidden || cols != 4 * hidden || steps == 0 {
             return Err(candle_core::Error::Msg(format!(
                 "lstm_sequence: weight {rows}x{cols} does not fit inputs of width {input} and {hidden} units over {steps} steps"
@@ -106,11 +120,11 @@ fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle
 /// Forward recurrence. With `record`, also returns every step's packed cell
 /// input `P_t = [a_t | c_{t-1}]` (`[T, B, 5H]`) and matmul input
 /// `Z_t = [x_t | h_{t-1}]` (`[T, B, K]`) for the backward.
-fn forward<T: Real>(x: &[T], w: &[T], d: Dims, record: bool) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
+fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
-    let mut z_all = if record { vec![T::ZERO; d.steps * b * k] } else { Vec::new() };
-    let mut p_all = if record { vec![T::ZERO; d.steps * b * 5 * h] } else { Vec::new() };
+    let mut z_all = vec![T::ZERO; d.steps * b * k];
+    let mut p_all = vec![T::ZERO; d.steps * b * 5 * h];
     let mut z = vec![T::ZERO; b * k];
     let mut p = vec![T::ZERO; b * 5 * h];
     let mut gates = vec![T::ZERO; b * 4 * h];
@@ -137,10 +151,8 @@ fn forward<T: Real>(x: &[T], w: &[T], d: Dims, record: bool) -> candle_core::Res
             }
         }
         cell_forward(&p, &mut y, h);
-        if record {
-            z_all[t * b * k..(t + 1) * b * k].copy_from_slice(&z);
-            p_all[t * b * 5 * h..(t + 1) * b * 5 * h].copy_from_slice(&p);
-        }
+        z_all[t * b * k..(t + 1) * b * k].copy_from_slice(&z);
+        p_all[t * b * 5 * h..(t + 1) * b * 5 * h].copy_from_slice(&p);
     }
     let mut out = vec![T::ZERO; b * h];
     for r in 0..b {
@@ -149,11 +161,87 @@ fn forward<T: Real>(x: &[T], w: &[T], d: Dims, record: bool) -> candle_core::Res
     Ok((out, p_all, z_all))
 }
 
-/// Gradient of `⟨ḡ, h_T⟩` with respect to `W` by backpropagation through time.
-fn backward<T: Real>(x: &[T], w: &[T], g: &[T], d: Dims) -> candle_core::Result<Vec<T>> {
+/// The per-step records of one forward application, `P_t` `[T, B, 5H]` and
+/// `Z_t` `[T, B, K]` (see [`forward`]).
+#[derive(Debug)]
+struct Record<T> {
+    p_all: Vec<T>,
+    z_all: Vec<T>,
+    /// The weight in the op's inner layout `W [K, 4H]`.
+    w: Vec<T>,
+}
+
+impl<T: Real> Record<T> {
+    fn fits(&self, d: Dims) -> bool {
+        let k = d.input + d.hidden;
+        self.p_all.len() == d.steps * d.batch * 5 * d.hidden
+            && self.z_all.len() == d.steps * d.batch * k
+            && self.w.len() == k * 4 * d.hidden
+    }
+
+    /// A forward over `x` with the row-layout weight `w_rows`, recorded.
+    fn compute(x: &[T], w_rows: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Self)> {
+        let w = transpose(w_rows, 4 * d.hidden, d.input + d.hidden)?;
+        let (out, p_all, z_all) = forward(x, &w, d)?;
+        Ok((out, Self { p_all, z_all, w }))
+    }
+
+    /// The records from `cached` when it belongs to these sizes and element
+    /// type, else from a recomputed forward.
+    fn reuse_or_compute(
+        cached: Option<&Arc<dyn Any + Send + Sync>>,
+        x: &[T],
+        w_rows: &[T],
+        d: Dims,
+    ) -> candle_core::Result<Arc<dyn Any + Send + Sync>> {
+        if let Some(r) = cached
+            && r.downcast_ref::<Record<T>>().is_some_and(|r| r.fits(d))
+        {
+            return Ok(r.clone());
+        }
+        Ok(Arc::new(Self::compute(x, w_rows, d)?.1))
+    }
+}
+
+/// Row-major `[rows, cols]` to row-major `[cols, rows]`, in cache-sized tiles.
+fn transpose<T: Real>(a: &[T], rows: usize, cols: usize) -> candle_core::Result<Vec<T>> {
+    const TILE: usize = 32;
+    if a.len() != rows * cols {
+        return Err(candle_core::Error::Msg("lstm_sequence: weight buffer has the wrong size".into()));
+    }
+    let mut out = vec![T::ZERO; rows * cols];
+    for r0 in (0..rows).step_by(TILE) {
+        for c0 in (0..cols).step_by(TILE) {
+            for r in r0..(r0 + TILE).min(rows) {
+                for c in c0..(c0 + TILE).min(cols) {
+                    out[c * rows + r] = a[r * cols + c];
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A forward application's records, shared between the op and its backward.
+type SharedRecord = Arc<Mutex<Option<Arc<dyn Any + Send + Sync>>>>;
+
+fn downcast<T: Real>(r: &Arc<dyn Any + Send + Sync>) -> candle_core::Result<&Record<T>> {
+    r.downcast_ref::<Record<T>>().ok_or_else(|| candle_core::Error::Msg("lstm_sequence: record type mismatch".into()))
+}
+
+/// Gradient of `⟨ḡ, h_T⟩` with respect to the row-layout weight `W'` by
+/// backpropagation through time (`[4H, K]`).
+fn backward<T: Real>(
+    x: &[T],
+    w_rows: &[T],
+    g: &[T],
+    d: Dims,
+    cached: Option<&Arc<dyn Any + Send + Sync>>,
+) -> candle_core::Result<Vec<T>> {
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
-    let (_, p_all, z_all) = forward(x, w, d, true)?;
+    let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
+    let Record { p_all, z_all, w } = downcast::<T>(&record)?;
     let mut dw = vec![T::ZERO; k * 4 * h];
     let mut gy = vec![T::ZERO; b * 2 * h];
     let mut gp = vec![T::ZERO; b * 5 * h];
@@ -171,9 +259,9 @@ fn backward<T: Real>(x: &[T], w: &[T], g: &[T], d: Dims) -> candle_core::Result<
             da[r * 4 * h..(r + 1) * 4 * h].copy_from_slice(&gp[r * 5 * h..r * 5 * h + 4 * h]);
             dc[r * h..(r + 1) * h].copy_from_slice(&gp[r * 5 * h + 4 * h..(r + 1) * 5 * h]);
         }
-        // dW += Z_tᵀ δa_t; Z_t is [B, K] row-major, so Z_tᵀ has strides (1, K).
+        // dW' += δa_tᵀ Z_t; δa_t is [B, 4H] row-major, so δa_tᵀ has strides (1, 4H).
         let z = &z_all[t * b * k..(t + 1) * b * k];
-        gemm_strided((k, b, 4 * h), z, (1, k), &da, (4 * h, 1), &mut dw, true)?;
+        gemm_strided((4 * h, b, k), &da, (1, 4 * h), z, (k, 1), &mut dw, true)?;
         if t > 0 {
             // δh_{t-1} = δa_t W_hhᵀ, W_hh the last H rows of W (so Wᵀ strides (1, 4H)).
             gemm_strided((b, 4 * h, h), &da, (4 * h, 1), w_rec, (1, 4 * h), &mut dh, false)?;
@@ -187,10 +275,19 @@ fn backward<T: Real>(x: &[T], w: &[T], g: &[T], d: Dims) -> candle_core::Result<
 /// this is reverse mode over the primal plus tangent recurrence: the tangent
 /// `ḣ_T = JŴ` (forward mode along `Ŵ`) is `∂/∂ḡ`, and backpropagating
 /// `⟨ḡ, ḣ_T⟩` through both recurrences gives `∂/∂W`.
-fn second_order<T: Real>(x: &[T], w: &[T], g: &[T], w_hat: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>)> {
+fn second_order<T: Real>(
+    x: &[T],
+    w_rows: &[T],
+    g: &[T],
+    w_hat_rows: &[T],
+    d: Dims,
+    cached: Option<&Arc<dyn Any + Send + Sync>>,
+) -> candle_core::Result<(Vec<T>, Vec<T>)> {
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
-    let (_, p_all, z_all) = forward(x, w, d, true)?;
+    let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
+    let Record { p_all, z_all, w } = downcast::<T>(&record)?;
+    let w_hat = &transpose(w_hat_rows, 4 * h, k)?;
     let w_rec = &w[f * 4 * h..];
     let w_hat_rec = &w_hat[f * 4 * h..];
     // Tangent pass: ṗ_t = [ȧ_t | ċ_{t-1}], ȧ_t = [0 | ḣ_{t-1}] W + z_t Ŵ.
@@ -268,7 +365,7 @@ fn second_order<T: Real>(x: &[T], w: &[T], g: &[T], w_hat: &[T], d: Dims) -> can
             gemm_strided((b, 4 * h, h), &adot_bar, (4 * h, 1), w_hat_rec, (1, 4 * h), &mut h_bar, true)?;
         }
     }
-    Ok((gw, grad_g))
+    Ok((transpose(&gw, k, 4 * h)?, grad_g))
 }
 
 fn second_order_tensors<T: Real + candle_core::WithDType>(
@@ -277,25 +374,28 @@ fn second_order_tensors<T: Real + candle_core::WithDType>(
     g: &Tensor,
     w_hat: &Tensor,
     hidden: usize,
+    cached: Option<&Arc<dyn Any + Send + Sync>>,
 ) -> candle_core::Result<(Tensor, Tensor)> {
     let (steps, batch, input) = x.dims3()?;
     let d = Dims { steps, batch, input, hidden };
     let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<T>();
-    let (gw, gg) = second_order(&flat(x)?, &flat(w)?, &flat(g)?, &flat(w_hat)?, d)?;
+    let (gw, gg) = second_order(&flat(x)?, &flat(w)?, &flat(g)?, &flat(w_hat)?, d, cached)?;
     let dev = w.device();
-    Ok((Tensor::from_vec(gw, (input + hidden, 4 * hidden), dev)?, Tensor::from_vec(gg, (batch, hidden), dev)?))
+    Ok((Tensor::from_vec(gw, (4 * hidden, input + hidden), dev)?, Tensor::from_vec(gg, (batch, hidden), dev)?))
 }
 
-/// `(X, W) -> h_T`.
-#[derive(Debug, Clone, Copy)]
+/// `(X, W) -> h_T`; keeps its forward's records for the backward.
+#[derive(Debug, Clone)]
 struct LstmSequence {
     hidden: usize,
+    record: SharedRecord,
 }
 
-/// `(X, W, ḡ) -> ∂⟨ḡ, h_T⟩/∂W`.
-#[derive(Debug, Clone, Copy)]
+/// `(X, W, ḡ) -> ∂⟨ḡ, h_T⟩/∂W`, with the forward's records if it has them.
+#[derive(Debug, Clone)]
 struct LstmSequenceBackward {
     hidden: usize,
+    record: Option<Arc<dyn Any + Send + Sync>>,
 }
 
 macro_rules! for_float {
@@ -314,9 +414,13 @@ fn run_forward<T: Real + candle_core::WithDType>(
     s2: &CpuStorage,
     l2: &Layout,
     hidden: usize,
+    record: &SharedRecord,
 ) -> candle_core::Result<(Vec<T>, Shape)> {
     let d = Dims::of(l1, l2, hidden)?;
-    let (out, _, _) = forward(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, d, false)?;
+    let (out, recorded) = Record::compute(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, d)?;
+    if let Ok(mut slot) = record.lock() {
+        *slot = Some(Arc::new(recorded));
+    }
     Ok((out, Shape::from((d.batch, hidden))))
 }
 
@@ -325,13 +429,14 @@ fn run_backward<T: Real + candle_core::WithDType>(
     (s2, l2): (&CpuStorage, &Layout),
     (s3, l3): (&CpuStorage, &Layout),
     hidden: usize,
+    record: Option<&Arc<dyn Any + Send + Sync>>,
 ) -> candle_core::Result<(Vec<T>, Shape)> {
     let d = Dims::of(l1, l2, hidden)?;
     if l3.shape().dims2()? != (d.batch, hidden) {
         return Err(candle_core::Error::Msg("lstm_sequence backward: gradient shape mismatch".into()));
     }
-    let dw = backward(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?, d)?;
-    Ok((dw, Shape::from((d.input + hidden, 4 * hidden))))
+    let dw = backward(slice::<T>(s1, l1)?, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?, d, record)?;
+    Ok((dw, Shape::from((4 * hidden, d.input + hidden))))
 }
 
 impl CustomOp2 for LstmSequence {
@@ -346,7 +451,7 @@ impl CustomOp2 for LstmSequence {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        for_float!(s1, run_forward, s1, l1, s2, l2, self.hidden)
+        for_float!(s1, run_forward, s1, l1, s2, l2, self.hidden, &self.record)
     }
 
     fn bwd(
@@ -357,7 +462,8 @@ impl CustomOp2 for LstmSequence {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        Ok((None, Some(x.apply_op3(w, &grad, LstmSequenceBackward { hidden: self.hidden })?)))
+        let record = self.record.lock().ok().and_then(|slot| slot.clone());
+        Ok((None, Some(x.apply_op3(w, &grad, LstmSequenceBackward { hidden: self.hidden, record })?)))
     }
 }
 
@@ -375,7 +481,7 @@ impl CustomOp3 for LstmSequenceBackward {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        for_float!(s1, run_backward, (s1, l1), (s2, l2), (s3, l3), self.hidden)
+        for_float!(s1, run_backward, (s1, l1), (s2, l2), (s3, l3), self.hidden, self.record.as_ref())
     }
 
     /// Second order (consensus optimisation), by hand: see [`second_order`].
@@ -389,8 +495,8 @@ impl CustomOp3 for LstmSequenceBackward {
         w_hat: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (gw, gg) = match w.dtype() {
-            candle_core::DType::F32 => second_order_tensors::<f32>(x, w, g, w_hat, self.hidden)?,
-            candle_core::DType::F64 => second_order_tensors::<f64>(x, w, g, w_hat, self.hidden)?,
+            candle_core::DType::F32 => second_order_tensors::<f32>(x, w, g, w_hat, self.hidden, self.record.as_ref())?,
+            candle_core::DType::F64 => second_order_tensors::<f64>(x, w, g, w_hat, self.hidden, self.record.as_ref())?,
             other => return Err(candle_core::Error::Msg(format!("lstm_sequence: unsupported dtype {other:?}"))),
         };
         Ok((None, Some(gw), Some(gg)))
@@ -398,8 +504,9 @@ impl CustomOp3 for LstmSequenceBackward {
 }
 
 /// The recurrence unrolled into per-step candle ops (reference and second order).
-pub fn unrolled(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
+pub fn unrolled(inputs: &Tensor, w_rows: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
     let (steps, batch, width) = inputs.dims3()?;
+    let w = &w_rows.t()?;
     let w_input = w.narrow(0, 0, width)?;
     let mut h: Option<Tensor> = None;
     let mut c = Tensor::zeros((batch, hidden), inputs.dtype(), inputs.device())?;
@@ -419,7 +526,7 @@ pub fn unrolled(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core::Resu
 /// The last hidden output of the LSTM over `inputs` (`[T, B, F + 1]`, data)
 /// with combined weight `w` (`[F + 1 + H, 4H]`), as one graph node.
 pub fn lstm_sequence(inputs: &Tensor, w: &Tensor, hidden: usize) -> candle_core::Result<Tensor> {
-    inputs.contiguous()?.apply_op2(&w.contiguous()?, LstmSequence { hidden })
+    inputs.contiguous()?.apply_op2(&w.contiguous()?, LstmSequence { hidden, record: SharedRecord::default() })
 }
 
 #[cfg(test)]
@@ -451,7 +558,7 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(21);
         let (t, b, f, h) = (4, 3, 2, 5);
         let x = inputs(&mut rng, t, b, f);
-        let w0 = random(&mut rng, &[f + 1 + h, 4 * h], 0.6);
+        let w0 = random(&mut rng, &[4 * h, f + 1 + h], 0.6);
         let cot = random(&mut rng, &[b, h], 1.0);
         let run = |fused: bool| {
             let w = Var::from_tensor(&w0).unwrap();
@@ -475,7 +582,7 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(22);
         let (t, b, f, h) = (6, 4, 3, 8);
         let x = inputs(&mut rng, t, b, f);
-        let w = random(&mut rng, &[f + 1 + h, 4 * h], 0.5);
+        let w = random(&mut rng, &[4 * h, f + 1 + h], 0.5);
         let a = lstm_sequence(&x, &w, h).unwrap();
         let c = lstm_sequence(&x.to_dtype(DType::F32).unwrap(), &w.to_dtype(DType::F32).unwrap(), h).unwrap();
         assert!(max_diff(&a, &c.to_dtype(DType::F64).unwrap()) < 1e-5);
@@ -485,7 +592,7 @@ mod tests {
     fn mismatched_shapes_are_errors() {
         let mut rng = StdRng::seed_from_u64(23);
         let x = inputs(&mut rng, 2, 2, 2);
-        let w = random(&mut rng, &[7, 8], 0.5);
+        let w = random(&mut rng, &[8, 7], 0.5);
         assert!(lstm_sequence(&x, &w, 3).is_err());
     }
 }
