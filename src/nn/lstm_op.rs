@@ -123,36 +123,34 @@ fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle
 fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
-    let mut z_all = vec![T::ZERO; d.steps * b * k];
-    let mut p_all = vec![T::ZERO; d.steps * b * 5 * h];
-    let mut z = vec![T::ZERO; b * k];
-    let mut p = vec![T::ZERO; b * 5 * h];
-    let mut gates = vec![T::ZERO; b * 4 * h];
+    let steps = d.steps;
+    let mut z_all = vec![T::ZERO; steps * b * k];
+    let mut p_all = vec![T::ZERO; steps * b * 5 * h];
     let mut y = vec![T::ZERO; b * 2 * h];
-    for t in 0..d.steps {
+    // Every step's input projection in one matmul; only the recurrent part is per step.
+    let mut gates_all = vec![T::ZERO; steps * b * 4 * h];
+    gemm_strided((steps * b, f, 4 * h), x, (f, 1), &w[..f * 4 * h], (4 * h, 1), &mut gates_all, false)?;
+    let w_rec = &w[f * 4 * h..];
+    for t in 0..steps {
+        let gates = &mut gates_all[t * b * 4 * h..(t + 1) * b * 4 * h];
+        let z = &mut z_all[t * b * k..(t + 1) * b * k];
+        let p = &mut p_all[t * b * 5 * h..(t + 1) * b * 5 * h];
         let xt = &x[t * b * f..(t + 1) * b * f];
         for r in 0..b {
             z[r * k..r * k + f].copy_from_slice(&xt[r * f..(r + 1) * f]);
-            if t == 0 {
-                z[r * k + f..(r + 1) * k].fill(T::ZERO);
-            } else {
-                z[r * k + f..(r + 1) * k].copy_from_slice(&y[r * 2 * h..r * 2 * h + h]);
-            }
         }
-        // The initial hidden state is zero: only the input rows contribute.
-        let kk = if t == 0 { f } else { k };
-        gemm_strided((b, kk, 4 * h), &z, (k, 1), w, (4 * h, 1), &mut gates, false)?;
-        for r in 0..b {
-            p[r * 5 * h..r * 5 * h + 4 * h].copy_from_slice(&gates[r * 4 * h..(r + 1) * 4 * h]);
-            if t == 0 {
-                p[r * 5 * h + 4 * h..(r + 1) * 5 * h].fill(T::ZERO);
-            } else {
+        // The initial hidden and cell states are zero (Z_0's and P_0's tails stay zero).
+        if t > 0 {
+            for r in 0..b {
+                z[r * k + f..(r + 1) * k].copy_from_slice(&y[r * 2 * h..r * 2 * h + h]);
                 p[r * 5 * h + 4 * h..(r + 1) * 5 * h].copy_from_slice(&y[r * 2 * h + h..(r + 1) * 2 * h]);
             }
+            gemm_strided((b, h, 4 * h), &z[f..], (k, 1), w_rec, (4 * h, 1), gates, true)?;
         }
-        cell_forward(&p, &mut y, h);
-        z_all[t * b * k..(t + 1) * b * k].copy_from_slice(&z);
-        p_all[t * b * 5 * h..(t + 1) * b * 5 * h].copy_from_slice(&p);
+        for r in 0..b {
+            p[r * 5 * h..r * 5 * h + 4 * h].copy_from_slice(&gates[r * 4 * h..(r + 1) * 4 * h]);
+        }
+        cell_forward(p, &mut y, h);
     }
     let mut out = vec![T::ZERO; b * h];
     for r in 0..b {
@@ -245,7 +243,7 @@ fn backward<T: Real>(
     let mut dw = vec![T::ZERO; k * 4 * h];
     let mut gy = vec![T::ZERO; b * 2 * h];
     let mut gp = vec![T::ZERO; b * 5 * h];
-    let mut da = vec![T::ZERO; b * 4 * h];
+    let mut da_all = vec![T::ZERO; d.steps * b * 4 * h];
     let mut dh = g.to_vec();
     let mut dc = vec![T::ZERO; b * h];
     let w_rec = &w[f * 4 * h..];
@@ -255,18 +253,19 @@ fn backward<T: Real>(
             gy[r * 2 * h + h..(r + 1) * 2 * h].copy_from_slice(&dc[r * h..(r + 1) * h]);
         }
         cell_backward(&p_all[t * b * 5 * h..(t + 1) * b * 5 * h], &gy, &mut gp, h);
+        let da = &mut da_all[t * b * 4 * h..(t + 1) * b * 4 * h];
         for r in 0..b {
             da[r * 4 * h..(r + 1) * 4 * h].copy_from_slice(&gp[r * 5 * h..r * 5 * h + 4 * h]);
             dc[r * h..(r + 1) * h].copy_from_slice(&gp[r * 5 * h + 4 * h..(r + 1) * 5 * h]);
         }
-        // dW' += δa_tᵀ Z_t; δa_t is [B, 4H] row-major, so δa_tᵀ has strides (1, 4H).
-        let z = &z_all[t * b * k..(t + 1) * b * k];
-        gemm_strided((4 * h, b, k), &da, (1, 4 * h), z, (k, 1), &mut dw, true)?;
         if t > 0 {
             // δh_{t-1} = δa_t W_hhᵀ, W_hh the last H rows of W (so Wᵀ strides (1, 4H)).
-            gemm_strided((b, 4 * h, h), &da, (4 * h, 1), w_rec, (1, 4 * h), &mut dh, false)?;
+            gemm_strided((b, 4 * h, h), da, (4 * h, 1), w_rec, (1, 4 * h), &mut dh, false)?;
         }
     }
+    // dW' = Σ_t δa_tᵀ Z_t as one matmul over all steps; δa is [T B, 4H]
+    // row-major, so δaᵀ has strides (1, 4H).
+    gemm_strided((4 * h, d.steps * b, k), &da_all, (1, 4 * h), z_all, (k, 1), &mut dw, false)?;
     Ok(dw)
 }
 
