@@ -57,6 +57,10 @@ struct HighwayStudyArgs {
     /// The proposed model before fine-tuning (simulated scenes only), scored as an extra column.
     #[arg(long)]
     pretrained_model: Option<PathBuf>,
+    /// Another generator model scored as an extra column, as LABEL=DIR (repeatable),
+    /// e.g. a variant trained with other inputs.
+    #[arg(long = "extra-model", value_parser = parse_labelled_dir)]
+    extra_models: Vec<(String, PathBuf)>,
     /// A baseline directory as KIND=DIR (cam, gmr, p-mlp, p-lstm); repeat a kind with one
     /// directory per evaluation seed to score one trained model per seed.
     #[arg(long = "baseline", value_parser = parse_baseline)]
@@ -780,6 +784,14 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
             name: "Proposed (sim only)".into(),
             description: describe(&pre.card, dir),
             samplers: vec![Box::new(pre.predictor)],
+        });
+    }
+    for (label, dir) in &args.extra_models {
+        let extra = load(dir)?;
+        models.push(StudyModel {
+            name: label.clone(),
+            description: describe(&extra.card, dir),
+            samplers: vec![Box::new(extra.predictor)],
         });
     }
     let mut provenance = args.notes.clone();
