@@ -287,6 +287,10 @@ struct TrainArgs {
     /// instead of a fresh initialisation. Its configuration must match.
     #[arg(long, conflicts_with = "resume")]
     init_from: Option<PathBuf>,
+    /// Feed each step's state change as extra network inputs (not in the
+    /// paper; see ModelConfig::input_deltas).
+    #[arg(long)]
+    input_deltas: bool,
     /// After training, export the model directory here.
     #[arg(long)]
     export: Option<PathBuf>,
@@ -479,7 +483,7 @@ fn train(args: TrainArgs) -> Result<()> {
         ensure_writable_dir(out)?;
     }
     let (data, system) = job_data(&args.data)?;
-    let config = model_config(args.noise_dim, &args.noise);
+    let config = ModelConfig { input_deltas: args.input_deltas, ..model_config(args.noise_dim, &args.noise) };
     let settings = TrainSettings {
         iterations: args.iterations,
         batch_size: args.batch_size as usize,
