@@ -162,7 +162,7 @@ fn check_system(system: &dyn DynamicSystem, state_dim: usize, action_dim: usize)
 }
 
 /// Fills `buf` with noise of the given kind.
-pub fn fill_noise(kind: NoiseKind, rng: &mut StdRng, buf: &mut [f32]) {
+pub fn fill_noise<R: Rng + ?Sized>(kind: NoiseKind, rng: &mut R, buf: &mut [f32]) {
     match kind {
         NoiseKind::Normal => buf.iter_mut().for_each(|v| *v = rng.sample(StandardNormal)),
         NoiseKind::Uniform => buf.iter_mut().for_each(|v| *v = rng.random::<f32>()),

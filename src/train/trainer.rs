@@ -549,6 +549,9 @@ impl Trainer {
         let mut gen_inputs = Vec::with_capacity(t * b * (f + z + 1));
         let mut disc_inputs = Vec::with_capacity(t * b * (f + 1));
         let mut noise = vec![0.0f32; z];
+        // The noise (most of the batch's random numbers) from a fast generator
+        // seeded by the batch's own RNG: still a function of (seed, iteration).
+        let mut noise_rng = rand::rngs::SmallRng::seed_from_u64(rng.random());
         let mut state = Vec::with_capacity(f);
         for k in 0..t {
             for &i in &picks {
@@ -556,7 +559,7 @@ impl Trainer {
                 let previous = k.checked_sub(1).map(|p| &window[p * s..(p + 1) * s]);
                 state.clear();
                 self.normaliser.encode_state(&window[k * s..(k + 1) * s], previous, &mut state);
-                fill_noise(c.noise, &mut rng, &mut noise);
+                fill_noise(c.noise, &mut noise_rng, &mut noise);
                 gen_inputs.extend_from_slice(&state);
                 gen_inputs.extend_from_slice(&noise);
                 gen_inputs.push(1.0);
