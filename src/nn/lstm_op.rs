@@ -21,8 +21,9 @@
 //! the op gives no gradient to them), the combined weight is given in
 //! PyTorch's row layout `W' [4H, F + 1 + H]` = `[W_ih | bias | W_hh]` (one cheap
 //! concatenation of the parameters, no transposed copy in the graph) and the
-//! output is `h_T [B, H]`. Inside, the op works on `W = W'ᵀ` `[F + 1 + H, 4H]`,
-//! transposed once per forward and kept in the record.
+//! output is `h_T [B, H]`. The maths below is written for `W = W'ᵀ`
+//! `[F + 1 + H, 4H]`; forward and backward read `W'` in place through strides,
+//! the second order transposes it.
 
 use std::any::Any;
 use std::sync::{Arc, Mutex};
@@ -120,7 +121,7 @@ fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> candle
 /// Forward recurrence. With `record`, also returns every step's packed cell
 /// input `P_t = [a_t | c_{t-1}]` (`[T, B, 5H]`) and matmul input
 /// `Z_t = [x_t | h_{t-1}]` (`[T, B, K]`) for the backward.
-fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
+fn forward<T: Real>(x: &[T], w_rows: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
     let steps = d.steps;
@@ -129,8 +130,9 @@ fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, V
     let mut y = vec![T::ZERO; b * 2 * h];
     // Every step's input projection in one matmul; only the recurrent part is per step.
     let mut gates_all = vec![T::ZERO; steps * b * 4 * h];
-    gemm_strided((steps * b, f, 4 * h), x, (f, 1), &w[..f * 4 * h], (4 * h, 1), &mut gates_all, false)?;
-    let w_rec = &w[f * 4 * h..];
+    // W = W'ᵀ is read in place: element (i, j) of W is W'[j K + i], strides (1, K).
+    gemm_strided((steps * b, f, 4 * h), x, (f, 1), w_rows, (1, k), &mut gates_all, false)?;
+    let w_rec = &w_rows[f..];
     for t in 0..steps {
         let gates = &mut gates_all[t * b * 4 * h..(t + 1) * b * 4 * h];
         let z = &mut z_all[t * b * k..(t + 1) * b * k];
@@ -145,7 +147,7 @@ fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, V
                 z[r * k + f..(r + 1) * k].copy_from_slice(&y[r * 2 * h..r * 2 * h + h]);
                 p[r * 5 * h + 4 * h..(r + 1) * 5 * h].copy_from_slice(&y[r * 2 * h + h..(r + 1) * 2 * h]);
             }
-            gemm_strided((b, h, 4 * h), &z[f..], (k, 1), w_rec, (4 * h, 1), gates, true)?;
+            gemm_strided((b, h, 4 * h), &z[f..], (k, 1), w_rec, (1, k), gates, true)?;
         }
         for r in 0..b {
             p[r * 5 * h..r * 5 * h + 4 * h].copy_from_slice(&gates[r * 4 * h..(r + 1) * 4 * h]);
@@ -165,23 +167,18 @@ fn forward<T: Real>(x: &[T], w: &[T], d: Dims) -> candle_core::Result<(Vec<T>, V
 struct Record<T> {
     p_all: Vec<T>,
     z_all: Vec<T>,
-    /// The weight in the op's inner layout `W [K, 4H]`.
-    w: Vec<T>,
 }
 
 impl<T: Real> Record<T> {
     fn fits(&self, d: Dims) -> bool {
         let k = d.input + d.hidden;
-        self.p_all.len() == d.steps * d.batch * 5 * d.hidden
-            && self.z_all.len() == d.steps * d.batch * k
-            && self.w.len() == k * 4 * d.hidden
+        self.p_all.len() == d.steps * d.batch * 5 * d.hidden && self.z_all.len() == d.steps * d.batch * k
     }
 
     /// A forward over `x` with the row-layout weight `w_rows`, recorded.
     fn compute(x: &[T], w_rows: &[T], d: Dims) -> candle_core::Result<(Vec<T>, Self)> {
-        let w = transpose(w_rows, 4 * d.hidden, d.input + d.hidden)?;
-        let (out, p_all, z_all) = forward(x, &w, d)?;
-        Ok((out, Self { p_all, z_all, w }))
+        let (out, p_all, z_all) = forward(x, w_rows, d)?;
+        Ok((out, Self { p_all, z_all }))
     }
 
     /// The records from `cached` when it belongs to these sizes and element
@@ -239,14 +236,14 @@ fn backward<T: Real>(
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
     let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
-    let Record { p_all, z_all, w } = downcast::<T>(&record)?;
+    let Record { p_all, z_all } = downcast::<T>(&record)?;
     let mut dw = vec![T::ZERO; k * 4 * h];
     let mut gy = vec![T::ZERO; b * 2 * h];
     let mut gp = vec![T::ZERO; b * 5 * h];
     let mut da_all = vec![T::ZERO; d.steps * b * 4 * h];
     let mut dh = g.to_vec();
     let mut dc = vec![T::ZERO; b * h];
-    let w_rec = &w[f * 4 * h..];
+    let w_rec = &w_rows[f..];
     for t in (0..d.steps).rev() {
         for r in 0..b {
             gy[r * 2 * h..r * 2 * h + h].copy_from_slice(&dh[r * h..(r + 1) * h]);
@@ -259,8 +256,9 @@ fn backward<T: Real>(
             dc[r * h..(r + 1) * h].copy_from_slice(&gp[r * 5 * h + 4 * h..(r + 1) * 5 * h]);
         }
         if t > 0 {
-            // δh_{t-1} = δa_t W_hhᵀ, W_hh the last H rows of W (so Wᵀ strides (1, 4H)).
-            gemm_strided((b, 4 * h, h), da, (4 * h, 1), w_rec, (1, 4 * h), &mut dh, false)?;
+            // δh_{t-1} = δa_t W_hhᵀ, W_hh the last H rows of W: W_hhᵀ is the
+            // last H columns of W' read row by row, strides (K, 1).
+            gemm_strided((b, 4 * h, h), da, (4 * h, 1), w_rec, (k, 1), &mut dh, false)?;
         }
     }
     // dW' = Σ_t δa_tᵀ Z_t as one matmul over all steps; δa is [T B, 4H]
@@ -285,7 +283,8 @@ fn second_order<T: Real>(
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
     let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
-    let Record { p_all, z_all, w } = downcast::<T>(&record)?;
+    let Record { p_all, z_all } = downcast::<T>(&record)?;
+    let w = &transpose(w_rows, 4 * h, k)?;
     let w_hat = &transpose(w_hat_rows, 4 * h, k)?;
     let w_rec = &w[f * 4 * h..];
     let w_hat_rec = &w_hat[f * 4 * h..];
