@@ -23,7 +23,7 @@ pub fn lstm_last_output(params: &[Tensor], inputs: &Tensor, hidden: usize) -> ca
 
 /// `[W_ih | b_ih + b_hh | W_hh]` (`[4H, in + 1 + H]`, PyTorch's row layout):
 /// input columns, the bias column (matched by the inputs' ones column), then
-/// the recurrent columns. No transposed copy: the fused op transposes inside.
+/// the recurrent columns. No transposed copy: the fused op reads it through strides.
 pub fn combined_lstm_weight(params: &[Tensor]) -> candle_core::Result<Tensor> {
     let (w_ih, w_hh, b_ih, b_hh) = (&params[0], &params[1], &params[2], &params[3]);
     let bias = (b_ih + b_hh)?.unsqueeze(1)?;
