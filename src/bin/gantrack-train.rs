@@ -381,6 +381,10 @@ struct HighwayTrainArgs {
     /// runs from --init-model keep that model's setting.
     #[arg(long)]
     input_deltas: bool,
+    /// Draw training windows of lane-change cases this many times as often as
+    /// those of lane-keeping cases (1: uniform).
+    #[arg(long, default_value_t = 1.0)]
+    lane_change_weight: f32,
     /// Only build the data, print its label counts and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
@@ -559,6 +563,9 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         HIGHWAY_KIND, HighwayTrainOptions, finetune_trainer, job_data, pretrain_trainer, system_spec,
     };
     check_training_numbers(args.gamma, args.lr)?;
+    if !(args.lane_change_weight.is_finite() && args.lane_change_weight > 0.0) {
+        bail!("--lane-change-weight must be a positive number, got {}", args.lane_change_weight);
+    }
     ensure_writable_dir(&args.run_dir)?;
     if let Some(out) = &args.export {
         ensure_writable_dir(out)?;
@@ -588,7 +595,14 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
     };
     println!("data built in {:.1} s: {}", started.elapsed().as_secs_f64(), source.description);
     println!("{}", label_table(&source));
-    let data = job_data(&source);
+    let mut data = job_data(&source);
+    if args.lane_change_weight != 1.0 {
+        use gantrack::systems::highway::scenes::lane_change_weights;
+        data.train.weights = lane_change_weights(&source.cases.train, args.lane_change_weight);
+        let total: f32 = data.train.weights.iter().sum();
+        let lane_change: f32 = data.train.weights.iter().filter(|&&w| w != 1.0).sum();
+        println!("lane-change windows drawn with weight {}: {:.1} % of draws", args.lane_change_weight, 100.0 * lane_change / total);
+    }
     let mut trainer = if args.resume {
         let config = init_model.as_ref().map_or_else(|| options.model_config(), |m| m.card.config.clone());
         Trainer::resume(&args.run_dir, &config, &options.settings(), &system_spec())
@@ -619,7 +633,10 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
             HighwayPhase::Pretrain => format!("trained on simulated scenes{from}"),
             HighwayPhase::Finetune => format!("fine-tuned on the real training windows{from}"),
         };
-        let phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
+        let mut phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
+        if args.lane_change_weight != 1.0 {
+            phase.push_str(&format!(", lane-change windows drawn with weight {}", args.lane_change_weight));
+        }
         let notes = std::iter::once(phase).chain(args.card_notes.iter().cloned()).collect();
         let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, notes, out)?;
         println!(

@@ -20,12 +20,16 @@ pub struct WindowedDataset {
     pub histories: Vec<f32>,
     /// `[N, A]` row-major.
     pub actions: Vec<f32>,
+    /// Relative probability of drawing each example into a training batch
+    /// (empty: uniform), e.g. to show rare manoeuvres more often.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub weights: Vec<f32>,
 }
 
 impl WindowedDataset {
     /// An empty dataset with the given sizes.
     pub fn new(state_dim: usize, action_dim: usize, history_len: usize) -> Self {
-        Self { state_dim, action_dim, history_len, histories: Vec::new(), actions: Vec::new() }
+        Self { state_dim, action_dim, history_len, histories: Vec::new(), actions: Vec::new(), weights: Vec::new() }
     }
 
     /// Number of examples.
@@ -52,8 +56,46 @@ impl WindowedDataset {
         &self.histories[i * n..(i + 1) * n]
     }
 
+    /// Why the sampling weights cannot be used, if they cannot (`None` when
+    /// they are empty or valid: one finite non-negative weight per example,
+    /// not all zero).
+    pub fn weights_problem(&self) -> Option<String> {
+        if self.weights.is_empty() {
+            return None;
+        }
+        if self.weights.len() != self.len() {
+            return Some(format!("{} sampling weights for {} examples", self.weights.len(), self.len()));
+        }
+        if self.weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
+            return Some("sampling weights must be finite and non-negative".into());
+        }
+        if !self.weights.iter().any(|w| *w > 0.0) {
+            return Some("sampling weights are all zero".into());
+        }
+        None
+    }
+
     /// The action of example `i`.
     pub fn action(&self, i: usize) -> &[f32] {
         &self.actions[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sampling_weights_are_checked() {
+        let mut data = WindowedDataset::new(1, 1, 1);
+        data.push(&[1.0], &[2.0]);
+        data.push(&[3.0], &[4.0]);
+        assert_eq!(data.weights_problem(), None);
+        data.weights = vec![1.0, 3.0];
+        assert_eq!(data.weights_problem(), None);
+        for bad in [vec![1.0], vec![0.0, 0.0], vec![1.0, -1.0], vec![1.0, f32::NAN]] {
+            data.weights = bad;
+            assert!(data.weights_problem().is_some(), "{:?}", data.weights);
+        }
     }
 }

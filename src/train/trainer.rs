@@ -256,6 +256,9 @@ fn check_data(config: &ModelConfig, data: &WindowedDataset, what: &str) -> Resul
     if data.histories.iter().chain(&data.actions).any(|v| !v.is_finite()) {
         return bad("contains non-finite values".into());
     }
+    if let Some(problem) = data.weights_problem() {
+        return bad(problem);
+    }
     Ok(())
 }
 
@@ -545,7 +548,13 @@ impl Trainer {
         let c = &self.config;
         let (b, t, s, z, a) = (self.settings.batch_size, c.history_len, c.state_dim, c.noise_dim, c.action_dim);
         let f = c.encoded_state_dim();
-        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..train.len())).collect();
+        let picks: Vec<usize> = if train.weights.is_empty() {
+            (0..b).map(|_| rng.random_range(0..train.len())).collect()
+        } else {
+            let weighted = rand::distr::weighted::WeightedIndex::new(&train.weights)
+                .map_err(|e| candle_core::Error::Msg(format!("training sampling weights: {e}")))?;
+            (0..b).map(|_| rng.sample(&weighted)).collect()
+        };
         let mut gen_inputs = Vec::with_capacity(t * b * (f + z + 1));
         let mut disc_inputs = Vec::with_capacity(t * b * (f + 1));
         let mut noise = vec![0.0f32; z];
@@ -920,6 +929,27 @@ mod tests {
         assert!(best < 0.6 * first, "held-out MAE {first} -> best {best}");
         let p = t.predictor().unwrap();
         assert_eq!(p.action_dim(), 2);
+    }
+
+    /// Batches draw only examples of positive weight when weights are given.
+    #[test]
+    fn batches_follow_the_sampling_weights() {
+        let (mut train, _, system) = data();
+        let trainer = Trainer::new(tiny_config(), settings(5, 0.0), system, &train).unwrap();
+        let only = 7;
+        train.weights = (0..train.len()).map(|i| if i == only { 1.0 } else { 0.0 }).collect();
+        let batch = trainer.batch(&train, 3).unwrap();
+        let mut expected = train.action(only).to_vec();
+        let s = train.state_dim;
+        trainer.normaliser.normalise_action(&mut expected, &train.history(only)[(train.history_len - 1) * s..]);
+        let got = batch.real_actions.to_vec2::<f32>().unwrap();
+        assert!(got.iter().all(|row| row == &expected), "{got:?} vs {expected:?}");
+        // Uniform draws pick other examples too.
+        train.weights.clear();
+        let uniform = trainer.batch(&train, 3).unwrap().real_actions.to_vec2::<f32>().unwrap();
+        assert!(uniform.iter().any(|row| row != &expected));
+        train.weights = vec![0.0; train.len()];
+        assert!(train.weights_problem().is_some());
     }
 
     #[test]

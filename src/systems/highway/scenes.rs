@@ -1018,6 +1018,20 @@ pub fn to_windowed(cases: &[SceneCase], history_len: usize) -> Result<WindowedDa
     Ok(data)
 }
 
+/// Sampling weights for the examples [`to_windowed`] makes of `cases`: every
+/// window of a lane-change case gets `lane_change_weight`, of a lane-keeping
+/// case 1.
+pub fn lane_change_weights(cases: &[SceneCase], lane_change_weight: f32) -> Vec<f32> {
+    let per_case = CASE_STEPS - 1 - CURRENT_STEP;
+    cases
+        .iter()
+        .flat_map(|case| {
+            let w = if case.label == Manoeuvre::LaneKeeping { 1.0 } else { lane_change_weight };
+            std::iter::repeat_n(w, per_case)
+        })
+        .collect()
+}
+
 /// Cases split by recording (window): a recording's cases are all in one side.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneSplit {
@@ -1404,6 +1418,19 @@ mod tests {
         assert_eq!(short.len(), data.len());
         assert!(to_windowed(&cases, 0).is_err());
         assert!(to_windowed(&cases, HISTORY_STEPS + 1).is_err());
+    }
+
+    #[test]
+    fn lane_change_weights_follow_each_windows_case() {
+        let (mut cases, _) = cases_of(&synthetic_cars(), &SceneConfig::default());
+        assert!(cases.len() >= 2);
+        cases[0].label = Manoeuvre::LaneKeeping;
+        cases[1].label = Manoeuvre::LaneChangeRight;
+        let data = to_windowed(&cases, HISTORY_STEPS).unwrap();
+        let weights = lane_change_weights(&cases, 4.0);
+        assert_eq!(weights.len(), data.len());
+        assert!(weights[..FUTURE_STEPS].iter().all(|&w| w == 1.0));
+        assert!(weights[FUTURE_STEPS..2 * FUTURE_STEPS].iter().all(|&w| w == 4.0));
     }
 
     fn fake_case(recording: &str, label: Manoeuvre) -> SceneCase {
