@@ -601,7 +601,11 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         data.train.weights = lane_change_weights(&source.cases.train, args.lane_change_weight);
         let total: f32 = data.train.weights.iter().sum();
         let lane_change: f32 = data.train.weights.iter().filter(|&&w| w != 1.0).sum();
-        println!("lane-change windows drawn with weight {}: {:.1} % of draws", args.lane_change_weight, 100.0 * lane_change / total);
+        println!(
+            "lane-change windows drawn with weight {}: {:.1} % of draws",
+            args.lane_change_weight,
+            100.0 * lane_change / total
+        );
     }
     let mut trainer = if args.resume {
         let config = init_model.as_ref().map_or_else(|| options.model_config(), |m| m.card.config.clone());
