@@ -62,6 +62,9 @@ pub struct BaselineTrainOptions {
     pub learning_rate: f32,
     /// Input noise of P-MLP / P-LSTM (normalised units).
     pub input_noise_std: f32,
+    /// P-MLP / P-LSTM also see each step's state change (`PNetConfig::input_deltas`).
+    #[serde(default)]
+    pub input_deltas: bool,
     /// Validation period (iterations).
     pub eval_every: u64,
     /// Checkpoint period (iterations).
@@ -83,6 +86,7 @@ impl Default for BaselineTrainOptions {
             batch_size: 64,
             learning_rate: 1e-4,
             input_noise_std: PNetConfig::highway(Architecture::Mlp).input_noise_std,
+            input_deltas: false,
             eval_every: 1000,
             checkpoint_every: 5000,
             gmr: GmrConfig::highway(),
@@ -293,7 +297,11 @@ fn train_net(
     metrics: &mut BTreeMap<String, f64>,
     observer: &mut dyn SupervisedObserver,
 ) -> Result<(Baseline, serde_json::Value), BaselineError> {
-    let config = PNetConfig { input_noise_std: options.input_noise_std, ..PNetConfig::highway(arch) };
+    let config = PNetConfig {
+        input_noise_std: options.input_noise_std,
+        input_deltas: options.input_deltas,
+        ..PNetConfig::highway(arch)
+    };
     let pre_settings = supervised_settings(options, options.pretrain_iterations, mix_seed(options.seed, 1));
     let pre_dir = run_dir.join("pretrain");
     let mut pre = open_or_start(&pre_dir, &config, &pre_settings, || {

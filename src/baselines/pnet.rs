@@ -72,6 +72,10 @@ pub struct PNetConfig {
     pub hidden_layers: usize,
     /// Standard deviation of the Gaussian noise added to each normalised input value.
     pub input_noise_std: f32,
+    /// Whether each step's input also carries the state's change since the
+    /// previous window position (as `ModelConfig::input_deltas`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub input_deltas: bool,
 }
 
 impl PNetConfig {
@@ -89,7 +93,13 @@ impl PNetConfig {
             width: 128,
             hidden_layers: 5,
             input_noise_std: 0.01,
+            input_deltas: false,
         }
+    }
+
+    /// Width of one encoded state (doubled with `input_deltas`).
+    pub fn encoded_state_dim(&self) -> usize {
+        if self.input_deltas { 2 * self.state_dim } else { self.state_dim }
     }
 
     /// The baseline kind of this architecture.
@@ -114,7 +124,7 @@ impl PNetConfig {
                 return Err(BaselineError::InvalidConfig(format!("{name} = {value} must be in 1..={max}")));
             }
         }
-        if self.architecture == Architecture::Mlp && self.history_len * self.state_dim > 65_536 {
+        if self.architecture == Architecture::Mlp && self.history_len * self.encoded_state_dim() > 65_536 {
             return Err(BaselineError::InvalidConfig("the flattened window exceeds 65536 inputs".into()));
         }
         if !(self.input_noise_std.is_finite() && self.input_noise_std >= 0.0) {
@@ -143,11 +153,11 @@ impl PNetConfig {
         let (p, w) = (self.prefix(), self.width);
         let mut specs = Vec::new();
         let mut d_in = match self.architecture {
-            Architecture::Mlp => self.history_len * self.state_dim,
+            Architecture::Mlp => self.history_len * self.encoded_state_dim(),
             Architecture::Lstm => {
                 specs.push(ParamSpec {
                     name: format!("{p}.lstm.weight_ih_l0"),
-                    shape: vec![4 * w, self.state_dim],
+                    shape: vec![4 * w, self.encoded_state_dim()],
                     fan_in: w,
                 });
                 specs.push(ParamSpec { name: format!("{p}.lstm.weight_hh_l0"), shape: vec![4 * w, w], fan_in: w });
@@ -183,7 +193,7 @@ impl PNetConfig {
     /// a "generator" without noise inputs whose head is the P-LSTM's FC stack.
     fn lstm_shim(&self) -> ModelConfig {
         ModelConfig {
-            state_dim: self.state_dim,
+            state_dim: self.encoded_state_dim(),
             action_dim: self.action_dim,
             noise_dim: 0,
             history_len: self.history_len,
@@ -222,10 +232,10 @@ pub(crate) fn network_inputs(
 ) {
     let (h, s, sigma) = (config.history_len, config.state_dim, config.input_noise_std);
     out.clear();
-    let push_state = |state: &[f32], out: &mut Vec<f32>, rng: &mut StdRng| {
+    let push_state = |window: &[f32], k: usize, out: &mut Vec<f32>, rng: &mut StdRng| {
         let start = out.len();
-        out.extend_from_slice(state);
-        normaliser.normalise_state(&mut out[start..]);
+        let previous = k.checked_sub(1).map(|p| &window[p * s..(p + 1) * s]);
+        normaliser.encode_state(&window[k * s..(k + 1) * s], previous, out);
         if sigma > 0.0 {
             for v in &mut out[start..] {
                 let z: f32 = rng.sample(StandardNormal);
@@ -237,14 +247,14 @@ pub(crate) fn network_inputs(
         Architecture::Mlp => {
             for window in windows {
                 for k in 0..h {
-                    push_state(&window[k * s..(k + 1) * s], out, rng);
+                    push_state(window, k, out, rng);
                 }
             }
         }
         Architecture::Lstm => {
             for k in 0..h {
                 for window in windows {
-                    push_state(&window[k * s..(k + 1) * s], out, rng);
+                    push_state(window, k, out, rng);
                     if ones_column {
                         out.push(1.0);
                     }
@@ -283,6 +293,11 @@ impl PNet {
     pub fn new(config: PNetConfig, normaliser: Normaliser, values: Vec<Vec<f32>>) -> Result<Self, BaselineError> {
         config.validate()?;
         normaliser.validate(config.state_dim, config.action_dim).map_err(BaselineError::InvalidConfig)?;
+        if config.input_deltas != normaliser.has_deltas() {
+            return Err(BaselineError::InvalidConfig(
+                "the configuration and the normalisation disagree on state-change inputs".into(),
+            ));
+        }
         let specs = config.param_specs();
         if values.len() != specs.len() {
             return Err(BaselineError::InvalidData(format!(
@@ -474,6 +489,7 @@ mod tests {
             width: 8,
             hidden_layers: 3,
             input_noise_std: 0.0,
+            input_deltas: false,
         }
     }
 
@@ -508,23 +524,33 @@ mod tests {
     /// The graph-free path computes the autograd forward's function.
     #[test]
     fn inference_matches_the_autograd_forward() {
-        for arch in [Architecture::Mlp, Architecture::Lstm] {
-            let config = tiny(arch);
+        for (arch, deltas) in [
+            (Architecture::Mlp, false),
+            (Architecture::Lstm, false),
+            (Architecture::Mlp, true),
+            (Architecture::Lstm, true),
+        ] {
+            let config = PNetConfig { input_deltas: deltas, ..tiny(arch) };
+            let norm =
+                if deltas { Normaliser { delta_std: vec![0.3, 0.9, 2.0], ..normaliser() } } else { normaliser() };
             let params = config.init_params(&mut StdRng::seed_from_u64(3)).unwrap();
-            let net = pnet_from_params(&config, &normaliser(), &params).unwrap();
+            let net = pnet_from_params(&config, &norm, &params).unwrap();
+            // The normalisation must agree with the configuration.
+            assert!(pnet_from_params(&PNetConfig { input_deltas: !deltas, ..config.clone() }, &norm, &params).is_err());
             let rows = 5;
             let hist = windows(rows, 4, 3);
             let refs: Vec<&[f32]> = hist.chunks_exact(12).collect();
             let mut inputs = Vec::new();
-            network_inputs(&config, &normaliser(), &refs, &mut StdRng::seed_from_u64(0), true, &mut inputs);
+            network_inputs(&config, &norm, &refs, &mut StdRng::seed_from_u64(0), true, &mut inputs);
+            let e = config.encoded_state_dim();
             let tensor = match arch {
-                Architecture::Mlp => Tensor::from_vec(inputs, (rows, 12), &Device::Cpu).unwrap(),
-                Architecture::Lstm => Tensor::from_vec(inputs, (4, rows, 4), &Device::Cpu).unwrap(),
+                Architecture::Mlp => Tensor::from_vec(inputs, (rows, 4 * e), &Device::Cpu).unwrap(),
+                Architecture::Lstm => Tensor::from_vec(inputs, (4, rows, e + 1), &Device::Cpu).unwrap(),
             };
             let mut reference =
                 forward(&config, &params.detached(), &tensor).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
             for (a, w) in reference.chunks_exact_mut(2).zip(&refs) {
-                normaliser().denormalise_action(a, &w[9..]);
+                norm.denormalise_action(a, &w[9..]);
             }
             let mut out = vec![0.0f32; rows * 2];
             net.sample_actions(&hist, rows, &mut StdRng::seed_from_u64(0), &mut out).unwrap();

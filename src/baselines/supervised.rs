@@ -185,7 +185,10 @@ impl SupervisedTrainer {
         config.validate()?;
         settings.validate()?;
         check_data(&config, train, "training set")?;
-        let normaliser = Normaliser::fit_with_reference(train, action_reference);
+        let mut normaliser = Normaliser::fit_with_reference(train, action_reference);
+        if config.input_deltas {
+            normaliser = normaliser.with_deltas(train);
+        }
         let params = config.init_params(&mut StdRng::seed_from_u64(mix_seed(settings.seed, u64::MAX)))?;
         Self::assemble(config, settings, normaliser, params, None, "scratch".into())
     }
@@ -310,8 +313,10 @@ impl SupervisedTrainer {
         network_inputs(c, &self.normaliser, &windows, rng, true, &mut inputs);
         let b = picks.len();
         let x = match c.architecture {
-            Architecture::Mlp => Tensor::from_vec(inputs, (b, c.history_len * c.state_dim), &Device::Cpu)?,
-            Architecture::Lstm => Tensor::from_vec(inputs, (c.history_len, b, c.state_dim + 1), &Device::Cpu)?,
+            Architecture::Mlp => Tensor::from_vec(inputs, (b, c.history_len * c.encoded_state_dim()), &Device::Cpu)?,
+            Architecture::Lstm => {
+                Tensor::from_vec(inputs, (c.history_len, b, c.encoded_state_dim() + 1), &Device::Cpu)?
+            }
         };
         let mut targets = Vec::with_capacity(b * c.action_dim);
         for &i in picks {
@@ -548,6 +553,7 @@ mod tests {
             width: 16,
             hidden_layers: 2,
             input_noise_std: 0.01,
+            input_deltas: false,
         }
     }
 

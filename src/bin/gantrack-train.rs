@@ -61,6 +61,10 @@ struct HighwayStudyArgs {
     /// e.g. a variant trained with other inputs.
     #[arg(long = "extra-model", value_parser = parse_labelled_dir)]
     extra_models: Vec<(String, PathBuf)>,
+    /// Another trained baseline scored as an extra column, as LABEL=DIR (repeatable),
+    /// e.g. a P-LSTM trained with other inputs.
+    #[arg(long = "extra-baseline", value_parser = parse_labelled_dir)]
+    extra_baselines: Vec<(String, PathBuf)>,
     /// A baseline directory as KIND=DIR (cam, gmr, p-mlp, p-lstm); repeat a kind with one
     /// directory per evaluation seed to score one trained model per seed.
     #[arg(long = "baseline", value_parser = parse_baseline)]
@@ -210,6 +214,9 @@ struct TrainBaselineArgs {
     /// Standard deviation of the P-MLP / P-LSTM input noise (normalised units).
     #[arg(long, default_value_t = 0.01)]
     input_noise: f32,
+    /// P-MLP / P-LSTM also see each step's state change (as highway-train --input-deltas).
+    #[arg(long)]
+    input_deltas: bool,
     /// GMR mixture components.
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=1024))]
     gmr_components: u64,
@@ -728,6 +735,7 @@ fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
         pretrain_iterations: args.pretrain_iterations,
         finetune_iterations: args.finetune_iterations,
         input_noise_std: args.input_noise,
+        input_deltas: args.input_deltas,
         eval_every: args.eval_every,
         checkpoint_every: args.checkpoint_every,
         ..BaselineTrainOptions::default()
@@ -809,6 +817,14 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
             name: "Proposed (sim only)".into(),
             description: describe(&pre.card, dir),
             samplers: vec![Box::new(pre.predictor)],
+        });
+    }
+    for (label, dir) in &args.extra_baselines {
+        let loaded = gantrack::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+        models.push(StudyModel {
+            name: label.clone(),
+            description: format!("{} ({})", dir.display(), loaded.card.notes.join("; ")),
+            samplers: vec![Box::new(loaded.model)],
         });
     }
     for (label, dir) in &args.extra_models {
