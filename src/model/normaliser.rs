@@ -135,11 +135,6 @@ impl Normaliser {
         !self.delta_std.is_empty()
     }
 
-    /// Width of one encoded state.
-    pub fn encoded_dim(&self) -> usize {
-        if self.has_deltas() { 2 * self.state_dim() } else { self.state_dim() }
-    }
-
     /// Appends the network's encoding of `state` to `out`: the normalised
     /// state, then (with deltas) its change since `previous` scaled by
     /// `delta_std`, zero when there is no previous position in the window.
@@ -287,11 +282,11 @@ mod tests {
         let n = Normaliser::fit(&data).with_deltas(&data);
         assert!((n.delta_std[0] - 2.0).abs() < 1e-6, "{:?}", n.delta_std);
         assert_eq!(n.delta_std[1], 1.0);
-        assert_eq!(n.encoded_dim(), 4);
         let mut out = Vec::new();
         n.encode_state(&[4.0, 5.0], Some(&[2.0, 5.0]), &mut out);
         n.encode_state(&[4.0, 5.0], None, &mut out);
         assert_eq!(&out[2..4], &[1.0, 0.0]);
+        assert_eq!(out.len(), 8);
         assert_eq!(&out[6..8], &[0.0, 0.0]);
         assert_eq!(out[0], out[4]);
 

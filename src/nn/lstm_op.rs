@@ -188,11 +188,11 @@ impl<T: Real> Record<T> {
         x: &[T],
         w_rows: &[T],
         d: Dims,
-    ) -> candle_core::Result<Arc<dyn Any + Send + Sync>> {
-        if let Some(r) = cached
-            && r.downcast_ref::<Record<T>>().is_some_and(|r| r.fits(d))
+    ) -> candle_core::Result<Arc<Self>> {
+        if let Some(r) = cached.and_then(|r| r.clone().downcast::<Self>().ok())
+            && r.fits(d)
         {
-            return Ok(r.clone());
+            return Ok(r);
         }
         Ok(Arc::new(Self::compute(x, w_rows, d)?.1))
     }
@@ -220,10 +220,6 @@ fn transpose<T: Real>(a: &[T], rows: usize, cols: usize) -> candle_core::Result<
 /// A forward application's records, shared between the op and its backward.
 type SharedRecord = Arc<Mutex<Option<Arc<dyn Any + Send + Sync>>>>;
 
-fn downcast<T: Real>(r: &Arc<dyn Any + Send + Sync>) -> candle_core::Result<&Record<T>> {
-    r.downcast_ref::<Record<T>>().ok_or_else(|| candle_core::Error::Msg("lstm_sequence: record type mismatch".into()))
-}
-
 /// Gradient of `⟨ḡ, h_T⟩` with respect to the row-layout weight `W'` by
 /// backpropagation through time (`[4H, K]`).
 fn backward<T: Real>(
@@ -236,7 +232,7 @@ fn backward<T: Real>(
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
     let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
-    let Record { p_all, z_all } = downcast::<T>(&record)?;
+    let Record { p_all, z_all } = &*record;
     let mut dw = vec![T::ZERO; k * 4 * h];
     let mut gy = vec![T::ZERO; b * 2 * h];
     let mut gp = vec![T::ZERO; b * 5 * h];
@@ -283,7 +279,7 @@ fn second_order<T: Real>(
     let (b, f, h) = (d.batch, d.input, d.hidden);
     let k = f + h;
     let record = Record::<T>::reuse_or_compute(cached, x, w_rows, d)?;
-    let Record { p_all, z_all } = downcast::<T>(&record)?;
+    let Record { p_all, z_all } = &*record;
     let w = &transpose(w_rows, 4 * h, k)?;
     let w_hat = &transpose(w_hat_rows, 4 * h, k)?;
     let w_rec = &w[f * 4 * h..];
