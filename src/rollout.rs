@@ -289,7 +289,8 @@ impl Predictor {
         for k in 0..h {
             self.input_rows(self.window_position(histories, 0..rows, k), rng, &mut inputs);
             self.weights.project_inputs(&inputs, rows, &mut ring[k * step_len..(k + 1) * step_len])?;
-            if deltas {
+            // Position 0 has a zero change, so its slot of `delta_ring` stays zero.
+            if deltas && k > 0 {
                 self.weights.project_deltas(&inputs, rows, s, &mut delta_ring[k * step_len..(k + 1) * step_len])?;
             }
         }
