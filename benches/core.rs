@@ -56,6 +56,8 @@ fn cases_for(size: &Size) -> Vec<Case> {
         eval_every: u64::MAX,
         checkpoint_every: u64::MAX,
         eval_draws: 1,
+        final_learning_rate: None,
+        select_by: None,
     };
     let spec = SystemSpec { kind: "bench".into(), settings: serde_json::Value::Null };
     let mut cases: Vec<Case> = Vec::new();

@@ -45,6 +45,15 @@ pub struct ModelConfig {
     /// of large normalised values. Off for the paper's configuration.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub input_deltas: bool,
+    /// Whether states are encoded by their logarithm and actions (increments
+    /// of the state component with the same index) by their log-ratio
+    /// `ln((s + a) / s)` before the affine normalisation (see
+    /// `Normaliser::log_scale`). Not a size: it changes no weight shape, but a
+    /// model is only usable with the encoding it was trained with. Not in the
+    /// paper: for positive states such as populations it makes the network's
+    /// error relative. Off for the paper's configuration.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub log_encoding: bool,
 }
 
 /// A configuration value that cannot build a model.
@@ -65,6 +74,7 @@ impl ModelConfig {
             fc_layers: 4,
             noise: NoiseKind::Normal,
             input_deltas: false,
+            log_encoding: false,
         }
     }
 

@@ -466,6 +466,7 @@ mod tests {
             action_std: vec![0.3, 0.2],
             action_reference: Vec::new(),
             delta_std: if deltas { vec![0.2, 0.7] } else { Vec::new() },
+            log_scale: false,
         };
         Predictor::new(config, weights, normaliser).unwrap()
     }

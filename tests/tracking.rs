@@ -34,6 +34,7 @@ fn tiny_predictor() -> Predictor {
         action_std: vec![0.02, 0.02],
         action_reference: Vec::new(),
         delta_std: Vec::new(),
+        log_scale: false,
     };
     Predictor::new(config, weights, normaliser).unwrap()
 }

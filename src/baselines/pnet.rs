@@ -202,6 +202,7 @@ impl PNetConfig {
             fc_layers: self.fc_layers(),
             noise: NoiseKind::Normal,
             input_deltas: false,
+            log_encoding: false,
         }
     }
 }
@@ -501,6 +502,7 @@ mod tests {
             action_std: vec![1.5, 0.7],
             action_reference: Vec::new(),
             delta_std: Vec::new(),
+            log_scale: false,
         }
     }
 

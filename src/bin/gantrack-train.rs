@@ -298,6 +298,19 @@ struct TrainArgs {
     /// paper; see ModelConfig::input_deltas).
     #[arg(long)]
     input_deltas: bool,
+    /// Decay the learning rate to this value by the last iteration (cosine;
+    /// not in the paper, which keeps it constant).
+    #[arg(long)]
+    final_lr: Option<f32>,
+    /// Pick the exported "best" snapshot by Algorithm 1 on validation systems
+    /// (largest W1 / true std over 50 steps) instead of one-step MAE.
+    #[arg(long)]
+    select_by_rollout: bool,
+    /// Encode states by their logarithm and actions by their log-ratio
+    /// (positive states with increment actions, such as Lotka-Volterra; not
+    /// in the paper; see ModelConfig::log_encoding).
+    #[arg(long)]
+    log_encoding: bool,
     /// After training, export the model directory here.
     #[arg(long)]
     export: Option<PathBuf>,
@@ -433,11 +446,12 @@ impl TrainObserver for Progress {
         self.last_mae = Some(r.heldout_mae);
         if self.bar.is_hidden() {
             println!(
-                "it {:>7}  val MAE {:.4}  mean-of-draws {:.4}  spread {:.4}  L_D {}  L_G {}  {:.0}s",
+                "it {:>7}  val MAE {:.4}  mean-of-draws {:.4}  spread {:.4}{}  L_D {}  L_G {}  {:.0}s",
                 r.iteration,
                 r.heldout_mae,
                 r.heldout_mae_of_mean,
                 r.sample_std,
+                r.selection_score.map_or(String::new(), |v| format!("  selection {v:.3}")),
                 r.loss_d.map_or("-".into(), |v| format!("{v:.3}")),
                 r.loss_g.map_or("-".into(), |v| format!("{v:.3}")),
                 r.elapsed_s
@@ -494,7 +508,11 @@ fn train(args: TrainArgs) -> Result<()> {
         ensure_writable_dir(out)?;
     }
     let (data, system) = job_data(&args.data)?;
-    let config = ModelConfig { input_deltas: args.input_deltas, ..model_config(args.noise_dim, &args.noise) };
+    let config = ModelConfig {
+        input_deltas: args.input_deltas,
+        log_encoding: args.log_encoding,
+        ..model_config(args.noise_dim, &args.noise)
+    };
     let settings = TrainSettings {
         iterations: args.iterations,
         batch_size: args.batch_size as usize,
@@ -504,6 +522,8 @@ fn train(args: TrainArgs) -> Result<()> {
         eval_every: args.eval_every,
         checkpoint_every: args.checkpoint_every,
         eval_draws: 8,
+        final_learning_rate: args.final_lr,
+        select_by: args.select_by_rollout.then(|| gantrack::eval::lotka_volterra::ROLLOUT_SELECTION.to_string()),
     };
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)
@@ -525,6 +545,10 @@ fn train(args: TrainArgs) -> Result<()> {
     } else {
         Trainer::new(config, settings, system, &data.train)?
     };
+    if trainer.settings().select_by.is_some() {
+        let lv = LvSettings { process_noise: args.data.process_noise, ..LvSettings::default() };
+        trainer.set_selection(Box::new(gantrack::eval::lotka_volterra::RolloutSelection::new(lv)))?;
+    }
     tracing::info!(iteration = trainer.iteration(), run_dir = %args.run_dir.display(), "training");
     let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
     let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);

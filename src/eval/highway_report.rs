@@ -624,6 +624,7 @@ mod tests {
             fc_layers: 2,
             noise: crate::config::NoiseKind::Normal,
             input_deltas: false,
+            log_encoding: false,
         };
         let mut rng = StdRng::seed_from_u64(5);
         let params = ParamSet::init(&config, Network::Generator, candle_core::DType::F32, &mut rng).unwrap();

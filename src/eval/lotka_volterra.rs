@@ -208,6 +208,48 @@ pub fn distribution_eval(
     Ok(DistributionEval { settings: *settings, steps, mean_abs_error, predicted, truth })
 }
 
+/// Name of [`RolloutSelection`] in `TrainSettings::select_by`.
+pub const ROLLOUT_SELECTION: &str = "lotka-volterra-rollout-w1";
+
+/// Seed of the validation systems [`RolloutSelection`] draws; the report uses
+/// `DistributionEvalSettings::default().seed`, so the two never share systems.
+pub const SELECTION_SEED: u64 = 1001;
+
+/// Model selection by Algorithm 1 on validation systems: the largest
+/// `W1 / true std` over 50 steps and both components, the distribution
+/// target, on 100 systems x 20 rollouts (about 0.5 s per evaluation).
+pub struct RolloutSelection {
+    system: crate::systems::lotka_volterra::LotkaVolterra,
+    settings: DistributionEvalSettings,
+}
+
+impl RolloutSelection {
+    /// The score for models of the Lotka-Volterra system with these constants.
+    pub fn new(lv: LvSettings) -> Self {
+        Self {
+            system: crate::systems::lotka_volterra::LotkaVolterra { settings: lv },
+            settings: DistributionEvalSettings {
+                systems: 100,
+                rollouts: 20,
+                seed: SELECTION_SEED,
+                ..Default::default()
+            },
+        }
+    }
+}
+
+impl crate::train::trainer::SelectionScore for RolloutSelection {
+    fn name(&self) -> &str {
+        ROLLOUT_SELECTION
+    }
+
+    fn score(&self, predictor: &Predictor) -> Result<f64, String> {
+        let eval = distribution_eval(predictor, &self.system, &self.system.settings, &self.settings)
+            .map_err(|e| e.to_string())?;
+        Ok(eval.worst_relative_w1())
+    }
+}
+
 /// One run of the gamma study: its label and evaluation log.
 #[derive(Debug, Clone)]
 pub struct GammaRun {
@@ -511,6 +553,7 @@ mod tests {
             heldout_mae_of_mean: mae,
             sample_std: 0.0,
             elapsed_s: iteration as f64 * 0.01,
+            selection_score: None,
         };
         let h: Vec<EvalRecord> = (0..=10).map(|i| rec(i * 100, 1.0 / (i as f64 + 1.0))).collect();
         let s = summarize_run(&h).unwrap();

@@ -77,8 +77,7 @@ impl ServedModel {
 /// Rolls the generator two steps from the normalisation mean and checks the output is finite.
 fn smoke_test(model: &LoadedModel) -> Result<(), String> {
     let p = &model.predictor;
-    let history: Vec<f32> =
-        (0..p.history_len()).flat_map(|_| p.normaliser().state_mean.iter().copied()).collect::<Vec<f32>>();
+    let history: Vec<f32> = (0..p.history_len()).flat_map(|_| p.normaliser().typical_state()).collect::<Vec<f32>>();
     let out =
         p.rollout(model.system.as_ref(), &history, 1, 2, &mut StdRng::seed_from_u64(0)).map_err(|e| e.to_string())?;
     match out.iter().position(|v| !v.is_finite()) {

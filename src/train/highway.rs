@@ -94,6 +94,8 @@ impl HighwayTrainOptions {
             eval_every: self.eval_every,
             checkpoint_every: self.checkpoint_every,
             eval_draws: self.eval_draws,
+            final_learning_rate: None,
+            select_by: None,
         }
     }
 }

@@ -95,16 +95,18 @@ pub fn export(
     notes: Vec<String>,
     out_dir: &Path,
 ) -> Result<ModelCard, ExportError> {
-    let (generator, discriminator, iteration, val_mae) = match (snapshot, trainer.best()) {
+    let selects = trainer.settings().select_by.is_some();
+    let (generator, discriminator, iteration, val_mae, val_score) = match (snapshot, trainer.best()) {
         (Snapshot::Best, Some(best)) => {
             let (g, d) = trainer.param_sets_from(&best.generator, &best.discriminator)?;
-            (g, d, best.iteration, Some(best.heldout_mae))
+            (g, d, best.iteration, Some(best.heldout_mae), Some(best.score).filter(|_| selects))
         }
         _ => (
             trainer.generator().clone(),
             trainer.discriminator().clone(),
             trainer.iteration(),
             trainer.history().last().map(|r| r.heldout_mae),
+            trainer.history().last().and_then(|r| r.selection_score),
         ),
     };
     let weights = GeneratorWeights::from_tensors(trainer.config(), &generator.detached())
@@ -119,6 +121,9 @@ pub fn export(
     metrics.insert("test_sample_std".to_string(), test_std);
     if let Some(v) = val_mae {
         metrics.insert("validation_mae".to_string(), v);
+    }
+    if let Some(v) = val_score {
+        metrics.insert("validation_selection_score".to_string(), v);
     }
     metrics.insert("snapshot_iteration".to_string(), iteration as f64);
     let training = serde_json::json!({

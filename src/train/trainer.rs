@@ -53,6 +53,17 @@ pub struct TrainSettings {
     pub checkpoint_every: u64,
     /// Noise draws per held-out example for the mean-of-draws MAE and the spread.
     pub eval_draws: usize,
+    /// Learning rate of the last iteration, reached from
+    /// `optimizer.learning_rate` by a cosine decay over `iterations` (none: a
+    /// constant rate, as in the paper). Not in the paper: a constant rate of
+    /// 0.01 keeps the weights wandering between evaluations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_learning_rate: Option<f32>,
+    /// Name of the score that picks the best snapshot (none: the held-out
+    /// one-step MAE). The score itself is handed to the trainer with
+    /// [`Trainer::set_selection`]; a run that names one cannot run without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_by: Option<String>,
 }
 
 impl TrainSettings {
@@ -74,8 +85,38 @@ impl TrainSettings {
         if self.eval_draws == 0 || self.eval_draws > 1024 {
             return bad("eval draws must be between 1 and 1024");
         }
+        if let Some(lr) = self.final_learning_rate
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            return bad("the final learning rate must be positive and finite");
+        }
         Ok(())
     }
+
+    /// Learning rate of the step that starts after `iteration` completed ones.
+    pub fn learning_rate_at(&self, iteration: u64) -> f32 {
+        let start = self.optimizer.learning_rate;
+        match self.final_learning_rate {
+            None => start,
+            Some(end) => {
+                let progress = (iteration as f64 / self.iterations.max(1) as f64).min(1.0);
+                let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+                (end as f64 + (start as f64 - end as f64) * cosine) as f32
+            }
+        }
+    }
+}
+
+/// A model-selection score of a generator, lower is better, computed at every
+/// evaluation to pick the best snapshot in place of the held-out one-step MAE
+/// (for example the rollout error of a system: one-step accuracy need not
+/// predict how a model drifts over many steps).
+pub trait SelectionScore: Send {
+    /// Name recorded in the settings (`TrainSettings::select_by`).
+    fn name(&self) -> &str;
+    /// The score of `predictor`. Must be deterministic (seeded) so that
+    /// evaluations compare and resumed runs pick the same snapshot.
+    fn score(&self, predictor: &Predictor) -> Result<f64, String>;
 }
 
 /// One held-out evaluation.
@@ -97,6 +138,9 @@ pub struct EvalRecord {
     pub sample_std: f64,
     /// Wall-clock seconds of training so far (across resumes).
     pub elapsed_s: f64,
+    /// The selection score (`TrainSettings::select_by`), if the run has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection_score: Option<f64>,
 }
 
 /// What one iteration measured.
@@ -189,6 +233,9 @@ struct CheckpointMeta {
     /// Iteration and held-out MAE of the best snapshot (its tensors are `best.*`).
     #[serde(default)]
     best: Option<(u64, f64)>,
+    /// Selection score of the best snapshot, when the run selects by one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    best_score: Option<f64>,
 }
 
 /// The weights with the lowest held-out MAE seen so far (model selection on the
@@ -199,6 +246,8 @@ pub struct BestSnapshot {
     pub iteration: u64,
     /// Its held-out MAE.
     pub heldout_mae: f64,
+    /// What it was chosen by: the selection score, or the held-out MAE.
+    pub score: f64,
     /// Generator values, parameter order.
     pub generator: Vec<Vec<f32>>,
     /// Discriminator values.
@@ -226,6 +275,7 @@ pub struct Trainer {
     last_stats: Option<StepStats>,
     last_checkpoint: u64,
     best: Option<BestSnapshot>,
+    selection: Option<Box<dyn SelectionScore>>,
 }
 
 /// Mixes a seed and a counter into an independent RNG seed (SplitMix64).
@@ -314,7 +364,11 @@ impl Trainer {
         }
         // Actions that continue a state component are learnt as changes of it.
         let reference = crate::systems::build_system(&system).map(|s| s.action_reference()).unwrap_or_default();
-        let mut normaliser = Normaliser::fit_with_reference(train, reference);
+        let mut normaliser = if config.log_encoding {
+            Normaliser::fit_log(train).map_err(TrainError::InvalidSettings)?
+        } else {
+            Normaliser::fit_with_reference(train, reference)
+        };
         if config.input_deltas {
             normaliser = normaliser.with_deltas(train);
         }
@@ -399,6 +453,7 @@ impl Trainer {
             last_stats: None,
             last_checkpoint: 0,
             best: None,
+            selection: None,
         })
     }
 
@@ -494,6 +549,7 @@ impl Trainer {
             trainer.best = Some(BestSnapshot {
                 iteration,
                 heldout_mae,
+                score: meta.best_score.unwrap_or(heldout_mae),
                 generator: load(Network::Generator)?,
                 discriminator: load(Network::Discriminator)?,
             });
@@ -610,6 +666,9 @@ impl Trainer {
         if dir_gen.iter().chain(&dir_disc).flatten().any(|v| !v.is_finite()) {
             return Err(non_finite("update direction"));
         }
+        let lr = self.settings.learning_rate_at(self.iteration);
+        self.opt_gen.config.learning_rate = lr;
+        self.opt_disc.config.learning_rate = lr;
         self.opt_gen.step(&mut self.gen_values, &dir_gen);
         self.opt_disc.step(&mut self.disc_values, &dir_disc);
         for (var, (values, spec)) in self.generator.vars.iter().zip(self.gen_values.iter().zip(&self.generator.specs)) {
@@ -639,6 +698,17 @@ impl Trainer {
 
     fn record(&mut self, held_out: &WindowedDataset, started: &Instant) -> Result<EvalRecord, TrainError> {
         let (heldout_mae, heldout_mae_of_mean, sample_std) = self.evaluate(held_out)?;
+        let selection_score = match &self.selection {
+            Some(selection) => {
+                let score = selection
+                    .score(&self.predictor()?)
+                    .map_err(|e| TrainError::InvalidData(format!("selection score {}: {e}", selection.name())))?;
+                // A diverged rollout never makes the best snapshot (and the
+                // largest finite value survives JSON, unlike infinity).
+                Some(if score.is_finite() { score } else { f64::MAX })
+            }
+            None => None,
+        };
         let s = self.last_stats;
         let r = EvalRecord {
             iteration: self.iteration,
@@ -649,12 +719,15 @@ impl Trainer {
             heldout_mae_of_mean,
             sample_std,
             elapsed_s: self.elapsed_before + started.elapsed().as_secs_f64(),
+            selection_score,
         };
         self.history.push(r.clone());
-        if self.best.as_ref().is_none_or(|b| heldout_mae < b.heldout_mae) {
+        let score = selection_score.unwrap_or(heldout_mae);
+        if self.best.as_ref().is_none_or(|b| score < b.score) {
             self.best = Some(BestSnapshot {
                 iteration: self.iteration,
                 heldout_mae,
+                score,
                 generator: self.gen_values.clone(),
                 discriminator: self.disc_values.clone(),
             });
@@ -697,6 +770,7 @@ impl Trainer {
             history: self.history.clone(),
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
             best: self.best.as_ref().map(|b| (b.iteration, b.heldout_mae)),
+            best_score: self.best.as_ref().filter(|_| self.selection.is_some()).map(|b| b.score),
         };
         let text = serde_json::to_string(&meta).map_err(|e| TrainError::InvalidData(e.to_string()))?;
         let path = run_dir.join(CHECKPOINT_FILE);
@@ -727,6 +801,13 @@ impl Trainer {
     ) -> Result<(), TrainError> {
         check_data(&self.config, train, "training set")?;
         check_data(&self.config, held_out, "held-out set")?;
+        if let Some(name) = &self.settings.select_by
+            && self.selection.as_ref().is_none_or(|s| s.name() != name)
+        {
+            return Err(TrainError::InvalidSettings(format!(
+                "the run selects by '{name}' but was not given that score"
+            )));
+        }
         std::fs::create_dir_all(run_dir)
             .map_err(|source| TrainError::Io { path: run_dir.display().to_string(), source })?;
         let started = Instant::now();
@@ -757,9 +838,23 @@ impl Trainer {
         self.history.last().map_or(self.elapsed_before, |r| r.elapsed_s)
     }
 
-    /// The best snapshot by held-out MAE, if any evaluation ran.
+    /// The best snapshot by held-out MAE (or the selection score), if any evaluation ran.
     pub fn best(&self) -> Option<&BestSnapshot> {
         self.best.as_ref()
+    }
+
+    /// Hands the trainer the score named by `TrainSettings::select_by`.
+    pub fn set_selection(&mut self, selection: Box<dyn SelectionScore>) -> Result<(), TrainError> {
+        match &self.settings.select_by {
+            Some(name) if name == selection.name() => {
+                self.selection = Some(selection);
+                Ok(())
+            }
+            other => Err(TrainError::InvalidSettings(format!(
+                "the selection score '{}' does not match the run's setting {other:?}",
+                selection.name()
+            ))),
+        }
     }
 
     /// Parameter sets holding the given values (e.g. of [`Self::best`]).
@@ -811,6 +906,8 @@ mod tests {
             eval_every: 5,
             checkpoint_every: 5,
             eval_draws: 2,
+            final_learning_rate: None,
+            select_by: None,
         }
     }
 
@@ -894,6 +991,72 @@ mod tests {
         assert!(
             Trainer::from_pretrained(other, settings(3, 0.0), system, odd, t.generator(), t.discriminator()).is_err()
         );
+    }
+
+    /// A selection score that hands out preset values, one per evaluation.
+    struct Preset(std::sync::Mutex<Vec<f64>>);
+
+    impl SelectionScore for Preset {
+        fn name(&self) -> &str {
+            "preset"
+        }
+        fn score(&self, _: &Predictor) -> Result<f64, String> {
+            self.0.lock().map_err(|e| e.to_string())?.pop().ok_or_else(|| "out of scores".to_string())
+        }
+    }
+
+    fn preset(scores: &[f64]) -> Box<dyn SelectionScore> {
+        // Stored reversed: `pop` hands them out in order.
+        Box::new(Preset(std::sync::Mutex::new(scores.iter().rev().copied().collect())))
+    }
+
+    /// Evaluations at 0, 5, 10, 15, 20: the best snapshot is the one with the
+    /// lowest score, not the lowest MAE, NaN never wins, and a resumed run
+    /// keeps the score of the snapshot it restored.
+    #[test]
+    fn a_selection_score_picks_the_best_snapshot() {
+        let (train, held, system) = data();
+        let selecting = |n| TrainSettings { select_by: Some("preset".into()), ..settings(n, 0.0) };
+        let dir = temp_run("select");
+        let mut t = Trainer::new(tiny_config(), selecting(10), system.clone(), &train).unwrap();
+        // Without its score the run refuses to start; a score of another name is refused.
+        assert!(matches!(t.run(&train, &held, &dir, &mut Silent), Err(TrainError::InvalidSettings(_))));
+        struct Other;
+        impl SelectionScore for Other {
+            fn name(&self) -> &str {
+                "other"
+            }
+            fn score(&self, _: &Predictor) -> Result<f64, String> {
+                Ok(0.0)
+            }
+        }
+        assert!(t.set_selection(Box::new(Other)).is_err());
+        t.set_selection(preset(&[9.0, 1.0, f64::NAN])).unwrap();
+        t.run(&train, &held, &dir, &mut Silent).unwrap();
+        let best = t.best().unwrap();
+        assert_eq!((best.iteration, best.score), (5, 1.0));
+        assert_eq!(t.history()[2].selection_score, Some(f64::MAX));
+        let mut resumed = Trainer::resume(&dir, &tiny_config(), &selecting(20), &system).unwrap();
+        assert_eq!(resumed.best().map(|b| (b.iteration, b.score)), Some((5, 1.0)));
+        resumed.set_selection(preset(&[0.5, 2.0])).unwrap();
+        resumed.run(&train, &held, &dir, &mut Silent).unwrap();
+        assert_eq!(resumed.best().map(|b| b.iteration), Some(15));
+        // A run without a score keeps selecting by MAE.
+        assert!(
+            Trainer::new(tiny_config(), settings(5, 0.0), system, &train).unwrap().set_selection(preset(&[])).is_err()
+        );
+    }
+
+    #[test]
+    fn the_learning_rate_decays_by_a_cosine_to_its_final_value() {
+        let s = TrainSettings { final_learning_rate: Some(1e-4), ..settings(100, 0.0) };
+        assert_eq!(s.learning_rate_at(0), 0.005);
+        assert!((s.learning_rate_at(50) - 0.5 * (0.005 + 1e-4)).abs() < 1e-9);
+        assert!((s.learning_rate_at(100) - 1e-4).abs() < 1e-9);
+        assert!(s.learning_rate_at(25) > s.learning_rate_at(26));
+        assert_eq!(settings(100, 0.0).learning_rate_at(70), 0.005);
+        assert!(TrainSettings { final_learning_rate: Some(0.0), ..s.clone() }.validate().is_err());
+        assert!(TrainSettings { final_learning_rate: Some(f32::NAN), ..s }.validate().is_err());
     }
 
     #[test]
