@@ -116,6 +116,9 @@ struct LvReportArgs {
     /// The shipped deterministic model.
     #[arg(long, default_value = "models/lotka-volterra")]
     model: PathBuf,
+    /// A model trained with the paper's settings only, reported beside the shipped one (optional).
+    #[arg(long)]
+    paper_model: Option<PathBuf>,
     /// A model trained on the stochastic variant (optional).
     #[arg(long)]
     stochastic_model: Option<PathBuf>,
@@ -687,6 +690,7 @@ fn lv_report(args: LvReportArgs) -> Result<()> {
     use gantrack::eval::lotka_volterra::{DistributionEvalSettings, ReportInputs, write_report};
     let inputs = ReportInputs {
         model_dir: args.model,
+        paper_model_dir: args.paper_model,
         stochastic_model_dir: args.stochastic_model,
         gamma_runs: args.gamma_runs.into_iter().map(|(g, d)| (format!("{}", d.display()), g, d)).collect(),
         eval: DistributionEvalSettings {

@@ -314,6 +314,9 @@ pub fn summarize_run(history: &[EvalRecord]) -> Option<GammaSummary> {
 pub struct ReportInputs {
     /// The shipped deterministic model.
     pub model_dir: PathBuf,
+    /// Optionally a model trained with the paper's settings only (no encoding,
+    /// schedule or selection beyond the paper), reported beside the shipped one.
+    pub paper_model_dir: Option<PathBuf>,
     /// Optionally a model trained on the stochastic variant.
     pub stochastic_model_dir: Option<PathBuf>,
     /// The gamma-study runs (label, gamma, run directory).
@@ -380,6 +383,11 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
     let model = crate::model::load_model(&inputs.model_dir, Some("lotka-volterra"))
         .map_err(|e| StudyError::Invalid(e.to_string()))?;
     model_section(&model, inputs, &fig_dir, &mut md, "Shipped model", "shipped")?;
+    if let Some(dir) = &inputs.paper_model_dir {
+        let model =
+            crate::model::load_model(dir, Some("lotka-volterra")).map_err(|e| StudyError::Invalid(e.to_string()))?;
+        model_section(&model, inputs, &fig_dir, &mut md, "Paper-settings model", "paper-settings")?;
+    }
 
     // Gamma study.
     let _ = writeln!(md, "## Gamma study (Fig. 2c)\n");
