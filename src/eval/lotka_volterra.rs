@@ -386,7 +386,8 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
     if let Some(dir) = &inputs.paper_model_dir {
         let model =
             crate::model::load_model(dir, Some("lotka-volterra")).map_err(|e| StudyError::Invalid(e.to_string()))?;
-        model_section(&model, inputs, &fig_dir, &mut md, "Paper-settings model", "paper-settings")?;
+        let title = "Shipped model with the paper's settings only";
+        model_section(&model, inputs, &fig_dir, &mut md, title, "paper-settings")?;
     }
 
     // Gamma study.
