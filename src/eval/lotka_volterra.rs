@@ -537,6 +537,25 @@ mod tests {
         Predictor::new(config, weights, n).unwrap()
     }
 
+    /// The selection score is Algorithm 1's worst W1/std on its own systems:
+    /// repeatable, and not the report's systems.
+    #[test]
+    fn rollout_selection_scores_on_its_own_systems_repeatably() {
+        use crate::train::trainer::SelectionScore;
+        let lv = LvSettings::default();
+        let selection = RolloutSelection::new(lv.clone());
+        let predictor = untrained_predictor();
+        let score = selection.score(&predictor).unwrap();
+        assert!(score.is_finite() && score > 0.0, "{score}");
+        assert_eq!(selection.score(&predictor).unwrap(), score);
+        let sys = LotkaVolterra { settings: lv.clone() };
+        let own = DistributionEvalSettings { systems: 100, rollouts: 20, seed: SELECTION_SEED, ..Default::default() };
+        assert_eq!(distribution_eval(&predictor, &sys, &lv, &own).unwrap().worst_relative_w1(), score);
+        assert_ne!(SELECTION_SEED, DistributionEvalSettings::default().seed);
+        let report_systems = DistributionEvalSettings { seed: DistributionEvalSettings::default().seed, ..own };
+        assert_ne!(distribution_eval(&predictor, &sys, &lv, &report_systems).unwrap().worst_relative_w1(), score);
+    }
+
     #[test]
     fn algorithm1_compares_distributions_and_detects_a_bad_model() {
         let lv = LvSettings::default();

@@ -1047,6 +1047,31 @@ mod tests {
         );
     }
 
+    /// A run with the logarithmic encoding fits its normalisation in log space,
+    /// learns, and its rollouts keep the populations positive.
+    #[test]
+    fn log_encoding_trains_and_keeps_rollouts_positive() {
+        let (train, held, system) = data();
+        let config = ModelConfig { log_encoding: true, lstm_hidden: 32, fc_width: 32, ..tiny_config() };
+        let s = TrainSettings {
+            eval_every: 50,
+            optimizer: RmsPropConfig::new(RmsPropKind::Torch, 2e-3),
+            ..settings(600, 0.0)
+        };
+        let mut t = Trainer::new(config, s, system, &train).unwrap();
+        assert!(t.normaliser().log_scale);
+        t.run(&train, &held, &temp_run("log"), &mut Silent).unwrap();
+        let first = t.history()[0].heldout_mae;
+        let best = t.history().iter().map(|r| r.heldout_mae).fold(f64::INFINITY, f64::min);
+        assert!(best < 0.6 * first, "held-out MAE {first} -> best {best}");
+        let lv = crate::systems::lotka_volterra::LotkaVolterra::default();
+        let out = t.predictor().unwrap().rollout(&lv, &held.histories[..8 * 20], 8, 30, &mut StdRng::seed_from_u64(3));
+        let out = out.unwrap();
+        assert!(out.iter().all(|v| v.is_finite() && *v > 0.0));
+        // The paper configuration cannot resume or fine-tune this run's encoding.
+        assert!(t.normaliser().validate_for(&ModelConfig { log_encoding: false, ..t.config().clone() }).is_err());
+    }
+
     #[test]
     fn the_learning_rate_decays_by_a_cosine_to_its_final_value() {
         let s = TrainSettings { final_learning_rate: Some(1e-4), ..settings(100, 0.0) };
