@@ -27,6 +27,7 @@ pub struct Agent {
 pub struct AgentLayout {
     agents: Vec<Agent>,
     state_components: Vec<String>,
+    positive_states: bool,
 }
 
 impl AgentLayout {
@@ -53,7 +54,19 @@ impl AgentLayout {
                 state_components[i] = format!("{}.{name}", agent.id);
             }
         }
-        Self { agents, state_components }
+        Self { agents, state_components, positive_states: false }
+    }
+
+    /// The same layout for a model that takes positive states only (its
+    /// normalisation is logarithmic): histories with a value at or below zero
+    /// are refused instead of being encoded at the log floor.
+    pub fn with_positive_states(self, positive_states: bool) -> Self {
+        Self { positive_states, ..self }
+    }
+
+    /// Whether histories must be positive (see [`Self::with_positive_states`]).
+    pub fn positive_states(&self) -> bool {
+        self.positive_states
     }
 
     /// The agents.

@@ -49,7 +49,8 @@ impl ServedModel {
     /// Loads and validates one model directory under the given id.
     pub fn load(id: &str, dir: &Path) -> Result<Self, String> {
         let model = load_model(dir, None).map_err(|e| e.to_string())?;
-        let layout = AgentLayout::for_system(&model.card.system.kind, model.card.config.state_dim);
+        let layout = AgentLayout::for_system(&model.card.system.kind, model.card.config.state_dim)
+            .with_positive_states(model.card.normaliser.log_scale);
         let time_step = model.system.sample_period();
         if !(time_step.is_finite() && time_step > 0.0) {
             return Err(format!("{}: system time step {time_step} is not positive", dir.display()));

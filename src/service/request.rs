@@ -523,6 +523,18 @@ impl OneOffRequest {
                 if let Some(i) = state.iter().position(|v| !v.is_finite()) {
                     return Err(ServiceError::invalid(format!("history[{k}]"), format!("component {i} overflows f32")));
                 }
+                if layout.positive_states()
+                    && let Some(i) = state.iter().position(|v| *v <= 0.0)
+                {
+                    return Err(ServiceError::invalid(
+                        format!("history[{k}]"),
+                        format!(
+                            "{} is {}; this model takes positive states only (logarithmic encoding)",
+                            layout.state_components()[i],
+                            state[i]
+                        ),
+                    ));
+                }
                 window.extend_from_slice(&state);
             }
         }
@@ -674,9 +686,18 @@ mod tests {
         let mut nan = req.clone();
         nan.history[4][1].values[0] = f64::NAN;
         assert_eq!(nan.history_window(&lv(), 3, &l).unwrap_err().field, "history[4].agents[1].values[0]");
-        let mut big = req;
+        let mut big = req.clone();
         big.history[4][0].values[0] = 1e300;
         assert_eq!(big.history_window(&lv(), 3, &l).unwrap_err().field, "history[4]");
+        // A model with the logarithmic encoding refuses non-positive histories.
+        let positive = lv().with_positive_states(true);
+        assert_eq!(req.history_window(&positive, 3, &l).unwrap(), req.history_window(&lv(), 3, &l).unwrap());
+        let mut zero = req.clone();
+        zero.history[4][0].values[0] = 0.0;
+        assert!(zero.history_window(&lv(), 3, &l).is_ok());
+        let e = zero.history_window(&positive, 3, &l).unwrap_err();
+        assert_eq!(e.field, "history[4]");
+        assert!(e.message.contains("prey.x is 0"), "{}", e.message);
     }
 
     #[test]
