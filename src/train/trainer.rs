@@ -56,7 +56,8 @@ pub struct TrainSettings {
     /// Learning rate of the last iteration, reached from
     /// `optimizer.learning_rate` by a cosine decay over `iterations` (none: a
     /// constant rate, as in the paper). Not in the paper: a constant rate of
-    /// 0.01 keeps the weights wandering between evaluations.
+    /// 0.01 keeps the weights wandering between evaluations. A resume that
+    /// changes `iterations` stretches the rest of the schedule.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_learning_rate: Option<f32>,
     /// Name of the score that picks the best snapshot (none: the held-out
@@ -1081,7 +1082,15 @@ mod tests {
         assert!(s.learning_rate_at(25) > s.learning_rate_at(26));
         assert_eq!(settings(100, 0.0).learning_rate_at(70), 0.005);
         assert!(TrainSettings { final_learning_rate: Some(0.0), ..s.clone() }.validate().is_err());
-        assert!(TrainSettings { final_learning_rate: Some(f32::NAN), ..s }.validate().is_err());
+        assert!(TrainSettings { final_learning_rate: Some(f32::NAN), ..s.clone() }.validate().is_err());
+        // The steps use it: both players' optimisers follow the schedule.
+        let (train, _, system) = data();
+        let mut t = Trainer::new(tiny_config(), s.clone(), system, &train).unwrap();
+        for k in 0..3 {
+            t.step(&train).unwrap();
+            assert_eq!(t.opt_gen.config.learning_rate, s.learning_rate_at(k));
+            assert_eq!(t.opt_disc.config.learning_rate, s.learning_rate_at(k));
+        }
     }
 
     #[test]
