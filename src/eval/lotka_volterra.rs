@@ -461,6 +461,13 @@ fn model_section(
         let _ = writeln!(md, "- {k}: {v:.4}");
     }
     let _ = writeln!(md, "\nTraining: `{}`\n", model.card.training);
+    if !model.card.notes.is_empty() {
+        let _ = writeln!(md, "Notes of the card:\n");
+        for note in &model.card.notes {
+            let _ = writeln!(md, "- {note}");
+        }
+        let _ = writeln!(md);
+    }
     let sliding = distribution_eval(&model.predictor, model.system.as_ref(), &lv, &inputs.eval)?;
     let carried = distribution_eval(
         &model.predictor,
