@@ -167,29 +167,32 @@ fn mean_error(estimate: &pb::SceneEstimate, truth: [f64; 2]) -> f64 {
     ((estimate.mean[0] - truth[0]).powi(2) + (estimate.mean[1] - truth[1]).powi(2)).sqrt()
 }
 
-/// Streams a Lotka-Volterra scene whose filter starts from a wrong history: the
-/// estimate's error against the truth falls as measurements arrive.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn streaming_a_tracked_scene_reduces_the_error_against_the_truth() {
-    let server = Server::start(&shipped_models(), &[]);
-    let mut c = client(&server).await;
-    let (dt, _) = model_shape(&mut c).await;
+/// Streams a Lotka-Volterra scene "lv-1" of 40 steps whose filter starts from a
+/// wrong history (the truth shifted by +0.3); returns the initial error and the
+/// estimate's error against the truth after each measurement.
+async fn track_shifted_scene(
+    c: &mut PredictionServiceClient<Channel>,
+    model: &str,
+    process_noise: Vec<f64>,
+) -> (f64, Vec<f64>) {
+    let (dt, _) = model_shape(c).await;
     let settings = LvSettings::default();
     let mut rng = StdRng::seed_from_u64(21);
     let steps = 40;
     let traj = LvTrajectory::sample(&settings, steps, &mut rng);
-    // The filter starts from the true history shifted by +0.3 in both species.
     let wrong: Vec<[f64; 2]> = traj.history.iter().map(|s| [s[0] + 0.3, s[1] + 0.3]).collect();
     let noise = rand_distr::Normal::new(0.0, 0.05).unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let mut responses = c.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     let options = pb::SceneOptions {
+        model: model.into(),
         num_particles: 200,
         measurement_std: vec![0.05],
         initial_spread: vec![0.3],
         initial_history: history_steps(&wrong),
         initial_timestamp: 0.0,
         seed: Some(4),
+        process_noise,
         ..Default::default()
     };
     let mut errors = Vec::new();
@@ -226,6 +229,17 @@ async fn streaming_a_tracked_scene_reduces_the_error_against_the_truth() {
     assert!(responses.next().await.is_none());
     let initial =
         mean_error(&pb::SceneEstimate { mean: vec![wrong[9][0], wrong[9][1]], ..Default::default() }, traj.history[9]);
+    (initial, errors)
+}
+
+/// Streams a Lotka-Volterra scene whose filter starts from a wrong history: the
+/// estimate's error against the truth falls as measurements arrive.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streaming_a_tracked_scene_reduces_the_error_against_the_truth() {
+    let server = Server::start(&shipped_models(), &[]);
+    let mut c = client(&server).await;
+    let steps = 40;
+    let (initial, errors) = track_shifted_scene(&mut c, "", Vec::new()).await;
     let late: f64 = errors[steps - 10..].iter().sum::<f64>() / 10.0;
     assert!(late < 0.5 * initial && late < 0.15, "initial {initial:.3}, errors {errors:.3?}");
     // The scene is inspectable afterwards, over gRPC and HTTP.
@@ -238,6 +252,33 @@ async fn streaming_a_tracked_scene_reduces_the_error_against_the_truth() {
     assert!(metrics.contains("gantrack_filter_update_duration_seconds_bucket"));
     assert!(metrics.contains("gantrack_effective_sample_size_bucket"));
     assert!(metrics.contains("method=\"Track\",outcome=\"OK\"}"));
+}
+
+/// The sharp rollout model tracks once the scene adds relative process noise
+/// (0.028, about what the tracking study fits for it); without any, its
+/// particles collapse (this test then measured errors growing to 2.8).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sharp_model_tracks_with_the_scenes_process_noise() {
+    let dir = temp_dir("rollout-model");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for id in ["lotka-volterra", "lotka-volterra-rollout"] {
+        copy_dir(&shipped.join(id), &dir.join(id));
+    }
+    let server = Server::start(&dir, &[]);
+    let mut c = client(&server).await;
+    let (initial, errors) = track_shifted_scene(&mut c, "lotka-volterra-rollout", vec![0.028]).await;
+    let late: f64 = errors[30..].iter().sum::<f64>() / 10.0;
+    assert!(late < 0.5 * initial && late < 0.15, "initial {initial:.3}, errors {errors:.3?}");
+    let info = c.get_scene(pb::GetSceneRequest { scene_id: "lv-1".into() }).await.unwrap().into_inner();
+    let options = info.options.unwrap();
+    assert_eq!((options.model.as_str(), options.process_noise), ("lotka-volterra-rollout", vec![0.028, 0.028]));
+    // Negative noise is refused with the field named.
+    let bad = pb::OpenSceneRequest {
+        scene_id: "bad".into(),
+        options: Some(pb::SceneOptions { process_noise: vec![-0.1], ..Default::default() }),
+    };
+    let status = c.open_scene(bad).await.unwrap_err();
+    assert!(status.message().contains("options.process_noise[0]"), "{}", status.message());
 }
 
 /// Every bad input of the issue gets a clear error naming the field, the server

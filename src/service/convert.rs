@@ -51,6 +51,7 @@ pub fn scene_spec(o: pb::SceneOptions) -> SceneSpec {
         initial_history: history(o.initial_history),
         initial_timestamp: o.initial_timestamp,
         initial_spread: o.initial_spread,
+        process_noise: o.process_noise,
     }
 }
 
@@ -214,6 +215,7 @@ pub fn scene_info(v: &SceneView, with_estimate: bool) -> pb::SceneInfo {
             initial_history,
             initial_timestamp,
             initial_spread: v.plan.initial_spread.clone(),
+            process_noise: v.plan.process_noise.clone(),
         }),
         measurements: v.measurements,
         idle_seconds: v.idle_seconds,

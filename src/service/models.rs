@@ -21,7 +21,7 @@ use super::error::{ErrorKind, ServiceError};
 use crate::model::{CARD_FILE, LoadedModel, load_model};
 use crate::rollout::ActionSampler;
 use crate::systems::build_system;
-use crate::tracking::{GeneratorProposal, Proposal};
+use crate::tracking::GeneratorProposal;
 
 /// One loaded, validated model.
 pub struct ServedModel {
@@ -31,8 +31,9 @@ pub struct ServedModel {
     pub model: LoadedModel,
     /// Its agents.
     pub layout: AgentLayout,
-    /// The generator as the filters' proposal, shared by every scene of this model.
-    pub proposal: Arc<dyn Proposal>,
+    /// The generator as the filters' proposal, shared by every scene of this
+    /// model (a scene adds its own process noise to a copy; copies share the networks).
+    pub proposal: GeneratorProposal,
     /// Sample period (the system's time step).
     pub time_step: f64,
     /// When it was loaded, Unix milliseconds.
@@ -61,7 +62,7 @@ impl ServedModel {
             .map_err(|e| format!("{}: {e}", dir.display()))?;
         let loaded_at_unix_ms =
             SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or_default();
-        Ok(Self { id: id.to_string(), model, layout, proposal: Arc::new(proposal), time_step, loaded_at_unix_ms })
+        Ok(Self { id: id.to_string(), model, layout, proposal, time_step, loaded_at_unix_ms })
     }
 
     /// States per history window.

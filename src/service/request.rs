@@ -68,6 +68,8 @@ pub struct SceneSpec {
     pub initial_timestamp: f64,
     /// Initial particle spread: one value or one per state component (empty = measurement std).
     pub initial_spread: Vec<f64>,
+    /// Relative process noise added to the proposal: one value or one per state component (empty = none).
+    pub process_noise: Vec<f64>,
 }
 
 /// A one-off prediction request.
@@ -185,6 +187,8 @@ pub struct ScenePlan {
     pub seed: u64,
     /// Initial particle spread per state component.
     pub initial_spread: Vec<f64>,
+    /// Relative process noise per state component (all zero = none).
+    pub process_noise: Vec<f64>,
     /// Known initial window `[history_len, S]` and the time of its last step.
     pub initial_history: Option<(Vec<f32>, f64)>,
 }
@@ -259,6 +263,8 @@ impl SceneSpec {
         )?;
         let initial_spread =
             per_component("options.initial_spread", &self.initial_spread, &measurement_std, state_dim, true)?;
+        let process_noise =
+            per_component("options.process_noise", &self.process_noise, &vec![0.0; state_dim], state_dim, true)?;
         let initial_history = if self.initial_history.is_empty() {
             None
         } else {
@@ -278,7 +284,15 @@ impl SceneSpec {
             Some((window, self.initial_timestamp))
         };
         let seed = self.seed.unwrap_or_else(seed);
-        Ok(ScenePlan { num_particles, max_components, measurement_std, seed, initial_spread, initial_history })
+        Ok(ScenePlan {
+            num_particles,
+            max_components,
+            measurement_std,
+            seed,
+            initial_spread,
+            process_noise,
+            initial_history,
+        })
     }
 }
 
@@ -649,6 +663,11 @@ mod tests {
         assert!(s.initial_history.is_none());
         let bad = |s: SceneSpec| s.plan(&l, &d, &lv(), 3, || 0).unwrap_err().field;
         assert_eq!(bad(SceneSpec { initial_spread: vec![-1.0], ..Default::default() }), "options.initial_spread[0]");
+        assert_eq!(bad(SceneSpec { process_noise: vec![0.1, -0.1], ..Default::default() }), "options.process_noise[1]");
+        let noisy = SceneSpec { process_noise: vec![0.05], ..Default::default() }.plan(&l, &d, &lv(), 3, || 0).unwrap();
+        assert_eq!(noisy.process_noise, vec![0.05, 0.05]);
+        let quiet = SceneSpec::default().plan(&l, &d, &lv(), 3, || 0).unwrap();
+        assert_eq!(quiet.process_noise, vec![0.0, 0.0]);
         let step = |x: f64| vec![obs("prey", &[x]), obs("predator", &[x])];
         let short = SceneSpec { initial_history: vec![step(1.0), step(2.0)], ..Default::default() };
         assert_eq!(bad(short), "options.initial_history");

@@ -30,7 +30,7 @@ use super::request::{ExteriorState, ObservedState, PredictionPlan, ScenePlan};
 use crate::eval::stats::effective_sample_size;
 use crate::tracking::{
     ClusteringOptions, ComponentEstimate, Exterior, FilterOptions, GaussianMeasurement, InitialBelief, Measurement,
-    MeasurementOutcome, MixtureFilter, TrackingError,
+    MeasurementOutcome, MixtureFilter, ProcessNoise, TrackingError,
 };
 
 /// A measurement time may be off the grid by this fraction of a time step (clock jitter).
@@ -153,8 +153,14 @@ impl SceneState {
             clustering: ClusteringOptions { max_components: self.plan.max_components, ..ClusteringOptions::default() },
             ..FilterOptions::new(self.plan.num_particles, self.plan.seed)
         };
+        let proposal = if self.plan.process_noise.iter().any(|q| *q > 0.0) {
+            let q = self.plan.process_noise.iter().map(|v| *v as f32).collect();
+            self.model.proposal.clone().with_process_noise(ProcessNoise::Relative(q)).map_err(tracking_error)?
+        } else {
+            self.model.proposal.clone()
+        };
         let filter = MixtureFilter::new(
-            self.model.proposal.clone(),
+            Arc::new(proposal),
             self.measurement_model.clone(),
             &InitialBelief::history(window, spread),
             options,
