@@ -140,18 +140,11 @@ impl Normaliser {
 
     fn fit_encoded(data: &WindowedDataset, reference: Vec<Option<usize>>, log_scale: bool) -> Self {
         let (s, a) = (data.state_dim, data.action_dim);
-        let feature = |v: f32| if log_scale { log_of(v) } else { v };
+        let mut shell = Self { action_reference: reference, log_scale, ..Self::identity(s, a) };
         let (state_mean, state_std) =
-            (0..s).map(|i| mean_std(data.histories.iter().map(|&v| feature(v)), s, i)).unzip();
-        let mut shell = Self {
-            state_mean,
-            state_std,
-            action_mean: vec![0.0; a],
-            action_std: vec![1.0; a],
-            action_reference: reference,
-            delta_std: Vec::new(),
-            log_scale,
-        };
+            (0..s).map(|i| mean_std(data.histories.iter().map(|&v| shell.state_feature(v)), s, i)).unzip();
+        shell.state_mean = state_mean;
+        shell.state_std = state_std;
         let mut offsets = Vec::with_capacity(data.actions.len());
         for i in 0..data.len() {
             let current = &data.history(i)[(data.history_len - 1) * s..];
