@@ -698,11 +698,15 @@ impl Trainer {
     }
 
     fn record(&mut self, held_out: &WindowedDataset, started: &Instant) -> Result<EvalRecord, TrainError> {
-        let (heldout_mae, heldout_mae_of_mean, sample_std) = self.evaluate(held_out)?;
+        check_data(&self.config, held_out, "held-out set")?;
+        // One predictor for both the held-out MAE and the selection score.
+        let predictor = self.predictor()?;
+        let (heldout_mae, heldout_mae_of_mean, sample_std) =
+            evaluate_predictor(&predictor, held_out, self.settings.eval_draws, self.settings.seed)?;
         let selection_score = match &self.selection {
             Some(selection) => {
                 let score = selection
-                    .score(&self.predictor()?)
+                    .score(&predictor)
                     .map_err(|e| TrainError::InvalidData(format!("selection score {}: {e}", selection.name())))?;
                 // A diverged rollout never makes the best snapshot (and the
                 // largest finite value survives JSON, unlike infinity).
