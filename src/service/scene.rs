@@ -153,12 +153,9 @@ impl SceneState {
             clustering: ClusteringOptions { max_components: self.plan.max_components, ..ClusteringOptions::default() },
             ..FilterOptions::new(self.plan.num_particles, self.plan.seed)
         };
-        let proposal = if self.plan.process_noise.iter().any(|q| *q > 0.0) {
-            let q = self.plan.process_noise.iter().map(|v| *v as f32).collect();
-            self.model.proposal.clone().with_process_noise(ProcessNoise::Relative(q)).map_err(tracking_error)?
-        } else {
-            self.model.proposal.clone()
-        };
+        // All-zero noise is inactive: the proposal then keeps the cached rollout.
+        let noise = ProcessNoise::Relative(self.plan.process_noise.iter().map(|v| *v as f32).collect());
+        let proposal = self.model.proposal.clone().with_process_noise(noise).map_err(tracking_error)?;
         let filter = MixtureFilter::new(
             Arc::new(proposal),
             self.measurement_model.clone(),
