@@ -11,7 +11,7 @@ use gantrack::eval::tracking::{StudyModel, TrackingStudyOptions, run_tracking_st
 use gantrack::model::load_model;
 use gantrack::systems::SystemSpec;
 use gantrack::systems::lotka_volterra::LvSettings;
-use gantrack::train::job::{JobData, LvDataSizes, Snapshot, export, lotka_volterra_data};
+use gantrack::train::job::{JobData, LvAugmentation, LvDataSizes, Snapshot, export, lotka_volterra_data};
 use gantrack::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
 use gantrack::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
@@ -254,6 +254,11 @@ struct DataArgs {
     /// Seed of data, initial weights, batches and noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Perturb each training window by a relative random walk of this σ per
+    /// position, the target following from the perturbed state (not in the
+    /// paper; 0 = exact windows; pass it again with --resume and export).
+    #[arg(long, default_value_t = 0.0)]
+    history_noise: f64,
 }
 
 #[derive(Args)]
@@ -474,7 +479,11 @@ fn job_data(d: &DataArgs) -> Result<(JobData, SystemSpec)> {
         validation: d.validation_examples as usize,
         test: d.test_examples as usize,
     };
-    Ok((lotka_volterra_data(&lv, sizes, d.seed), SystemSpec::lotka_volterra(&lv)))
+    if !(d.history_noise.is_finite() && (0.0..=1.0).contains(&d.history_noise)) {
+        bail!("--history-noise must be a number in [0, 1], got {}", d.history_noise);
+    }
+    let augmentation = LvAugmentation { history_noise: d.history_noise };
+    Ok((lotka_volterra_data(&lv, sizes, augmentation, d.seed), SystemSpec::lotka_volterra(&lv)))
 }
 
 fn model_config(noise_dim: u64, noise: &str) -> ModelConfig {

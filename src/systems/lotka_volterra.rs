@@ -256,13 +256,49 @@ fn push_window(data: &mut WindowedDataset, states: &[[f64; 2]], end: usize, h: u
 /// Training set: `n` drawn systems, one window each, cut at a uniformly drawn
 /// offset in `0..=train_offset_span` samples after the drawn state.
 pub fn training_set(settings: &LvSettings, n: usize, rng: &mut StdRng) -> WindowedDataset {
+    training_set_with_history_noise(settings, n, 0.0, rng)
+}
+
+/// As [`training_set`], with each window perturbed by a relative random walk
+/// (not in the paper): the state at window position `k` is multiplied by
+/// `exp(e_k)` per component, `e_k = e_{k-1} + σ ε_k`, `e_{-1} = 0`,
+/// `ε ~ N(0, 1)`, and the target is the system's own next step from the
+/// perturbed current state with the window's true parameters.
+///
+/// Why: an autoregressive rollout feeds the generator its own slightly wrong
+/// past, a history no true orbit produced; trained only on exact windows the
+/// networks read parameters from such a history badly and the error compounds
+/// (the same remedy as input noise in learned simulators, Sanchez-Gonzalez et
+/// al. 2020). `σ = 0` draws nothing extra, so the set equals [`training_set`]'s.
+pub fn training_set_with_history_noise(
+    settings: &LvSettings,
+    n: usize,
+    history_noise: f64,
+    rng: &mut StdRng,
+) -> WindowedDataset {
     let h = settings.history_len;
     let mut data = WindowedDataset::new(2, 2, h);
     for _ in 0..n {
         let offset = rng.random_range(0..=settings.train_offset_span);
         let traj = LvTrajectory::sample(settings, offset + 1, rng);
-        let states: Vec<[f64; 2]> = traj.history.iter().chain(&traj.future).copied().collect();
-        push_window(&mut data, &states, h - 1 + offset, h);
+        let mut states: Vec<[f64; 2]> = traj.history.iter().chain(&traj.future).copied().collect();
+        let end = h - 1 + offset;
+        if history_noise > 0.0 {
+            let mut walk = [0.0f64; 2];
+            for s in &mut states[end + 1 - h..=end] {
+                for (v, e) in s.iter_mut().zip(walk.iter_mut()) {
+                    let eps: f64 = rng.sample(StandardNormal);
+                    *e += history_noise * eps;
+                    *v *= e.exp();
+                }
+            }
+            states[end + 1] = if settings.process_noise > 0.0 {
+                traj.params.advance_noisy(settings, states[end], rng)
+            } else {
+                traj.params.advance(settings, states[end], false)
+            };
+        }
+        push_window(&mut data, &states, end, h);
     }
     data
 }
@@ -381,6 +417,41 @@ mod tests {
         let d = &data;
         sys.apply_action(&d.history(0)[18..20], d.action(0), &mut next);
         assert!(next.iter().all(|v| v.is_finite() && *v > 0.0));
+    }
+
+    #[test]
+    fn history_noise_perturbs_windows_and_keeps_targets_on_the_true_system() {
+        let settings = LvSettings::default();
+        let clean = training_set(&settings, 200, &mut StdRng::seed_from_u64(3));
+        let zero = training_set_with_history_noise(&settings, 200, 0.0, &mut StdRng::seed_from_u64(3));
+        assert_eq!(clean.history(17), zero.history(17));
+        assert_eq!(clean.action(17), zero.action(17));
+        let sigma = 0.01;
+        let noisy = training_set_with_history_noise(&settings, 200, sigma, &mut StdRng::seed_from_u64(3));
+        // Replay the draws to know each window's parameters and clean states.
+        let mut rng = StdRng::seed_from_u64(3);
+        let h = settings.history_len;
+        let mut last_log_ratio = Vec::new();
+        for i in 0..200 {
+            let offset = rng.random_range(0..=settings.train_offset_span);
+            let traj = LvTrajectory::sample(&settings, offset + 1, &mut rng);
+            for _ in 0..2 * h {
+                let _: f64 = rng.sample(StandardNormal);
+            }
+            let states: Vec<[f64; 2]> = traj.history.iter().chain(&traj.future).copied().collect();
+            let (w, a) = (noisy.history(i), noisy.action(i));
+            let current = [w[2 * h - 2] as f64, w[2 * h - 1] as f64];
+            let target = traj.params.advance(&settings, current, false);
+            for k in 0..2 {
+                assert!(((current[k] + a[k] as f64) - target[k]).abs() < 1e-4 * target[k].max(1.0), "window {i}");
+                last_log_ratio.push((current[k] / states[h - 1 + offset][k]).ln());
+            }
+        }
+        // The walk's last position has spread σ √h.
+        let n = last_log_ratio.len() as f64;
+        let std = (last_log_ratio.iter().map(|v| v * v).sum::<f64>() / n).sqrt();
+        let expected = sigma * (h as f64).sqrt();
+        assert!((std / expected - 1.0).abs() < 0.15, "spread {std} against {expected}");
     }
 
     #[test]

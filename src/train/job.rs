@@ -13,7 +13,7 @@ use super::trainer::{TrainError, Trainer, evaluate_predictor, mix_seed};
 use crate::model::{ModelCard, ModelError, save_model};
 use crate::nn::inference::GeneratorWeights;
 use crate::rollout::{ActionSampler, Predictor};
-use crate::systems::lotka_volterra::{LvSettings, held_out_set, training_set};
+use crate::systems::lotka_volterra::{LvSettings, held_out_set, training_set_with_history_noise};
 
 /// Training, validation (model selection) and test (reporting) sets.
 #[derive(Debug, Clone)]
@@ -39,6 +39,14 @@ pub struct LvDataSizes {
     pub test: usize,
 }
 
+/// How the Lotka-Volterra training windows are drawn beyond their count.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LvAugmentation {
+    /// Relative random-walk perturbation per window position (0 = exact
+    /// windows; see [`training_set_with_history_noise`]).
+    pub history_noise: f64,
+}
+
 impl Default for LvDataSizes {
     fn default() -> Self {
         Self { train: 50_000, validation: 2_000, test: 2_000 }
@@ -47,17 +55,31 @@ impl Default for LvDataSizes {
 
 /// Draws the Lotka-Volterra sets; each has its own seed derived from `seed`,
 /// so the validation and test sets never overlap the training draws.
-pub fn lotka_volterra_data(settings: &LvSettings, sizes: LvDataSizes, seed: u64) -> JobData {
-    let train = training_set(settings, sizes.train, &mut StdRng::seed_from_u64(mix_seed(seed, 10_000)));
+pub fn lotka_volterra_data(
+    settings: &LvSettings,
+    sizes: LvDataSizes,
+    augmentation: LvAugmentation,
+    seed: u64,
+) -> JobData {
+    let mut train_rng = StdRng::seed_from_u64(mix_seed(seed, 10_000));
+    let train = training_set_with_history_noise(settings, sizes.train, augmentation.history_noise, &mut train_rng);
     let validation =
         held_out_set(settings, sizes.validation, 1, &mut StdRng::seed_from_u64(mix_seed(seed, 20_000))).data;
     let test = held_out_set(settings, sizes.test, 1, &mut StdRng::seed_from_u64(mix_seed(seed, 30_000))).data;
+    let augmented = if augmentation.history_noise > 0.0 {
+        format!(
+            " perturbed by a relative random walk of {} per position with targets from the perturbed state,",
+            augmentation.history_noise
+        )
+    } else {
+        String::new()
+    };
     JobData {
         train,
         validation,
         test,
         description: format!(
-            "Lotka-Volterra, {} training windows (offsets 0..={} after the drawn state), {} validation and {} test windows ending at the drawn state; seed {seed}",
+            "Lotka-Volterra, {} training windows (offsets 0..={} after the drawn state),{augmented} {} validation and {} test windows ending at the drawn state; seed {seed}",
             sizes.train, settings.train_offset_span, sizes.validation, sizes.test
         ),
     }
