@@ -314,6 +314,11 @@ struct TrainArgs {
     /// (largest W1 / true std over 50 steps) instead of one-step MAE.
     #[arg(long)]
     select_by_rollout: bool,
+    /// Evaluate and export an exponential moving average of the generator's
+    /// weights with this decay, e.g. 0.999 (not in the paper; see
+    /// TrainSettings::generator_average).
+    #[arg(long)]
+    generator_average: Option<f64>,
     /// Encode states by their logarithm and actions by their log-ratio
     /// (positive states with increment actions, such as Lotka-Volterra; not
     /// in the paper; see ModelConfig::log_encoding).
@@ -515,6 +520,11 @@ fn check_training_numbers(gamma: f64, lr: f32) -> Result<()> {
 
 fn train(args: TrainArgs) -> Result<()> {
     check_training_numbers(args.gamma, args.lr)?;
+    if let Some(beta) = args.generator_average
+        && !(beta > 0.0 && beta < 1.0)
+    {
+        bail!("--generator-average must be a decay in (0, 1), got {beta}");
+    }
     ensure_writable_dir(&args.run_dir)?;
     if let Some(out) = &args.export {
         ensure_writable_dir(out)?;
@@ -536,6 +546,7 @@ fn train(args: TrainArgs) -> Result<()> {
         eval_draws: 8,
         final_learning_rate: args.final_lr,
         select_by: args.select_by_rollout.then(|| gantrack::eval::lotka_volterra::ROLLOUT_SELECTION.to_string()),
+        generator_average: args.generator_average,
     };
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)

@@ -96,6 +96,7 @@ impl HighwayTrainOptions {
             eval_draws: self.eval_draws,
             final_learning_rate: None,
             select_by: None,
+            generator_average: None,
         }
     }
 }

@@ -124,7 +124,7 @@ pub fn export(
             (g, d, best.iteration, Some(best.heldout_mae), Some(best.score).filter(|_| selects))
         }
         _ => (
-            trainer.generator().clone(),
+            trainer.inference_generator()?,
             trainer.discriminator().clone(),
             trainer.iteration(),
             trainer.history().last().map(|r| r.heldout_mae),

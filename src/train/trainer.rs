@@ -33,6 +33,8 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// File name of the evaluation log (JSON lines) inside a run directory.
 pub const EVAL_LOG_FILE: &str = "eval.jsonl";
 const CHECKPOINT_META_KEY: &str = "gantrack.checkpoint";
+/// Name prefix of the averaged generator's tensors in a checkpoint.
+const AVERAGE_PREFIX: &str = "avg.";
 
 /// Settings of one training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,6 +67,15 @@ pub struct TrainSettings {
     /// [`Trainer::set_selection`]; a run that names one cannot run without it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub select_by: Option<String>,
+    /// Decay `β` of an exponential moving average of the generator's weights
+    /// (none: no average, as in the paper). When set, evaluations, the best
+    /// snapshot and exports use the averaged generator, the discriminator
+    /// trains against the current one. Not in the paper: averaging the
+    /// generator smooths the wandering of its weights that GAN training
+    /// leaves (Yazici et al. 2019). Early steps use `min(β, (1 + t) / (10 + t))`
+    /// so the average forgets the initialisation quickly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generator_average: Option<f64>,
 }
 
 impl TrainSettings {
@@ -90,6 +101,11 @@ impl TrainSettings {
             && !(lr > 0.0 && lr.is_finite())
         {
             return bad("the final learning rate must be positive and finite");
+        }
+        if let Some(beta) = self.generator_average
+            && !(beta > 0.0 && beta < 1.0)
+        {
+            return bad("the generator average's decay must be in (0, 1)");
         }
         Ok(())
     }
@@ -249,7 +265,7 @@ pub struct BestSnapshot {
     pub heldout_mae: f64,
     /// What it was chosen by: the selection score, or the held-out MAE.
     pub score: f64,
-    /// Generator values, parameter order.
+    /// Generator values, parameter order (the averaged ones when the run averages).
     pub generator: Vec<Vec<f32>>,
     /// Discriminator values.
     pub discriminator: Vec<Vec<f32>>,
@@ -268,6 +284,8 @@ pub struct Trainer {
     discriminator: ParamSet,
     gen_values: Vec<Vec<f32>>,
     disc_values: Vec<Vec<f32>>,
+    /// Moving average of `gen_values` (`TrainSettings::generator_average`).
+    gen_average: Option<Vec<Vec<f32>>>,
     opt_gen: RmsProp,
     opt_disc: RmsProp,
     iteration: u64,
@@ -437,6 +455,7 @@ impl Trainer {
             opt_gen.slots = g;
             opt_disc.slots = d;
         }
+        let gen_average = settings.generator_average.map(|_| gen_values.clone());
         Ok(Self {
             config,
             settings,
@@ -446,6 +465,7 @@ impl Trainer {
             discriminator,
             gen_values,
             disc_values,
+            gen_average,
             opt_gen,
             opt_disc,
             iteration: 0,
@@ -536,24 +556,27 @@ impl Trainer {
             discriminator,
             Some((gen_slots, disc_slots)),
         )?;
+        let load = |network: Network, prefix: &str| -> Result<Vec<Vec<f32>>, TrainError> {
+            param_specs(config, network)
+                .iter()
+                .map(|spec| {
+                    let name = format!("{prefix}{}", spec.name);
+                    let t = file.tensors.get(&name).ok_or_else(|| mismatch(format!("missing tensor '{name}'")))?;
+                    Ok(t.values.clone())
+                })
+                .collect()
+        };
         if let Some((iteration, heldout_mae)) = meta.best {
-            let load = |network: Network| -> Result<Vec<Vec<f32>>, TrainError> {
-                param_specs(config, network)
-                    .iter()
-                    .map(|spec| {
-                        let name = format!("best.{}", spec.name);
-                        let t = file.tensors.get(&name).ok_or_else(|| mismatch(format!("missing tensor '{name}'")))?;
-                        Ok(t.values.clone())
-                    })
-                    .collect()
-            };
             trainer.best = Some(BestSnapshot {
                 iteration,
                 heldout_mae,
                 score: meta.best_score.unwrap_or(heldout_mae),
-                generator: load(Network::Generator)?,
-                discriminator: load(Network::Discriminator)?,
+                generator: load(Network::Generator, "best.")?,
+                discriminator: load(Network::Discriminator, "best.")?,
             });
+        }
+        if trainer.gen_average.is_some() {
+            trainer.gen_average = Some(load(Network::Generator, AVERAGE_PREFIX)?);
         }
         trainer.iteration = meta.iteration;
         trainer.elapsed_before = meta.elapsed_s;
@@ -582,9 +605,18 @@ impl Trainer {
         &self.normaliser
     }
 
-    /// The generator's parameters.
+    /// The generator's parameters (the current ones; see [`Self::inference_generator`]).
     pub fn generator(&self) -> &ParamSet {
         &self.generator
+    }
+
+    /// The generator the run evaluates and exports: its moving average when
+    /// the run keeps one, otherwise the current weights.
+    pub fn inference_generator(&self) -> Result<ParamSet, TrainError> {
+        match &self.gen_average {
+            Some(values) => Ok(self.param_sets_from(values, &self.disc_values)?.0),
+            None => Ok(self.generator.clone()),
+        }
     }
 
     /// The discriminator's parameters.
@@ -592,9 +624,10 @@ impl Trainer {
         &self.discriminator
     }
 
-    /// Current generator as an inference predictor.
+    /// Current generator (its moving average when the run keeps one) as an inference predictor.
     pub fn predictor(&self) -> Result<Predictor, TrainError> {
-        let weights = GeneratorWeights::from_tensors(&self.config, &self.generator.detached())
+        let generator = self.inference_generator()?;
+        let weights = GeneratorWeights::from_tensors(&self.config, &generator.detached())
             .map_err(|e| TrainError::InvalidData(e.to_string()))?;
         Ok(Predictor::new(self.config.clone(), weights, self.normaliser.clone())?)
     }
@@ -672,6 +705,15 @@ impl Trainer {
         self.opt_disc.config.learning_rate = lr;
         self.opt_gen.step(&mut self.gen_values, &dir_gen);
         self.opt_disc.step(&mut self.disc_values, &dir_disc);
+        if let (Some(average), Some(beta)) = (&mut self.gen_average, self.settings.generator_average) {
+            let t = self.iteration as f64;
+            let beta = beta.min((1.0 + t) / (10.0 + t)) as f32;
+            for (avg, cur) in average.iter_mut().zip(&self.gen_values) {
+                for (a, c) in avg.iter_mut().zip(cur) {
+                    *a = beta * *a + (1.0 - beta) * c;
+                }
+            }
+        }
         for (var, (values, spec)) in self.generator.vars.iter().zip(self.gen_values.iter().zip(&self.generator.specs)) {
             var.set(&Tensor::from_slice(values, spec.shape.as_slice(), &Device::Cpu)?)?;
         }
@@ -733,7 +775,7 @@ impl Trainer {
                 iteration: self.iteration,
                 heldout_mae,
                 score,
-                generator: self.gen_values.clone(),
+                generator: self.gen_average.as_ref().unwrap_or(&self.gen_values).clone(),
                 discriminator: self.disc_values.clone(),
             });
         }
@@ -752,6 +794,14 @@ impl Trainer {
                 tensors.insert(
                     format!("opt.{}", spec.name),
                     NamedTensor { shape: spec.shape.clone(), values: slot.clone() },
+                );
+            }
+        }
+        if let Some(average) = &self.gen_average {
+            for (spec, v) in self.generator.specs.iter().zip(average) {
+                tensors.insert(
+                    format!("{AVERAGE_PREFIX}{}", spec.name),
+                    NamedTensor { shape: spec.shape.clone(), values: v.clone() },
                 );
             }
         }
@@ -913,6 +963,7 @@ mod tests {
             eval_draws: 2,
             final_learning_rate: None,
             select_by: None,
+            generator_average: None,
         }
     }
 
@@ -967,6 +1018,48 @@ mod tests {
             let log = std::fs::read_to_string(part_dir.join(EVAL_LOG_FILE)).unwrap();
             assert_eq!(log.lines().count(), full.history().len());
         }
+    }
+
+    /// The moving average of the generator: kept beside the current weights,
+    /// evaluated and snapshotted in their place, and resumed exactly.
+    #[test]
+    fn generator_average_is_evaluated_snapshotted_and_resumed() {
+        let (train, held, system) = data();
+        let averaged = |n| TrainSettings { generator_average: Some(0.9), ..settings(n, 0.0) };
+        let full_dir = temp_run("avg-full");
+        let mut full = Trainer::new(tiny_config(), averaged(20), system.clone(), &train).unwrap();
+        full.run(&train, &held, &full_dir, &mut Silent).unwrap();
+        let average = full.gen_average.clone().unwrap();
+        assert_ne!(average, full.gen_values, "the average must lag the current weights");
+        let init = Trainer::new(tiny_config(), averaged(20), system.clone(), &train).unwrap();
+        assert_eq!(init.gen_average.as_ref(), Some(&init.gen_values));
+        // Evaluations use the average, not the current weights.
+        let (avg_set, _) = full.param_sets_from(&average, &full.disc_values).unwrap();
+        let avg_weights = GeneratorWeights::from_tensors(full.config(), &avg_set.detached()).unwrap();
+        let avg_predictor = Predictor::new(full.config().clone(), avg_weights, full.normaliser().clone()).unwrap();
+        let expected = evaluate_predictor(&avg_predictor, &held, 2, 42).unwrap();
+        assert_eq!(full.evaluate(&held).unwrap(), expected);
+        let plain = TrainSettings { generator_average: None, ..averaged(20) };
+        let mut current = Trainer::new(tiny_config(), plain, system.clone(), &train).unwrap();
+        current.run(&train, &held, &temp_run("avg-plain"), &mut Silent).unwrap();
+        // Same steps (the average never feeds back into training) ...
+        assert_eq!(current.gen_values, full.gen_values);
+        // ... but another evaluation.
+        assert_ne!(current.evaluate(&held).unwrap(), expected);
+        let best = full.best().unwrap();
+        if best.iteration == full.iteration() {
+            assert_eq!(best.generator, average);
+        }
+        // Resume: the checkpoint at 10 carries the average.
+        let part_dir = temp_run("avg-part");
+        let mut first = Trainer::new(tiny_config(), averaged(10), system.clone(), &train).unwrap();
+        first.run(&train, &held, &part_dir, &mut Silent).unwrap();
+        drop(first);
+        let mut resumed = Trainer::resume(&part_dir, &tiny_config(), &averaged(20), &system).unwrap();
+        resumed.run(&train, &held, &part_dir, &mut Silent).unwrap();
+        assert_eq!(resumed.gen_average, full.gen_average);
+        assert!(TrainSettings { generator_average: Some(1.0), ..settings(5, 0.0) }.validate().is_err());
+        assert!(TrainSettings { generator_average: Some(f64::NAN), ..settings(5, 0.0) }.validate().is_err());
     }
 
     #[test]
