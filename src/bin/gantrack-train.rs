@@ -259,6 +259,15 @@ struct DataArgs {
     /// paper; 0 = exact windows; pass it again with --resume and export).
     #[arg(long, default_value_t = 0.0)]
     history_noise: f64,
+    /// History window of the data and the networks, in samples (the paper
+    /// leaves T_h open; 10 is the PyTorch reference's and the benchmarks').
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(2..=200))]
+    history_len: u64,
+}
+
+/// The Lotka-Volterra constants the data options describe.
+fn lv_settings(d: &DataArgs) -> LvSettings {
+    LvSettings { process_noise: d.process_noise, history_len: d.history_len as usize, ..LvSettings::default() }
 }
 
 #[derive(Args)]
@@ -477,7 +486,7 @@ fn job_data(d: &DataArgs) -> Result<(JobData, SystemSpec)> {
     if !(d.process_noise >= 0.0 && d.process_noise.is_finite()) {
         bail!("--process-noise must be a non-negative number, got {}", d.process_noise);
     }
-    let lv = LvSettings { process_noise: d.process_noise, ..LvSettings::default() };
+    let lv = lv_settings(d);
     lv.validate().map_err(anyhow::Error::msg)?;
     let sizes = LvDataSizes {
         train: d.train_examples as usize,
@@ -533,6 +542,7 @@ fn train(args: TrainArgs) -> Result<()> {
     let config = ModelConfig {
         input_deltas: args.input_deltas,
         log_encoding: args.log_encoding,
+        history_len: args.data.history_len as usize,
         ..model_config(args.noise_dim, &args.noise)
     };
     let settings = TrainSettings {
@@ -569,7 +579,7 @@ fn train(args: TrainArgs) -> Result<()> {
         Trainer::new(config, settings, system, &data.train)?
     };
     if trainer.settings().select_by.is_some() {
-        let lv = LvSettings { process_noise: args.data.process_noise, ..LvSettings::default() };
+        let lv = lv_settings(&args.data);
         trainer.set_selection(Box::new(gantrack::eval::lotka_volterra::RolloutSelection::new(lv)))?;
     }
     tracing::info!(iteration = trainer.iteration(), run_dir = %args.run_dir.display(), "training");
