@@ -175,8 +175,10 @@ async fn track_shifted_scene(
     model: &str,
     process_noise: Vec<f64>,
 ) -> (f64, Vec<f64>) {
-    let (dt, _) = model_shape(c).await;
-    let settings = LvSettings::default();
+    let m = c.get_model(pb::GetModelRequest { model: model.into() }).await.unwrap().into_inner();
+    let (dt, h) = (m.time_step, m.history_len as usize);
+    // The model's own window length (the rollout model may condition on a longer one).
+    let settings = LvSettings { history_len: h, ..LvSettings::default() };
     let mut rng = StdRng::seed_from_u64(21);
     let steps = 40;
     let traj = LvTrajectory::sample(&settings, steps, &mut rng);
@@ -227,8 +229,10 @@ async fn track_shifted_scene(
     }
     drop(tx);
     assert!(responses.next().await.is_none());
-    let initial =
-        mean_error(&pb::SceneEstimate { mean: vec![wrong[9][0], wrong[9][1]], ..Default::default() }, traj.history[9]);
+    let initial = mean_error(
+        &pb::SceneEstimate { mean: vec![wrong[h - 1][0], wrong[h - 1][1]], ..Default::default() },
+        traj.history[h - 1],
+    );
     (initial, errors)
 }
 

@@ -91,6 +91,8 @@ fn bad_options_get_clear_messages() {
         (vec!["train", "--run-dir", d, "--history-noise", "inf"], "--history-noise"),
         (vec!["train", "--run-dir", d, "--generator-average", "1"], "--generator-average"),
         (vec!["train", "--run-dir", d, "--history-len", "1"], "--history-len"),
+        (vec!["lv-report", "--other-draw", "200x50"], "SYSTEMSxROLLOUTS@SEED"),
+        (vec!["lv-report", "--other-draw", "0x50@3"], "systems must be in"),
         (vec!["train", "--run-dir", "/proc/gantrack/nope"], "cannot create directory"),
         (vec!["train", "--run-dir", d, "--resume"], "cannot resume"),
         (vec!["export", "--run-dir", d, "--out", "/proc/gantrack/out"], "cannot create directory"),

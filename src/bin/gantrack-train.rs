@@ -137,9 +137,26 @@ struct LvReportArgs {
     /// Seed of the evaluation.
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Also run Algorithm 1 on another draw of systems, SYSTEMSxROLLOUTS@SEED
+    /// (repeatable; reported per deterministic model as the spread of the
+    /// largest W1 / std over draws).
+    #[arg(long = "other-draw", value_parser = parse_draw)]
+    other_draws: Vec<(u64, u64, u64)>,
     /// Output markdown file (figures go to a sibling lotka-volterra/ directory).
     #[arg(long, default_value = "docs/results/lotka-volterra.md")]
     out: PathBuf,
+}
+
+fn parse_draw(s: &str) -> Result<(u64, u64, u64), String> {
+    let bad = || format!("expected SYSTEMSxROLLOUTS@SEED such as 200x50@1002, got '{s}'");
+    let (size, seed) = s.split_once('@').ok_or_else(bad)?;
+    let (m, n) = size.split_once('x').ok_or_else(bad)?;
+    let number = |t: &str| t.trim().parse::<u64>().map_err(|_| bad());
+    let (m, n, seed) = (number(m)?, number(n)?, number(seed)?);
+    if !(1..=100_000).contains(&m) || !(1..=10_000).contains(&n) {
+        return Err(format!("systems must be in 1..=100000 and rollouts in 1..=10000, got '{s}'"));
+    }
+    Ok((m, n, seed))
 }
 
 fn parse_gamma_run(s: &str) -> Result<(f64, PathBuf), String> {
@@ -730,6 +747,17 @@ fn lv_report(args: LvReportArgs) -> Result<()> {
             seed: args.seed,
             ..DistributionEvalSettings::default()
         },
+        other_draws: args
+            .other_draws
+            .iter()
+            .map(|&(m, n, seed)| DistributionEvalSettings {
+                systems: m as usize,
+                rollouts: n as usize,
+                horizon: args.horizon as usize,
+                seed,
+                ..DistributionEvalSettings::default()
+            })
+            .collect(),
         out: args.out,
     };
     write_report(&inputs)?;

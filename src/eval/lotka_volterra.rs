@@ -323,6 +323,10 @@ pub struct ReportInputs {
     pub gamma_runs: Vec<(String, f64, PathBuf)>,
     /// Algorithm 1 settings.
     pub eval: DistributionEvalSettings,
+    /// Further draws of systems Algorithm 1 also runs on for the deterministic
+    /// models: one draw of 200 systems moves the largest W1 / std a lot, so the
+    /// report shows how much.
+    pub other_draws: Vec<DistributionEvalSettings>,
     /// Where the markdown goes; figures go to a sibling directory `lotka-volterra/`.
     pub out: PathBuf,
 }
@@ -518,9 +522,50 @@ fn model_section(
         sliding.worst_relative_w1(),
         carried.worst_relative_w1()
     );
+    if lv.process_noise == 0.0 && !inputs.other_draws.is_empty() {
+        other_draws_table(model, &lv, &inputs.other_draws, worst, e, md)?;
+    }
     let json = serde_json::to_string_pretty(&(&sliding, &carried)).unwrap_or_default();
     let path = fig_dir.join(format!("{prefix}-algorithm1.json"));
     std::fs::write(&path, json).map_err(io(&path))?;
+    Ok(())
+}
+
+/// The largest W1 / std of Algorithm 1 on each further draw of systems, beside the main one.
+fn other_draws_table(
+    model: &LoadedModel,
+    lv: &LvSettings,
+    draws: &[DistributionEvalSettings],
+    main_worst: f64,
+    main: &DistributionEvalSettings,
+    md: &mut String,
+) -> Result<(), StudyError> {
+    let _ = writeln!(
+        md,
+        "### Algorithm 1 on other draws of systems (sliding window)
+"
+    );
+    let _ = writeln!(
+        md,
+        "| systems x rollouts | seed | largest W1 / std | steps with W1 / std above 0.10 (of {}) |",
+        main.horizon
+    );
+    let _ = writeln!(md, "|---|---|---|---|");
+    let above = |eval: &DistributionEval| eval.steps.iter().filter(|s| s.iter().any(|c| c.w1_relative > 0.10)).count();
+    let _ = writeln!(md, "| {} x {} (above) | {} | {main_worst:.3} | - |", main.systems, main.rollouts, main.seed);
+    for draw in draws {
+        let eval = distribution_eval(&model.predictor, model.system.as_ref(), lv, draw)?;
+        let _ = writeln!(
+            md,
+            "| {} x {} | {} | {:.3} | {} |",
+            draw.systems,
+            draw.rollouts,
+            draw.seed,
+            eval.worst_relative_w1(),
+            above(&eval)
+        );
+    }
+    let _ = writeln!(md);
     Ok(())
 }
 
