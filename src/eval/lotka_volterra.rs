@@ -540,11 +540,7 @@ fn other_draws_table(
     main: &DistributionEvalSettings,
     md: &mut String,
 ) -> Result<(), StudyError> {
-    let _ = writeln!(
-        md,
-        "### Algorithm 1 on other draws of systems (sliding window)
-"
-    );
+    let _ = writeln!(md, "### Algorithm 1 on other draws of systems (sliding window)\n");
     let _ = writeln!(
         md,
         "| systems x rollouts | seed | largest W1 / std | steps with W1 / std above 0.10 (of {}) |",
