@@ -1046,10 +1046,20 @@ mod tests {
         assert_eq!(current.gen_values, full.gen_values);
         // ... but another evaluation.
         assert_ne!(current.evaluate(&held).unwrap(), expected);
-        let best = full.best().unwrap();
-        if best.iteration == full.iteration() {
-            assert_eq!(best.generator, average);
-        }
+        // The best snapshot holds the averaged generator: force the last evaluation to win.
+        let mut last_wins = Trainer::new(
+            tiny_config(),
+            TrainSettings { select_by: Some("preset".into()), ..averaged(20) },
+            system.clone(),
+            &train,
+        )
+        .unwrap();
+        last_wins.set_selection(preset(&[5.0, 4.0, 3.0, 2.0, 1.0])).unwrap();
+        last_wins.run(&train, &held, &temp_run("avg-best"), &mut Silent).unwrap();
+        let best = last_wins.best().unwrap();
+        assert_eq!(best.iteration, 20);
+        assert_eq!(Some(&best.generator), last_wins.gen_average.as_ref());
+        assert_ne!(best.generator, last_wins.gen_values);
         // Resume: the checkpoint at 10 carries the average.
         let part_dir = temp_run("avg-part");
         let mut first = Trainer::new(tiny_config(), averaged(10), system.clone(), &train).unwrap();
