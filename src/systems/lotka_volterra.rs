@@ -292,11 +292,8 @@ pub fn training_set_with_history_noise(
                     *v *= e.exp();
                 }
             }
-            states[end + 1] = if settings.process_noise > 0.0 {
-                traj.params.advance_noisy(settings, states[end], rng)
-            } else {
-                traj.params.advance(settings, states[end], false)
-            };
+            // Draws nothing and equals `advance` when the system has no process noise.
+            states[end + 1] = traj.params.advance_noisy(settings, states[end], rng);
         }
         push_window(&mut data, &states, end, h);
     }

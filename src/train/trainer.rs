@@ -297,6 +297,17 @@ pub struct Trainer {
     selection: Option<Box<dyn SelectionScore>>,
 }
 
+/// A parameter set with `set`'s layout holding `values` (parameter order).
+fn param_set_from(set: &ParamSet, values: &[Vec<f32>]) -> Result<ParamSet, TrainError> {
+    let ts = set
+        .specs
+        .iter()
+        .zip(values)
+        .map(|(s, v)| Tensor::from_slice(v, s.shape.as_slice(), &Device::Cpu))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Ok(ParamSet::from_tensors(set.specs.clone(), &ts)?)
+}
+
 /// Mixes a seed and a counter into an independent RNG seed (SplitMix64).
 pub fn mix_seed(seed: u64, counter: u64) -> u64 {
     let mut z = seed ^ counter.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x632B_E59B_D9B4_E019);
@@ -614,7 +625,7 @@ impl Trainer {
     /// the run keeps one, otherwise the current weights.
     pub fn inference_generator(&self) -> Result<ParamSet, TrainError> {
         match &self.gen_average {
-            Some(values) => Ok(self.param_sets_from(values, &self.disc_values)?.0),
+            Some(values) => param_set_from(&self.generator, values),
             None => Ok(self.generator.clone()),
         }
     }
@@ -918,16 +929,7 @@ impl Trainer {
         generator: &[Vec<f32>],
         discriminator: &[Vec<f32>],
     ) -> Result<(ParamSet, ParamSet), TrainError> {
-        let build = |set: &ParamSet, values: &[Vec<f32>]| -> Result<ParamSet, TrainError> {
-            let ts = set
-                .specs
-                .iter()
-                .zip(values)
-                .map(|(s, v)| Tensor::from_slice(v, s.shape.as_slice(), &Device::Cpu))
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            Ok(ParamSet::from_tensors(set.specs.clone(), &ts)?)
-        };
-        Ok((build(&self.generator, generator)?, build(&self.discriminator, discriminator)?))
+        Ok((param_set_from(&self.generator, generator)?, param_set_from(&self.discriminator, discriminator)?))
     }
 
     /// The model configuration.
