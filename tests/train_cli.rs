@@ -122,3 +122,54 @@ fn a_model_of_another_system_is_refused() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("trained on 'highway', not 'lotka-volterra'"), "{}", stderr(&o));
 }
+
+/// A short fine-tuning run on the real windows that picks its snapshot by the
+/// validation rollout errors and exports the averaged generator.
+#[test]
+fn highway_finetune_selects_by_rollout_and_averages_the_generator() {
+    let csv = Path::new(gantrack::systems::highway::dataset::DEFAULT_REAL_CSV);
+    if !csv.exists() {
+        eprintln!("skipping: {} not present", csv.display());
+        return;
+    }
+    let dir = temp("hw-finetune");
+    let model = dir.join("model");
+    let init = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");
+    let (run_dir, init, out) = (dir.join("run"), init.to_str().unwrap().to_string(), model.to_str().unwrap());
+    let o = run(&[
+        "highway-train",
+        "--quiet",
+        "--phase",
+        "finetune",
+        "--init-model",
+        &init,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--iterations",
+        "2",
+        "--eval-every",
+        "1",
+        "--checkpoint-every",
+        "1",
+        "--batch-size",
+        "4",
+        "--select-by-rollout",
+        "--selection-lane-keeping",
+        "2",
+        "--selection-samples",
+        "2",
+        "--generator-average",
+        "0.9",
+        "--export",
+        out,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("snapshots chosen by the rollout errors on"));
+    let log = std::fs::read_to_string(run_dir.join("eval.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 3, "{log}");
+    assert!(log.lines().all(|l| l.contains("\"selection_score\":")), "{log}");
+    let card = std::fs::read_to_string(model.join("card.json")).unwrap();
+    assert!(card.contains("averaged with decay 0.9") && card.contains("rollout MAE"), "{card}");
+    assert!(card.contains("\"select_by\": \"highway-rollout-mae\""), "{card}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

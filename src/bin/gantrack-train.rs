@@ -444,6 +444,23 @@ struct HighwayTrainArgs {
     /// those of lane-keeping cases (1: uniform).
     #[arg(long, default_value_t = 1.0)]
     lane_change_weight: f32,
+    /// Keep the snapshot with the smallest rollout error on validation cases
+    /// (Table I's centre and surrounding MAE at 1-5 s, lane keeping and lane
+    /// change weighted equally) instead of the smallest one-step MAE.
+    #[arg(long)]
+    select_by_rollout: bool,
+    /// Lane-keeping validation cases the rollout selection scores (every
+    /// lane-change case is scored).
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    selection_lane_keeping: u64,
+    /// Sampled futures per case of the rollout selection.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    selection_samples: u64,
+    /// Evaluate and export an exponential moving average of the generator's
+    /// weights with this decay, e.g. 0.99 (not in the paper; see
+    /// TrainSettings::generator_average).
+    #[arg(long)]
+    generator_average: Option<f64>,
     /// Only build the data, print its label counts and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
@@ -660,6 +677,8 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         eval_every: args.eval_every,
         checkpoint_every: args.checkpoint_every,
         input_deltas: args.input_deltas,
+        select_by_rollout: args.select_by_rollout,
+        generator_average: args.generator_average,
         ..HighwayTrainOptions::default()
     };
     let init_model = match &args.init_model {
@@ -699,6 +718,15 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
             (HighwayPhase::Pretrain, None) => pretrain_trainer(&options, &data)?,
         }
     };
+    if trainer.settings().select_by.is_some() {
+        let selection = gantrack::eval::highway::RolloutSelection::new(
+            &source.cases.validation,
+            args.selection_lane_keeping as usize,
+            args.selection_samples as usize,
+        )?;
+        println!("snapshots chosen by the rollout errors on {} validation cases", selection.cases());
+        trainer.set_selection(Box::new(selection))?;
+    }
     if args.dry_run {
         let steps = 5;
         let t = std::time::Instant::now();
@@ -721,6 +749,15 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         let mut phase = format!("{phase}; lr {}, gamma {}, batch {}", args.lr, args.gamma, args.batch_size);
         if args.lane_change_weight != 1.0 {
             phase.push_str(&format!(", lane-change windows drawn with weight {}", args.lane_change_weight));
+        }
+        if let Some(beta) = args.generator_average {
+            phase.push_str(&format!(", generator weights averaged with decay {beta}"));
+        }
+        if args.select_by_rollout {
+            phase.push_str(&format!(
+                ", snapshot chosen by the rollout MAE on the validation lane changes and {} lane-keeping cases ({} samples)",
+                args.selection_lane_keeping, args.selection_samples
+            ));
         }
         let notes = std::iter::once(phase).chain(args.card_notes.iter().cloned()).collect();
         let card = export(&trainer, snapshot(&args.snapshot), &data, HIGHWAY_KIND, notes, out)?;

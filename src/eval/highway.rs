@@ -696,6 +696,82 @@ pub fn beats(a: &ModelScores, b: &ModelScores, groups: &[CaseGroup]) -> Vec<(Cas
     out
 }
 
+/// Evenly spaced lane-keeping subset plus every lane change, in original order.
+pub fn subsample_lane_keeping(cases: &[SceneCase], keep: usize) -> Vec<SceneCase> {
+    let lk: Vec<usize> = (0..cases.len()).filter(|&i| cases[i].label == Manoeuvre::LaneKeeping).collect();
+    let chosen: Vec<usize> = if lk.len() <= keep { lk } else { (0..keep).map(|j| lk[j * lk.len() / keep]).collect() };
+    cases
+        .iter()
+        .enumerate()
+        .filter(|(i, c)| c.label != Manoeuvre::LaneKeeping || chosen.binary_search(i).is_ok())
+        .map(|(_, c)| c.clone())
+        .collect()
+}
+
+/// Name of [`RolloutSelection`] in `TrainSettings::select_by`.
+pub const ROLLOUT_SELECTION: &str = "highway-rollout-mae";
+
+/// Seed of the sample draws of [`RolloutSelection`] (fixed, so that evaluations
+/// compare and a resumed run picks the same snapshot).
+pub const SELECTION_SEED: u64 = 1001;
+
+/// Model selection by the Table I errors on validation cases: every lane-change
+/// case and an evenly spaced subset of the lane-keeping ones are rolled out 5 s
+/// (the study's rollout and scoring, with fewer samples), and the score is the
+/// mean over the two case types (each type counts half, however few lane
+/// changes there are) of the mean over horizons 1-5 s of the centre and the
+/// surrounding MAE. One-step accuracy, the trainer's default, need not predict
+/// how a scene model drifts over 25 steps.
+pub struct RolloutSelection {
+    system: crate::systems::highway::scenes::HighwayScene,
+    cases: Vec<SceneCase>,
+    settings: ScoringSettings,
+}
+
+impl RolloutSelection {
+    /// The score on `validation` (all lane changes and at most `lane_keeping`
+    /// lane-keeping cases), with `samples` futures per case for the point prediction.
+    pub fn new(validation: &[SceneCase], lane_keeping: usize, samples: usize) -> Result<Self, HighwayEvalError> {
+        let cases = subsample_lane_keeping(validation, lane_keeping);
+        if cases.is_empty() {
+            return Err(HighwayEvalError::Invalid("rollout selection needs at least one validation case".into()));
+        }
+        let settings =
+            ScoringSettings { samples, min_k: samples.min(ScoringSettings::default().min_k), ..Default::default() };
+        settings.validate()?;
+        Ok(Self { system: crate::systems::highway::scenes::HighwayScene::new(), cases, settings })
+    }
+
+    /// Number of cases scored at each evaluation.
+    pub fn cases(&self) -> usize {
+        self.cases.len()
+    }
+
+    /// The score of a sampler (see the type's docs), lower is better.
+    pub fn score_sampler(&self, sampler: &dyn ActionSampler) -> Result<f64, HighwayEvalError> {
+        let scores = score_cases("selection", sampler, &self.system, &self.cases, &self.settings, SELECTION_SEED)?;
+        let groups: Vec<GroupScores> = [CaseGroup::LaneKeeping, CaseGroup::LaneChange]
+            .into_iter()
+            .filter_map(|g| GroupScores::of(&scores, g))
+            .collect();
+        let per_group = |g: &GroupScores| {
+            (0..HORIZONS_S.len()).map(|h| 0.5 * (g.centre_mae_m[h] + g.surrounding_mae_m[h])).sum::<f64>()
+                / HORIZONS_S.len() as f64
+        };
+        Ok(groups.iter().map(per_group).sum::<f64>() / groups.len() as f64)
+    }
+}
+
+impl crate::train::trainer::SelectionScore for RolloutSelection {
+    fn name(&self) -> &str {
+        ROLLOUT_SELECTION
+    }
+
+    fn score(&self, predictor: &crate::rollout::Predictor) -> Result<f64, String> {
+        self.score_sampler(predictor).map_err(|e| e.to_string())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -817,6 +893,33 @@ mod tests {
         // Final displacement of the centre is 5 m; joint min averages over six cars.
         assert!((biased[0].min_fde_joint_m - 5.0 / 6.0).abs() < 1e-3);
         assert!((biased[0].min_fde_marginal_m - 5.0 / 6.0).abs() < 1e-3);
+    }
+
+    /// The rollout selection weights lane keeping and lane change equally, however
+    /// many cases each has, and keeps every lane change when it subsamples.
+    #[test]
+    fn rollout_selection_averages_the_two_case_types_equally() {
+        let exact = |v| constant_speed_case(Manoeuvre::LaneKeeping, v);
+        // A lane change whose true centre is 1 m/s faster from the last history
+        // step on: the constant-velocity sampler lags h metres at horizon h s.
+        let mut lagging = constant_speed_case(Manoeuvre::LaneChangeRight, 22.0);
+        for (k, p) in lagging.positions.iter_mut().enumerate().skip(CURRENT_STEP + 1) {
+            p.centre.s_m += (k - CURRENT_STEP) as f64 * STEP_PERIOD_S;
+        }
+        let sampler = ConstantVelocity { jitter: 0.0 };
+        let cases = [exact(18.0), lagging.clone(), exact(20.0), exact(24.0)];
+        let all = RolloutSelection::new(&cases, 10, 2).unwrap();
+        assert_eq!(all.cases(), 4);
+        // Lane keeping 0; lane change mean over h of (h + 0) / 2 = 1.5; half each.
+        let score = all.score_sampler(&sampler).unwrap();
+        assert!((score - 0.75).abs() < 1e-3, "{score}");
+        let one_lane_keeping = RolloutSelection::new(&cases, 1, 2).unwrap();
+        assert_eq!(one_lane_keeping.cases(), 2);
+        assert!((one_lane_keeping.score_sampler(&sampler).unwrap() - score).abs() < 1e-9);
+        let only_lane_keeping = RolloutSelection::new(&[exact(18.0), exact(20.0)], 10, 2).unwrap();
+        assert!(only_lane_keeping.score_sampler(&sampler).unwrap() < 1e-3);
+        assert!(RolloutSelection::new(&[], 10, 2).is_err());
+        assert!(RolloutSelection::new(&cases, 10, 0).is_err());
     }
 
     #[test]

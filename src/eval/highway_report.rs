@@ -16,7 +16,7 @@ use rand::rngs::StdRng;
 
 use super::highway::{
     CaseGroup, HighwayEvalError, ModelScores, ScoringSettings, beats, horizon_table, min_ade_table, one_step_scores,
-    sample_futures, score_model, table_one,
+    sample_futures, score_model, subsample_lane_keeping, table_one,
 };
 use super::lotka_volterra::read_eval_log;
 use crate::plot::{self, CarMarker, FanOptions, FanPanel, Figure, LinePlotOptions, PlotError, Series};
@@ -120,18 +120,6 @@ pub struct StudyInputs {
     pub on_validation: bool,
     /// Output markdown path; figures go to a sibling directory `highway/`.
     pub out: PathBuf,
-}
-
-/// Evenly spaced lane-keeping subset plus every lane change, in original order.
-fn subsample_lane_keeping(cases: &[SceneCase], keep: usize) -> Vec<SceneCase> {
-    let lk: Vec<usize> = (0..cases.len()).filter(|&i| cases[i].label == Manoeuvre::LaneKeeping).collect();
-    let chosen: Vec<usize> = if lk.len() <= keep { lk } else { (0..keep).map(|j| lk[j * lk.len() / keep]).collect() };
-    cases
-        .iter()
-        .enumerate()
-        .filter(|(i, c)| c.label != Manoeuvre::LaneKeeping || chosen.binary_search(i).is_ok())
-        .map(|(_, c)| c.clone())
-        .collect()
 }
 
 /// Scores all models on some cases.

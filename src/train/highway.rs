@@ -58,6 +58,15 @@ pub struct HighwayTrainOptions {
     /// not in the paper). Used by fresh runs; continued runs keep their model's.
     #[serde(default)]
     pub input_deltas: bool,
+    /// Pick the best snapshot by the rollout errors on validation cases
+    /// (`eval::highway::RolloutSelection`, attached by the caller with
+    /// `Trainer::set_selection`) instead of the one-step MAE.
+    #[serde(default)]
+    pub select_by_rollout: bool,
+    /// Evaluate and export a moving average of the generator's weights with
+    /// this decay (`TrainSettings::generator_average`; not in the paper).
+    #[serde(default)]
+    pub generator_average: Option<f64>,
 }
 
 impl Default for HighwayTrainOptions {
@@ -73,6 +82,8 @@ impl Default for HighwayTrainOptions {
             checkpoint_every: 500,
             eval_draws: 4,
             input_deltas: false,
+            select_by_rollout: false,
+            generator_average: None,
         }
     }
 }
@@ -95,8 +106,8 @@ impl HighwayTrainOptions {
             checkpoint_every: self.checkpoint_every,
             eval_draws: self.eval_draws,
             final_learning_rate: None,
-            select_by: None,
-            generator_average: None,
+            select_by: self.select_by_rollout.then(|| crate::eval::highway::ROLLOUT_SELECTION.to_string()),
+            generator_average: self.generator_average,
         }
     }
 }
@@ -161,6 +172,15 @@ mod tests {
         let s = HighwayTrainOptions::default().settings();
         assert_eq!(s.optimizer.learning_rate, 1e-4);
         assert_eq!(s.gamma, 0.1);
+        assert_eq!((s.select_by.as_deref(), s.generator_average), (None, None));
+        let chosen = HighwayTrainOptions {
+            select_by_rollout: true,
+            generator_average: Some(0.99),
+            ..HighwayTrainOptions::default()
+        }
+        .settings();
+        assert_eq!(chosen.select_by.as_deref(), Some(crate::eval::highway::ROLLOUT_SELECTION));
+        assert_eq!(chosen.generator_average, Some(0.99));
         let system = build_system(&system_spec()).unwrap();
         assert_eq!(system.state_dim(), c.state_dim);
     }
