@@ -505,12 +505,18 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
     if !inputs.curves.is_empty() {
         let _ = writeln!(md, "## Training curves\n");
         let mut series = Vec::new();
+        let mut rollout_series = Vec::new();
         for c in &inputs.curves {
             let history = read_eval_log(&c.run_dir)?;
             series.push(Series::new(
                 c.label.clone(),
                 history.iter().map(|r| (r.iteration as f64, r.heldout_mae)).collect(),
             ));
+            let scores: Vec<(f64, f64)> =
+                history.iter().filter_map(|r| r.selection_score.map(|s| (r.iteration as f64, s))).collect();
+            if !scores.is_empty() {
+                rollout_series.push(Series::new(c.label.clone(), scores));
+            }
         }
         let file = "training-curves.svg";
         plot::line_plot(
@@ -520,6 +526,23 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
             &LinePlotOptions::default(),
         )?;
         let _ = writeln!(md, "![training curves](highway/{file})\n");
+        if !rollout_series.is_empty() {
+            let file = "rollout-selection-curves.svg";
+            plot::line_plot(
+                fig_dir.join(file),
+                &Figure::new(
+                    "Rollout selection score on the run's validation cases (lower is better)",
+                    "iteration",
+                    "mean Table I MAE (m)",
+                ),
+                &rollout_series,
+                &LinePlotOptions::default(),
+            )?;
+            let _ = writeln!(
+                md,
+                "Runs that chose their snapshot by the rollout errors (`highway-train --select-by-rollout`): the score at each evaluation, the mean over lane keeping and lane change of the centre and surrounding MAE at 1-5 s on the run's own validation cases (simulated for pre-training, real for fine-tuning; 20 samples).\n\n![rollout selection curves](highway/{file})\n"
+            );
+        }
     }
 
     let _ = writeln!(md, "## What was run\n");
@@ -620,6 +643,30 @@ mod tests {
         let predictor = Predictor::new(config, weights, Normaliser::identity(STATE_DIM, ACTION_DIM)).unwrap();
         let dir = std::env::temp_dir().join(format!("gantrack-hw-report-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
+        // Two training runs, one of which chose its snapshot by rollout.
+        let mut curves = Vec::new();
+        for (name, score) in [("plain", None), ("by-rollout", Some(1.5))] {
+            let run_dir = dir.join("runs").join(name);
+            std::fs::create_dir_all(&run_dir).unwrap();
+            let lines: Vec<String> = (0..3u64)
+                .map(|i| {
+                    let r = crate::train::trainer::EvalRecord {
+                        iteration: 10 * i,
+                        loss_d: None,
+                        loss_g: None,
+                        grad_norm_sq: None,
+                        heldout_mae: 0.1 / (1.0 + i as f64),
+                        heldout_mae_of_mean: 0.1,
+                        sample_std: 0.01,
+                        elapsed_s: i as f64,
+                        selection_score: score.map(|s: f64| s - 0.1 * i as f64),
+                    };
+                    serde_json::to_string(&r).unwrap()
+                })
+                .collect();
+            std::fs::write(run_dir.join(crate::train::trainer::EVAL_LOG_FILE), lines.join("\n")).unwrap();
+            curves.push(TrainingCurve { label: name.into(), run_dir });
+        }
         let inputs = StudyInputs {
             models: vec![StudyModel {
                 name: "Tiny".into(),
@@ -633,7 +680,7 @@ mod tests {
             scoring: ScoringSettings { samples: 3, min_k: 2, kde_floor_m: 0.1 },
             seeds: vec![1, 2],
             fan_samples: 3,
-            curves: Vec::new(),
+            curves,
             provenance: vec!["test".into()],
             on_validation: false,
             out: dir.join("highway.md"),
@@ -648,10 +695,19 @@ mod tests {
             "calibration",
             "fig4-real.svg",
             "first predicted action",
+            "training-curves.svg",
+            "rollout-selection-curves.svg",
         ] {
             assert!(md.contains(needle), "missing {needle}");
         }
-        for file in ["fig4-real.svg", "smoothing-sim-speed.svg", "smoothing-real-lateral.svg", "scores.json"] {
+        for file in [
+            "fig4-real.svg",
+            "smoothing-sim-speed.svg",
+            "smoothing-real-lateral.svg",
+            "scores.json",
+            "training-curves.svg",
+            "rollout-selection-curves.svg",
+        ] {
             assert!(dir.join("highway").join(file).exists(), "missing {file}");
         }
         assert_eq!(std::fs::read_to_string(dir.join("highway.md")).unwrap(), md);
