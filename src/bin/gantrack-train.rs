@@ -449,11 +449,11 @@ struct HighwayTrainArgs {
     /// change weighted equally) instead of the smallest one-step MAE.
     #[arg(long)]
     select_by_rollout: bool,
-    /// Lane-keeping validation cases the rollout selection scores (every
-    /// lane-change case is scored).
+    /// With --select-by-rollout: the lane-keeping validation cases it scores
+    /// (every lane-change case is scored).
     #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     selection_lane_keeping: u64,
-    /// Sampled futures per case of the rollout selection.
+    /// With --select-by-rollout: sampled futures per case.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     selection_samples: u64,
     /// Evaluate and export an exponential moving average of the generator's

@@ -42,8 +42,8 @@ use crate::rollout::{ActionSampler, RolloutError};
 use crate::systems::DynamicSystem;
 use crate::systems::highway::scenes::{
     ACTION_CENTRE_LATERAL_OFFSET, ACTION_CENTRE_VELOCITY, ACTION_DIM, ACTION_SURROUNDING_VELOCITY, CURRENT_STEP,
-    FUTURE_STEPS, HISTORY_STEPS, Manoeuvre, NUM_SURROUNDING, STATE_DIM, STEP_PERIOD_S, SceneCase, SceneError,
-    ScenePositions, absolute_positions,
+    FUTURE_STEPS, HISTORY_STEPS, HighwayScene, Manoeuvre, NUM_SURROUNDING, STATE_DIM, STEP_PERIOD_S, SceneCase,
+    SceneError, ScenePositions, absolute_positions,
 };
 use crate::train::trainer::mix_seed;
 
@@ -723,7 +723,7 @@ pub const SELECTION_SEED: u64 = 1001;
 /// surrounding MAE. One-step accuracy, the trainer's default, need not predict
 /// how a scene model drifts over 25 steps.
 pub struct RolloutSelection {
-    system: crate::systems::highway::scenes::HighwayScene,
+    system: HighwayScene,
     cases: Vec<SceneCase>,
     settings: ScoringSettings,
 }
@@ -739,7 +739,7 @@ impl RolloutSelection {
         let settings =
             ScoringSettings { samples, min_k: samples.min(ScoringSettings::default().min_k), ..Default::default() };
         settings.validate()?;
-        Ok(Self { system: crate::systems::highway::scenes::HighwayScene::new(), cases, settings })
+        Ok(Self { system: HighwayScene::new(), cases, settings })
     }
 
     /// Number of cases scored at each evaluation.
@@ -776,7 +776,7 @@ impl crate::train::trainer::SelectionScore for RolloutSelection {
 mod tests {
     use super::*;
     use crate::systems::highway::scenes::{
-        CASE_STEPS, CarPosition, HighwayScene, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_PRESENT,
+        CASE_STEPS, CarPosition, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_PRESENT,
         STATE_SURROUNDING_VELOCITY,
     };
     use rand::Rng;
@@ -907,7 +907,7 @@ mod tests {
             p.centre.s_m += (k - CURRENT_STEP) as f64 * STEP_PERIOD_S;
         }
         let sampler = ConstantVelocity { jitter: 0.0 };
-        let cases = [exact(18.0), lagging.clone(), exact(20.0), exact(24.0)];
+        let cases = [exact(18.0), lagging, exact(20.0), exact(24.0)];
         let all = RolloutSelection::new(&cases, 10, 2).unwrap();
         assert_eq!(all.cases(), 4);
         // Lane keeping 0; lane change mean over h of (h + 0) / 2 = 1.5; half each.
