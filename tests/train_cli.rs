@@ -173,3 +173,80 @@ fn highway_finetune_selects_by_rollout_and_averages_the_generator() {
     assert!(card.contains("\"select_by\": \"highway-rollout-mae\""), "{card}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Two one-iteration fine-tunes, one per cross-validation fold, then the
+/// cross-validation report over them: every real case is scored once, by the
+/// model of its own fold, and the pretrain phase refuses a fold.
+#[test]
+fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
+    let csv = Path::new(gantrack::systems::highway::dataset::DEFAULT_REAL_CSV);
+    if !csv.exists() {
+        eprintln!("skipping: {} not present", csv.display());
+        return;
+    }
+    let dir = temp("hw-crossval");
+    let init = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");
+    let init = init.to_str().unwrap().to_string();
+    let mut models = Vec::new();
+    for fold in ["1/2", "2/2"] {
+        let tag = fold.replace('/', "-of-");
+        let (run_dir, model) = (dir.join(format!("run-{tag}")), dir.join(format!("model-{tag}")));
+        let o = run(&[
+            "highway-train",
+            "--quiet",
+            "--phase",
+            "finetune",
+            "--init-model",
+            &init,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--iterations",
+            "1",
+            "--batch-size",
+            "4",
+            "--fold",
+            fold,
+            "--export",
+            model.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("cross-validation fold {fold}")));
+        let card = std::fs::read_to_string(model.join("card.json")).unwrap();
+        assert!(card.contains(&format!("cross-validation fold {fold}")), "{card}");
+        models.push(model.to_str().unwrap().to_string());
+    }
+    let out = dir.join("cv.md");
+    let cam = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway/baselines/cam");
+    let o = run(&[
+        "highway-crossval",
+        "--fold-model",
+        &models[0],
+        "--fold-model",
+        &models[1],
+        "--cam",
+        cam.to_str().unwrap(),
+        "--samples",
+        "2",
+        "--min-k",
+        "1",
+        "--seeds",
+        "1",
+        "--bootstrap",
+        "20",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert!(md.starts_with("# Highway: 2-fold cross-validation"), "{md}");
+    assert!(md.contains("| 1/2 |") && md.contains("| 2/2 |") && md.contains("Proposed (per fold) − CAM"), "{md}");
+    assert!(dir.join("cv").join("centre-difference.svg").exists());
+
+    let o = run(&["highway-crossval", "--fold-model", &models[0], "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("one --fold-model per fold"), "{}", stderr(&o));
+    let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "1/2"]);
+    assert!(!o.status.success() && stderr(&o).contains("needs --phase finetune"), "{}", stderr(&o));
+    let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "3/2"]);
+    assert!(!o.status.success() && stderr(&o).contains("expected fold K/N"), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+}

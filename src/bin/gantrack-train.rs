@@ -47,6 +47,41 @@ enum Command {
     TrainBaseline(TrainBaselineArgs),
     /// Regenerate docs/results/highway.md (Table I on real and simulated test cases, Fig. 4, smoothing, calibration).
     HighwayStudy(HighwayStudyArgs),
+    /// Regenerate docs/results/highway-crossval.md: the per-fold fine-tuned models
+    /// (highway-train --fold K/N) against CAM, pooled over all real windows.
+    HighwayCrossval(HighwayCrossvalArgs),
+}
+
+#[derive(Args)]
+struct HighwayCrossvalArgs {
+    /// The model fine-tuned with `highway-train --fold K/N`, once per fold in fold
+    /// order (repeat N times); N is the number of folds.
+    #[arg(long = "fold-model", required = true)]
+    fold_models: Vec<PathBuf>,
+    /// A baseline fine-tuned with `train-baseline --fold K/N`, as KIND=DIR (gmr,
+    /// p-mlp, p-lstm); give each kind once per fold, in fold order.
+    #[arg(long = "fold-baseline", value_parser = parse_baseline)]
+    fold_baselines: Vec<(gantrack::baselines::BaselineKind, PathBuf)>,
+    /// The simulated-only model the folds were fine-tuned from, scored as a column.
+    #[arg(long)]
+    pretrained_model: Option<PathBuf>,
+    /// The CAM baseline (the reference).
+    #[arg(long, default_value = "models/highway/baselines/cam")]
+    cam: PathBuf,
+    /// The real US-101 windows (CommonRoad-derived CSV).
+    #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
+    csv: PathBuf,
+    #[command(flatten)]
+    scoring: ScoringArgs,
+    /// Bootstrap resamples of the paired differences.
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    bootstrap: u64,
+    /// A line for the report's "what was run" section (repeatable).
+    #[arg(long = "note")]
+    notes: Vec<String>,
+    /// Output markdown file (figures go to a sibling directory named after it).
+    #[arg(long, default_value = "docs/results/highway-crossval.md")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -72,15 +107,8 @@ struct HighwayStudyArgs {
     /// The real US-101 windows (CommonRoad-derived CSV).
     #[arg(long, default_value = gantrack::systems::highway::dataset::DEFAULT_REAL_CSV)]
     csv: PathBuf,
-    /// Evaluation seeds (comma separated).
-    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
-    seeds: Vec<u64>,
-    /// Samples per case for the point prediction and the KDE.
-    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
-    samples: u64,
-    /// Samples for minADE / minFDE.
-    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
-    min_k: u64,
+    #[command(flatten)]
+    scoring: ScoringArgs,
     /// Lane-keeping cases of the simulated test split to score (all lane changes are scored).
     #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     sim_test_lane_keeping: u64,
@@ -99,6 +127,33 @@ struct HighwayStudyArgs {
     /// Output markdown file (figures go to a sibling highway/ directory).
     #[arg(long, default_value = "docs/results/highway.md")]
     out: PathBuf,
+}
+
+/// How the highway studies sample and score predictions.
+#[derive(Args)]
+struct ScoringArgs {
+    /// Evaluation seeds (comma separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Samples per case for the point prediction and the KDE.
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    samples: u64,
+    /// Samples for minADE / minFDE.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    min_k: u64,
+}
+
+impl ScoringArgs {
+    fn settings(&self) -> Result<gantrack::eval::highway::ScoringSettings> {
+        if self.min_k > self.samples {
+            bail!("--min-k ({}) must not exceed --samples ({})", self.min_k, self.samples);
+        }
+        Ok(gantrack::eval::highway::ScoringSettings {
+            samples: self.samples as usize,
+            min_k: self.min_k as usize,
+            ..gantrack::eval::highway::ScoringSettings::default()
+        })
+    }
 }
 
 fn parse_baseline(s: &str) -> Result<(gantrack::baselines::BaselineKind, PathBuf), String> {
@@ -249,6 +304,10 @@ struct TrainBaselineArgs {
     /// Checkpoint every N iterations.
     #[arg(long, default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..))]
     checkpoint_every: u64,
+    /// Fine-tune with the real test windows set to cross-validation fold K of N
+    /// (e.g. 2/5), as `highway-train --fold`; for `highway-crossval`.
+    #[arg(long)]
+    fold: Option<gantrack::systems::highway::dataset::CrossValidationFold>,
 }
 
 #[derive(Args)]
@@ -461,6 +520,10 @@ struct HighwayTrainArgs {
     /// TrainSettings::generator_average).
     #[arg(long)]
     generator_average: Option<f64>,
+    /// Fine-tune with the real test windows set to cross-validation fold K of N
+    /// (e.g. 2/5) instead of the shipped split; for `highway-crossval`.
+    #[arg(long)]
+    fold: Option<gantrack::systems::highway::dataset::CrossValidationFold>,
     /// Only build the data, print its label counts and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
@@ -688,10 +751,15 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         ),
         None => None,
     };
+    if args.fold.is_some() && args.phase == HighwayPhase::Pretrain {
+        bail!("--fold splits the real windows: it needs --phase finetune");
+    }
     let started = std::time::Instant::now();
     let source = match args.phase {
         HighwayPhase::Pretrain => build_simulated_data(&SimulatedDataConfig::default())?,
-        HighwayPhase::Finetune => build_real_data(&RealDataConfig::with_csv(&args.csv))?,
+        HighwayPhase::Finetune => {
+            build_real_data(&RealDataConfig { fold: args.fold, ..RealDataConfig::with_csv(&args.csv) })?
+        }
     };
     println!("data built in {:.1} s: {}", started.elapsed().as_secs_f64(), source.description);
     println!("{}", label_table(&source));
@@ -866,7 +934,7 @@ fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
     options.gmr.em.components = args.gmr_components as usize;
     let started = std::time::Instant::now();
     let simulated = build_simulated_data(&SimulatedDataConfig::default())?;
-    let real = build_real_data(&RealDataConfig::with_csv(&args.csv))?;
+    let real = build_real_data(&RealDataConfig { fold: args.fold, ..RealDataConfig::with_csv(&args.csv) })?;
     println!("data built in {:.1} s", started.elapsed().as_secs_f64());
     for source in [&simulated, &real] {
         println!("{}\n{}", source.description, label_table(source));
@@ -886,30 +954,132 @@ fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
     Ok(())
 }
 
-fn highway_study(args: HighwayStudyArgs) -> Result<()> {
+/// A model column's provenance line from its card.
+fn describe_model(card: &gantrack::model::ModelCard, dir: &Path) -> String {
+    format!(
+        "{} ({}; {} iterations, snapshot {}, {:.0} s of training; {})",
+        dir.display(),
+        card.notes.join("; "),
+        card.training.get("iterations_run").and_then(|v| v.as_u64()).unwrap_or(0),
+        card.training.get("snapshot_iteration").and_then(|v| v.as_u64()).unwrap_or(0),
+        card.training.get("wall_time_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
+        card.training.get("data").and_then(|v| v.as_str()).unwrap_or("?"),
+    )
+}
+
+fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
     use gantrack::baselines::BaselineKind;
-    use gantrack::eval::highway::ScoringSettings;
-    use gantrack::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack::eval::highway_crossval::{CrossValidationInputs, FoldColumn, write_crossval_report};
     use gantrack::rollout::ActionSampler;
-    use gantrack::systems::highway::dataset::{RealDataConfig, SimulatedDataConfig};
+    use gantrack::systems::highway::commonroad::load_commonroad_csv;
+    use gantrack::systems::highway::dataset::RealDataConfig;
     use gantrack::train::highway::HIGHWAY_KIND;
-    if args.min_k > args.samples {
-        bail!("--min-k ({}) must not exceed --samples ({})", args.min_k, args.samples);
+    let scoring = args.scoring.settings()?;
+    if args.fold_models.len() < 2 {
+        bail!("give one --fold-model per fold (at least 2)");
     }
     let load = |dir: &Path| {
         gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
-    let describe = |card: &gantrack::model::ModelCard, dir: &Path| {
-        format!(
-            "{} ({}; {} iterations, snapshot {}, {:.0} s of training; {})",
-            dir.display(),
-            card.notes.join("; "),
-            card.training.get("iterations_run").and_then(|v| v.as_u64()).unwrap_or(0),
-            card.training.get("snapshot_iteration").and_then(|v| v.as_u64()).unwrap_or(0),
-            card.training.get("wall_time_s").and_then(|v| v.as_f64()).unwrap_or(f64::NAN),
-            card.training.get("data").and_then(|v| v.as_str()).unwrap_or("?"),
-        )
+    let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
+    let mut descriptions = Vec::new();
+    for (k, dir) in args.fold_models.iter().enumerate() {
+        let model = load(dir)?;
+        descriptions.push(format!("fold {}: {}", k + 1, describe_model(&model.card, dir)));
+        samplers.push(Box::new(model.predictor));
+    }
+    let folds = args.fold_models.len();
+    let mut columns = vec![FoldColumn {
+        name: "Proposed (per fold)".into(),
+        samplers,
+        description: format!("\n  - {}", descriptions.join("\n  - ")),
+    }];
+    // The paper's column order: Proposed, GMR, P-MLP, P-LSTM, CAM.
+    for kind in [BaselineKind::Gmr, BaselineKind::PMlp, BaselineKind::PLstm] {
+        let dirs: Vec<&PathBuf> = args.fold_baselines.iter().filter(|(k, _)| *k == kind).map(|(_, d)| d).collect();
+        if dirs.is_empty() {
+            continue;
+        }
+        if dirs.len() != folds {
+            bail!("{kind}: {} --fold-baseline directories for {folds} folds", dirs.len());
+        }
+        let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
+        let mut notes = Vec::new();
+        for (k, dir) in dirs.iter().enumerate() {
+            let loaded = gantrack::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+            if loaded.model.kind() != kind {
+                bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
+            }
+            notes.push(format!("fold {}: {} ({})", k + 1, dir.display(), loaded.card.notes.join("; ")));
+            samplers.push(Box::new(loaded.model));
+        }
+        columns.push(FoldColumn {
+            name: format!("{} (per fold)", kind.display_name()),
+            samplers,
+            description: format!("\n  - {}", notes.join("\n  - ")),
+        });
+    }
+    let cam = gantrack::baselines::load(&args.cam).with_context(|| format!("loading {}", args.cam.display()))?;
+    if cam.model.kind() != BaselineKind::Cam {
+        bail!("{} holds a {} baseline, not CAM", args.cam.display(), cam.model.kind());
+    }
+    columns.push(FoldColumn {
+        name: BaselineKind::Cam.display_name().into(),
+        description: format!(
+            "{} ({}; it has no trained weights: one model for every fold)",
+            args.cam.display(),
+            cam.card.notes.join("; ")
+        ),
+        samplers: vec![Box::new(cam.model)],
+    });
+    if let Some(dir) = &args.pretrained_model {
+        let pre = load(dir)?;
+        columns.push(FoldColumn {
+            name: "Proposed (sim only)".into(),
+            description: format!("{} (never saw real data: one model for every fold)", describe_model(&pre.card, dir)),
+            samplers: vec![Box::new(pre.predictor)],
+        });
+    }
+    let mut provenance = args.notes.clone();
+    provenance.push(format!(
+        "command: `gantrack-train highway-crossval {}`",
+        std::env::args().skip(2).map(|a| shell_quoted(&a)).collect::<Vec<_>>().join(" ")
+    ));
+    let started = std::time::Instant::now();
+    let recordings = load_commonroad_csv(&args.csv).with_context(|| format!("reading {}", args.csv.display()))?;
+    let inputs = CrossValidationInputs {
+        columns,
+        reference: BaselineKind::Cam.display_name().into(),
+        real: RealDataConfig::with_csv(&args.csv),
+        folds,
+        scoring,
+        seeds: args.scoring.seeds,
+        bootstrap_resamples: args.bootstrap as usize,
+        provenance,
+        out: args.out,
     };
+    let summary = write_crossval_report(&inputs, &recordings)?;
+    println!(
+        "wrote {} ({} folds, {} cases) in {:.0} s",
+        inputs.out.display(),
+        inputs.folds,
+        summary.cases_per_fold.iter().map(|c| c.total()).sum::<usize>(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn highway_study(args: HighwayStudyArgs) -> Result<()> {
+    use gantrack::baselines::BaselineKind;
+    use gantrack::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack::rollout::ActionSampler;
+    use gantrack::systems::highway::dataset::{RealDataConfig, SimulatedDataConfig};
+    use gantrack::train::highway::HIGHWAY_KIND;
+    let scoring = args.scoring.settings()?;
+    let load = |dir: &Path| {
+        gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
+    };
+    let describe = describe_model;
     let proposed = load(&args.model)?;
     let mut models = vec![StudyModel {
         name: "Proposed".into(),
@@ -969,12 +1139,8 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
         real: RealDataConfig::with_csv(&args.csv),
         simulated: SimulatedDataConfig::default(),
         simulated_test_lane_keeping: args.sim_test_lane_keeping as usize,
-        scoring: ScoringSettings {
-            samples: args.samples as usize,
-            min_k: args.min_k as usize,
-            ..ScoringSettings::default()
-        },
-        seeds: args.seeds,
+        scoring,
+        seeds: args.scoring.seeds,
         fan_samples: args.fan_samples as usize,
         curves: args.curves.into_iter().map(|(label, run_dir)| TrainingCurve { label, run_dir }).collect(),
         provenance,
@@ -1000,6 +1166,7 @@ fn main() -> Result<()> {
         Command::Train(args) => train(args),
         Command::Export(args) => export_cmd(args),
         Command::HighwayTrain(args) => highway_train(args),
+        Command::HighwayCrossval(args) => highway_crossval(args),
         Command::LvReport(args) => lv_report(args),
         Command::TrackingStudy(args) => tracking_study(args),
         Command::TrainBaseline(args) => train_baseline(args),

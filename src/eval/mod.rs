@@ -1,6 +1,7 @@
 //! Evaluation: distribution statistics and the paper's studies.
 
 pub mod highway;
+pub mod highway_crossval;
 pub mod highway_report;
 pub mod lotka_volterra;
 pub mod stats;

@@ -633,6 +633,37 @@ pub fn weighted_quantiles(values: &[f64], weights: &[f64], probabilities: &[f64]
         .collect())
 }
 
+/// A percentile-bootstrap interval of the mean of `values`: `resamples` draws of
+/// `values.len()` values with replacement (seeded), and the `(1 - level) / 2`
+/// and `(1 + level) / 2` quantiles of their means. Returns `(mean, lower, upper)`.
+///
+/// For paired comparisons pass the per-case differences: an interval that
+/// excludes 0 says the difference is larger than case-to-case luck explains.
+pub fn bootstrap_mean_interval(
+    values: &[f64],
+    resamples: usize,
+    level: f64,
+    seed: u64,
+) -> Result<(f64, f64, f64), StatsError> {
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+    check_finite(values, "values")?;
+    if resamples == 0 {
+        return Err(StatsError::InvalidArgument("bootstrap needs at least one resample".into()));
+    }
+    if !(level > 0.0 && level < 1.0) {
+        return Err(StatsError::InvalidArgument(format!("interval level must be in (0, 1), got {level}")));
+    }
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut means: Vec<f64> =
+        (0..resamples).map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64).collect();
+    means.sort_by(f64::total_cmp);
+    let tail = (1.0 - level) / 2.0;
+    Ok((mean, quantile_unchecked(&means, tail), quantile_unchecked(&means, 1.0 - tail)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -651,6 +682,26 @@ mod tests {
     fn w1_equal_size_by_order_statistics(a: &[f64], b: &[f64]) -> f64 {
         let (a, b) = (sorted_copy(a), sorted_copy(b));
         a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / a.len() as f64
+    }
+
+    #[test]
+    fn bootstrap_interval_covers_the_mean_and_narrows_with_more_cases() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let few: Vec<f64> = (0..10).map(|_| rng.random_range(-1.0..3.0)).collect();
+        let many: Vec<f64> = (0..1000).map(|_| rng.random_range(-1.0..3.0)).collect();
+        let (m_few, lo_few, hi_few) = bootstrap_mean_interval(&few, 2000, 0.95, 1).unwrap();
+        let (m_many, lo_many, hi_many) = bootstrap_mean_interval(&many, 2000, 0.95, 1).unwrap();
+        assert!(lo_few < m_few && m_few < hi_few);
+        assert!(lo_many < 1.0 && 1.0 < hi_many, "true mean 1 outside [{lo_many}, {hi_many}]");
+        assert!((m_many - 1.0).abs() < 0.1);
+        assert!(hi_many - lo_many < 0.5 * (hi_few - lo_few));
+        // A constant sample has a zero-width interval; the draw is seeded.
+        assert_eq!(bootstrap_mean_interval(&[2.0; 5], 100, 0.9, 3).unwrap(), (2.0, 2.0, 2.0));
+        assert_eq!(bootstrap_mean_interval(&few, 500, 0.9, 4), bootstrap_mean_interval(&few, 500, 0.9, 4));
+        assert!(bootstrap_mean_interval(&[], 10, 0.9, 0).is_err());
+        assert!(bootstrap_mean_interval(&few, 0, 0.9, 0).is_err());
+        assert!(bootstrap_mean_interval(&few, 10, 1.0, 0).is_err());
+        assert!(bootstrap_mean_interval(&[1.0, f64::NAN], 10, 0.9, 0).is_err());
     }
 
     #[test]

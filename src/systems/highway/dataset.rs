@@ -19,6 +19,9 @@
 //!   window into train and test (`test_fraction` 0.2, seed 2019) with
 //!   [`split_by_recording`]; the validation windows are then split off the
 //!   *training* windows the same way, so model selection never sees a test window.
+//!   With [`RealDataConfig::fold`] set, the test windows are one fold of a
+//!   cross-validation by window ([`split_fold`]) instead, and validation is split
+//!   off the other folds in the same way.
 //!
 //! Invariants: a recording (simulation run or real window) contributes to one
 //! split only; every windowed set has [`HISTORY_STEPS`]-state windows and
@@ -36,7 +39,7 @@ use thiserror::Error;
 use super::commonroad::{CommonRoadError, load_commonroad_csv};
 use super::scenes::{
     ExtractionStats, HISTORY_STEPS, LabelCounts, Manoeuvre, SceneCase, SceneConfig, SceneError,
-    extract_recording_cases, split_by_recording, to_windowed,
+    extract_recording_cases, split_by_recording, split_fold, to_windowed,
 };
 use super::simulator::{SimulatorConfig, SimulatorError, simulate};
 use super::smoothing::{EkfConfig, SmoothingError, smooth_recording};
@@ -224,6 +227,39 @@ pub struct RealDataConfig {
     pub validation_fraction: f64,
     /// Seed of the validation split (drawn from the training windows only).
     pub validation_seed: u64,
+    /// When set, the test windows are this cross-validation fold instead of the
+    /// `test_fraction` split (the folds are drawn with `split_seed`).
+    #[serde(default)]
+    pub fold: Option<CrossValidationFold>,
+}
+
+/// One fold of a cross-validation by window over the real data: the test side
+/// is fold `index` of `folds` (see [`crate::systems::highway::scenes::fold_recordings`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CrossValidationFold {
+    /// The test fold, 0-based.
+    pub index: usize,
+    /// Number of folds (at least 2).
+    pub folds: usize,
+}
+
+impl std::str::FromStr for CrossValidationFold {
+    type Err = String;
+
+    /// Parses the 1-based form `K/N` (fold K of N), as the command line writes it.
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        let parse = |part: &str| part.trim().parse::<usize>().ok();
+        match text.split_once('/').map(|(k, n)| (parse(k), parse(n))) {
+            Some((Some(k), Some(n))) if n >= 2 && (1..=n).contains(&k) => Ok(Self { index: k - 1, folds: n }),
+            _ => Err(format!("expected fold K/N with 1 <= K <= N and N >= 2, got '{text}'")),
+        }
+    }
+}
+
+impl std::fmt::Display for CrossValidationFold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index + 1, self.folds)
+    }
 }
 
 impl Default for RealDataConfig {
@@ -235,6 +271,7 @@ impl Default for RealDataConfig {
             split_seed: 2019,
             validation_fraction: 0.2,
             validation_seed: 2020,
+            fold: None,
         }
     }
 }
@@ -473,7 +510,10 @@ pub fn real_data_from_recordings(
         all.extend(cases);
         smoothed_recordings.push(recording);
     }
-    let outer = split_by_recording(all, config.test_fraction, config.split_seed)?;
+    let outer = match config.fold {
+        Some(fold) => split_fold(all, fold.folds, fold.index, config.split_seed)?,
+        None => split_by_recording(all, config.test_fraction, config.split_seed)?,
+    };
     let inner = split_by_recording(outer.train, config.validation_fraction, config.validation_seed)?;
     let cases = CaseSplits {
         train: inner.train,
@@ -492,7 +532,7 @@ pub fn real_data_from_recordings(
     reports[0].extraction = extraction;
     let [train, validation, test] = windowed(&cases)?;
     let (tr, va, te) = cases.counts();
-    let description = format!(
+    let mut description = format!(
         "real NGSIM US-101 (CommonRoad windows, EKF-smoothed), split by window: train {} windows (LK/LCL/LCR {}/{}/{}), validation {} windows from the training windows ({}/{}/{}), test {} windows ({}/{}/{}); split seeds {}/{}",
         cases.train_recordings.len(),
         tr.lane_keeping,
@@ -509,6 +549,9 @@ pub fn real_data_from_recordings(
         config.split_seed,
         config.validation_seed,
     );
+    if let Some(fold) = config.fold {
+        description.push_str(&format!("; test windows = cross-validation fold {fold}"));
+    }
     Ok(SourceData { cases, train, validation, test, reports, description })
 }
 
@@ -631,6 +674,44 @@ mod tests {
         assert_eq!(data.test.len(), c.test.len() * FUTURE_STEPS);
         assert!(c.test.iter().all(|case| case.states.len() == CASE_STEPS * STATE_DIM));
         assert!(label_table(&data).contains("| test |"));
+    }
+
+    #[test]
+    fn cross_validation_folds_parse_one_based_and_test_every_real_window_once() {
+        let fold: CrossValidationFold = "2/5".parse().unwrap();
+        assert_eq!(fold, CrossValidationFold { index: 1, folds: 5 });
+        assert_eq!(fold.to_string(), "2/5");
+        for bad in ["0/5", "6/5", "1/1", "5", "a/5", "1/"] {
+            assert!(bad.parse::<CrossValidationFold>().is_err(), "{bad}");
+        }
+        let path = Path::new(DEFAULT_REAL_CSV);
+        if !path.exists() {
+            eprintln!("skipping the real-data part: {DEFAULT_REAL_CSV} not present");
+            return;
+        }
+        let recordings = load_commonroad_csv(path).unwrap();
+        let mut tested: Vec<String> = Vec::new();
+        let mut test_cases = 0;
+        let mut all_cases = None;
+        for index in 0..5 {
+            let config = RealDataConfig { fold: Some(CrossValidationFold { index, folds: 5 }), ..Default::default() };
+            let data = real_data_from_recordings(&recordings, &config).unwrap();
+            let c = &data.cases;
+            assert!(disjoint(&c.train_recordings, &c.test_recordings));
+            assert!(disjoint(&c.validation_recordings, &c.test_recordings));
+            assert!(!c.validation.is_empty() && !c.test.is_empty() && !c.train.is_empty());
+            assert!(data.description.contains(&format!("fold {}/5", index + 1)));
+            let (tr, va, te) = c.counts();
+            let total = tr.total() + va.total() + te.total();
+            assert_eq!(*all_cases.get_or_insert(total), total, "every fold sees the same cases");
+            test_cases += te.total();
+            tested.extend(c.test_recordings.iter().cloned());
+        }
+        assert_eq!(Some(test_cases), all_cases, "every case is tested exactly once");
+        let before = tested.len();
+        tested.sort();
+        tested.dedup();
+        assert_eq!(tested.len(), before, "a window tested twice");
     }
 
     #[test]

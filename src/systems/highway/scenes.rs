@@ -1123,6 +1123,62 @@ pub fn split_by_recording(cases: Vec<SceneCase>, test_fraction: f64, seed: u64) 
     Ok(SceneSplit { train, test, train_recordings, test_recordings })
 }
 
+/// Assigns the recordings that hold cases to `folds` cross-validation folds.
+///
+/// Recordings are shuffled with `StdRng::seed_from_u64(seed)`, then taken in
+/// order of decreasing lane-change count (the shuffle breaks ties) and each is
+/// given to the fold with the fewest lane changes so far, then the fewest cases,
+/// so the rare lane changes spread over the folds as evenly as whole recordings
+/// allow. Returns each fold's recording names, sorted; every fold gets at least one.
+pub fn fold_recordings(cases: &[SceneCase], folds: usize, seed: u64) -> Result<Vec<Vec<String>>, SceneError> {
+    let mut per_recording: BTreeMap<String, LabelCounts> = BTreeMap::new();
+    for case in cases {
+        per_recording.entry(case.recording.clone()).or_default().add(case.label);
+    }
+    if folds < 2 || folds > per_recording.len() {
+        return Err(SceneError::InvalidConfig("cross-validation needs 2 to (recordings with cases) folds"));
+    }
+    let mut order: Vec<(String, LabelCounts)> = per_recording.into_iter().collect();
+    order.shuffle(&mut StdRng::seed_from_u64(seed));
+    order.sort_by_key(|(_, counts)| std::cmp::Reverse(counts.lane_changes()));
+    let mut assigned: Vec<(Vec<String>, usize, usize)> = vec![(Vec::new(), 0, 0); folds];
+    for (name, counts) in order {
+        // An empty fold first, so every fold holds a recording.
+        let target = (0..folds)
+            .min_by_key(|&f| {
+                let (names, lc, n) = &assigned[f];
+                (!names.is_empty(), *lc, *n, f)
+            })
+            .unwrap_or(0);
+        let fold = &mut assigned[target];
+        fold.0.push(name);
+        fold.1 += counts.lane_changes();
+        fold.2 += counts.total();
+    }
+    Ok(assigned
+        .into_iter()
+        .map(|(mut names, _, _)| {
+            names.sort();
+            names
+        })
+        .collect())
+}
+
+/// The cross-validation split whose test side is fold `index` (0-based) of
+/// [`fold_recordings`]; the other folds are the training side.
+pub fn split_fold(cases: Vec<SceneCase>, folds: usize, index: usize, seed: u64) -> Result<SceneSplit, SceneError> {
+    let assignment = fold_recordings(&cases, folds, seed)?;
+    let Some(test_recordings) = assignment.get(index).cloned() else {
+        return Err(SceneError::InvalidConfig("the cross-validation fold index must be below the fold count"));
+    };
+    let mut train_recordings: Vec<String> =
+        assignment.into_iter().enumerate().filter(|&(i, _)| i != index).flat_map(|(_, names)| names).collect();
+    train_recordings.sort();
+    let (test, train): (Vec<_>, Vec<_>) =
+        cases.into_iter().partition(|c| test_recordings.binary_search(&c.recording).is_ok());
+    Ok(SceneSplit { train, test, train_recordings, test_recordings })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1482,6 +1538,59 @@ mod tests {
         assert_eq!(split, split_by_recording(cases.clone(), 0.2, 42).unwrap());
         assert_ne!(split.test_recordings, split_by_recording(cases.clone(), 0.2, 7).unwrap().test_recordings);
         assert!(split_by_recording(cases, 1.0, 1).is_err());
+    }
+
+    #[test]
+    fn folds_partition_the_recordings_and_spread_the_lane_changes() {
+        let mut cases = Vec::new();
+        for r in 0..18 {
+            for i in 0..(5 + (r * 7) % 13) {
+                let label = match (r * 3 + i) % 11 {
+                    0 if r % 3 != 0 => Manoeuvre::LaneChangeLeft,
+                    1 if r % 2 == 0 => Manoeuvre::LaneChangeRight,
+                    _ => Manoeuvre::LaneKeeping,
+                };
+                cases.push(fake_case(&format!("rec-{r}"), label));
+            }
+        }
+        let folds = fold_recordings(&cases, 5, 2019).unwrap();
+        assert_eq!(folds.len(), 5);
+        let mut all: Vec<String> = folds.iter().flatten().cloned().collect();
+        all.sort();
+        let before = all.len();
+        all.dedup();
+        assert_eq!(all.len(), before, "a recording in two folds");
+        assert_eq!(all.len(), 18);
+        let lane_changes: Vec<usize> = folds
+            .iter()
+            .map(|names| {
+                cases.iter().filter(|c| names.contains(&c.recording) && c.label != Manoeuvre::LaneKeeping).count()
+            })
+            .collect();
+        let (lo, hi) = (lane_changes.iter().min().unwrap(), lane_changes.iter().max().unwrap());
+        let largest = cases
+            .iter()
+            .map(|c| &c.recording)
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .map(|r| cases.iter().filter(|c| &c.recording == r && c.label != Manoeuvre::LaneKeeping).count())
+            .max()
+            .unwrap();
+        assert!(hi - lo <= largest, "lane changes per fold {lane_changes:?}");
+        assert_eq!(folds, fold_recordings(&cases, 5, 2019).unwrap());
+
+        let mut tested = 0;
+        for (index, fold) in folds.iter().enumerate() {
+            let split = split_fold(cases.clone(), 5, index, 2019).unwrap();
+            assert_eq!(&split.test_recordings, fold);
+            assert_eq!(split.train.len() + split.test.len(), cases.len());
+            assert!(split.train.iter().all(|c| !split.test_recordings.contains(&c.recording)));
+            tested += split.test.len();
+        }
+        assert_eq!(tested, cases.len(), "every case is tested exactly once");
+        assert!(split_fold(cases.clone(), 5, 5, 2019).is_err());
+        assert!(fold_recordings(&cases, 1, 2019).is_err());
+        assert!(fold_recordings(&cases, 19, 2019).is_err());
     }
 
     /// The real CommonRoad US-101 windows, or `None` (with a note) when the CSV is

@@ -1,0 +1,637 @@
+//! Cross-validation by window of the highway model on the real windows.
+//!
+//! The shipped split leaves 5 lane-change cases in its 6 test windows, too few
+//! to say whether one model predicts lane changes better than another. Here the
+//! windows are cut into `N` folds ([`crate::systems::highway::scenes::fold_recordings`]);
+//! the proposed model is fine-tuned once per fold (`highway-train --fold K/N`,
+//! validation split off the other folds), each fold's model is scored on its own
+//! test fold only, and the case scores of all folds are pooled, so every real
+//! case is a test case exactly once. Models that never saw real data (CAM, the
+//! simulated-only generator) use one sampler for all folds.
+//!
+//! Beside the pooled Table I, the report gives the paired per-case difference
+//! to the reference model (CAM) with a bootstrap interval over cases: the
+//! question "does it beat CAM" is answered with the case-to-case noise shown.
+//!
+//! Invariant: a column's fold-`k` sampler is scored on fold `k`'s test cases
+//! only, and the fold assignment is the one `highway-train --fold` trained with
+//! (same [`RealDataConfig`], with [`RealDataConfig::fold`] set per fold).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use super::highway::{
+    CaseGroup, CaseScores, GroupScores, HORIZONS_S, ModelScores, ScoringSettings, horizon_table, score_cases, table_one,
+};
+use super::highway_report::HighwayStudyError;
+use super::stats::bootstrap_mean_interval;
+use crate::plot::{self, BandOptions, BandPanel, Figure, LinePlotOptions, Series};
+use crate::rollout::ActionSampler;
+use crate::systems::highway::dataset::{CrossValidationFold, RealDataConfig, real_data_from_recordings};
+use crate::systems::highway::scenes::{HighwayScene, LabelCounts, SceneCase};
+use crate::systems::highway::track::Recording;
+
+/// A column of the cross-validation tables.
+pub struct FoldColumn {
+    /// Column name.
+    pub name: String,
+    /// One sampler per fold (fold order), or one sampler for every fold.
+    pub samplers: Vec<Box<dyn ActionSampler>>,
+    /// Provenance for the report.
+    pub description: String,
+}
+
+/// Everything the cross-validation report needs.
+pub struct CrossValidationInputs {
+    /// Columns; the first is the model under study, compared with [`Self::reference`].
+    pub columns: Vec<FoldColumn>,
+    /// Name of the reference column (CAM).
+    pub reference: String,
+    /// The real data configuration; its `fold` is set for each fold.
+    pub real: RealDataConfig,
+    /// Number of folds.
+    pub folds: usize,
+    /// Sampling and scoring.
+    pub scoring: ScoringSettings,
+    /// Evaluation seeds.
+    pub seeds: Vec<u64>,
+    /// Bootstrap resamples of the paired differences.
+    pub bootstrap_resamples: usize,
+    /// Free-form lines for the "what was run" section.
+    pub provenance: Vec<String>,
+    /// Output markdown path; figures go to a sibling directory named after its stem.
+    pub out: PathBuf,
+}
+
+/// Level of the bootstrap intervals.
+pub const INTERVAL_LEVEL: f64 = 0.95;
+
+/// The paired difference `column − reference` of one error at one horizon,
+/// over the cases of a group (each case's error is first averaged over seeds).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairedDifference {
+    /// Mean difference (m); negative means the column is closer to the truth.
+    pub mean: f64,
+    /// Lower end of the bootstrap interval (m).
+    pub lower: f64,
+    /// Upper end of the bootstrap interval (m).
+    pub upper: f64,
+    /// Cases where the column's error is smaller.
+    pub wins: usize,
+    /// Cases compared.
+    pub cases: usize,
+}
+
+/// Paired differences of one column to the reference for one group of cases.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroupDifferences {
+    /// The group.
+    pub group: CaseGroup,
+    /// Centre error per horizon (`None` when the group has no cases).
+    pub centre: [Option<PairedDifference>; 5],
+    /// Surrounding error per horizon.
+    pub surrounding: [Option<PairedDifference>; 5],
+}
+
+/// Per-case differences `a − b` of `error` over the cases of `group`, with each
+/// case's error averaged over seeds first; `a` and `b` hold one score list per
+/// seed, in the same case order.
+pub fn paired_case_differences(
+    a: &[Vec<CaseScores>],
+    b: &[Vec<CaseScores>],
+    group: CaseGroup,
+    error: impl Fn(&CaseScores) -> f64,
+) -> Result<Vec<f64>, HighwayStudyError> {
+    let (Some(first), Some(other)) = (a.first(), b.first()) else {
+        return Err(HighwayStudyError::Invalid("paired differences need at least one seed".into()));
+    };
+    if a.iter().chain(b).any(|seed| seed.len() != first.len()) || other.len() != first.len() {
+        return Err(HighwayStudyError::Invalid("paired differences need the same cases in every list".into()));
+    }
+    let seed_mean =
+        |lists: &[Vec<CaseScores>], i: usize| lists.iter().map(|l| error(&l[i])).sum::<f64>() / lists.len() as f64;
+    let mut out = Vec::new();
+    for i in 0..first.len() {
+        if first[i].label != other[i].label {
+            return Err(HighwayStudyError::Invalid(format!("case {i} has different labels in the two lists")));
+        }
+        if group.contains(first[i].label) {
+            out.push(seed_mean(a, i) - seed_mean(b, i));
+        }
+    }
+    Ok(out)
+}
+
+/// Mean, bootstrap interval and win count of per-case differences; `None` for no cases.
+pub fn summarize_differences(
+    differences: &[f64],
+    resamples: usize,
+    seed: u64,
+) -> Result<Option<PairedDifference>, HighwayStudyError> {
+    if differences.is_empty() {
+        return Ok(None);
+    }
+    let (mean, lower, upper) = bootstrap_mean_interval(differences, resamples, INTERVAL_LEVEL, seed)
+        .map_err(|e| HighwayStudyError::Invalid(format!("bootstrap: {e}")))?;
+    let wins = differences.iter().filter(|&&d| d < 0.0).count();
+    Ok(Some(PairedDifference { mean, lower, upper, wins, cases: differences.len() }))
+}
+
+/// What the report found, for callers and tests.
+#[derive(Debug, Clone)]
+pub struct CrossValidationSummary {
+    /// The markdown written.
+    pub markdown: String,
+    /// Pooled scores per column.
+    pub pooled: Vec<ModelScores>,
+    /// Test cases per fold.
+    pub cases_per_fold: Vec<LabelCounts>,
+    /// Centre-error difference of the first column to the reference per group
+    /// and horizon.
+    pub centre_difference: Vec<(CaseGroup, [Option<PairedDifference>; 5])>,
+}
+
+const GROUPS: [CaseGroup; 4] =
+    [CaseGroup::LaneKeeping, CaseGroup::LaneChange, CaseGroup::LaneChangeLeft, CaseGroup::LaneChangeRight];
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
+    move |source| HighwayStudyError::Io { path: path.display().to_string(), source }
+}
+
+/// Scores every column on every fold, pools the folds, writes the markdown
+/// report and its figures, and returns what it found. `recordings` are the real
+/// windows as loaded (before smoothing).
+pub fn write_crossval_report(
+    inputs: &CrossValidationInputs,
+    recordings: &[Recording],
+) -> Result<CrossValidationSummary, HighwayStudyError> {
+    let Some(reference) = inputs.columns.iter().position(|c| c.name == inputs.reference) else {
+        return Err(HighwayStudyError::Invalid(format!("no column named {}", inputs.reference)));
+    };
+    if inputs.columns.len() < 2 || reference == 0 {
+        return Err(HighwayStudyError::Invalid("need a model column first and the reference column after it".into()));
+    }
+    for column in &inputs.columns {
+        if column.samplers.len() != 1 && column.samplers.len() != inputs.folds {
+            return Err(HighwayStudyError::Invalid(format!(
+                "column {} has {} samplers for {} folds (need 1 or one per fold)",
+                column.name,
+                column.samplers.len(),
+                inputs.folds
+            )));
+        }
+    }
+    if inputs.seeds.is_empty() || inputs.bootstrap_resamples == 0 {
+        return Err(HighwayStudyError::Invalid("need evaluation seeds and bootstrap resamples".into()));
+    }
+    // The test cases of every fold, exactly as the fold's fine-tuning split them.
+    let mut fold_cases: Vec<Vec<SceneCase>> = Vec::with_capacity(inputs.folds);
+    let mut fold_rows = Vec::with_capacity(inputs.folds);
+    for index in 0..inputs.folds {
+        let fold = CrossValidationFold { index, folds: inputs.folds };
+        let config = RealDataConfig { fold: Some(fold), ..inputs.real.clone() };
+        let data = real_data_from_recordings(recordings, &config)?;
+        let (train, validation, test) = data.cases.counts();
+        fold_rows.push(format!(
+            "| {fold} | {} | {} / {} / {} | {} / {} / {} | {} / {} / {} | {} |",
+            data.cases.test_recordings.len(),
+            train.lane_keeping,
+            train.lane_change_left,
+            train.lane_change_right,
+            validation.lane_keeping,
+            validation.lane_change_left,
+            validation.lane_change_right,
+            test.lane_keeping,
+            test.lane_change_left,
+            test.lane_change_right,
+            data.cases.test_recordings.join(", "),
+        ));
+        fold_cases.push(data.cases.test);
+    }
+    let cases_per_fold: Vec<LabelCounts> = fold_cases.iter().map(|c| LabelCounts::of(c)).collect();
+    let system = HighwayScene::new();
+    // scores[column][seed] = the case scores of all folds, in fold order.
+    let mut scores: Vec<Vec<Vec<CaseScores>>> = Vec::with_capacity(inputs.columns.len());
+    // per_fold[column][fold] = centre MAE per horizon of the fold's lane changes (seed mean).
+    let mut per_fold: Vec<Vec<Option<[f64; 5]>>> = Vec::with_capacity(inputs.columns.len());
+    for column in &inputs.columns {
+        let mut by_seed: Vec<Vec<CaseScores>> = vec![Vec::new(); inputs.seeds.len()];
+        let mut folds = Vec::with_capacity(inputs.folds);
+        for (k, cases) in fold_cases.iter().enumerate() {
+            let sampler = column.samplers[if column.samplers.len() == 1 { 0 } else { k }].as_ref();
+            let mut fold_lc = Vec::with_capacity(inputs.seeds.len());
+            for (si, &seed) in inputs.seeds.iter().enumerate() {
+                let s = score_cases(&column.name, sampler, &system, cases, &inputs.scoring, seed)?;
+                fold_lc.extend(GroupScores::of(&s, CaseGroup::LaneChange).map(|g| g.centre_mae_m));
+                by_seed[si].extend(s);
+            }
+            folds
+                .push((!fold_lc.is_empty()).then(|| {
+                    std::array::from_fn(|h| fold_lc.iter().map(|m| m[h]).sum::<f64>() / fold_lc.len() as f64)
+                }));
+        }
+        scores.push(by_seed);
+        per_fold.push(folds);
+    }
+    let pooled: Vec<ModelScores> = inputs
+        .columns
+        .iter()
+        .zip(&scores)
+        .map(|(column, by_seed)| ModelScores {
+            name: column.name.clone(),
+            per_seed: by_seed
+                .iter()
+                .map(|s| GROUPS.iter().filter_map(|&g| GroupScores::of(s, g).map(|v| (g, v))).collect())
+                .collect(),
+        })
+        .collect();
+
+    // Paired differences of every column to the reference.
+    let mut differences: Vec<Vec<GroupDifferences>> = Vec::new();
+    for (ci, column_scores) in scores.iter().enumerate() {
+        let mut rows = Vec::new();
+        if ci != reference {
+            for (gi, &group) in GROUPS.iter().enumerate() {
+                let mut centre = [None; 5];
+                let mut surrounding = [None; 5];
+                for h in 0..5 {
+                    let seed = 0xC0DE_u64 ^ ((ci as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
+                    let dc = paired_case_differences(column_scores, &scores[reference], group, |c| c.centre_m[h])?;
+                    centre[h] = summarize_differences(&dc, inputs.bootstrap_resamples, seed)?;
+                    let ds = paired_case_differences(column_scores, &scores[reference], group, |c| c.surrounding_m[h])?;
+                    surrounding[h] = summarize_differences(&ds, inputs.bootstrap_resamples, seed ^ 0x5)?;
+                }
+                rows.push(GroupDifferences { group, centre, surrounding });
+            }
+        }
+        differences.push(rows);
+    }
+
+    let fig_dir = figure_dir(&inputs.out);
+    std::fs::create_dir_all(&fig_dir).map_err(io(&fig_dir))?;
+    let fig_name = fig_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    draw_difference_figure(
+        &fig_dir.join("centre-difference.svg"),
+        &inputs.columns[0].name,
+        &inputs.reference,
+        &differences[0],
+    )?;
+    draw_mae_figure(&fig_dir.join("centre-mae.svg"), &pooled)?;
+
+    let mut md = String::new();
+    let total = cases_per_fold.iter().fold(LabelCounts::default(), |mut acc, c| {
+        acc.lane_keeping += c.lane_keeping;
+        acc.lane_change_left += c.lane_change_left;
+        acc.lane_change_right += c.lane_change_right;
+        acc
+    });
+    let _ = writeln!(md, "# Highway: {}-fold cross-validation by window on the real US-101 windows\n", inputs.folds);
+    let _ = writeln!(
+        md,
+        "Regenerate with `gantrack-train highway-crossval` (the command is at the end). Every number was measured by that command.\n\n\
+         The real windows are cut into {} folds by window, balancing the lane-change cases; for each fold the proposed model was \
+         fine-tuned from the same simulated pre-training with the shipped recipe, with that fold's windows as its test windows and \
+         its validation windows split off the other folds (`gantrack-train highway-train --fold K/{}`). Each fold's model is scored \
+         on its own test windows only and the case scores are pooled, so each of the {} real cases (LK/LCL/LCR {}/{}/{}) is a test \
+         case exactly once. Columns that never saw real data use one model for every fold. This is **not** the shipped model: that \
+         one was fine-tuned on windows that are test windows here, so it is left out. Scoring is as in `highway.md` (mean of K = {} \
+         samples, evaluation seeds {:?}, the spread `±` is over seeds).\n",
+        inputs.folds,
+        inputs.folds,
+        total.total(),
+        total.lane_keeping,
+        total.lane_change_left,
+        total.lane_change_right,
+        inputs.scoring.samples,
+        inputs.seeds,
+    );
+    md.push_str("## Folds\n\n| fold | test windows | train LK / LCL / LCR | validation LK / LCL / LCR | test LK / LCL / LCR | test windows |\n|---|---|---|---|---|---|\n");
+    for row in &fold_rows {
+        md.push_str(row);
+        md.push('\n');
+    }
+    md.push_str("\n## Models\n\n");
+    for column in &inputs.columns {
+        let _ = writeln!(md, "- **{}**: {}", column.name, column.description);
+    }
+    let first = &pooled[0];
+    let reference_scores = &pooled[reference];
+    md.push_str("\n## Verdict against the reference\n\n");
+    let _ = writeln!(
+        md,
+        "Paired per-case difference of the centre MAE, {} − {} (negative: {} is closer), with a {:.0} % bootstrap interval over cases ({} resamples); *wins* counts the cases where {} is closer.\n",
+        first.name,
+        inputs.reference,
+        first.name,
+        100.0 * INTERVAL_LEVEL,
+        inputs.bootstrap_resamples,
+        first.name
+    );
+    for GroupDifferences { group, centre, .. } in &differences[0] {
+        if !matches!(group, CaseGroup::LaneKeeping | CaseGroup::LaneChange) {
+            continue;
+        }
+        for (h, d) in centre.iter().enumerate() {
+            let Some(d) = d else { continue };
+            let a = first.stat(*group, |g| g.centre_mae_m[h]).map_or(f64::NAN, |v| v.0);
+            let b = reference_scores.stat(*group, |g| g.centre_mae_m[h]).map_or(f64::NAN, |v| v.0);
+            let verdict = if d.upper < 0.0 {
+                "better, interval below 0"
+            } else if d.lower > 0.0 {
+                "worse, interval above 0"
+            } else if d.mean < 0.0 {
+                "lower mean, interval spans 0"
+            } else {
+                "higher mean, interval spans 0"
+            };
+            let _ = writeln!(
+                md,
+                "- {} {} s: {:.2} vs {:.2} m, difference {:+.2} [{:+.2}, {:+.2}] m, wins {}/{}: {verdict}.",
+                group.name(),
+                HORIZONS_S[h],
+                a,
+                b,
+                d.mean,
+                d.lower,
+                d.upper,
+                d.wins,
+                d.cases
+            );
+        }
+    }
+    md.push_str("\nLowest pooled mean of all columns (the paper's claim for lane changes is that the proposed model is best at every horizon):\n\n");
+    for group in [CaseGroup::LaneKeeping, CaseGroup::LaneChange] {
+        for (h, horizon) in HORIZONS_S.iter().enumerate() {
+            let lowest = |f: &dyn Fn(&GroupScores) -> f64| {
+                pooled
+                    .iter()
+                    .filter_map(|m| m.stat(group, f).map(|(v, _)| (m.name.as_str(), v)))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+            };
+            if let (Some(c), Some(s)) = (lowest(&|g| g.centre_mae_m[h]), lowest(&|g| g.surrounding_mae_m[h])) {
+                let _ = writeln!(
+                    md,
+                    "- {} {} s: centre {} ({:.2} m), surrounding {} ({:.2} m).",
+                    group.name(),
+                    horizon,
+                    c.0,
+                    c.1,
+                    s.0,
+                    s.1
+                );
+            }
+        }
+    }
+    let _ = writeln!(md, "\n![paired centre difference]({fig_name}/centre-difference.svg)\n");
+    md.push_str("## Pooled Table I (MAE, centre / surrounding)\n\n");
+    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
+    let _ = writeln!(md, "\n![pooled centre MAE]({fig_name}/centre-mae.svg)\n");
+    md.push_str("## Pooled centre MAE split into longitudinal / lateral\n\n");
+    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_longitudinal_mae_m, |g| g.centre_lateral_mae_m));
+    md.push_str("\n## Pooled RMSE (centre / surrounding)\n\n");
+    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_rmse_m, |g| g.surrounding_rmse_m));
+    md.push_str("\n## Pooled KDE negative log-likelihood of the centre car's true position\n\n");
+    md.push_str(&horizon_table(&pooled, &GROUPS, |g| g.centre_kde_nll, "nats"));
+    md.push_str("\n## Paired differences to the reference, every column\n\n");
+    let _ = writeln!(
+        md,
+        "Mean per-case difference to {} [{:.0} % bootstrap interval] and wins, centre / surrounding (m).\n",
+        inputs.reference,
+        100.0 * INTERVAL_LEVEL
+    );
+    md.push_str("| Column | Cases | Horizon (s) | centre difference | centre wins | surrounding difference | surrounding wins |\n|---|---|---|---|---|---|---|\n");
+    for (column, rows) in inputs.columns.iter().zip(&differences) {
+        for GroupDifferences { group, centre, surrounding } in rows {
+            if !matches!(group, CaseGroup::LaneKeeping | CaseGroup::LaneChange) {
+                continue;
+            }
+            for h in 0..5 {
+                let (Some(c), Some(s)) = (centre[h], surrounding[h]) else { continue };
+                let label = if h == 0 { group.name() } else { "" };
+                let name = if h == 0 && *group == CaseGroup::LaneKeeping { column.name.as_str() } else { "" };
+                let _ = writeln!(
+                    md,
+                    "| {name} | {label} | {}.0 | {:+.2} [{:+.2}, {:+.2}] | {}/{} | {:+.2} [{:+.2}, {:+.2}] | {}/{} |",
+                    HORIZONS_S[h], c.mean, c.lower, c.upper, c.wins, c.cases, s.mean, s.lower, s.upper, s.wins, s.cases
+                );
+            }
+        }
+    }
+    md.push_str("\n## Lane-change centre MAE per fold (m, mean over seeds; 1 / 2 / 3 / 4 / 5 s)\n\n");
+    md.push_str("How much a 5-case test set moves: each fold alone is what a single split would have reported.\n\n| fold | LC cases |");
+    for column in &inputs.columns {
+        let _ = write!(md, " {} |", column.name);
+    }
+    md.push_str("\n|---|---|");
+    md.push_str(&"---|".repeat(inputs.columns.len()));
+    md.push('\n');
+    for (k, counts) in cases_per_fold.iter().enumerate() {
+        let _ = write!(md, "| {}/{} | {} |", k + 1, inputs.folds, counts.lane_changes());
+        for column in &per_fold {
+            match column[k] {
+                Some(m) => {
+                    let cells: Vec<String> = m.iter().map(|v| format!("{v:.2}")).collect();
+                    let _ = write!(md, " {} |", cells.join(" / "));
+                }
+                None => md.push_str(" – |"),
+            }
+        }
+        md.push('\n');
+    }
+    md.push_str("\n## What was run\n\n");
+    for line in &inputs.provenance {
+        let _ = writeln!(md, "- {line}");
+    }
+    std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
+    Ok(CrossValidationSummary {
+        markdown: md,
+        pooled,
+        cases_per_fold,
+        centre_difference: differences[0].iter().map(|d| (d.group, d.centre)).collect(),
+    })
+}
+
+/// `docs/results/highway-crossval.md` → `docs/results/highway-crossval/`.
+fn figure_dir(out: &Path) -> PathBuf {
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "crossval".into());
+    out.parent().unwrap_or_else(|| Path::new(".")).join(stem)
+}
+
+/// The paired centre difference with its interval over horizons, one panel per case type.
+fn draw_difference_figure(
+    path: &Path,
+    model: &str,
+    reference: &str,
+    rows: &[GroupDifferences],
+) -> Result<(), HighwayStudyError> {
+    let mut panels = Vec::new();
+    for GroupDifferences { group, centre, .. } in rows {
+        if !matches!(group, CaseGroup::LaneKeeping | CaseGroup::LaneChange) {
+            continue;
+        }
+        let present: Vec<(f64, PairedDifference)> =
+            HORIZONS_S.iter().zip(centre).filter_map(|(&h, d)| d.map(|d| (h as f64, d))).collect();
+        if present.is_empty() {
+            continue;
+        }
+        panels.push(BandPanel {
+            y_label: format!("{} (m)", group.name()),
+            time: present.iter().map(|(h, _)| *h).collect(),
+            truth: Some(vec![0.0; present.len()]),
+            measurements: Vec::new(),
+            mean: present.iter().map(|(_, d)| d.mean).collect(),
+            lower: present.iter().map(|(_, d)| d.lower).collect(),
+            upper: present.iter().map(|(_, d)| d.upper).collect(),
+        });
+    }
+    if panels.is_empty() {
+        return Ok(());
+    }
+    let figure = Figure::new(
+        format!("Centre MAE difference {model} − {reference}, pooled over folds (below 0: {model} closer)"),
+        "prediction horizon (s)",
+        "difference (m)",
+    )
+    .with_size(900, 300 * panels.len() as u32 + 100);
+    let options = BandOptions {
+        truth_name: "no difference".into(),
+        estimate_name: "mean per-case difference".into(),
+        band_name: format!("{:.0} % bootstrap interval over cases", 100.0 * INTERVAL_LEVEL),
+        ..BandOptions::default()
+    };
+    plot::band_plot(path, &figure, &panels, &options)?;
+    Ok(())
+}
+
+/// Pooled centre MAE over horizons, a line per column and case type.
+fn draw_mae_figure(path: &Path, pooled: &[ModelScores]) -> Result<(), HighwayStudyError> {
+    let mut series = Vec::new();
+    for (i, model) in pooled.iter().enumerate() {
+        for (group, tag) in [(CaseGroup::LaneKeeping, "LK"), (CaseGroup::LaneChange, "LC")] {
+            let points: Vec<(f64, f64)> = HORIZONS_S
+                .iter()
+                .enumerate()
+                .filter_map(|(h, &t)| model.stat(group, |g| g.centre_mae_m[h]).map(|(m, _)| (t as f64, m)))
+                .collect();
+            if !points.is_empty() {
+                series.push(Series::new(format!("{} {tag}", model.name), points).with_color(plot::palette_color(i)));
+            }
+        }
+    }
+    let figure = Figure::new("Centre MAE pooled over the folds", "prediction horizon (s)", "centre MAE (m)");
+    let options =
+        LinePlotOptions { markers: true, legend: plot::LegendPosition::UpperLeft, ..LinePlotOptions::default() };
+    plot::line_plot(path, &figure, &series, &options)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::baselines::cam::{Cam, CamConfig, Extrapolation};
+    use crate::systems::highway::scenes::Manoeuvre;
+    use crate::systems::highway::simulator::{SimulatorConfig, simulate};
+
+    fn case_scores(label: Manoeuvre, centre: f64) -> CaseScores {
+        CaseScores {
+            label,
+            centre_m: [centre; 5],
+            centre_longitudinal_m: [centre; 5],
+            centre_lateral_m: [0.0; 5],
+            surrounding_m: [1.0; 5],
+            centre_kde_nll: [0.0; 5],
+            min_ade_joint_m: 0.0,
+            min_fde_joint_m: 0.0,
+            min_ade_marginal_m: 0.0,
+            min_fde_marginal_m: 0.0,
+        }
+    }
+
+    #[test]
+    fn paired_differences_average_seeds_per_case_and_keep_the_group() {
+        let lk = Manoeuvre::LaneKeeping;
+        let lc = Manoeuvre::LaneChangeLeft;
+        let a =
+            vec![vec![case_scores(lk, 1.0), case_scores(lc, 2.0)], vec![case_scores(lk, 3.0), case_scores(lc, 4.0)]];
+        let b = vec![vec![case_scores(lk, 1.5), case_scores(lc, 1.0)]];
+        let d = paired_case_differences(&a, &b, CaseGroup::LaneKeeping, |c| c.centre_m[0]).unwrap();
+        assert_eq!(d, vec![2.0 - 1.5]);
+        let d = paired_case_differences(&a, &b, CaseGroup::LaneChange, |c| c.centre_m[0]).unwrap();
+        assert_eq!(d, vec![3.0 - 1.0]);
+        let s = summarize_differences(&[-1.0, -2.0, 0.5], 200, 1).unwrap().unwrap();
+        assert_eq!((s.wins, s.cases), (2, 3));
+        assert!((s.mean + 2.5 / 3.0).abs() < 1e-12 && s.lower <= s.mean && s.mean <= s.upper);
+        assert!(summarize_differences(&[], 10, 1).unwrap().is_none());
+        // Mismatched case lists are an error, not a silent truncation.
+        let short = vec![vec![case_scores(lk, 1.0)]];
+        assert!(paired_case_differences(&a, &short, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
+        let swapped = vec![vec![case_scores(lc, 1.0), case_scores(lk, 1.0)]];
+        assert!(paired_case_differences(&a, &swapped, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
+    }
+
+    /// Four short simulated runs stand in for real windows: two folds, CAM
+    /// against itself and against a CAM per fold, so the report's pooling and
+    /// pairing can be checked exactly (identical samplers differ by exactly 0).
+    #[test]
+    fn report_pools_the_folds_and_pairs_each_case_with_the_reference() {
+        let recordings: Vec<Recording> = (0..4u64)
+            .map(|seed| {
+                let config = SimulatorConfig {
+                    seed: 300 + seed,
+                    section_length_m: 300.0,
+                    warmup_s: 60.0,
+                    duration_s: 40.0,
+                    ..SimulatorConfig::default()
+                };
+                simulate(&config).unwrap().recording
+            })
+            .collect();
+        let dir = std::env::temp_dir().join(format!("gantrack-crossval-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let cam =
+            || Box::new(Cam::new(CamConfig::highway(Extrapolation::Quadratic)).unwrap()) as Box<dyn ActionSampler>;
+        let inputs = CrossValidationInputs {
+            columns: vec![
+                FoldColumn { name: "CAM per fold".into(), samplers: vec![cam(), cam()], description: "test".into() },
+                FoldColumn { name: "CAM".into(), samplers: vec![cam()], description: "test".into() },
+            ],
+            reference: "CAM".into(),
+            real: RealDataConfig::default(),
+            folds: 2,
+            scoring: ScoringSettings { samples: 2, min_k: 1, kde_floor_m: 0.1 },
+            seeds: vec![1, 2],
+            bootstrap_resamples: 50,
+            provenance: vec!["test".into()],
+            out: dir.join("cv.md"),
+        };
+        let summary = write_crossval_report(&inputs, &recordings).unwrap();
+        assert_eq!(summary.cases_per_fold.len(), 2);
+        let total: usize = summary.cases_per_fold.iter().map(|c| c.total()).sum();
+        assert!(total > 0);
+        assert_eq!(
+            summary.pooled[0].cases(CaseGroup::LaneKeeping) + summary.pooled[0].cases(CaseGroup::LaneChange),
+            total
+        );
+        for (_, row) in &summary.centre_difference {
+            for d in row.iter().flatten() {
+                assert_eq!((d.mean, d.lower, d.upper, d.wins), (0.0, 0.0, 0.0, 0));
+            }
+        }
+        for needle in ["## Folds", "Pooled Table I", "bootstrap interval", "centre-difference.svg", "| 2/2 |"] {
+            assert!(summary.markdown.contains(needle), "missing {needle}");
+        }
+        assert!(dir.join("cv").join("centre-mae.svg").exists());
+        assert_eq!(std::fs::read_to_string(dir.join("cv.md")).unwrap(), summary.markdown);
+        // A column with a sampler count that is neither 1 nor the fold count is refused.
+        let bad = CrossValidationInputs {
+            columns: vec![
+                FoldColumn { name: "three".into(), samplers: vec![cam(), cam(), cam()], description: String::new() },
+                FoldColumn { name: "CAM".into(), samplers: vec![cam()], description: String::new() },
+            ],
+            ..inputs
+        };
+        assert!(write_crossval_report(&bad, &recordings).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
