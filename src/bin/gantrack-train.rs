@@ -74,7 +74,7 @@ struct HighwayCrossvalArgs {
     #[command(flatten)]
     scoring: ScoringArgs,
     /// Bootstrap resamples of the paired differences.
-    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     bootstrap: u64,
     /// A line for the report's "what was run" section (repeatable).
     #[arg(long = "note")]
@@ -1058,7 +1058,14 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
         provenance,
         out: args.out,
     };
-    let summary = write_crossval_report(&inputs, &recordings)?;
+    let bar = ProgressBar::new((inputs.columns.len() * inputs.folds) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} column folds scored  [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let summary = write_crossval_report(&inputs, &recordings, &mut |done, _| bar.set_position(done as u64));
+    bar.finish_and_clear();
+    let summary = summary?;
     println!(
         "wrote {} ({} folds, {} cases) in {:.0} s",
         inputs.out.display(),

@@ -160,10 +160,12 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
 
 /// Scores every column on every fold, pools the folds, writes the markdown
 /// report and its figures, and returns what it found. `recordings` are the real
-/// windows as loaded (before smoothing).
+/// windows as loaded (before smoothing); `progress(done, total)` is called after
+/// each column's fold is scored.
 pub fn write_crossval_report(
     inputs: &CrossValidationInputs,
     recordings: &[Recording],
+    progress: &mut dyn FnMut(usize, usize),
 ) -> Result<CrossValidationSummary, HighwayStudyError> {
     let Some(reference) = inputs.columns.iter().position(|c| c.name == inputs.reference) else {
         return Err(HighwayStudyError::Invalid(format!("no column named {}", inputs.reference)));
@@ -214,7 +216,8 @@ pub fn write_crossval_report(
     let mut scores: Vec<Vec<Vec<CaseScores>>> = Vec::with_capacity(inputs.columns.len());
     // per_fold[column][fold] = centre MAE per horizon of the fold's lane changes (seed mean).
     let mut per_fold: Vec<Vec<Option<[f64; 5]>>> = Vec::with_capacity(inputs.columns.len());
-    for column in &inputs.columns {
+    let total_steps = inputs.columns.len() * inputs.folds;
+    for (ci, column) in inputs.columns.iter().enumerate() {
         let mut by_seed: Vec<Vec<CaseScores>> = vec![Vec::new(); inputs.seeds.len()];
         let mut folds = Vec::with_capacity(inputs.folds);
         for (k, cases) in fold_cases.iter().enumerate() {
@@ -225,6 +228,7 @@ pub fn write_crossval_report(
                 fold_lc.extend(GroupScores::of(&s, CaseGroup::LaneChange).map(|g| g.centre_mae_m));
                 by_seed[si].extend(s);
             }
+            progress(ci * inputs.folds + k + 1, total_steps);
             folds
                 .push((!fold_lc.is_empty()).then(|| {
                     std::array::from_fn(|h| fold_lc.iter().map(|m| m[h]).sum::<f64>() / fold_lc.len() as f64)
@@ -359,27 +363,68 @@ pub fn write_crossval_report(
             );
         }
     }
-    md.push_str("\nLowest pooled mean of all columns (the paper's claim for lane changes is that the proposed model is best at every horizon):\n\n");
+    md.push_str("\nLowest and second-lowest pooled mean of all columns (the paper's claim for lane changes is that the proposed model is best at every horizon):\n\n");
     for group in [CaseGroup::LaneKeeping, CaseGroup::LaneChange] {
         for (h, horizon) in HORIZONS_S.iter().enumerate() {
-            let lowest = |f: &dyn Fn(&GroupScores) -> f64| {
-                pooled
-                    .iter()
-                    .filter_map(|m| m.stat(group, f).map(|(v, _)| (m.name.as_str(), v)))
-                    .min_by(|a, b| a.1.total_cmp(&b.1))
+            let ranked = |f: &dyn Fn(&GroupScores) -> f64| {
+                let mut values: Vec<(&str, f64)> =
+                    pooled.iter().filter_map(|m| m.stat(group, f).map(|(v, _)| (m.name.as_str(), v))).collect();
+                values.sort_by(|a, b| a.1.total_cmp(&b.1));
+                match values.as_slice() {
+                    [first, second, ..] => {
+                        format!("{} ({:.3} m; next {} {:.3} m)", first.0, first.1, second.0, second.1)
+                    }
+                    [first] => format!("{} ({:.3} m)", first.0, first.1),
+                    [] => "–".into(),
+                }
             };
-            if let (Some(c), Some(s)) = (lowest(&|g| g.centre_mae_m[h]), lowest(&|g| g.surrounding_mae_m[h])) {
-                let _ = writeln!(
-                    md,
-                    "- {} {} s: centre {} ({:.2} m), surrounding {} ({:.2} m).",
-                    group.name(),
-                    horizon,
-                    c.0,
-                    c.1,
-                    s.0,
-                    s.1
-                );
+            let _ = writeln!(
+                md,
+                "- {} {horizon} s: centre {}, surrounding {}.",
+                group.name(),
+                ranked(&|g| g.centre_mae_m[h]),
+                ranked(&|g| g.surrounding_mae_m[h])
+            );
+        }
+    }
+    // The first column against every other one, paired per case.
+    let _ = writeln!(
+        md,
+        "\nPaired per-case centre-MAE difference {} − each other column (m, [{:.0} % bootstrap interval]; negative: {} closer):\n",
+        first.name,
+        100.0 * INTERVAL_LEVEL,
+        first.name
+    );
+    md.push_str("| Cases | Horizon (s) |");
+    for column in inputs.columns.iter().skip(1) {
+        let _ = write!(md, " − {} |", column.name);
+    }
+    md.push_str("\n|---|---|");
+    md.push_str(&"---|".repeat(inputs.columns.len() - 1));
+    md.push('\n');
+    for (gi, group) in [CaseGroup::LaneKeeping, CaseGroup::LaneChange].into_iter().enumerate() {
+        for (h, horizon) in HORIZONS_S.iter().enumerate() {
+            let label = if h == 0 { group.name() } else { "" };
+            let _ = write!(md, "| {label} | {horizon}.0 |");
+            for (oi, other) in scores.iter().enumerate().skip(1) {
+                // Against the reference, the same draw as the verdict lines above.
+                let known = differences[0].iter().find(|d| d.group == group).map(|d| d.centre[h]);
+                let summary = match known {
+                    Some(known) if oi == reference => known,
+                    _ => {
+                        let d = paired_case_differences(&scores[0], other, group, |c| c.centre_m[h])?;
+                        let seed = 0xF1_u64 ^ ((oi as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
+                        summarize_differences(&d, inputs.bootstrap_resamples, seed)?
+                    }
+                };
+                match summary {
+                    Some(d) => {
+                        let _ = write!(md, " {:+.2} [{:+.2}, {:+.2}] |", d.mean, d.lower, d.upper);
+                    }
+                    None => md.push_str(" – |"),
+                }
             }
+            md.push('\n');
         }
     }
     let _ = writeln!(md, "\n![paired centre difference]({fig_name}/centre-difference.svg)\n");
@@ -605,7 +650,7 @@ mod tests {
             provenance: vec!["test".into()],
             out: dir.join("cv.md"),
         };
-        let summary = write_crossval_report(&inputs, &recordings).unwrap();
+        let summary = write_crossval_report(&inputs, &recordings, &mut |_, _| {}).unwrap();
         assert_eq!(summary.cases_per_fold.len(), 2);
         let total: usize = summary.cases_per_fold.iter().map(|c| c.total()).sum();
         assert!(total > 0);
@@ -631,7 +676,7 @@ mod tests {
             ],
             ..inputs
         };
-        assert!(write_crossval_report(&bad, &recordings).is_err());
+        assert!(write_crossval_report(&bad, &recordings, &mut |_, _| {}).is_err());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

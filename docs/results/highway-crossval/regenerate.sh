@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Regenerates docs/results/highway-crossval.md and its figures from the per-fold
+# models in models/highway/crossval/ (about 5 minutes on one core). Run from the
+# repository root. `--retrain` first re-creates those models (about 75
+# CPU-minutes): per fold, the shipped fine-tuning recipe from the shipped
+# simulated pre-training, and the three trained baselines fine-tuned from their
+# simulated stage (that stage never sees real data, so every fold starts from
+# the same one; put its checkpoints in runs/baselines/{p-mlp,p-lstm}/pretrain by
+# running the README's train-baseline commands first).
+set -euo pipefail
+FOLDS=5
+if [[ "${1:-}" == "--retrain" ]]; then
+  shift
+  for k in $(seq 1 $FOLDS); do
+    out=models/highway/crossval/fold-$k
+    cargo run --release --bin gantrack-train -- highway-train --phase finetune \
+      --init-model models/highway/pretrained --run-dir runs/crossval/fold-$k/proposed \
+      --iterations 10000 --lr 1e-4 --seed 4 --eval-every 100 --generator-average 0.999 \
+      --select-by-rollout --fold $k/$FOLDS --export $out/proposed --quiet \
+      --card-note "cross-validation fold $k of $FOLDS (the shipped fine-tuning recipe: 10,000 iterations at lr 1e-4, gamma 0.1, seed 4, generator average 0.999, snapshot by the rollout selection score on the fold's validation windows)"
+    for kind in p-mlp p-lstm; do
+      mkdir -p runs/crossval/fold-$k/baselines/$kind
+      cp -r runs/baselines/$kind/pretrain runs/crossval/fold-$k/baselines/$kind/
+    done
+    cargo run --release --bin gantrack-train -- train-baseline --kind gmr,p-mlp --fold $k/$FOLDS \
+      --run-dir runs/crossval/fold-$k/baselines --out $out
+    cargo run --release --bin gantrack-train -- train-baseline --kind p-lstm --pretrain-iterations 30000 \
+      --finetune-iterations 5000 --fold $k/$FOLDS --run-dir runs/crossval/fold-$k/baselines --out $out
+  done
+fi
+args=()
+for k in $(seq 1 $FOLDS); do
+  d=models/highway/crossval/fold-$k
+  args+=(--fold-model $d/proposed --fold-baseline gmr=$d/gmr --fold-baseline p-mlp=$d/p-mlp --fold-baseline p-lstm=$d/p-lstm)
+done
+cargo run --release --bin gantrack-train -- highway-crossval "${args[@]}" \
+  --pretrained-model models/highway/pretrained --cam models/highway/baselines/cam \
+  --note "Why: the shipped split has 5 real lane-change test cases, and a verdict on 5 cases moves with the case draw (the per-fold table below shows single folds flipping it). Here all 27 real lane-change cases and 653 lane-keeping cases are test cases once." \
+  --note "Proposed (per fold): per fold, the shipped fine-tuning recipe from the shipped simulated pre-training (models/highway/pretrained): highway-train --phase finetune --iterations 10000 --lr 1e-4 --seed 4 --generator-average 0.999 --select-by-rollout --fold K/5, the snapshot chosen on that fold's validation windows (split off the other folds). Nothing was tuned for this page, but the recipe itself (iterations, averaging, rollout selection, seed) was chosen earlier on the shipped split's validation windows USA_US101-12, -18, -27, -3 and -8, which are test windows of folds 5, 2, 4, 4 and 3 here: the recipe, not the weights, has seen them. Fold 1 (USA_US101-24) holds none of them. Fine-tuning took 16-21 minutes per fold with three or four jobs sharing the 2-core machine (logs under docs/results/highway-crossval/runs/)." \
+  --note "Baselines (per fold): GMR, P-MLP and P-LSTM with the shipped baselines' recipes (train-baseline --fold K/5: GMR refitted by EM on the fold's training windows from its simulated fit; P-MLP 10,000 and P-LSTM 5,000 fine-tuning iterations from the shipped simulated pre-training checkpoints, snapshot by the one-step MAE on the fold's validation windows). CAM and Proposed (sim only) never see real data, so one model serves every fold." \
+  "$@"
