@@ -242,6 +242,21 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     assert!(md.contains("| 1/2 |") && md.contains("| 2/2 |") && md.contains("Proposed (per fold) − CAM"), "{md}");
     assert!(dir.join("cv").join("centre-difference.svg").exists());
 
+    // Fold models in the wrong order are refused by their cards.
+    let o = run(&[
+        "highway-crossval",
+        "--fold-model",
+        &models[1],
+        "--fold-model",
+        &models[0],
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("was not fine-tuned for cross-validation fold 1/2"),
+        "{}",
+        stderr(&o)
+    );
     let o = run(&["highway-crossval", "--fold-model", &models[0], "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && stderr(&o).contains("one --fold-model per fold"), "{}", stderr(&o));
     let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "1/2"]);

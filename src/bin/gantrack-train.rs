@@ -967,6 +967,20 @@ fn describe_model(card: &gantrack::model::ModelCard, dir: &Path) -> String {
     )
 }
 
+/// Refuses a model whose card does not say it was fine-tuned with the real
+/// test windows set to fold `index` of `folds` (a model that saw its fold's
+/// test windows, or one given in the wrong order, would make the page a lie).
+fn ensure_trained_for_fold(description: &str, index: usize, folds: usize, dir: &Path) -> Result<()> {
+    let fold = gantrack::systems::highway::dataset::CrossValidationFold { index, folds };
+    if !description.contains(&format!("cross-validation fold {fold}")) {
+        bail!(
+            "{} was not fine-tuned for cross-validation fold {fold} (its card does not say so): train it with --fold {fold} and give the fold models in fold order",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
     use gantrack::baselines::BaselineKind;
     use gantrack::eval::highway_crossval::{CrossValidationInputs, FoldColumn, write_crossval_report};
@@ -981,14 +995,16 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
     let load = |dir: &Path| {
         gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
+    let folds = args.fold_models.len();
     let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
     let mut descriptions = Vec::new();
     for (k, dir) in args.fold_models.iter().enumerate() {
         let model = load(dir)?;
-        descriptions.push(format!("fold {}: {}", k + 1, describe_model(&model.card, dir)));
+        let description = describe_model(&model.card, dir);
+        ensure_trained_for_fold(&description, k, folds, dir)?;
+        descriptions.push(format!("fold {}: {description}", k + 1));
         samplers.push(Box::new(model.predictor));
     }
-    let folds = args.fold_models.len();
     let mut columns = vec![FoldColumn {
         name: "Proposed (per fold)".into(),
         samplers,
@@ -1010,7 +1026,9 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
             if loaded.model.kind() != kind {
                 bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
             }
-            notes.push(format!("fold {}: {} ({})", k + 1, dir.display(), loaded.card.notes.join("; ")));
+            let description = loaded.card.notes.join("; ");
+            ensure_trained_for_fold(&description, k, folds, dir)?;
+            notes.push(format!("fold {}: {} ({description})", k + 1, dir.display()));
             samplers.push(Box::new(loaded.model));
         }
         columns.push(FoldColumn {
