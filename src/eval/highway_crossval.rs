@@ -280,7 +280,8 @@ pub fn write_crossval_report(
         &inputs.reference,
         &differences[0],
     )?;
-    draw_mae_figure(&fig_dir.join("centre-mae.svg"), &pooled)?;
+    draw_mae_figure(&fig_dir.join("centre-mae-lane-change.svg"), &pooled, CaseGroup::LaneChange)?;
+    draw_mae_figure(&fig_dir.join("centre-mae-lane-keeping.svg"), &pooled, CaseGroup::LaneKeeping)?;
 
     let mut md = String::new();
     let total = cases_per_fold.iter().fold(LabelCounts::default(), |mut acc, c| {
@@ -430,7 +431,10 @@ pub fn write_crossval_report(
     let _ = writeln!(md, "\n![paired centre difference]({fig_name}/centre-difference.svg)\n");
     md.push_str("## Pooled Table I (MAE, centre / surrounding)\n\n");
     md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
-    let _ = writeln!(md, "\n![pooled centre MAE]({fig_name}/centre-mae.svg)\n");
+    let _ = writeln!(
+        md,
+        "\n![pooled lane-change centre MAE]({fig_name}/centre-mae-lane-change.svg)\n\n![pooled lane-keeping centre MAE]({fig_name}/centre-mae-lane-keeping.svg)\n"
+    );
     md.push_str("## Pooled centre MAE split into longitudinal / lateral\n\n");
     md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_longitudinal_mae_m, |g| g.centre_lateral_mae_m));
     md.push_str("\n## Pooled RMSE (centre / surrounding)\n\n");
@@ -548,22 +552,28 @@ fn draw_difference_figure(
     Ok(())
 }
 
-/// Pooled centre MAE over horizons, a line per column and case type.
-fn draw_mae_figure(path: &Path, pooled: &[ModelScores]) -> Result<(), HighwayStudyError> {
-    let mut series = Vec::new();
-    for (i, model) in pooled.iter().enumerate() {
-        for (group, tag) in [(CaseGroup::LaneKeeping, "LK"), (CaseGroup::LaneChange, "LC")] {
+/// Pooled centre MAE of one case type over horizons, a line per column.
+fn draw_mae_figure(path: &Path, pooled: &[ModelScores], group: CaseGroup) -> Result<(), HighwayStudyError> {
+    let series: Vec<Series> = pooled
+        .iter()
+        .enumerate()
+        .filter_map(|(i, model)| {
             let points: Vec<(f64, f64)> = HORIZONS_S
                 .iter()
                 .enumerate()
                 .filter_map(|(h, &t)| model.stat(group, |g| g.centre_mae_m[h]).map(|(m, _)| (t as f64, m)))
                 .collect();
-            if !points.is_empty() {
-                series.push(Series::new(format!("{} {tag}", model.name), points).with_color(plot::palette_color(i)));
-            }
-        }
+            (!points.is_empty()).then(|| Series::new(model.name.clone(), points).with_color(plot::palette_color(i)))
+        })
+        .collect();
+    if series.is_empty() {
+        return Ok(());
     }
-    let figure = Figure::new("Centre MAE pooled over the folds", "prediction horizon (s)", "centre MAE (m)");
+    let figure = Figure::new(
+        format!("{}: centre MAE pooled over the folds", group.name()),
+        "prediction horizon (s)",
+        "centre MAE (m)",
+    );
     let options =
         LinePlotOptions { markers: true, legend: plot::LegendPosition::UpperLeft, ..LinePlotOptions::default() };
     plot::line_plot(path, &figure, &series, &options)?;
@@ -666,7 +676,7 @@ mod tests {
         for needle in ["## Folds", "Pooled Table I", "bootstrap interval", "centre-difference.svg", "| 2/2 |"] {
             assert!(summary.markdown.contains(needle), "missing {needle}");
         }
-        assert!(dir.join("cv").join("centre-mae.svg").exists());
+        assert!(dir.join("cv").join("centre-mae-lane-keeping.svg").exists());
         assert_eq!(std::fs::read_to_string(dir.join("cv.md")).unwrap(), summary.markdown);
         // A column with a sampler count that is neither 1 nor the fold count is refused.
         let bad = CrossValidationInputs {
