@@ -74,7 +74,7 @@ struct HighwayCrossvalArgs {
     #[command(flatten)]
     scoring: ScoringArgs,
     /// Bootstrap resamples of the paired differences.
-    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    #[arg(long, default_value_t = gantrack::eval::highway::DEFAULT_BOOTSTRAP_RESAMPLES as u64, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     bootstrap: u64,
     /// A line for the report's "what was run" section (repeatable).
     #[arg(long = "note")]

@@ -37,7 +37,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::stats::{BandwidthRule, GaussianKde, StatsError};
+use crate::eval::stats::{BandwidthRule, GaussianKde, StatsError, bootstrap_cluster_mean_interval};
 use crate::rollout::{ActionSampler, RolloutError};
 use crate::systems::DynamicSystem;
 use crate::systems::highway::scenes::{
@@ -138,6 +138,24 @@ pub struct CaseScores {
     pub min_ade_marginal_m: f64,
     /// Marginal minFDE (m).
     pub min_fde_marginal_m: f64,
+}
+
+impl CaseScores {
+    /// All errors zero (the start of a case's accumulation).
+    fn zero(label: Manoeuvre) -> Self {
+        Self {
+            label,
+            centre_m: [0.0; 5],
+            centre_longitudinal_m: [0.0; 5],
+            centre_lateral_m: [0.0; 5],
+            surrounding_m: [0.0; 5],
+            centre_kde_nll: [0.0; 5],
+            min_ade_joint_m: 0.0,
+            min_fde_joint_m: 0.0,
+            min_ade_marginal_m: 0.0,
+            min_fde_marginal_m: 0.0,
+        }
+    }
 }
 
 /// Groups of cases reported separately.
@@ -336,18 +354,7 @@ pub fn score_case(
     };
     let missing = || HighwayEvalError::Invalid("a present car has no predicted or true position".into());
 
-    let mut scores = CaseScores {
-        label: case.label,
-        centre_m: [0.0; 5],
-        centre_longitudinal_m: [0.0; 5],
-        centre_lateral_m: [0.0; 5],
-        surrounding_m: [0.0; 5],
-        centre_kde_nll: [0.0; 5],
-        min_ade_joint_m: 0.0,
-        min_fde_joint_m: 0.0,
-        min_ade_marginal_m: 0.0,
-        min_fde_marginal_m: 0.0,
-    };
+    let mut scores = CaseScores::zero(case.label);
     for (hi, &h) in HORIZONS_S.iter().enumerate() {
         let j = h * STEPS_PER_SECOND - 1;
         let predicted = mean_position(0, j).ok_or_else(missing)?;
@@ -487,6 +494,108 @@ pub fn one_step_scores(
     Ok(out)
 }
 
+/// Level of the bootstrap intervals.
+pub const INTERVAL_LEVEL: f64 = 0.95;
+
+/// Below this many recordings a bootstrap interval that resamples them is
+/// flagged as unreliable (a percentile bootstrap over a handful of groups can
+/// even collapse to a point).
+pub const FEW_RECORDINGS: usize = 10;
+
+/// Bootstrap resamples of the paired differences (enough that the interval
+/// ends move by about 0.01 m between resampling seeds).
+pub const DEFAULT_BOOTSTRAP_RESAMPLES: usize = 20_000;
+
+/// The paired difference `column − reference` of one error at one horizon,
+/// over the cases of a group (each case's error is first averaged over seeds).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairedDifference {
+    /// Mean difference (m); negative means the column is closer to the truth.
+    pub mean: f64,
+    /// Lower end of the bootstrap interval (m).
+    pub lower: f64,
+    /// Upper end of the bootstrap interval (m).
+    pub upper: f64,
+    /// Cases where the column's error is smaller.
+    pub wins: usize,
+    /// Cases compared.
+    pub cases: usize,
+    /// Recordings those cases come from (the bootstrap resamples these).
+    pub clusters: usize,
+}
+
+/// Per-case differences `a − b` of `error` over the cases of `group`, with each
+/// case's error averaged over seeds first; `a` and `b` hold one score list per
+/// seed, in the same case order, and `clusters` one group id per case (its
+/// recording, see [`case_clusters`]). Returns the differences and their
+/// cases' group ids.
+pub fn paired_case_differences(
+    a: &[Vec<CaseScores>],
+    b: &[Vec<CaseScores>],
+    clusters: &[usize],
+    group: CaseGroup,
+    error: impl Fn(&CaseScores) -> f64,
+) -> Result<(Vec<f64>, Vec<usize>), HighwayEvalError> {
+    let (Some(first), Some(other)) = (a.first(), b.first()) else {
+        return Err(HighwayEvalError::Invalid("paired differences need at least one seed".into()));
+    };
+    if a.iter().chain(b).any(|seed| seed.len() != first.len())
+        || other.len() != first.len()
+        || clusters.len() != first.len()
+    {
+        return Err(HighwayEvalError::Invalid("paired differences need the same cases in every list".into()));
+    }
+    let seed_mean =
+        |lists: &[Vec<CaseScores>], i: usize| lists.iter().map(|l| error(&l[i])).sum::<f64>() / lists.len() as f64;
+    let (mut out, mut ids) = (Vec::new(), Vec::new());
+    for i in 0..first.len() {
+        if first[i].label != other[i].label {
+            return Err(HighwayEvalError::Invalid(format!("case {i} has different labels in the two lists")));
+        }
+        if group.contains(first[i].label) {
+            out.push(seed_mean(a, i) - seed_mean(b, i));
+            ids.push(clusters[i]);
+        }
+    }
+    Ok((out, ids))
+}
+
+/// One group id per case: cases of the same recording (real window or
+/// simulation run) share one, because their errors are correlated.
+pub fn case_clusters(cases: &[SceneCase]) -> Vec<usize> {
+    let mut names: Vec<&str> = Vec::new();
+    cases
+        .iter()
+        .map(|c| match names.iter().position(|n| *n == c.recording) {
+            Some(i) => i,
+            None => {
+                names.push(&c.recording);
+                names.len() - 1
+            }
+        })
+        .collect()
+}
+
+/// Mean, cluster-bootstrap interval (resampling recordings, see
+/// [`bootstrap_cluster_mean_interval`]) and win count of per-case
+/// differences; `None` for no cases.
+pub fn summarize_differences(
+    (differences, clusters): &(Vec<f64>, Vec<usize>),
+    resamples: usize,
+    seed: u64,
+) -> Result<Option<PairedDifference>, HighwayEvalError> {
+    if differences.is_empty() {
+        return Ok(None);
+    }
+    let (mean, lower, upper) = bootstrap_cluster_mean_interval(differences, clusters, resamples, INTERVAL_LEVEL, seed)
+        .map_err(|e| HighwayEvalError::Invalid(format!("bootstrap: {e}")))?;
+    let wins = differences.iter().filter(|&&d| d < 0.0).count();
+    let mut groups = clusters.clone();
+    groups.sort_unstable();
+    groups.dedup();
+    Ok(Some(PairedDifference { mean, lower, upper, wins, cases: differences.len(), clusters: groups.len() }))
+}
+
 /// A model's group scores for each evaluation seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelScores {
@@ -494,6 +603,10 @@ pub struct ModelScores {
     pub name: String,
     /// Per seed: the scores of each group that has cases.
     pub per_seed: Vec<BTreeMap<CaseGroup, GroupScores>>,
+    /// Per seed: every case's scores, in case order (for paired comparisons;
+    /// not stored in `scores.json`).
+    #[serde(skip)]
+    pub per_seed_cases: Vec<Vec<CaseScores>>,
 }
 
 /// Scores one model over several seeds. `samplers` holds one sampler used for
@@ -514,12 +627,14 @@ pub fn score_model(
         )));
     }
     let mut per_seed = Vec::with_capacity(seeds.len());
+    let mut per_seed_cases = Vec::with_capacity(seeds.len());
     for (i, &seed) in seeds.iter().enumerate() {
         let sampler = samplers[if samplers.len() == 1 { 0 } else { i }];
         let scores = score_cases(name, sampler, system, cases, settings, seed)?;
         per_seed.push(CaseGroup::ALL.iter().filter_map(|&g| GroupScores::of(&scores, g).map(|s| (g, s))).collect());
+        per_seed_cases.push(scores);
     }
-    Ok(ModelScores { name: name.to_string(), per_seed })
+    Ok(ModelScores { name: name.to_string(), per_seed, per_seed_cases })
 }
 
 /// Mean and sample standard deviation (0 for one value).
@@ -859,6 +974,43 @@ mod tests {
         }
     }
 
+    fn case_scores(label: Manoeuvre, centre: f64) -> CaseScores {
+        CaseScores { centre_m: [centre; 5], surrounding_m: [1.0; 5], ..CaseScores::zero(label) }
+    }
+
+    #[test]
+    fn paired_differences_average_seeds_per_case_and_keep_the_group() {
+        let lk = Manoeuvre::LaneKeeping;
+        let lc = Manoeuvre::LaneChangeLeft;
+        let a =
+            vec![vec![case_scores(lk, 1.0), case_scores(lc, 2.0)], vec![case_scores(lk, 3.0), case_scores(lc, 4.0)]];
+        let b = vec![vec![case_scores(lk, 1.5), case_scores(lc, 1.0)]];
+        let clusters = [7, 9];
+        let d = paired_case_differences(&a, &b, &clusters, CaseGroup::LaneKeeping, |c| c.centre_m[0]).unwrap();
+        assert_eq!(d, (vec![2.0 - 1.5], vec![7]));
+        let d = paired_case_differences(&a, &b, &clusters, CaseGroup::LaneChange, |c| c.centre_m[0]).unwrap();
+        assert_eq!(d, (vec![3.0 - 1.0], vec![9]));
+        let s = summarize_differences(&(vec![-1.0, -2.0, 0.5], vec![0, 0, 1]), 200, 1).unwrap().unwrap();
+        assert_eq!((s.wins, s.cases, s.clusters), (2, 3, 2));
+        assert!((s.mean + 2.5 / 3.0).abs() < 1e-12 && s.lower <= s.mean && s.mean <= s.upper);
+        assert!(summarize_differences(&(vec![], vec![]), 10, 1).unwrap().is_none());
+        // Mismatched case lists are an error, not a silent truncation.
+        let short = vec![vec![case_scores(lk, 1.0)]];
+        assert!(paired_case_differences(&a, &short, &clusters, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
+        assert!(paired_case_differences(&a, &b, &clusters[..1], CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
+        let swapped = vec![vec![case_scores(lc, 1.0), case_scores(lk, 1.0)]];
+        assert!(paired_case_differences(&a, &swapped, &clusters, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
+    }
+
+    #[test]
+    fn cases_of_one_recording_share_a_cluster() {
+        let case = |recording: &str| SceneCase {
+            recording: recording.into(),
+            ..constant_speed_case(Manoeuvre::LaneKeeping, 20.0)
+        };
+        assert_eq!(case_clusters(&[case("b"), case("a"), case("b"), case("c")]), vec![0, 1, 0, 2]);
+    }
+
     #[test]
     fn an_exact_model_scores_zero_and_a_biased_one_scores_its_bias() {
         let system = HighwayScene::new();
@@ -944,6 +1096,7 @@ mod tests {
             per_seed: vec![
                 CaseGroup::ALL.iter().filter_map(|&g| GroupScores::of(&scores, g).map(|x| (g, x))).collect(),
             ],
+            per_seed_cases: vec![scores.clone()],
         };
         assert_eq!(model.cases(CaseGroup::LaneKeeping), 1);
         assert_eq!(model.cases(CaseGroup::LaneChange), 1);
@@ -1002,6 +1155,7 @@ mod tests {
         let model = |name: &str, seeds: &[(f64, f64)]| ModelScores {
             name: name.into(),
             per_seed: seeds.iter().map(|&(c, s)| BTreeMap::from([(CaseGroup::LaneKeeping, group(c, s))])).collect(),
+            per_seed_cases: Vec::new(),
         };
         let a = model("A", &[(1.0, 3.0), (1.2, 3.0)]);
         let b = model("B", &[(2.0, 1.0), (2.0, 1.0)]);

@@ -10,7 +10,8 @@
 //! simulated-only generator) use one sampler for all folds.
 //!
 //! Beside the pooled Table I, the report gives the paired per-case difference
-//! to the reference model (CAM) with a bootstrap interval over cases: the
+//! to the reference model (CAM) with a bootstrap interval that resamples whole
+//! windows (cases of one window are correlated): the
 //! question "does it beat CAM" is answered with the case-to-case noise shown.
 //!
 //! Invariant: a column's fold-`k` sampler is scored on fold `k`'s test cases
@@ -21,10 +22,11 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use super::highway::{
-    CaseGroup, CaseScores, GroupScores, HORIZONS_S, ModelScores, ScoringSettings, horizon_table, score_cases, table_one,
+    CaseGroup, CaseScores, FEW_RECORDINGS, GroupScores, HORIZONS_S, INTERVAL_LEVEL, ModelScores, PairedDifference,
+    ScoringSettings, case_clusters, horizon_table, paired_case_differences, score_cases, summarize_differences,
+    table_one,
 };
 use super::highway_report::HighwayStudyError;
-use super::stats::bootstrap_mean_interval;
 use crate::plot::{self, BandOptions, BandPanel, Figure, LinePlotOptions, Series};
 use crate::rollout::ActionSampler;
 use crate::systems::highway::dataset::{CrossValidationFold, RealDataConfig, real_data_from_recordings};
@@ -63,25 +65,6 @@ pub struct CrossValidationInputs {
     pub out: PathBuf,
 }
 
-/// Level of the bootstrap intervals.
-pub const INTERVAL_LEVEL: f64 = 0.95;
-
-/// The paired difference `column − reference` of one error at one horizon,
-/// over the cases of a group (each case's error is first averaged over seeds).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PairedDifference {
-    /// Mean difference (m); negative means the column is closer to the truth.
-    pub mean: f64,
-    /// Lower end of the bootstrap interval (m).
-    pub lower: f64,
-    /// Upper end of the bootstrap interval (m).
-    pub upper: f64,
-    /// Cases where the column's error is smaller.
-    pub wins: usize,
-    /// Cases compared.
-    pub cases: usize,
-}
-
 /// Paired differences of one column to the reference for one group of cases.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GroupDifferences {
@@ -91,50 +74,6 @@ pub struct GroupDifferences {
     pub centre: [Option<PairedDifference>; 5],
     /// Surrounding error per horizon.
     pub surrounding: [Option<PairedDifference>; 5],
-}
-
-/// Per-case differences `a − b` of `error` over the cases of `group`, with each
-/// case's error averaged over seeds first; `a` and `b` hold one score list per
-/// seed, in the same case order.
-pub fn paired_case_differences(
-    a: &[Vec<CaseScores>],
-    b: &[Vec<CaseScores>],
-    group: CaseGroup,
-    error: impl Fn(&CaseScores) -> f64,
-) -> Result<Vec<f64>, HighwayStudyError> {
-    let (Some(first), Some(other)) = (a.first(), b.first()) else {
-        return Err(HighwayStudyError::Invalid("paired differences need at least one seed".into()));
-    };
-    if a.iter().chain(b).any(|seed| seed.len() != first.len()) || other.len() != first.len() {
-        return Err(HighwayStudyError::Invalid("paired differences need the same cases in every list".into()));
-    }
-    let seed_mean =
-        |lists: &[Vec<CaseScores>], i: usize| lists.iter().map(|l| error(&l[i])).sum::<f64>() / lists.len() as f64;
-    let mut out = Vec::new();
-    for i in 0..first.len() {
-        if first[i].label != other[i].label {
-            return Err(HighwayStudyError::Invalid(format!("case {i} has different labels in the two lists")));
-        }
-        if group.contains(first[i].label) {
-            out.push(seed_mean(a, i) - seed_mean(b, i));
-        }
-    }
-    Ok(out)
-}
-
-/// Mean, bootstrap interval and win count of per-case differences; `None` for no cases.
-pub fn summarize_differences(
-    differences: &[f64],
-    resamples: usize,
-    seed: u64,
-) -> Result<Option<PairedDifference>, HighwayStudyError> {
-    if differences.is_empty() {
-        return Ok(None);
-    }
-    let (mean, lower, upper) = bootstrap_mean_interval(differences, resamples, INTERVAL_LEVEL, seed)
-        .map_err(|e| HighwayStudyError::Invalid(format!("bootstrap: {e}")))?;
-    let wins = differences.iter().filter(|&&d| d < 0.0).count();
-    Ok(Some(PairedDifference { mean, lower, upper, wins, cases: differences.len() }))
 }
 
 /// What the report found, for callers and tests.
@@ -211,6 +150,8 @@ pub fn write_crossval_report(
         fold_cases.push(data.cases.test);
     }
     let cases_per_fold: Vec<LabelCounts> = fold_cases.iter().map(|c| LabelCounts::of(c)).collect();
+    // The pooled case order is fold order; the bootstrap resamples whole windows.
+    let clusters = case_clusters(&fold_cases.concat());
     let system = HighwayScene::new();
     // scores[column][seed] = the case scores of all folds, in fold order.
     let mut scores: Vec<Vec<Vec<CaseScores>>> = Vec::with_capacity(inputs.columns.len());
@@ -247,6 +188,7 @@ pub fn write_crossval_report(
                 .iter()
                 .map(|s| GROUPS.iter().filter_map(|&g| GroupScores::of(s, g).map(|v| (g, v))).collect())
                 .collect(),
+            per_seed_cases: by_seed.clone(),
         })
         .collect();
 
@@ -260,9 +202,13 @@ pub fn write_crossval_report(
                 let mut surrounding = [None; 5];
                 for h in 0..5 {
                     let seed = 0xC0DE_u64 ^ ((ci as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
-                    let dc = paired_case_differences(column_scores, &scores[reference], group, |c| c.centre_m[h])?;
+                    let dc = paired_case_differences(column_scores, &scores[reference], &clusters, group, |c| {
+                        c.centre_m[h]
+                    })?;
                     centre[h] = summarize_differences(&dc, inputs.bootstrap_resamples, seed)?;
-                    let ds = paired_case_differences(column_scores, &scores[reference], group, |c| c.surrounding_m[h])?;
+                    let ds = paired_case_differences(column_scores, &scores[reference], &clusters, group, |c| {
+                        c.surrounding_m[h]
+                    })?;
                     surrounding[h] = summarize_differences(&ds, inputs.bootstrap_resamples, seed ^ 0x5)?;
                 }
                 rows.push(GroupDifferences { group, centre, surrounding });
@@ -324,7 +270,7 @@ pub fn write_crossval_report(
     md.push_str("\n## Verdict against the reference\n\n");
     let _ = writeln!(
         md,
-        "Paired per-case difference of the centre MAE, {} − {} (negative: {} is closer), with a {:.0} % bootstrap interval over cases ({} resamples); *wins* counts the cases where {} is closer.\n",
+        "Paired per-case difference of the centre MAE, {} − {} (negative: {} is closer), with a {:.0} % bootstrap interval that resamples whole windows ({} resamples; the cases of one window are correlated, so resampling cases alone would give too narrow an interval; with the lane changes in only a few windows the interval is itself rough); *wins* counts the cases where {} is closer.\n",
         first.name,
         inputs.reference,
         first.name,
@@ -351,7 +297,7 @@ pub fn write_crossval_report(
             };
             let _ = writeln!(
                 md,
-                "- {} {} s: {:.2} vs {:.2} m, difference {:+.2} [{:+.2}, {:+.2}] m, wins {}/{}: {verdict}.",
+                "- {} {} s: {:.2} vs {:.2} m, difference {:+.2} [{:+.2}, {:+.2}] m, wins {}/{} cases ({} windows{}): {verdict}.",
                 group.name(),
                 HORIZONS_S[h],
                 a,
@@ -360,7 +306,9 @@ pub fn write_crossval_report(
                 d.lower,
                 d.upper,
                 d.wins,
-                d.cases
+                d.cases,
+                d.clusters,
+                if d.clusters < FEW_RECORDINGS { ", too few for a reliable interval" } else { "" }
             );
         }
     }
@@ -391,7 +339,7 @@ pub fn write_crossval_report(
     // The first column against every other one, paired per case.
     let _ = writeln!(
         md,
-        "\nPaired per-case centre-MAE difference {} − each other column (m, [{:.0} % bootstrap interval]; negative: {} closer):\n",
+        "\nPaired per-case centre-MAE difference {} − each other column (m, [{:.0} % window bootstrap interval]; negative: {} closer):\n",
         first.name,
         100.0 * INTERVAL_LEVEL,
         first.name
@@ -413,7 +361,7 @@ pub fn write_crossval_report(
                 let summary = match known {
                     Some(known) if oi == reference => known,
                     _ => {
-                        let d = paired_case_differences(&scores[0], other, group, |c| c.centre_m[h])?;
+                        let d = paired_case_differences(&scores[0], other, &clusters, group, |c| c.centre_m[h])?;
                         let seed = 0xF1_u64 ^ ((oi as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
                         summarize_differences(&d, inputs.bootstrap_resamples, seed)?
                     }
@@ -444,7 +392,7 @@ pub fn write_crossval_report(
     md.push_str("\n## Paired differences to the reference, every column\n\n");
     let _ = writeln!(
         md,
-        "Mean per-case difference to {} [{:.0} % bootstrap interval] and wins, centre / surrounding (m).\n",
+        "Mean per-case difference to {} [{:.0} % window bootstrap interval] and wins, centre / surrounding (m).\n",
         inputs.reference,
         100.0 * INTERVAL_LEVEL
     );
@@ -545,7 +493,7 @@ fn draw_difference_figure(
     let options = BandOptions {
         truth_name: "no difference".into(),
         estimate_name: "mean per-case difference".into(),
-        band_name: format!("{:.0} % bootstrap interval over cases", 100.0 * INTERVAL_LEVEL),
+        band_name: format!("{:.0} % bootstrap interval (resampling windows)", 100.0 * INTERVAL_LEVEL),
         ..BandOptions::default()
     };
     plot::band_plot(path, &figure, &panels, &options)?;
@@ -584,45 +532,7 @@ fn draw_mae_figure(path: &Path, pooled: &[ModelScores], group: CaseGroup) -> Res
 mod tests {
     use super::*;
     use crate::baselines::cam::{Cam, CamConfig, Extrapolation};
-    use crate::systems::highway::scenes::Manoeuvre;
     use crate::systems::highway::simulator::{SimulatorConfig, simulate};
-
-    fn case_scores(label: Manoeuvre, centre: f64) -> CaseScores {
-        CaseScores {
-            label,
-            centre_m: [centre; 5],
-            centre_longitudinal_m: [centre; 5],
-            centre_lateral_m: [0.0; 5],
-            surrounding_m: [1.0; 5],
-            centre_kde_nll: [0.0; 5],
-            min_ade_joint_m: 0.0,
-            min_fde_joint_m: 0.0,
-            min_ade_marginal_m: 0.0,
-            min_fde_marginal_m: 0.0,
-        }
-    }
-
-    #[test]
-    fn paired_differences_average_seeds_per_case_and_keep_the_group() {
-        let lk = Manoeuvre::LaneKeeping;
-        let lc = Manoeuvre::LaneChangeLeft;
-        let a =
-            vec![vec![case_scores(lk, 1.0), case_scores(lc, 2.0)], vec![case_scores(lk, 3.0), case_scores(lc, 4.0)]];
-        let b = vec![vec![case_scores(lk, 1.5), case_scores(lc, 1.0)]];
-        let d = paired_case_differences(&a, &b, CaseGroup::LaneKeeping, |c| c.centre_m[0]).unwrap();
-        assert_eq!(d, vec![2.0 - 1.5]);
-        let d = paired_case_differences(&a, &b, CaseGroup::LaneChange, |c| c.centre_m[0]).unwrap();
-        assert_eq!(d, vec![3.0 - 1.0]);
-        let s = summarize_differences(&[-1.0, -2.0, 0.5], 200, 1).unwrap().unwrap();
-        assert_eq!((s.wins, s.cases), (2, 3));
-        assert!((s.mean + 2.5 / 3.0).abs() < 1e-12 && s.lower <= s.mean && s.mean <= s.upper);
-        assert!(summarize_differences(&[], 10, 1).unwrap().is_none());
-        // Mismatched case lists are an error, not a silent truncation.
-        let short = vec![vec![case_scores(lk, 1.0)]];
-        assert!(paired_case_differences(&a, &short, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
-        let swapped = vec![vec![case_scores(lc, 1.0), case_scores(lk, 1.0)]];
-        assert!(paired_case_differences(&a, &swapped, CaseGroup::LaneKeeping, |c| c.centre_m[0]).is_err());
-    }
 
     /// Four short simulated runs stand in for real windows: two folds, CAM
     /// against itself and against a CAM per fold, so the report's pooling and

@@ -15,8 +15,9 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 use super::highway::{
-    CaseGroup, HighwayEvalError, ModelScores, ScoringSettings, beats, horizon_table, min_ade_table, one_step_scores,
-    sample_futures, score_model, subsample_lane_keeping, table_one,
+    CaseGroup, DEFAULT_BOOTSTRAP_RESAMPLES, FEW_RECORDINGS, HORIZONS_S, HighwayEvalError, INTERVAL_LEVEL, ModelScores,
+    ScoringSettings, beats, case_clusters, horizon_table, min_ade_table, one_step_scores, paired_case_differences,
+    sample_futures, score_model, subsample_lane_keeping, summarize_differences, table_one,
 };
 use super::lotka_volterra::read_eval_log;
 use crate::plot::{self, CarMarker, FanOptions, FanPanel, Figure, LinePlotOptions, PlotError, Series};
@@ -304,7 +305,48 @@ fn write_tables(md: &mut String, title: &str, scores: &[ModelScores]) {
     md.push('\n');
 }
 
-fn verdict(md: &mut String, scores: &[ModelScores], reference: &str) {
+/// The centre error of `proposed` minus `reference`, paired per case, with a
+/// bootstrap interval that resamples whole recordings: whether a verdict is
+/// more than the luck of which recordings were drawn.
+fn paired_verdict(md: &mut String, proposed: &ModelScores, reference: &ModelScores, clusters: &[usize]) {
+    for (gi, group) in [CaseGroup::LaneKeeping, CaseGroup::LaneChange].into_iter().enumerate() {
+        let mut cells = Vec::new();
+        for (h, horizon) in HORIZONS_S.iter().enumerate() {
+            let summary =
+                paired_case_differences(&proposed.per_seed_cases, &reference.per_seed_cases, clusters, group, |c| {
+                    c.centre_m[h]
+                })
+                .and_then(|d| {
+                    summarize_differences(&d, DEFAULT_BOOTSTRAP_RESAMPLES, 0xD1FF ^ ((gi as u64) << 8) ^ h as u64)
+                });
+            if let Ok(Some(d)) = summary {
+                cells.push(format!(
+                    "{horizon} s {:+.2} [{:+.2}, {:+.2}] ({}/{} cases closer, {} recordings{})",
+                    d.mean,
+                    d.lower,
+                    d.upper,
+                    d.wins,
+                    d.cases,
+                    d.clusters,
+                    if d.clusters < FEW_RECORDINGS { ": too few for a reliable interval" } else { "" }
+                ));
+            }
+        }
+        if !cells.is_empty() {
+            let _ = writeln!(
+                md,
+                "- {}: centre error {} − {}, paired per case, mean [{:.0} % bootstrap interval resampling whole recordings] (m): {}.",
+                group.name(),
+                proposed.name,
+                reference.name,
+                100.0 * INTERVAL_LEVEL,
+                cells.join("; ")
+            );
+        }
+    }
+}
+
+fn verdict(md: &mut String, scores: &[ModelScores], reference: &str, clusters: &[usize]) {
     let Some(proposed) = scores.first() else { return };
     let groups = [CaseGroup::LaneKeeping, CaseGroup::LaneChange];
     if let Some(cam) = scores.iter().find(|m| m.name == reference) {
@@ -336,8 +378,9 @@ fn verdict(md: &mut String, scores: &[ModelScores], reference: &str) {
         } else {
             let _ = writeln!(md, "- {} does **not** beat {reference} at: {}.", proposed.name, failing.join(", "));
         }
+        paired_verdict(md, proposed, cam, clusters);
     }
-    for (hi, h) in super::highway::HORIZONS_S.iter().enumerate() {
+    for (hi, h) in HORIZONS_S.iter().enumerate() {
         for (part, f) in [
             ("centre", (|g: &super::highway::GroupScores, i: usize| g.centre_mae_m[i]) as fn(&_, usize) -> f64),
             ("surrounding", |g, i| g.surrounding_mae_m[i]),
@@ -411,7 +454,7 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
         "With only {lc} real lane-change {split} cases (from {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
         real_windows.len()
     );
-    verdict(&mut md, &real_scores, &inputs.reference);
+    verdict(&mut md, &real_scores, &inputs.reference, &case_clusters(real_cases));
     md.push('\n');
     write_tables(&mut md, &format!("Real {split}"), &real_scores);
     let _ = writeln!(md, "### Real {split}: error of the first predicted action (mean of K draws; all cases)\n");
@@ -419,7 +462,7 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
     md.push('\n');
 
     let _ = writeln!(md, "## Results on the SIMULATED {split} runs\n");
-    verdict(&mut md, &sim_scores, &inputs.reference);
+    verdict(&mut md, &sim_scores, &inputs.reference, &case_clusters(&sim_test));
     md.push('\n');
     write_tables(&mut md, &format!("Simulated {split}"), &sim_scores);
     let _ = writeln!(md, "### Simulated {split}: error of the first predicted action (mean of K draws; all cases)\n");
@@ -668,11 +711,23 @@ mod tests {
             curves.push(TrainingCurve { label: name.into(), run_dir });
         }
         let inputs = StudyInputs {
-            models: vec![StudyModel {
-                name: "Tiny".into(),
-                samplers: vec![Box::new(predictor)],
-                description: "untrained".into(),
-            }],
+            models: vec![
+                StudyModel {
+                    name: "Tiny".into(),
+                    samplers: vec![Box::new(predictor)],
+                    description: "untrained".into(),
+                },
+                StudyModel {
+                    name: "CAM".into(),
+                    samplers: vec![Box::new(
+                        crate::baselines::cam::Cam::new(crate::baselines::cam::CamConfig::highway(
+                            crate::baselines::cam::Extrapolation::Quadratic,
+                        ))
+                        .unwrap(),
+                    )],
+                    description: "constant acceleration".into(),
+                },
+            ],
             reference: "CAM".into(),
             real: RealDataConfig::default(),
             simulated: SimulatedDataConfig::small(20, 2),
@@ -697,6 +752,7 @@ mod tests {
             "first predicted action",
             "training-curves.svg",
             "rollout-selection-curves.svg",
+            "Tiny − CAM, paired per case",
         ] {
             assert!(md.contains(needle), "missing {needle}");
         }

@@ -633,14 +633,16 @@ pub fn weighted_quantiles(values: &[f64], weights: &[f64], probabilities: &[f64]
         .collect())
 }
 
-/// A percentile-bootstrap interval of the mean of `values`: `resamples` draws of
-/// `values.len()` values with replacement (seeded), and the `(1 - level) / 2`
-/// and `(1 + level) / 2` quantiles of their means. Returns `(mean, lower, upper)`.
-///
-/// For paired comparisons pass the per-case differences: an interval that
-/// excludes 0 says the difference is larger than case-to-case luck explains.
-pub fn bootstrap_mean_interval(
+/// A cluster (block) percentile-bootstrap interval of the mean of `values`,
+/// where `clusters[i]` names the group of `values[i]`: each resample draws as
+/// many groups as there are, with replacement, and takes the mean of all
+/// values of the drawn groups. For values that are correlated within a group
+/// (cases from the same recording) this is the honest interval; with every
+/// value in its own group it is [`bootstrap_mean_interval`]. Returns
+/// `(mean, lower, upper)`.
+pub fn bootstrap_cluster_mean_interval(
     values: &[f64],
+    clusters: &[usize],
     resamples: usize,
     level: f64,
     seed: u64,
@@ -648,20 +650,55 @@ pub fn bootstrap_mean_interval(
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
     check_finite(values, "values")?;
+    if clusters.len() != values.len() {
+        return Err(StatsError::Shape(format!("{} cluster ids for {} values", clusters.len(), values.len())));
+    }
     if resamples == 0 {
         return Err(StatsError::InvalidArgument("bootstrap needs at least one resample".into()));
     }
     if !(level > 0.0 && level < 1.0) {
         return Err(StatsError::InvalidArgument(format!("interval level must be in (0, 1), got {level}")));
     }
-    let n = values.len();
-    let mean = values.iter().sum::<f64>() / n as f64;
+    // (sum, count) per group, in order of first appearance.
+    let mut index: std::collections::HashMap<usize, usize> = std::collections::HashMap::new();
+    let mut groups: Vec<(f64, usize)> = Vec::new();
+    for (&v, &c) in values.iter().zip(clusters) {
+        let g = *index.entry(c).or_insert_with(|| {
+            groups.push((0.0, 0));
+            groups.len() - 1
+        });
+        groups[g].0 += v;
+        groups[g].1 += 1;
+    }
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
     let mut rng = StdRng::seed_from_u64(seed);
-    let mut means: Vec<f64> =
-        (0..resamples).map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64).collect();
+    let g = groups.len();
+    let mut means: Vec<f64> = (0..resamples)
+        .map(|_| {
+            let (sum, count) = (0..g).fold((0.0, 0usize), |(s, n), _| {
+                let (gs, gn) = groups[rng.random_range(0..g)];
+                (s + gs, n + gn)
+            });
+            sum / count as f64
+        })
+        .collect();
     means.sort_by(f64::total_cmp);
     let tail = (1.0 - level) / 2.0;
     Ok((mean, quantile_unchecked(&means, tail), quantile_unchecked(&means, 1.0 - tail)))
+}
+
+/// A percentile-bootstrap interval of the mean of `values`: `resamples` draws of
+/// `values.len()` values with replacement (seeded), and the `(1 - level) / 2`
+/// and `(1 + level) / 2` quantiles of their means. Returns `(mean, lower, upper)`.
+/// [`bootstrap_cluster_mean_interval`] with every value in its own group.
+pub fn bootstrap_mean_interval(
+    values: &[f64],
+    resamples: usize,
+    level: f64,
+    seed: u64,
+) -> Result<(f64, f64, f64), StatsError> {
+    let singletons: Vec<usize> = (0..values.len()).collect();
+    bootstrap_cluster_mean_interval(values, &singletons, resamples, level, seed)
 }
 
 #[cfg(test)]
@@ -682,6 +719,25 @@ mod tests {
     fn w1_equal_size_by_order_statistics(a: &[f64], b: &[f64]) -> f64 {
         let (a, b) = (sorted_copy(a), sorted_copy(b));
         a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / a.len() as f64
+    }
+
+    #[test]
+    fn cluster_bootstrap_widens_for_correlated_groups_and_matches_singletons() {
+        let mut rng = StdRng::seed_from_u64(12);
+        // 10 groups of 8 identical values: really 10 observations, not 80.
+        let group_values: Vec<f64> = (0..10).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let values: Vec<f64> = group_values.iter().flat_map(|&v| std::iter::repeat_n(v, 8)).collect();
+        let clusters: Vec<usize> = (0..80).map(|i| i / 8).collect();
+        let singletons: Vec<usize> = (0..80).collect();
+        let (m, lo, hi) = bootstrap_cluster_mean_interval(&values, &clusters, 4000, 0.95, 1).unwrap();
+        let (m1, lo1, hi1) = bootstrap_cluster_mean_interval(&values, &singletons, 4000, 0.95, 1).unwrap();
+        let (_, lo10, hi10) = bootstrap_mean_interval(&group_values, 4000, 0.95, 1).unwrap();
+        assert!((m - m1).abs() < 1e-12 && lo < m && m < hi);
+        assert!(hi - lo > 2.0 * (hi1 - lo1), "cluster [{lo}, {hi}] vs naive [{lo1}, {hi1}]");
+        // Equal-sized identical groups: the same spread as bootstrapping the 10 group values.
+        assert!(((hi - lo) - (hi10 - lo10)).abs() < 0.15 * (hi10 - lo10));
+        assert!(bootstrap_cluster_mean_interval(&values, &clusters[..5], 10, 0.9, 0).is_err());
+        assert!(bootstrap_cluster_mean_interval(&[], &[], 10, 0.9, 0).is_err());
     }
 
     #[test]
