@@ -1104,11 +1104,10 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     let load = |dir: &Path| {
         gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
-    let describe = describe_model;
     let proposed = load(&args.model)?;
     let mut models = vec![StudyModel {
         name: "Proposed".into(),
-        description: describe(&proposed.card, &args.model),
+        description: describe_model(&proposed.card, &args.model),
         samplers: vec![Box::new(proposed.predictor) as Box<dyn ActionSampler>],
     }];
     // The paper's column order: Proposed, GMR, P-MLP, P-LSTM, CAM.
@@ -1133,7 +1132,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
         let pre = load(dir)?;
         models.push(StudyModel {
             name: "Proposed (sim only)".into(),
-            description: describe(&pre.card, dir),
+            description: describe_model(&pre.card, dir),
             samplers: vec![Box::new(pre.predictor)],
         });
     }
@@ -1149,7 +1148,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
         let extra = load(dir)?;
         models.push(StudyModel {
             name: label.clone(),
-            description: describe(&extra.card, dir),
+            description: describe_model(&extra.card, dir),
             samplers: vec![Box::new(extra.predictor)],
         });
     }

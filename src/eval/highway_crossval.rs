@@ -240,13 +240,14 @@ pub fn write_crossval_report(
     let _ = writeln!(
         md,
         "Regenerate with `gantrack-train highway-crossval` (the command is at the end). Every number was measured by that command.\n\n\
-         The real windows are cut into {} folds by window, balancing the lane-change cases; for each fold the proposed model was \
-         fine-tuned from the same simulated pre-training with the shipped recipe, with that fold's windows as its test windows and \
-         its validation windows split off the other folds (`gantrack-train highway-train --fold K/{}`). Each fold's model is scored \
-         on its own test windows only and the case scores are pooled, so each of the {} real cases (LK/LCL/LCR {}/{}/{}) is a test \
-         case exactly once. Columns that never saw real data use one model for every fold. This is **not** the shipped model: that \
-         one was fine-tuned on windows that are test windows here, so it is left out. Scoring is as in `highway.md` (mean of K = {} \
-         samples, evaluation seeds {:?}, the spread `±` is over seeds).\n",
+         The real windows are cut into {} folds by window, balancing the lane-change cases. Each fold's models were fine-tuned \
+         with that fold's windows as their test windows and their validation windows split off the other folds \
+         (`gantrack-train highway-train --fold K/{}`, `train-baseline --fold K/N`; the command refuses a model whose card does \
+         not name its fold; how each was trained is in the notes at the end). Each fold's model is scored on its own test windows \
+         only and the case scores are pooled, so each of the {} real cases (LK/LCL/LCR {}/{}/{}) is a test case exactly once. \
+         Columns that never saw real data use one model for every fold. The shipped model is **not** scored here: it was \
+         fine-tuned on windows that are test windows here. Scoring is as in `highway.md` (mean of K = {} samples, evaluation \
+         seeds {:?}, the spread `±` is over seeds).\n",
         inputs.folds,
         inputs.folds,
         total.total(),
@@ -256,7 +257,7 @@ pub fn write_crossval_report(
         inputs.scoring.samples,
         inputs.seeds,
     );
-    md.push_str("## Folds\n\n| fold | test windows | train LK / LCL / LCR | validation LK / LCL / LCR | test LK / LCL / LCR | test windows |\n|---|---|---|---|---|---|\n");
+    md.push_str("## Folds\n\n| fold | windows | train LK / LCL / LCR | validation LK / LCL / LCR | test LK / LCL / LCR | test windows |\n|---|---|---|---|---|---|\n");
     for row in &fold_rows {
         md.push_str(row);
         md.push('\n');

@@ -448,10 +448,15 @@ pub fn write_highway_report(inputs: &StudyInputs) -> Result<String, HighwayStudy
         let _ = writeln!(md, "**This report scores the VALIDATION splits, not the test splits.**\n");
     }
     let _ = writeln!(md, "## Results on the REAL {split} windows ({} windows)\n", real_windows.len());
-    let lc = real_cases.iter().filter(|c| c.label != Manoeuvre::LaneKeeping).count();
+    let lane_changes: Vec<&SceneCase> = real_cases.iter().filter(|c| c.label != Manoeuvre::LaneKeeping).collect();
+    let mut lc_windows: Vec<&str> = lane_changes.iter().map(|c| c.recording.as_str()).collect();
+    lc_windows.sort_unstable();
+    lc_windows.dedup();
     let _ = writeln!(
         md,
-        "With only {lc} real lane-change {split} cases (from {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
+        "With only {} real lane-change {split} cases (from {} of the {} windows), the lane-change rows are very noisy: one case moves a mean by a fifth, and the seed spread shows only the sampling noise, not the case-selection noise.\n",
+        lane_changes.len(),
+        lc_windows.len(),
         real_windows.len()
     );
     verdict(&mut md, &real_scores, &inputs.reference, &case_clusters(real_cases));
