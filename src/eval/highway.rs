@@ -1123,16 +1123,14 @@ mod tests {
     #[test]
     fn group_scores_average_and_rms_over_cases() {
         let base = CaseScores {
-            label: Manoeuvre::LaneKeeping,
             centre_m: [1.0; 5],
             centre_longitudinal_m: [1.0; 5],
-            centre_lateral_m: [0.0; 5],
             surrounding_m: [2.0; 5],
-            centre_kde_nll: [0.0; 5],
             min_ade_joint_m: 1.0,
             min_fde_joint_m: 1.0,
             min_ade_marginal_m: 1.0,
             min_fde_marginal_m: 1.0,
+            ..CaseScores::zero(Manoeuvre::LaneKeeping)
         };
         let other = CaseScores { centre_m: [3.0; 5], label: Manoeuvre::LaneKeeping, ..base };
         let lc = CaseScores { label: Manoeuvre::LaneChangeRight, ..base };

@@ -181,16 +181,18 @@ pub fn write_crossval_report(
     let pooled: Vec<ModelScores> = inputs
         .columns
         .iter()
-        .zip(&scores)
+        .zip(scores)
         .map(|(column, by_seed)| ModelScores {
             name: column.name.clone(),
             per_seed: by_seed
                 .iter()
                 .map(|s| GROUPS.iter().filter_map(|&g| GroupScores::of(s, g).map(|v| (g, v))).collect())
                 .collect(),
-            per_seed_cases: by_seed.clone(),
+            per_seed_cases: by_seed,
         })
         .collect();
+    // The case scores now live in `pooled`; pair from there.
+    let scores: Vec<&Vec<Vec<CaseScores>>> = pooled.iter().map(|m| &m.per_seed_cases).collect();
 
     // Paired differences of every column to the reference.
     let mut differences: Vec<Vec<GroupDifferences>> = Vec::new();
@@ -202,11 +204,10 @@ pub fn write_crossval_report(
                 let mut surrounding = [None; 5];
                 for h in 0..5 {
                     let seed = 0xC0DE_u64 ^ ((ci as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
-                    let dc = paired_case_differences(column_scores, &scores[reference], &clusters, group, |c| {
-                        c.centre_m[h]
-                    })?;
+                    let dc =
+                        paired_case_differences(column_scores, scores[reference], &clusters, group, |c| c.centre_m[h])?;
                     centre[h] = summarize_differences(&dc, inputs.bootstrap_resamples, seed)?;
-                    let ds = paired_case_differences(column_scores, &scores[reference], &clusters, group, |c| {
+                    let ds = paired_case_differences(column_scores, scores[reference], &clusters, group, |c| {
                         c.surrounding_m[h]
                     })?;
                     surrounding[h] = summarize_differences(&ds, inputs.bootstrap_resamples, seed ^ 0x5)?;
@@ -362,7 +363,7 @@ pub fn write_crossval_report(
                 let summary = match known {
                     Some(known) if oi == reference => known,
                     _ => {
-                        let d = paired_case_differences(&scores[0], other, &clusters, group, |c| c.centre_m[h])?;
+                        let d = paired_case_differences(scores[0], other, &clusters, group, |c| c.centre_m[h])?;
                         let seed = 0xF1_u64 ^ ((oi as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
                         summarize_differences(&d, inputs.bootstrap_resamples, seed)?
                     }
