@@ -259,6 +259,67 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     );
     let o = run(&["highway-crossval", "--fold-model", &models[0], "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && stderr(&o).contains("one --fold-model per fold"), "{}", stderr(&o));
+
+    // Nested selection between two candidate recipes (seeds here), each chosen
+    // per fold by the validation score its card records.
+    let mut candidate_args = Vec::new();
+    for seed in ["1", "2"] {
+        for fold in ["1/2", "2/2"] {
+            let tag = format!("seed-{seed}-{}", fold.replace('/', "-of-"));
+            let (run_dir, model) = (dir.join(format!("run-{tag}")), dir.join(format!("model-{tag}")));
+            let o = run(&[
+                "highway-train",
+                "--quiet",
+                "--phase",
+                "finetune",
+                "--init-model",
+                &init,
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--iterations",
+                "1",
+                "--batch-size",
+                "4",
+                "--eval-every",
+                "1",
+                "--select-by-rollout",
+                "--seed",
+                seed,
+                "--fold",
+                fold,
+                "--export",
+                model.to_str().unwrap(),
+            ]);
+            assert!(o.status.success(), "{}", stderr(&o));
+            candidate_args.push("--fold-candidate".to_string());
+            candidate_args.push(format!("seed {seed}={}", model.to_str().unwrap()));
+        }
+    }
+    let mut nested: Vec<&str> = vec!["highway-crossval"];
+    nested.extend(candidate_args.iter().map(String::as_str));
+    let cam = cam.to_str().unwrap();
+    let options = ["--cam", cam, "--samples", "2", "--min-k", "1", "--seeds", "1", "--bootstrap", "20", "--out"];
+    nested.extend(options);
+    nested.push(out.to_str().unwrap());
+    let o = run(&nested);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        md.contains("## Nested selection of the fine-tuning recipe") && md.contains("Proposed (nested) − CAM"),
+        "{md}"
+    );
+    assert!(md.contains("| seed 1 |") && md.contains("| seed 2 |"), "{md}");
+    // A candidate whose card records no validation score (no --select-by-rollout) is refused.
+    let o = run(&[
+        "highway-crossval",
+        "--fold-candidate",
+        &format!("plain={}", models[0]),
+        "--fold-candidate",
+        &format!("plain={}", models[1]),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("records no validation selection score"), "{}", stderr(&o));
     let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "1/2"]);
     assert!(!o.status.success() && stderr(&o).contains("needs --phase finetune"), "{}", stderr(&o));
     let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "3/2"]);

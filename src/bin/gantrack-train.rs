@@ -56,8 +56,13 @@ enum Command {
 struct HighwayCrossvalArgs {
     /// The model fine-tuned with `highway-train --fold K/N`, once per fold in fold
     /// order (repeat N times); N is the number of folds.
-    #[arg(long = "fold-model", required = true)]
+    #[arg(long = "fold-model", required_unless_present = "fold_candidates", conflicts_with = "fold_candidates")]
     fold_models: Vec<PathBuf>,
+    /// Instead of --fold-model: a candidate fine-tuning recipe as LABEL=DIR, each
+    /// label once per fold in fold order. Each fold takes the candidate with the
+    /// lowest validation selection score on its card (nested selection).
+    #[arg(long = "fold-candidate", value_parser = parse_labelled_dir)]
+    fold_candidates: Vec<(String, PathBuf)>,
     /// A baseline fine-tuned with `train-baseline --fold K/N`, as KIND=DIR (gmr,
     /// p-mlp, p-lstm); give each kind once per fold, in fold order.
     #[arg(long = "fold-baseline", value_parser = parse_baseline)]
@@ -981,6 +986,75 @@ fn ensure_trained_for_fold(description: &str, index: usize, folds: usize, dir: &
     Ok(())
 }
 
+/// The proposed column of a nested selection from `--fold-candidate LABEL=DIR`
+/// options, and the number of folds. Every candidate of a fold must have been
+/// fine-tuned for that fold on the same split, chosen by the same score, and
+/// record its validation score.
+fn nested_fold_column(
+    candidates: &[(String, PathBuf)],
+) -> Result<(gantrack::eval::highway_crossval::FoldColumn, usize)> {
+    use gantrack::eval::highway_crossval::{FoldColumn, FoldModels, RecipeCandidate};
+    use gantrack::train::highway::HIGHWAY_KIND;
+    let mut labels: Vec<&str> = Vec::new();
+    for (label, _) in candidates {
+        if !labels.contains(&label.as_str()) {
+            labels.push(label);
+        }
+    }
+    let dirs_of = |label: &str| candidates.iter().filter(|(l, _)| l == label).map(|(_, d)| d).collect::<Vec<_>>();
+    let folds = dirs_of(labels[0]).len();
+    if folds < 2 {
+        bail!("give each --fold-candidate label once per fold (at least 2 folds)");
+    }
+    let mut recipes = Vec::new();
+    let mut lines = Vec::new();
+    // Per fold, the (data, select_by) of the first candidate: the others must match.
+    let mut fold_setup: Vec<Option<(String, String)>> = vec![None; folds];
+    for label in &labels {
+        let dirs = dirs_of(label);
+        if dirs.len() != folds {
+            bail!("candidate {label}: {} directories for {folds} folds", dirs.len());
+        }
+        let mut samplers: Vec<Box<dyn gantrack::rollout::ActionSampler>> = Vec::new();
+        let mut scores = Vec::new();
+        for (k, dir) in dirs.iter().enumerate() {
+            let model = gantrack::model::load_model(dir, Some(HIGHWAY_KIND))
+                .with_context(|| format!("loading {}", dir.display()))?;
+            let description = describe_model(&model.card, dir);
+            ensure_trained_for_fold(&description, k, folds, dir)?;
+            let Some(&score) = model.card.metrics.get("validation_selection_score") else {
+                bail!("{} records no validation selection score (train it with --select-by-rollout)", dir.display());
+            };
+            let setup = (
+                model.card.training["data"].as_str().unwrap_or_default().to_string(),
+                model.card.training["settings"]["select_by"].as_str().unwrap_or_default().to_string(),
+            );
+            match &fold_setup[k] {
+                None => fold_setup[k] = Some(setup),
+                Some(first) if *first != setup => bail!(
+                    "{} was trained on another split or chosen by another score than the other candidates of fold {}",
+                    dir.display(),
+                    k + 1
+                ),
+                Some(_) => {}
+            }
+            lines.push(format!("fold {} {label} (validation score {score:.3}): {description}", k + 1));
+            samplers.push(Box::new(model.predictor));
+            scores.push(score);
+        }
+        recipes.push(RecipeCandidate { label: label.to_string(), samplers, validation_scores: scores });
+    }
+    let column = FoldColumn {
+        name: "Proposed (nested)".into(),
+        models: FoldModels::Nested(recipes),
+        description: format!(
+            "per fold, the candidate recipe with the lowest validation score (see the nested selection below)\n  - {}",
+            lines.join("\n  - ")
+        ),
+    };
+    Ok((column, folds))
+}
+
 fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
     use gantrack::baselines::BaselineKind;
     use gantrack::eval::highway_crossval::{CrossValidationInputs, FoldColumn, write_crossval_report};
@@ -989,27 +1063,29 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
     use gantrack::systems::highway::dataset::RealDataConfig;
     use gantrack::train::highway::HIGHWAY_KIND;
     let scoring = args.scoring.settings()?;
-    if args.fold_models.len() < 2 {
-        bail!("give one --fold-model per fold (at least 2)");
-    }
     let load = |dir: &Path| {
         gantrack::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
-    let folds = args.fold_models.len();
-    let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
-    let mut descriptions = Vec::new();
-    for (k, dir) in args.fold_models.iter().enumerate() {
-        let model = load(dir)?;
-        let description = describe_model(&model.card, dir);
-        ensure_trained_for_fold(&description, k, folds, dir)?;
-        descriptions.push(format!("fold {}: {description}", k + 1));
-        samplers.push(Box::new(model.predictor));
-    }
-    let mut columns = vec![FoldColumn {
-        name: "Proposed (per fold)".into(),
-        samplers,
-        description: format!("\n  - {}", descriptions.join("\n  - ")),
-    }];
+    let (proposed, folds) = if args.fold_candidates.is_empty() {
+        let folds = args.fold_models.len();
+        if folds < 2 {
+            bail!("give one --fold-model per fold (at least 2)");
+        }
+        let mut samplers: Vec<Box<dyn ActionSampler>> = Vec::new();
+        let mut descriptions = Vec::new();
+        for (k, dir) in args.fold_models.iter().enumerate() {
+            let model = load(dir)?;
+            let description = describe_model(&model.card, dir);
+            ensure_trained_for_fold(&description, k, folds, dir)?;
+            descriptions.push(format!("fold {}: {description}", k + 1));
+            samplers.push(Box::new(model.predictor));
+        }
+        let description = format!("\n  - {}", descriptions.join("\n  - "));
+        (FoldColumn::given("Proposed (per fold)", samplers, description), folds)
+    } else {
+        nested_fold_column(&args.fold_candidates)?
+    };
+    let mut columns = vec![proposed];
     // The paper's column order: Proposed, GMR, P-MLP, P-LSTM, CAM.
     for kind in [BaselineKind::Gmr, BaselineKind::PMlp, BaselineKind::PLstm] {
         let dirs: Vec<&PathBuf> = args.fold_baselines.iter().filter(|(k, _)| *k == kind).map(|(_, d)| d).collect();
@@ -1031,32 +1107,32 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
             notes.push(format!("fold {}: {} ({description})", k + 1, dir.display()));
             samplers.push(Box::new(loaded.model));
         }
-        columns.push(FoldColumn {
-            name: format!("{} (per fold)", kind.display_name()),
+        columns.push(FoldColumn::given(
+            format!("{} (per fold)", kind.display_name()),
             samplers,
-            description: format!("\n  - {}", notes.join("\n  - ")),
-        });
+            format!("\n  - {}", notes.join("\n  - ")),
+        ));
     }
     let cam = gantrack::baselines::load(&args.cam).with_context(|| format!("loading {}", args.cam.display()))?;
     if cam.model.kind() != BaselineKind::Cam {
         bail!("{} holds a {} baseline, not CAM", args.cam.display(), cam.model.kind());
     }
-    columns.push(FoldColumn {
-        name: BaselineKind::Cam.display_name().into(),
-        description: format!(
+    columns.push(FoldColumn::given(
+        BaselineKind::Cam.display_name(),
+        vec![Box::new(cam.model)],
+        format!(
             "{} ({}; it has no trained weights: one model for every fold)",
             args.cam.display(),
             cam.card.notes.join("; ")
         ),
-        samplers: vec![Box::new(cam.model)],
-    });
+    ));
     if let Some(dir) = &args.pretrained_model {
         let pre = load(dir)?;
-        columns.push(FoldColumn {
-            name: "Proposed (sim only)".into(),
-            description: format!("{} (never saw real data: one model for every fold)", describe_model(&pre.card, dir)),
-            samplers: vec![Box::new(pre.predictor)],
-        });
+        columns.push(FoldColumn::given(
+            "Proposed (sim only)",
+            vec![Box::new(pre.predictor)],
+            format!("{} (never saw real data: one model for every fold)", describe_model(&pre.card, dir)),
+        ));
     }
     let mut provenance = args.notes.clone();
     provenance.push(format!(

@@ -37,10 +37,52 @@ use crate::systems::highway::track::Recording;
 pub struct FoldColumn {
     /// Column name.
     pub name: String,
-    /// One sampler per fold (fold order), or one sampler for every fold.
-    pub samplers: Vec<Box<dyn ActionSampler>>,
+    /// Where the column's fold-`k` sampler comes from.
+    pub models: FoldModels,
     /// Provenance for the report.
     pub description: String,
+}
+
+impl FoldColumn {
+    /// A column with given samplers: one per fold (fold order), or one for every fold.
+    pub fn given(
+        name: impl Into<String>,
+        samplers: Vec<Box<dyn ActionSampler>>,
+        description: impl Into<String>,
+    ) -> Self {
+        Self { name: name.into(), models: FoldModels::Given(samplers), description: description.into() }
+    }
+}
+
+/// How a column gets its sampler for each fold.
+pub enum FoldModels {
+    /// One sampler per fold (fold order), or one sampler for every fold.
+    Given(Vec<Box<dyn ActionSampler>>),
+    /// Nested selection: in each fold, the candidate recipe with the lowest
+    /// validation score ([`nested_choice`]). The score comes from the fold's
+    /// validation windows, so the fold's test windows never choose; every
+    /// candidate is also scored on every test fold for the report's recipe table.
+    Nested(Vec<RecipeCandidate>),
+}
+
+/// A fine-tuning recipe run once per fold, one of the candidates of a nested selection.
+pub struct RecipeCandidate {
+    /// What the recipe is (e.g. "seed 3, average 0.999").
+    pub label: String,
+    /// Its model of each fold (fold order).
+    pub samplers: Vec<Box<dyn ActionSampler>>,
+    /// Its selection score on each fold's validation windows (lower is better),
+    /// as its training recorded it.
+    pub validation_scores: Vec<f64>,
+}
+
+/// The candidate a nested selection takes in `fold`: the lowest validation
+/// score, the first candidate on ties. `None` without candidates or when a
+/// candidate has no score for the fold.
+pub fn nested_choice(candidates: &[RecipeCandidate], fold: usize) -> Option<usize> {
+    let scores: Option<Vec<f64>> = candidates.iter().map(|c| c.validation_scores.get(fold).copied()).collect();
+    let scores = scores?;
+    (0..scores.len()).min_by(|&a, &b| scores[a].total_cmp(&scores[b]).then(a.cmp(&b)))
 }
 
 /// Everything the cross-validation report needs.
@@ -83,6 +125,10 @@ pub struct CrossValidationSummary {
     pub markdown: String,
     /// Pooled scores per column.
     pub pooled: Vec<ModelScores>,
+    /// Pooled scores of every candidate recipe of the nested column (empty without one).
+    pub recipes: Vec<ModelScores>,
+    /// The candidate the nested column took in each fold (empty without one).
+    pub nested_choices: Vec<usize>,
     /// Test cases per fold.
     pub cases_per_fold: Vec<LabelCounts>,
     /// Centre-error difference of the first column to the reference per group
@@ -113,14 +159,18 @@ pub fn write_crossval_report(
         return Err(HighwayStudyError::Invalid("need a model column first and the reference column after it".into()));
     }
     for column in &inputs.columns {
-        if column.samplers.len() != 1 && column.samplers.len() != inputs.folds {
-            return Err(HighwayStudyError::Invalid(format!(
-                "column {} has {} samplers for {} folds (need 1 or one per fold)",
-                column.name,
-                column.samplers.len(),
-                inputs.folds
-            )));
-        }
+        check_column(column, inputs.folds)?;
+    }
+    let nested: Vec<&[RecipeCandidate]> = inputs
+        .columns
+        .iter()
+        .filter_map(|c| match &c.models {
+            FoldModels::Nested(candidates) => Some(candidates.as_slice()),
+            FoldModels::Given(_) => None,
+        })
+        .collect();
+    if nested.len() > 1 {
+        return Err(HighwayStudyError::Invalid("at most one column can be a nested selection".into()));
     }
     if inputs.seeds.is_empty() || inputs.bootstrap_resamples == 0 {
         return Err(HighwayStudyError::Invalid("need evaluation seeds and bootstrap resamples".into()));
@@ -157,19 +207,67 @@ pub fn write_crossval_report(
     let mut scores: Vec<Vec<Vec<CaseScores>>> = Vec::with_capacity(inputs.columns.len());
     // per_fold[column][fold] = centre MAE per horizon of the fold's lane changes (seed mean).
     let mut per_fold: Vec<Vec<Option<[f64; 5]>>> = Vec::with_capacity(inputs.columns.len());
-    let total_steps = inputs.columns.len() * inputs.folds;
-    for (ci, column) in inputs.columns.iter().enumerate() {
+    // Nested columns score every candidate on every fold.
+    let samplers_per_fold = |column: &FoldColumn| match &column.models {
+        FoldModels::Given(_) => 1,
+        FoldModels::Nested(candidates) => candidates.len(),
+    };
+    let total_steps: usize = inputs.columns.iter().map(|c| samplers_per_fold(c) * inputs.folds).sum();
+    let mut steps_done = 0;
+    // The case scores of one sampler on one fold, per seed.
+    let score_fold = |name: &str, sampler: &dyn ActionSampler, cases: &[SceneCase]| {
+        inputs
+            .seeds
+            .iter()
+            .map(|&seed| score_cases(name, sampler, &system, cases, &inputs.scoring, seed))
+            .collect::<Result<Vec<Vec<CaseScores>>, _>>()
+    };
+    // recipes[candidate] = (label, case scores per seed of all folds, chosen in which folds), of the nested column.
+    let mut recipes: Vec<(String, Vec<Vec<CaseScores>>, Vec<bool>)> = Vec::new();
+    for column in &inputs.columns {
         let mut by_seed: Vec<Vec<CaseScores>> = vec![Vec::new(); inputs.seeds.len()];
         let mut folds = Vec::with_capacity(inputs.folds);
+        if let FoldModels::Nested(candidates) = &column.models {
+            recipes = candidates
+                .iter()
+                .map(|c| (c.label.clone(), vec![Vec::new(); inputs.seeds.len()], vec![false; inputs.folds]))
+                .collect();
+        }
         for (k, cases) in fold_cases.iter().enumerate() {
-            let sampler = column.samplers[if column.samplers.len() == 1 { 0 } else { k }].as_ref();
-            let mut fold_lc = Vec::with_capacity(inputs.seeds.len());
-            for (si, &seed) in inputs.seeds.iter().enumerate() {
-                let s = score_cases(&column.name, sampler, &system, cases, &inputs.scoring, seed)?;
-                fold_lc.extend(GroupScores::of(&s, CaseGroup::LaneChange).map(|g| g.centre_mae_m));
-                by_seed[si].extend(s);
+            let fold_scores = match &column.models {
+                FoldModels::Given(samplers) => {
+                    let sampler = samplers[if samplers.len() == 1 { 0 } else { k }].as_ref();
+                    let s = score_fold(&column.name, sampler, cases)?;
+                    steps_done += 1;
+                    progress(steps_done, total_steps);
+                    s
+                }
+                FoldModels::Nested(candidates) => {
+                    let chosen = nested_choice(candidates, k)
+                        .ok_or_else(|| HighwayStudyError::Invalid(format!("{}: no candidate", column.name)))?;
+                    let mut chosen_scores = Vec::new();
+                    for (c, candidate) in candidates.iter().enumerate() {
+                        let s = score_fold(&candidate.label, candidate.samplers[k].as_ref(), cases)?;
+                        steps_done += 1;
+                        progress(steps_done, total_steps);
+                        for (pooled, fold) in recipes[c].1.iter_mut().zip(&s) {
+                            pooled.extend(fold.iter().cloned());
+                        }
+                        if c == chosen {
+                            recipes[c].2[k] = true;
+                            chosen_scores = s;
+                        }
+                    }
+                    chosen_scores
+                }
+            };
+            let fold_lc: Vec<[f64; 5]> = fold_scores
+                .iter()
+                .filter_map(|s| GroupScores::of(s, CaseGroup::LaneChange).map(|g| g.centre_mae_m))
+                .collect();
+            for (pooled, fold) in by_seed.iter_mut().zip(fold_scores) {
+                pooled.extend(fold);
             }
-            progress(ci * inputs.folds + k + 1, total_steps);
             folds
                 .push((!fold_lc.is_empty()).then(|| {
                     std::array::from_fn(|h| fold_lc.iter().map(|m| m[h]).sum::<f64>() / fold_lc.len() as f64)
@@ -178,19 +276,8 @@ pub fn write_crossval_report(
         scores.push(by_seed);
         per_fold.push(folds);
     }
-    let pooled: Vec<ModelScores> = inputs
-        .columns
-        .iter()
-        .zip(scores)
-        .map(|(column, by_seed)| ModelScores {
-            name: column.name.clone(),
-            per_seed: by_seed
-                .iter()
-                .map(|s| GROUPS.iter().filter_map(|&g| GroupScores::of(s, g).map(|v| (g, v))).collect())
-                .collect(),
-            per_seed_cases: by_seed,
-        })
-        .collect();
+    let pooled: Vec<ModelScores> =
+        inputs.columns.iter().zip(scores).map(|(column, by_seed)| pool(&column.name, by_seed)).collect();
     // The case scores now live in `pooled`; pair from there.
     let scores: Vec<&Vec<Vec<CaseScores>>> = pooled.iter().map(|m| &m.per_seed_cases).collect();
 
@@ -266,6 +353,21 @@ pub fn write_crossval_report(
     md.push_str("\n## Models\n\n");
     for column in &inputs.columns {
         let _ = writeln!(md, "- **{}**: {}", column.name, column.description);
+    }
+    let recipe_scores: Vec<ModelScores> =
+        recipes.iter().map(|(label, by_seed, _)| pool(label, by_seed.clone())).collect();
+    let nested_choices: Vec<usize> =
+        (0..inputs.folds).filter_map(|k| recipes.iter().position(|(_, _, chosen)| chosen[k])).collect();
+    if let Some(candidates) = nested.first() {
+        md.push_str(&recipe_section(
+            candidates,
+            &recipe_scores,
+            &nested_choices,
+            &pooled[reference],
+            &inputs.reference,
+            &clusters,
+            inputs.bootstrap_resamples,
+        )?);
     }
     let first = &pooled[0];
     let reference_scores = &pooled[reference];
@@ -445,9 +547,140 @@ pub fn write_crossval_report(
     Ok(CrossValidationSummary {
         markdown: md,
         pooled,
+        recipes: recipe_scores,
+        nested_choices,
         cases_per_fold,
         centre_difference: differences[0].iter().map(|d| (d.group, d.centre)).collect(),
     })
+}
+
+/// The nested selection's section: each fold's validation scores and choice,
+/// then each candidate recipe scored on every test fold (not used for the choice).
+fn recipe_section(
+    candidates: &[RecipeCandidate],
+    recipe_scores: &[ModelScores],
+    choices: &[usize],
+    reference: &ModelScores,
+    reference_name: &str,
+    clusters: &[usize],
+    resamples: usize,
+) -> Result<String, HighwayStudyError> {
+    let mut md = String::from("\n## Nested selection of the fine-tuning recipe\n\n");
+    md.push_str(
+        "In each fold the proposed column takes the candidate recipe with the lowest selection score on that fold's \
+         validation windows (recorded by its training; lower is better). The fold's test windows play no part in the choice.\n\n| fold |",
+    );
+    for c in candidates {
+        let _ = write!(md, " {} |", c.label);
+    }
+    md.push_str(" chosen |\n|---|");
+    md.push_str(&"---|".repeat(candidates.len() + 1));
+    md.push('\n');
+    for (k, &chosen) in choices.iter().enumerate() {
+        let _ = write!(md, "| {}/{} |", k + 1, choices.len());
+        for (i, c) in candidates.iter().enumerate() {
+            let v = c.validation_scores[k];
+            if i == chosen {
+                let _ = write!(md, " **{v:.3}** |");
+            } else {
+                let _ = write!(md, " {v:.3} |");
+            }
+        }
+        let _ = writeln!(md, " {} |", candidates[chosen].label);
+    }
+    let _ = writeln!(
+        md,
+        "\nEach candidate recipe on every test fold (what a cross-validation of that recipe alone reports; not used for the choice). \
+         Centre MAE (m, mean over seeds) at 1 / 2 / 3 / 4 / 5 s, and the paired lane-change centre difference to {reference_name} \
+         [{:.0} % window bootstrap interval]:\n",
+        100.0 * INTERVAL_LEVEL
+    );
+    md.push_str("| recipe | chosen in folds | LK centre MAE | LC centre MAE | LC centre − CAM 1 s | 2 s | 3 s | 4 s | 5 s |\n|---|---|---|---|---|---|---|---|---|\n");
+    let reference_cases = &reference.per_seed_cases;
+    for (i, (candidate, scores)) in candidates.iter().zip(recipe_scores).enumerate() {
+        let chosen: Vec<String> =
+            choices.iter().enumerate().filter(|&(_, &c)| c == i).map(|(k, _)| (k + 1).to_string()).collect();
+        let maes = |group: CaseGroup| {
+            (0..5)
+                .map(|h| {
+                    scores.stat(group, |g| g.centre_mae_m[h]).map_or("–".to_string(), |(m, _)| format!("{m:.2}"))
+                })
+                .collect::<Vec<_>>()
+                .join(" / ")
+        };
+        let _ = write!(
+            md,
+            "| {} | {} | {} | {} |",
+            candidate.label,
+            if chosen.is_empty() { "–".to_string() } else { chosen.join(", ") },
+            maes(CaseGroup::LaneKeeping),
+            maes(CaseGroup::LaneChange)
+        );
+        for h in 0..5 {
+            let d = paired_case_differences(
+                &scores.per_seed_cases,
+                reference_cases,
+                clusters,
+                CaseGroup::LaneChange,
+                |c| c.centre_m[h],
+            )?;
+            let seed = 0xAB_u64 ^ ((i as u64) << 16) ^ h as u64;
+            match summarize_differences(&d, resamples, seed)? {
+                Some(d) => {
+                    let _ = write!(md, " {:+.2} [{:+.2}, {:+.2}] |", d.mean, d.lower, d.upper);
+                }
+                None => md.push_str(" – |"),
+            }
+        }
+        md.push('\n');
+    }
+    Ok(md)
+}
+
+/// Per-seed case scores as a table column.
+fn pool(name: &str, by_seed: Vec<Vec<CaseScores>>) -> ModelScores {
+    ModelScores {
+        name: name.to_string(),
+        per_seed: by_seed
+            .iter()
+            .map(|s| GROUPS.iter().filter_map(|&g| GroupScores::of(s, g).map(|v| (g, v))).collect())
+            .collect(),
+        per_seed_cases: by_seed,
+    }
+}
+
+/// A column has one sampler or one per fold; a nested column has candidates
+/// with a model and a finite validation score for every fold, and distinct labels.
+fn check_column(column: &FoldColumn, folds: usize) -> Result<(), HighwayStudyError> {
+    let invalid = |why: String| Err(HighwayStudyError::Invalid(format!("column {}: {why}", column.name)));
+    match &column.models {
+        FoldModels::Given(samplers) if samplers.len() != 1 && samplers.len() != folds => {
+            invalid(format!("{} samplers for {folds} folds (need 1 or one per fold)", samplers.len()))
+        }
+        FoldModels::Given(_) => Ok(()),
+        FoldModels::Nested(candidates) => {
+            if candidates.is_empty() {
+                return invalid("a nested selection needs candidates".into());
+            }
+            for (i, c) in candidates.iter().enumerate() {
+                if c.samplers.len() != folds || c.validation_scores.len() != folds {
+                    return invalid(format!(
+                        "candidate {} has {} models and {} validation scores for {folds} folds",
+                        c.label,
+                        c.samplers.len(),
+                        c.validation_scores.len()
+                    ));
+                }
+                if c.validation_scores.iter().any(|v| !v.is_finite()) {
+                    return invalid(format!("candidate {} has a validation score that is not finite", c.label));
+                }
+                if candidates[..i].iter().any(|o| o.label == c.label) {
+                    return invalid(format!("two candidates are labelled {}", c.label));
+                }
+            }
+            Ok(())
+        }
+    }
 }
 
 /// `docs/results/highway-crossval.md` → `docs/results/highway-crossval/`.
@@ -558,11 +791,8 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let cam =
             || Box::new(Cam::new(CamConfig::highway(Extrapolation::Quadratic)).unwrap()) as Box<dyn ActionSampler>;
-        let inputs = CrossValidationInputs {
-            columns: vec![
-                FoldColumn { name: "CAM per fold".into(), samplers: vec![cam(), cam()], description: "test".into() },
-                FoldColumn { name: "CAM".into(), samplers: vec![cam()], description: "test".into() },
-            ],
+        let with_columns = |columns: Vec<FoldColumn>| CrossValidationInputs {
+            columns,
             reference: "CAM".into(),
             real: RealDataConfig::default(),
             folds: 2,
@@ -572,6 +802,10 @@ mod tests {
             provenance: vec!["test".into()],
             out: dir.join("cv.md"),
         };
+        let inputs = with_columns(vec![
+            FoldColumn::given("CAM per fold", vec![cam(), cam()], "test"),
+            FoldColumn::given("CAM", vec![cam()], "test"),
+        ]);
         let summary = write_crossval_report(&inputs, &recordings, &mut |_, _| {}).unwrap();
         assert_eq!(summary.cases_per_fold.len(), 2);
         let total: usize = summary.cases_per_fold.iter().map(|c| c.total()).sum();
@@ -591,14 +825,83 @@ mod tests {
         assert!(dir.join("cv").join("centre-mae-lane-keeping.svg").exists());
         assert_eq!(std::fs::read_to_string(dir.join("cv.md")).unwrap(), summary.markdown);
         // A column with a sampler count that is neither 1 nor the fold count is refused.
-        let bad = CrossValidationInputs {
-            columns: vec![
-                FoldColumn { name: "three".into(), samplers: vec![cam(), cam(), cam()], description: String::new() },
-                FoldColumn { name: "CAM".into(), samplers: vec![cam()], description: String::new() },
-            ],
-            ..inputs
-        };
+        let bad = with_columns(vec![
+            FoldColumn::given("three", vec![cam(), cam(), cam()], ""),
+            FoldColumn::given("CAM", vec![cam()], ""),
+        ]);
         assert!(write_crossval_report(&bad, &recordings, &mut |_, _| {}).is_err());
+
+        // Nested selection: each fold takes the candidate with the lower validation
+        // score, and the column's case scores are that candidate's, fold by fold.
+        let linear =
+            || Box::new(Cam::new(CamConfig::highway(Extrapolation::Linear)).unwrap()) as Box<dyn ActionSampler>;
+        let candidates = || {
+            vec![
+                RecipeCandidate {
+                    label: "linear".into(),
+                    samplers: vec![linear(), linear()],
+                    validation_scores: vec![2.0, 1.0],
+                },
+                RecipeCandidate {
+                    label: "quadratic".into(),
+                    samplers: vec![cam(), cam()],
+                    validation_scores: vec![1.0, 3.0],
+                },
+            ]
+        };
+        let nested_column = |candidates| FoldColumn {
+            name: "nested".into(),
+            models: FoldModels::Nested(candidates),
+            description: "test".into(),
+        };
+        let nested = with_columns(vec![nested_column(candidates()), FoldColumn::given("CAM", vec![cam()], "test")]);
+        let summary = write_crossval_report(&nested, &recordings, &mut |_, _| {}).unwrap();
+        assert_eq!(summary.nested_choices, vec![1, 0]);
+        assert_eq!(summary.recipes.len(), 2);
+        let first_fold = summary.cases_per_fold[0].total();
+        for s in 0..2 {
+            let column = &summary.pooled[0].per_seed_cases[s];
+            assert_eq!(column.len(), total);
+            assert_eq!(column[..first_fold], summary.recipes[1].per_seed_cases[s][..first_fold]);
+            assert_eq!(column[first_fold..], summary.recipes[0].per_seed_cases[s][first_fold..]);
+        }
+        // Linear and quadratic extrapolation differ, so the test above can fail.
+        assert_ne!(summary.recipes[0].per_seed_cases, summary.recipes[1].per_seed_cases);
+        for needle in ["## Nested selection of the fine-tuning recipe", "| 1/2 | 2.000 | **1.000** | quadratic |"] {
+            assert!(summary.markdown.contains(needle), "missing {needle}");
+        }
+        // Candidates must cover every fold with a finite score and distinct labels.
+        let mut short = candidates();
+        short[0].validation_scores.pop();
+        let mut infinite = candidates();
+        infinite[1].validation_scores[0] = f64::NAN;
+        let mut twins = candidates();
+        twins[1].label = "linear".into();
+        for broken in [short, infinite, twins, Vec::new()] {
+            let inputs = with_columns(vec![nested_column(broken), FoldColumn::given("CAM", vec![cam()], "")]);
+            assert!(write_crossval_report(&inputs, &recordings, &mut |_, _| {}).is_err());
+        }
+        let two_nested = with_columns(vec![
+            nested_column(candidates()),
+            nested_column(candidates()),
+            FoldColumn::given("CAM", vec![cam()], ""),
+        ]);
+        assert!(write_crossval_report(&two_nested, &recordings, &mut |_, _| {}).is_err());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn nested_choice_takes_the_lowest_validation_score_and_the_first_on_ties() {
+        let candidate = |label: &str, scores: Vec<f64>| RecipeCandidate {
+            label: label.into(),
+            samplers: Vec::new(),
+            validation_scores: scores,
+        };
+        let candidates = vec![candidate("a", vec![1.0, 2.0, 0.5]), candidate("b", vec![0.5, 2.0, 0.7])];
+        assert_eq!(nested_choice(&candidates, 0), Some(1));
+        assert_eq!(nested_choice(&candidates, 1), Some(0));
+        assert_eq!(nested_choice(&candidates, 2), Some(0));
+        assert_eq!(nested_choice(&candidates, 3), None);
+        assert_eq!(nested_choice(&[], 0), None);
     }
 }
