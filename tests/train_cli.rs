@@ -174,9 +174,20 @@ fn highway_finetune_selects_by_rollout_and_averages_the_generator() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A one-iteration fine-tune of `init` with fold `fold` as the test windows.
+fn fold_finetune(init: &str, run_dir: &Path, model: &Path, fold: &str, extra: &[&str]) -> Output {
+    let mut args = vec!["highway-train", "--quiet", "--phase", "finetune", "--init-model", init, "--run-dir"];
+    args.extend([run_dir.to_str().unwrap(), "--iterations", "1", "--batch-size", "4", "--fold", fold, "--export"]);
+    args.push(model.to_str().unwrap());
+    args.extend(extra);
+    run(&args)
+}
+
 /// Two one-iteration fine-tunes, one per cross-validation fold, then the
 /// cross-validation report over them: every real case is scored once, by the
-/// model of its own fold, and the pretrain phase refuses a fold.
+/// model of its own fold; a nested selection between two seeds per fold; and
+/// the refusals (folds out of order, one fold, no validation score, a fold on
+/// the pretrain phase).
 #[test]
 fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     let csv = Path::new(gantrack::systems::highway::dataset::DEFAULT_REAL_CSV);
@@ -190,25 +201,8 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     let mut models = Vec::new();
     for fold in ["1/2", "2/2"] {
         let tag = fold.replace('/', "-of-");
-        let (run_dir, model) = (dir.join(format!("run-{tag}")), dir.join(format!("model-{tag}")));
-        let o = run(&[
-            "highway-train",
-            "--quiet",
-            "--phase",
-            "finetune",
-            "--init-model",
-            &init,
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--iterations",
-            "1",
-            "--batch-size",
-            "4",
-            "--fold",
-            fold,
-            "--export",
-            model.to_str().unwrap(),
-        ]);
+        let model = dir.join(format!("model-{tag}"));
+        let o = fold_finetune(&init, &dir.join(format!("run-{tag}")), &model, fold, &[]);
         assert!(o.status.success(), "{}", stderr(&o));
         assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("cross-validation fold {fold}")));
         let card = std::fs::read_to_string(model.join("card.json")).unwrap();
@@ -266,30 +260,9 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     for seed in ["1", "2"] {
         for fold in ["1/2", "2/2"] {
             let tag = format!("seed-{seed}-{}", fold.replace('/', "-of-"));
-            let (run_dir, model) = (dir.join(format!("run-{tag}")), dir.join(format!("model-{tag}")));
-            let o = run(&[
-                "highway-train",
-                "--quiet",
-                "--phase",
-                "finetune",
-                "--init-model",
-                &init,
-                "--run-dir",
-                run_dir.to_str().unwrap(),
-                "--iterations",
-                "1",
-                "--batch-size",
-                "4",
-                "--eval-every",
-                "1",
-                "--select-by-rollout",
-                "--seed",
-                seed,
-                "--fold",
-                fold,
-                "--export",
-                model.to_str().unwrap(),
-            ]);
+            let model = dir.join(format!("model-{tag}"));
+            let extra = ["--eval-every", "1", "--select-by-rollout", "--seed", seed];
+            let o = fold_finetune(&init, &dir.join(format!("run-{tag}")), &model, fold, &extra);
             assert!(o.status.success(), "{}", stderr(&o));
             candidate_args.push("--fold-candidate".to_string());
             candidate_args.push(format!("seed {seed}={}", model.to_str().unwrap()));

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Regenerates docs/results/highway-crossval.md and its figures from the per-fold
-# models in models/highway/crossval/ (about 5 minutes on one core). Run from the
-# repository root. `--retrain` first re-creates those models (about 75
-# CPU-minutes): per fold, the shipped fine-tuning recipe from the shipped
-# simulated pre-training, and the three trained baselines fine-tuned from their
+# models in models/highway/crossval/ (about 10 minutes on one core). Run from the
+# repository root. `--retrain` first re-creates those models (about 225
+# CPU-minutes): per fold, the shipped fine-tuning recipe and the three other
+# candidate recipes of the nested selection from the shipped simulated
+# pre-training, and the three trained baselines fine-tuned from their
 # simulated stage (that stage never sees real data, so every fold starts from
 # the same one; put its checkpoints in runs/baselines/{p-mlp,p-lstm}/pretrain by
 # running the README's train-baseline commands first).
@@ -18,6 +19,20 @@ if [[ "${1:-}" == "--retrain" ]]; then
       --iterations 10000 --lr 1e-4 --seed 4 --eval-every 100 --generator-average 0.999 \
       --select-by-rollout --fold $k/$FOLDS --export $out/proposed --quiet \
       --card-note "cross-validation fold $k of $FOLDS (the shipped fine-tuning recipe: 10,000 iterations at lr 1e-4, gamma 0.1, seed 4, generator average 0.999, snapshot by the rollout selection score on the fold's validation windows)"
+    # The other candidates of the nested selection: the recipes the shipped one
+    # was chosen from (on the shipped split's validation windows).
+    for name in s3-avg999 s3-avg995 s4-noavg; do
+      case $name in
+        s3-avg999) extra=(--seed 3 --generator-average 0.999); desc="seed 3, generator average 0.999";;
+        s3-avg995) extra=(--seed 3 --generator-average 0.995); desc="seed 3, generator average 0.995";;
+        s4-noavg) extra=(--seed 4); desc="seed 4, no generator average";;
+      esac
+      cargo run --release --bin gantrack-train -- highway-train --phase finetune \
+        --init-model models/highway/pretrained --run-dir runs/crossval/fold-$k/$name \
+        --iterations 10000 --lr 1e-4 --eval-every 100 "${extra[@]}" \
+        --select-by-rollout --fold $k/$FOLDS --export $out/candidates/$name --quiet \
+        --card-note "cross-validation fold $k of $FOLDS, nested-selection candidate $name (10,000 iterations at lr 1e-4, gamma 0.1, $desc, snapshot by the rollout selection score on the fold's validation windows)"
+    done
     for kind in p-mlp p-lstm; do
       mkdir -p runs/crossval/fold-$k/baselines/$kind
       cp -r runs/baselines/$kind/pretrain runs/crossval/fold-$k/baselines/$kind/
@@ -31,7 +46,11 @@ fi
 args=()
 for k in $(seq 1 $FOLDS); do
   d=models/highway/crossval/fold-$k
-  args+=(--fold-model $d/proposed --fold-baseline gmr=$d/gmr --fold-baseline p-mlp=$d/p-mlp --fold-baseline p-lstm=$d/p-lstm)
+  args+=(--fold-candidate "seed 4, average 0.999 (shipped)=$d/proposed"
+    --fold-candidate "seed 3, average 0.999=$d/candidates/s3-avg999"
+    --fold-candidate "seed 3, average 0.995=$d/candidates/s3-avg995"
+    --fold-candidate "seed 4, no average=$d/candidates/s4-noavg"
+    --fold-baseline gmr=$d/gmr --fold-baseline p-mlp=$d/p-mlp --fold-baseline p-lstm=$d/p-lstm)
 done
 cargo run --release --bin gantrack-train -- highway-crossval "${args[@]}" \
   --pretrained-model models/highway/pretrained --cam models/highway/baselines/cam \
