@@ -161,11 +161,12 @@ pub fn write_crossval_report(
     for column in &inputs.columns {
         check_column(column, inputs.folds)?;
     }
-    let nested: Vec<&[RecipeCandidate]> = inputs
+    let nested: Vec<(usize, &[RecipeCandidate])> = inputs
         .columns
         .iter()
-        .filter_map(|c| match &c.models {
-            FoldModels::Nested(candidates) => Some(candidates.as_slice()),
+        .enumerate()
+        .filter_map(|(i, c)| match &c.models {
+            FoldModels::Nested(candidates) => Some((i, candidates.as_slice())),
             FoldModels::Given(_) => None,
         })
         .collect();
@@ -290,7 +291,7 @@ pub fn write_crossval_report(
                 let mut centre = [None; 5];
                 let mut surrounding = [None; 5];
                 for h in 0..5 {
-                    let seed = 0xC0DE_u64 ^ ((ci as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
+                    let seed = reference_interval_seed(ci, gi, h);
                     let dc =
                         paired_case_differences(column_scores, scores[reference], &clusters, group, |c| c.centre_m[h])?;
                     centre[h] = summarize_differences(&dc, inputs.bootstrap_resamples, seed)?;
@@ -358,13 +359,13 @@ pub fn write_crossval_report(
         recipes.iter().map(|(label, by_seed, _)| pool(label, by_seed.clone())).collect();
     let nested_choices: Vec<usize> =
         (0..inputs.folds).filter_map(|k| recipes.iter().position(|(_, _, chosen)| chosen[k])).collect();
-    if let Some(candidates) = nested.first() {
+    if let Some(&(column, candidates)) = nested.first() {
         md.push_str(&recipe_section(
+            column,
             candidates,
             &recipe_scores,
             &nested_choices,
             &pooled[reference],
-            &inputs.reference,
             &clusters,
             inputs.bootstrap_resamples,
         )?);
@@ -554,14 +555,20 @@ pub fn write_crossval_report(
     })
 }
 
+/// Seed of the bootstrap of column `column`'s difference to the reference for
+/// group `GROUPS[group]` at horizon `h`.
+fn reference_interval_seed(column: usize, group: usize, h: usize) -> u64 {
+    0xC0DE_u64 ^ ((column as u64) << 16) ^ ((group as u64) << 8) ^ h as u64
+}
+
 /// The nested selection's section: each fold's validation scores and choice,
 /// then each candidate recipe scored on every test fold (not used for the choice).
 fn recipe_section(
+    column: usize,
     candidates: &[RecipeCandidate],
     recipe_scores: &[ModelScores],
     choices: &[usize],
     reference: &ModelScores,
-    reference_name: &str,
     clusters: &[usize],
     resamples: usize,
 ) -> Result<String, HighwayStudyError> {
@@ -591,12 +598,16 @@ fn recipe_section(
     let _ = writeln!(
         md,
         "\nEach candidate recipe on every test fold (what a cross-validation of that recipe alone reports; not used for the choice). \
-         Centre MAE (m, mean over seeds) at 1 / 2 / 3 / 4 / 5 s, and the paired lane-change centre difference to {reference_name} \
+         Centre MAE (m, mean over seeds) at 1 / 2 / 3 / 4 / 5 s, and the paired lane-change centre difference to {} \
          [{:.0} % window bootstrap interval]:\n",
+        reference.name,
         100.0 * INTERVAL_LEVEL
     );
-    md.push_str("| recipe | chosen in folds | LK centre MAE | LC centre MAE | LC centre − CAM 1 s | 2 s | 3 s | 4 s | 5 s |\n|---|---|---|---|---|---|---|---|---|\n");
+    let _ =
+        write!(md, "| recipe | chosen in folds | LK centre MAE | LC centre MAE | LC centre − {} 1 s |", reference.name);
+    md.push_str(" 2 s | 3 s | 4 s | 5 s |\n|---|---|---|---|---|---|---|---|---|\n");
     let reference_cases = &reference.per_seed_cases;
+    let lane_change = GROUPS.iter().position(|&g| g == CaseGroup::LaneChange).unwrap_or(0);
     for (i, (candidate, scores)) in candidates.iter().zip(recipe_scores).enumerate() {
         let chosen: Vec<String> =
             choices.iter().enumerate().filter(|&(_, &c)| c == i).map(|(k, _)| (k + 1).to_string()).collect();
@@ -624,7 +635,8 @@ fn recipe_section(
                 CaseGroup::LaneChange,
                 |c| c.centre_m[h],
             )?;
-            let seed = 0xAB_u64 ^ ((i as u64) << 16) ^ h as u64;
+            // The nested column's seed: a candidate that is chosen in every fold gets the column's interval.
+            let seed = reference_interval_seed(column, lane_change, h);
             match summarize_differences(&d, resamples, seed)? {
                 Some(d) => {
                     let _ = write!(md, " {:+.2} [{:+.2}, {:+.2}] |", d.mean, d.lower, d.upper);
