@@ -1002,7 +1002,7 @@ fn nested_fold_column(
         }
     }
     let dirs_of = |label: &str| candidates.iter().filter(|(l, _)| l == label).map(|(_, d)| d).collect::<Vec<_>>();
-    let folds = dirs_of(labels[0]).len();
+    let folds = labels.first().map_or(0, |first| dirs_of(first).len());
     if folds < 2 {
         bail!("give each --fold-candidate label once per fold (at least 2 folds)");
     }
