@@ -17,7 +17,7 @@ COPY Cargo.toml Cargo.lock build.rs rustfmt.toml ./
 COPY .cargo .cargo
 COPY proto proto
 COPY src src
-COPY benches benches
+COPY crates crates
 COPY examples examples
 RUN cargo build --release --locked --bin gantrack-serve \
     && strip target/release/gantrack-serve

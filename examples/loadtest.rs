@@ -27,7 +27,7 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack::systems::lotka_volterra::{LvSettings, LvTrajectory};
+use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -144,7 +144,7 @@ fn plausible(component: &str, slot: usize) -> f64 {
 fn scene_states(info: &pb::ModelInfo, seed: u64, steps: usize) -> Vec<Vec<f64>> {
     let h = info.history_len as usize;
     let mut rng = StdRng::seed_from_u64(seed);
-    if info.system == "lotka-volterra" {
+    if info.system == gantrack_core::systems::lotka_volterra::KIND {
         let t = LvTrajectory::sample(&LvSettings::default(), steps, &mut rng);
         t.history.iter().chain(&t.future).map(|s| s.to_vec()).collect()
     } else {

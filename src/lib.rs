@@ -1,17 +1,9 @@
 //! gantrack: interaction-aware multi-agent tracking and probabilistic behaviour
 //! prediction with a conditional GAN (Li, Ma, Tomizuka, ICRA 2019).
 //!
-//! See `ARCHITECTURE.md` for the bird's-eye view and the code map.
+//! This crate is the service, `gantrack-serve`: a protocol-free engine behind
+//! thin gRPC and HTTP adapters. It builds on `gantrack-core` (systems, model
+//! cards, statistics) and `gantrack-infer` (the generator, rollouts, the
+//! filter) only. See `ARCHITECTURE.md` for the crate graph.
 
-pub mod baselines;
-pub mod config;
-pub mod eval;
-pub mod model;
-pub mod nn;
-pub mod plot;
-pub mod rollout;
 pub mod service;
-pub mod summary;
-pub mod systems;
-pub mod tracking;
-pub mod train;

@@ -11,7 +11,7 @@ use common::{Server, copy_dir, ensure_python, ensure_tool, http, shipped_models,
 use gantrack::service::pb;
 use gantrack::service::pb::admin_service_client::AdminServiceClient;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack::systems::lotka_volterra::{LvSettings, LvTrajectory};
+use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use tokio_stream::StreamExt;

@@ -6,21 +6,8 @@
 //! belongs to exactly one agent), so per-agent values can be scattered into and
 //! gathered from a full state without gaps.
 
-use crate::systems::highway::scenes::{
-    NUM_SURROUNDING, Neighbour, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_DIM as HIGHWAY_STATE_DIM,
-    STATE_PRESENT, STATE_REL_D, STATE_REL_S, STATE_SURROUNDING_VELOCITY,
-};
-
-/// One agent: its id and which state components are its own.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Agent {
-    /// Id used in requests.
-    pub id: String,
-    /// Component names, in value order.
-    pub components: Vec<String>,
-    /// Index of each component in the full state.
-    pub state_indices: Vec<usize>,
-}
+pub use gantrack_core::systems::Agent;
+use gantrack_core::systems::DynamicSystem;
 
 /// The agents of a model, in state order of their first component.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -31,27 +18,21 @@ pub struct AgentLayout {
 }
 
 impl AgentLayout {
-    /// The layout for a system kind and state size: named agents for the systems
-    /// gantrack knows (Lotka-Volterra: prey and predator; the six-car highway
-    /// scene: the centre car and its five neighbours), else one agent `agent`
-    /// owning every component.
-    pub fn for_system(kind: &str, state_dim: usize) -> Self {
-        let agents = match kind {
-            "lotka-volterra" if state_dim == 2 => vec![
-                Agent { id: "prey".into(), components: vec!["x".into()], state_indices: vec![0] },
-                Agent { id: "predator".into(), components: vec!["y".into()], state_indices: vec![1] },
-            ],
-            k if k.starts_with("highway") && state_dim == HIGHWAY_STATE_DIM => highway_agents(),
-            _ => vec![Agent {
-                id: "agent".into(),
-                components: (0..state_dim).map(|i| format!("s{i}")).collect(),
-                state_indices: (0..state_dim).collect(),
-            }],
-        };
+    /// The layout of a system: its own agents (`DynamicSystem::agents`).
+    pub fn for_system(system: &dyn DynamicSystem) -> Self {
+        Self::new(system.agents(), system.state_dim())
+    }
+
+    /// The layout of these agents over `state_dim` components (indices past
+    /// the state are ignored; the registry's test checks every system's agents
+    /// partition its state).
+    pub fn new(agents: Vec<Agent>, state_dim: usize) -> Self {
         let mut state_components = vec![String::new(); state_dim];
         for agent in &agents {
             for (name, &i) in agent.components.iter().zip(&agent.state_indices) {
-                state_components[i] = format!("{}.{name}", agent.id);
+                if let Some(slot) = state_components.get_mut(i) {
+                    *slot = format!("{}.{name}", agent.id);
+                }
             }
         }
         Self { agents, state_components, positive_states: false }
@@ -95,28 +76,11 @@ impl AgentLayout {
     }
 }
 
-fn highway_agents() -> Vec<Agent> {
-    let names = ["leader", "left_alongside", "left_ahead", "right_alongside", "right_ahead"];
-    let mut agents = vec![Agent {
-        id: "centre".into(),
-        components: vec!["lateral_offset".into(), "velocity".into()],
-        state_indices: vec![STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY],
-    }];
-    for (slot, name) in Neighbour::ALL.iter().zip(names) {
-        let i = slot.index();
-        debug_assert!(i < NUM_SURROUNDING);
-        agents.push(Agent {
-            id: name.into(),
-            components: vec!["rel_s".into(), "rel_d".into(), "velocity".into(), "present".into()],
-            state_indices: vec![STATE_REL_S[i], STATE_REL_D[i], STATE_SURROUNDING_VELOCITY[i], STATE_PRESENT[i]],
-        });
-    }
-    agents
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::highway::HighwayScene;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     fn assert_partition(layout: &AgentLayout, dim: usize) {
         let mut seen = vec![0; dim];
@@ -130,17 +94,38 @@ mod tests {
         assert!(layout.state_components().iter().all(|n| !n.is_empty()));
     }
 
+    /// A system that names no agents of its own.
+    struct Anonymous;
+
+    impl DynamicSystem for Anonymous {
+        fn name(&self) -> &str {
+            "anonymous"
+        }
+        fn state_dim(&self) -> usize {
+            5
+        }
+        fn action_dim(&self) -> usize {
+            5
+        }
+        fn sample_period(&self) -> f64 {
+            1.0
+        }
+        fn apply_action(&self, state: &[f32], _action: &[f32], next: &mut [f32]) {
+            next.copy_from_slice(state);
+        }
+    }
+
     #[test]
     fn layouts_partition_the_state() {
-        let lv = AgentLayout::for_system("lotka-volterra", 2);
+        let lv = AgentLayout::for_system(&LotkaVolterra { settings: LvSettings::default() });
         assert_eq!(lv.ids(), "prey, predator");
         assert_partition(&lv, 2);
-        let hw = AgentLayout::for_system("highway-scene", 22);
+        let hw = AgentLayout::for_system(&HighwayScene::new());
         assert_eq!(hw.agents().len(), 6);
         assert_partition(&hw, 22);
         assert_eq!(hw.state_components()[10], "centre.velocity");
         assert_eq!(hw.state_components()[17], "leader.present");
-        let other = AgentLayout::for_system("highway-scene", 5);
+        let other = AgentLayout::for_system(&Anonymous);
         assert_eq!(other.agents().len(), 1);
         assert_partition(&other, 5);
         assert_eq!(other.position("agent"), Some(0));

@@ -266,6 +266,7 @@ pub fn model_list(set: &ModelSet) -> pb::ListModelsResponse {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     #[test]
     fn gathers_agent_blocks_and_sub_covariances() {
@@ -278,7 +279,7 @@ mod tests {
 
     #[test]
     fn estimates_split_into_agents() {
-        let layout = AgentLayout::for_system("lotka-volterra", 2);
+        let layout = AgentLayout::for_system(&LotkaVolterra { settings: LvSettings::default() });
         let e = SceneEstimate {
             timestamp: f64::NAN,
             step: 3,

@@ -18,10 +18,11 @@ use rand::rngs::StdRng;
 
 use super::agents::AgentLayout;
 use super::error::{ErrorKind, ServiceError};
-use crate::model::{CARD_FILE, LoadedModel, load_model};
-use crate::rollout::ActionSampler;
-use crate::systems::build_system;
-use crate::tracking::GeneratorProposal;
+use gantrack_core::model::CARD_FILE;
+use gantrack_core::systems::build_system;
+use gantrack_infer::model::{LoadedModel, load_model};
+use gantrack_infer::rollout::ActionSampler;
+use gantrack_infer::tracking::GeneratorProposal;
 
 /// One loaded, validated model.
 pub struct ServedModel {
@@ -50,8 +51,8 @@ impl ServedModel {
     /// Loads and validates one model directory under the given id.
     pub fn load(id: &str, dir: &Path) -> Result<Self, String> {
         let model = load_model(dir, None).map_err(|e| e.to_string())?;
-        let layout = AgentLayout::for_system(&model.card.system.kind, model.card.config.state_dim)
-            .with_positive_states(model.card.normaliser.log_scale);
+        let layout =
+            AgentLayout::for_system(model.system.as_ref()).with_positive_states(model.card.normaliser.log_scale);
         let time_step = model.system.sample_period();
         if !(time_step.is_finite() && time_step > 0.0) {
             return Err(format!("{}: system time step {time_step} is not positive", dir.display()));
@@ -192,27 +193,26 @@ impl ModelRegistry {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::config::ModelConfig;
-    use crate::model::normaliser::Normaliser;
-    use crate::model::{ModelCard, save_model};
-    use crate::nn::params::{Network, ParamSet};
-    use crate::systems::SystemSpec;
-    use crate::systems::lotka_volterra::LvSettings;
-    use candle_core::DType;
+    use gantrack_core::config::ModelConfig;
+    use gantrack_core::model::normaliser::Normaliser;
+    use gantrack_core::model::params::{Network, init_values};
+    use gantrack_core::model::{ModelCard, ModelWeights, write_model};
+    use gantrack_core::systems::SystemSpec;
+    use gantrack_core::systems::lotka_volterra::{self, LvSettings};
     use std::collections::BTreeMap;
 
     /// Writes a small random-weight Lotka-Volterra model to `dir`.
     pub(crate) fn write_toy_model(dir: &Path, seed: u64) {
         let config = ModelConfig { noise_dim: 3, lstm_hidden: 8, fc_width: 8, ..ModelConfig::toy() };
         let mut rng = StdRng::seed_from_u64(seed);
-        let g = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng).unwrap();
-        let d = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng).unwrap();
+        let generator = init_values(&config, Network::Generator, &mut rng);
+        let discriminator = init_values(&config, Network::Discriminator, &mut rng);
         let mut normaliser = Normaliser::identity(2, 2);
         normaliser.state_mean = vec![1.0, 1.0];
         normaliser.action_std = vec![0.01, 0.01];
         let card = ModelCard {
             format: String::new(),
-            name: "lotka-volterra".into(),
+            name: lotka_volterra::KIND.into(),
             crate_version: env!("CARGO_PKG_VERSION").into(),
             system: SystemSpec::lotka_volterra(&LvSettings::default()),
             config,
@@ -223,7 +223,7 @@ pub(crate) mod tests {
             weights_file: String::new(),
             weights_sha256: String::new(),
         };
-        save_model(dir, card, &g, &d).unwrap();
+        write_model(dir, card, &ModelWeights { generator, discriminator }).unwrap();
     }
 
     pub(crate) fn temp(name: &str) -> PathBuf {

@@ -8,8 +8,8 @@ use rand::rngs::StdRng;
 use super::error::ServiceError;
 use super::models::ServedModel;
 use super::request::PredictionPlan;
-use crate::rollout::ActionSampler;
-use crate::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
+use gantrack_infer::rollout::ActionSampler;
+use gantrack_infer::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
 
 /// A representative trajectory with its probability.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,7 +56,8 @@ pub fn summarise(
     start_time: f64,
 ) -> Result<PredictionOutput, ServiceError> {
     let s = model.state_dim();
-    let internal = |e: crate::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
+    let internal =
+        |e: gantrack_infer::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
     let set = TrajectorySet::new(&samples, plan.num_samples, plan.horizon, s, weights).map_err(internal)?;
     let mut summary = Vec::with_capacity(model.layout.agents().len());
     let mut agent_modes = Vec::with_capacity(model.layout.agents().len());

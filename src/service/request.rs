@@ -573,9 +573,10 @@ pub fn check_scene_id(id: &str) -> Result<(), ServiceError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     fn lv() -> AgentLayout {
-        AgentLayout::for_system("lotka-volterra", 2)
+        AgentLayout::for_system(&LotkaVolterra { settings: LvSettings::default() })
     }
 
     fn obs(id: &str, values: &[f64]) -> Observation {
@@ -626,7 +627,7 @@ mod tests {
 
     #[test]
     fn full_covariances_must_be_symmetric_positive_definite() {
-        let layout = AgentLayout::for_system("x", 2);
+        let layout = AgentLayout::new(gantrack_core::systems::single_agent(2), 2);
         let with = |cov: Vec<f64>| Observation { agent_id: "agent".into(), values: vec![0.0, 0.0], covariance: cov };
         let run = |o: Observation| {
             MeasurementInput { timestamp: Some(0.0), agents: vec![o], exterior: vec![] }

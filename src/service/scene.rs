@@ -1,4 +1,4 @@
-//! One tracked scene: its mixture particle filter (from [`crate::tracking`]),
+//! One tracked scene: its mixture particle filter (from [`gantrack_infer::tracking`]),
 //! the time grid its measurements must follow, and the warm-up that collects the
 //! first history window.
 //!
@@ -27,8 +27,8 @@ use rand::rngs::StdRng;
 use super::error::{ErrorKind, ServiceError};
 use super::models::ServedModel;
 use super::request::{ExteriorState, ObservedState, PredictionPlan, ScenePlan};
-use crate::eval::stats::effective_sample_size;
-use crate::tracking::{
+use gantrack_core::stats::effective_sample_size;
+use gantrack_infer::tracking::{
     ClusteringOptions, ComponentEstimate, Exterior, FilterOptions, GaussianMeasurement, InitialBelief, Measurement,
     MeasurementOutcome, MixtureFilter, ProcessNoise, TrackingError,
 };

@@ -1,0 +1,7 @@
+//! Evaluation: the paper's studies (the statistics they use are `gantrack_core::stats`).
+
+pub mod highway;
+pub mod highway_crossval;
+pub mod highway_report;
+pub mod lotka_volterra;
+pub mod tracking;

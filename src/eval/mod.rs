@@ -1,8 +1,0 @@
-//! Evaluation: distribution statistics and the paper's studies.
-
-pub mod highway;
-pub mod highway_crossval;
-pub mod highway_report;
-pub mod lotka_volterra;
-pub mod stats;
-pub mod tracking;
