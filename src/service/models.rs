@@ -199,7 +199,6 @@ pub(crate) mod tests {
     use gantrack_core::model::{ModelCard, ModelWeights, write_model};
     use gantrack_core::systems::SystemSpec;
     use gantrack_core::systems::lotka_volterra::{self, LvSettings};
-    use std::collections::BTreeMap;
 
     /// Writes a small random-weight Lotka-Volterra model to `dir`.
     pub(crate) fn write_toy_model(dir: &Path, seed: u64) {
@@ -210,19 +209,14 @@ pub(crate) mod tests {
         let mut normaliser = Normaliser::identity(2, 2);
         normaliser.state_mean = vec![1.0, 1.0];
         normaliser.action_std = vec![0.01, 0.01];
-        let card = ModelCard {
-            format: String::new(),
-            name: lotka_volterra::KIND.into(),
-            crate_version: env!("CARGO_PKG_VERSION").into(),
-            system: SystemSpec::lotka_volterra(&LvSettings::default()),
+        let mut card = ModelCard::new(
+            lotka_volterra::KIND,
+            SystemSpec::lotka_volterra(&LvSettings::default()),
             config,
             normaliser,
-            training: serde_json::json!({"iterations": 0}),
-            metrics: BTreeMap::new(),
-            notes: vec!["random weights for tests".into()],
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-        };
+        );
+        card.training = serde_json::json!({"iterations": 0});
+        card.notes.push("random weights for tests".into());
         write_model(dir, card, &ModelWeights { generator, discriminator }).unwrap();
     }
 

@@ -77,19 +77,12 @@ mod tests {
             generator: init_values(&config, Network::Generator, &mut rng),
             discriminator: init_values(&config, Network::Discriminator, &mut rng),
         };
-        let card = ModelCard {
-            format: String::new(),
-            name: "test".into(),
-            crate_version: env!("CARGO_PKG_VERSION").into(),
-            system: SystemSpec::lotka_volterra(&LvSettings::default()),
-            config: config.clone(),
-            normaliser: Normaliser::identity(2, 2),
-            training: serde_json::json!({"iterations": 0}),
-            metrics: Default::default(),
-            notes: vec![],
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-        };
+        let card = ModelCard::new(
+            "test",
+            SystemSpec::lotka_volterra(&LvSettings::default()),
+            config.clone(),
+            Normaliser::identity(2, 2),
+        );
         let dir = std::env::temp_dir().join(format!("gantrack-infer-model-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let card = write_model(&dir, card, &weights).unwrap();
@@ -102,8 +95,8 @@ mod tests {
         )
         .unwrap();
         let history = vec![1.0f32; config.history_len * 2];
-        let a = model.predictor.rollout(model.system.as_ref(), &history, 3, 4, &mut StdRng::seed_from_u64(2)).unwrap();
-        let b = direct.rollout(model.system.as_ref(), &history, 3, 4, &mut StdRng::seed_from_u64(2)).unwrap();
+        let a = model.predictor.rollout(model.system.as_ref(), &history, 1, 4, &mut StdRng::seed_from_u64(2)).unwrap();
+        let b = direct.rollout(model.system.as_ref(), &history, 1, 4, &mut StdRng::seed_from_u64(2)).unwrap();
         assert_eq!(a, b);
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -80,19 +80,12 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(1);
         let g = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng).unwrap();
         let d = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng).unwrap();
-        let card = ModelCard {
-            format: String::new(),
-            name: "test".into(),
-            crate_version: env!("CARGO_PKG_VERSION").into(),
-            system: SystemSpec::lotka_volterra(&LvSettings::default()),
+        let card = ModelCard::new(
+            "test",
+            SystemSpec::lotka_volterra(&LvSettings::default()),
             config,
-            normaliser: Normaliser::identity(2, 2),
-            training: serde_json::json!({"iterations": 0}),
-            metrics: Default::default(),
-            notes: vec![],
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-        };
+            Normaliser::identity(2, 2),
+        );
         let dir = std::env::temp_dir().join(format!("gantrack-learn-model-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let card = save_model(&dir, card, &g, &d).unwrap();

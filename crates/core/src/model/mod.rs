@@ -61,6 +61,27 @@ pub struct ModelCard {
     pub weights_sha256: String,
 }
 
+impl ModelCard {
+    /// A card for a model of `system` with these sizes and normalisation, with
+    /// empty training record, metrics and notes; the format and file fields
+    /// are filled in when the model is written ([`write_model`]).
+    pub fn new(name: &str, system: SystemSpec, config: ModelConfig, normaliser: Normaliser) -> Self {
+        Self {
+            format: String::new(),
+            name: name.to_string(),
+            crate_version: env!("CARGO_PKG_VERSION").to_string(),
+            system,
+            config,
+            normaliser,
+            training: serde_json::json!({}),
+            metrics: BTreeMap::new(),
+            notes: Vec::new(),
+            weights_file: String::new(),
+            weights_sha256: String::new(),
+        }
+    }
+}
+
 /// Errors loading or saving models.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -270,19 +291,13 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(1);
         let generator = init_values(&config, Network::Generator, &mut rng);
         let discriminator = init_values(&config, Network::Discriminator, &mut rng);
-        let card = ModelCard {
-            format: String::new(),
-            name: "test".into(),
-            crate_version: env!("CARGO_PKG_VERSION").into(),
-            system: SystemSpec::lotka_volterra(&LvSettings::default()),
-            config: config.clone(),
-            normaliser: Normaliser::identity(2, 2),
-            training: serde_json::json!({"iterations": 0}),
-            metrics: BTreeMap::from([("heldout_mae".to_string(), 0.5)]),
-            notes: vec![],
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-        };
+        let mut card = ModelCard::new(
+            "test",
+            SystemSpec::lotka_volterra(&LvSettings::default()),
+            config.clone(),
+            Normaliser::identity(2, 2),
+        );
+        card.metrics.insert("heldout_mae".to_string(), 0.5);
         let dir = temp(name);
         let card = write_model(&dir, card, &ModelWeights { generator, discriminator }).unwrap();
         (dir, card)
