@@ -1,8 +1,16 @@
 //! Compiles `proto/gantrack/v1/*.proto` with the pure-Rust `protox` compiler (no
 //! system protoc needed, also in CI and the Docker builder stage) and generates
-//! the prost messages and tonic services from its descriptor set. The descriptor
-//! set is written to OUT_DIR for server reflection: `compile_fds` does not write
-//! it itself.
+//! from its descriptor set:
+//! - the prost messages and tonic services (`gantrack.v1.rs`), whose gRPC codec is
+//!   `service::codec::WireCodec` (prost, with undecodable messages answered
+//!   INVALID_ARGUMENT instead of tonic's INTERNAL);
+//! - serde implementations that follow the canonical protobuf JSON mapping
+//!   (`gantrack.v1.serde.rs`, by pbjson-build) for the HTTP API's bodies: 64-bit
+//!   integers as strings, both lowerCamelCase and proto field names accepted,
+//!   unknown fields rejected; written with the proto field names and with every
+//!   field, defaults included;
+//! - the encoded descriptor set for server reflection (`compile_fds` does not
+//!   write it itself).
 
 use prost::Message;
 
@@ -11,11 +19,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protos = ["proto/gantrack/v1/gantrack.proto"];
     let fds = protox::compile(protos, ["proto"])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
-    std::fs::write(out.join("gantrack_v1_descriptor.bin"), fds.encode_to_vec())?;
-    tonic_prost_build::configure()
-        // The same messages are the HTTP API's JSON bodies (snake_case fields,
-        // absent fields take their protobuf defaults).
-        .type_attribute(".gantrack.v1", "#[derive(serde::Serialize, serde::Deserialize)] #[serde(default)]")
-        .compile_fds(fds)?;
+    let encoded = fds.encode_to_vec();
+    std::fs::write(out.join("gantrack_v1_descriptor.bin"), &encoded)?;
+    tonic_prost_build::configure().codec_path("crate::service::codec::WireCodec").compile_fds(fds)?;
+    pbjson_build::Builder::new()
+        .register_descriptors(&encoded)?
+        .preserve_proto_field_names()
+        .emit_fields()
+        .build(&[".gantrack.v1"])?;
     Ok(())
 }

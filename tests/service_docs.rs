@@ -66,11 +66,15 @@ fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
             if command.contains("/v1/predict") {
                 let p = &json["prediction"];
                 assert_eq!(p["times"].as_array().unwrap().len(), 10);
+                // The history ends at 0.45: the predicted times are the grid's exact decimals.
+                assert!(stdout.contains(r#""times":[0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.85,0.9,0.95]"#), "{stdout}");
+                assert_eq!(p["seed"], "1");
                 assert_eq!(p["representatives"].as_array().unwrap().len(), 3);
             }
             if command.contains("\"predict\"") {
                 assert_eq!(json["prediction"]["summary"][0]["mean"].as_array().unwrap().len(), 20, "{stdout}");
-                assert_eq!(json["estimate"]["step"], 2);
+                // 64-bit integers are strings in the protobuf JSON mapping.
+                assert_eq!(json["estimate"]["step"], "2");
             }
         } else {
             assert!(stdout.contains("gantrack_requests_total"), "{stdout}");

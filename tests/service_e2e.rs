@@ -92,7 +92,7 @@ async fn health_reflection_models_and_metrics_answer() {
     assert_eq!(metrics.status, 200);
     assert!(metrics.headers.contains("text/plain"), "{}", metrics.headers);
     for name in [
-        "gantrack_requests_total{protocol=\"grpc\",method=\"ListModels\",outcome=\"OK\"}",
+        "gantrack_requests_total{protocol=\"grpc\",method=\"ListModels\",outcome=\"OK\",class=\"ok\"}",
         "gantrack_request_duration_seconds_bucket",
         "gantrack_models_loaded 1",
         "gantrack_model_reloads_total{outcome=\"ok\"}",
@@ -250,12 +250,13 @@ async fn streaming_a_tracked_scene_reduces_the_error_against_the_truth() {
     let info = c.get_scene(pb::GetSceneRequest { scene_id: "lv-1".into() }).await.unwrap().into_inner();
     assert_eq!(info.measurements, steps as u64);
     let r = http(server.http, "GET", "/v1/scenes/lv-1", None, &[]).unwrap();
-    assert_eq!(r.json()["estimate"]["step"].as_u64(), Some(steps as u64));
+    // 64-bit integers are strings in the protobuf JSON mapping.
+    assert_eq!(r.json()["estimate"]["step"], steps.to_string());
     let metrics = http(server.http, "GET", "/metrics", None, &[]).unwrap().body;
     assert!(metrics.contains("gantrack_active_scenes 1"), "{metrics}");
     assert!(metrics.contains("gantrack_filter_update_duration_seconds_bucket"));
     assert!(metrics.contains("gantrack_effective_sample_size_bucket"));
-    assert!(metrics.contains("method=\"Track\",outcome=\"OK\"}"));
+    assert!(metrics.contains("method=\"Track\",outcome=\"OK\",class=\"ok\"}"));
 }
 
 /// The sharp rollout model tracks once the scene adds relative process noise
@@ -385,7 +386,7 @@ async fn bad_inputs_get_clear_errors_and_never_break_the_server() {
     };
     tx.send(huge).await.unwrap();
     let status = responses.next().await.unwrap().unwrap_err();
-    assert!(matches!(status.code(), tonic::Code::OutOfRange | tonic::Code::ResourceExhausted), "{status:?}");
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
     drop(tx);
 
     // Unary calls return statuses with the field in the message.
@@ -408,12 +409,20 @@ async fn bad_inputs_get_clear_errors_and_never_break_the_server() {
     let status = c.predict(pb::PredictRequest::default()).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::InvalidArgument);
     assert!(status.message().starts_with("history:"), "{status:?}");
-    // The scene cap is RESOURCE_EXHAUSTED (one scene is open, the cap is 3).
+    // The scene cap is RESOURCE_EXHAUSTED (one scene is open, the cap is 3). The
+    // oversized message ended bad-1's stream, which left the scene evictable: a
+    // new stream binds it again, so nothing may evict it.
+    let (held_tx, held_rx) = tokio::sync::mpsc::channel(4);
+    let mut held = c.clone().track(tokio_stream::wrappers::ReceiverStream::new(held_rx)).await.unwrap().into_inner();
+    held_tx.send(pb::TrackRequest { scene_id: "bad-1".into(), ..Default::default() }).await.unwrap();
+    let r = held.next().await.unwrap().unwrap();
+    assert!(r.error.is_none() && !r.created, "{r:?}");
     for id in ["cap-1", "cap-2"] {
         c.open_scene(pb::OpenSceneRequest { scene_id: id.into(), options: None }).await.unwrap();
     }
     let status = c.open_scene(pb::OpenSceneRequest { scene_id: "cap-3".into(), options: None }).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert!(c.get_scene(pb::GetSceneRequest { scene_id: "bad-1".into() }).await.is_ok());
 
     // HTTP: the same errors with HTTP statuses.
     let post = |path: &str, body: &str| http(server.http, "POST", path, Some(body), &[]).unwrap();
@@ -432,9 +441,10 @@ async fn bad_inputs_get_clear_errors_and_never_break_the_server() {
     let r = post("/v1/scenes/bad-1/measurements", "");
     assert_eq!(r.status, 400, "{}", r.body);
     let r = http(server.http, "POST", "/v1/predict", Some("{}"), &[("Content-Type", "text/plain")]).unwrap();
-    assert_eq!(r.status, 415);
+    assert_eq!((r.status, r.json()["error"]["code"].as_str()), (415, Some("INVALID_ARGUMENT")), "{}", r.body);
     let big = format!(r#"{{"history": [{}]}}"#, vec!["{}"; 40_000].join(","));
-    assert_eq!(post("/v1/predict", &big).status, 413);
+    let r = post("/v1/predict", &big);
+    assert_eq!((r.status, r.json()["error"]["code"].as_str()), (413, Some("RESOURCE_EXHAUSTED")), "{}", r.body);
     let r = post("/v1/scenes/other-id/measurements", r#"{"scene_id": "bad-1"}"#);
     assert_eq!((r.status, r.json()["error"]["field"].as_str()), (400, Some("scene_id")));
     let r = post("/v1/scenes/a%2Fb/measurements", "{}");
@@ -801,4 +811,292 @@ async fn python_example_client_runs() {
     assert!(stdout.contains("models: lotka-volterra"), "{stdout}");
     assert!(stdout.contains("predict: 20 samples"), "{stdout}");
     assert!(stdout.contains("track: 30 updates"), "{stdout}");
+}
+
+/// A Lotka-Volterra history of the model's length as JSON (`agent_id` keys, or
+/// `agentId` with `camel`), ending at time 0.45.
+fn history_json(camel: bool) -> String {
+    let traj = LvTrajectory::sample(&LvSettings::default(), 0, &mut StdRng::seed_from_u64(6));
+    let key = if camel { "agentId" } else { "agent_id" };
+    let steps: Vec<String> = traj
+        .history
+        .iter()
+        .map(|s| {
+            format!(
+                r#"{{"agents": [{{"{key}": "prey", "values": [{}]}}, {{"{key}": "predator", "values": [{}]}}]}}"#,
+                s[0], s[1]
+            )
+        })
+        .collect();
+    format!("[{}]", steps.join(","))
+}
+
+/// The HTTP bodies follow the canonical protobuf JSON mapping (each check failed
+/// before pbjson: lowerCamelCase keys and unknown fields were ignored, a string
+/// seed was a 422, 64-bit integers were bare numbers, times carried float noise,
+/// impossible states and absurd timestamps were accepted).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_json_is_the_protobuf_json_mapping() {
+    let server = Server::start(&shipped_models(), &[]);
+    let post = |path: &str, body: &str| http(server.http, "POST", path, Some(body), &[]).unwrap();
+    // lowerCamelCase keys count (numSamples: 7 gave 100 samples), a seed above 2^53 as a string
+    // comes back as the same string.
+    let body = format!(
+        r#"{{"history": {}, "timestamp": 0.45, "options": {{"numSamples": 7, "horizon": 12, "numRepresentatives": 2, "seed": "9007199254740993"}}}}"#,
+        history_json(true)
+    );
+    let r = post("/v1/predict", &body);
+    assert_eq!(r.status, 200, "{}", r.body);
+    let p = &r.json()["prediction"];
+    assert_eq!(p["samples"].as_array().unwrap().len(), 7);
+    assert_eq!(p["num_samples"], 7);
+    assert_eq!(p["seed"], "9007199254740993");
+    assert!(r.body.contains(r#""seed":"9007199254740993""#), "{}", r.body);
+    // Times on the grid are its exact decimals (0.6, not 0.6000000000000001).
+    let times: Vec<f64> = p["times"].as_array().unwrap().iter().map(|t| t.as_f64().unwrap()).collect();
+    let expected: Vec<f64> = (10..22).map(|k| f64::from(k) / 20.0).collect();
+    assert_eq!(times, expected);
+    assert!(!r.body.contains("0000000001"), "{}", r.body);
+    // Seeds as numbers still work and reproduce the string-seed answer.
+    let numeric = body.replace(r#""9007199254740993""#, "9007199254740993");
+    assert_eq!(post("/v1/predict", &numeric).json()["prediction"]["samples"], p["samples"]);
+    // Unknown fields: 400 naming the field as sent.
+    let r = post("/v1/predict", &body.replace("numSamples", "numSample"));
+    assert_eq!(r.status, 400, "{}", r.body);
+    assert_eq!(r.json()["error"]["field"], "options.numSample");
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("unknown field"), "{}", r.body);
+    // Type errors are 400 (they were 422) with the field's path.
+    let r = post("/v1/predict", &body.replace(r#""horizon": 12"#, r#""horizon": "twelve""#));
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (400, Some("options.horizon")), "{}", r.body);
+    // Impossible states and absurd timestamps are refused.
+    let negative = body.replacen(r#""values": ["#, r#""values": [-"#, 1);
+    let r = post("/v1/predict", &negative);
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (400, Some("history[0]")), "{}", r.body);
+    assert!(r.body.contains("must be positive"), "{}", r.body);
+    let r = post("/v1/predict", &body.replace(r#""timestamp": 0.45"#, r#""timestamp": 1e308"#));
+    assert_eq!((r.status, r.json()["error"]["field"].as_str()), (400, Some("timestamp")), "{}", r.body);
+
+    // A scene answer writes every field, defaults included, with the proto names.
+    let r = post(
+        "/v1/scenes/json-1/measurements",
+        r#"{"measurement": {"timestamp": "0.5", "agents": [{"agentId": "prey", "values": [1.0]}, {"agent_id": "predator", "values": [1.0]}]}}"#,
+    );
+    assert_eq!(r.status, 200, "{}", r.body);
+    let v = r.json();
+    assert_eq!(v["created"], true);
+    assert_eq!(v["sequence"], "0");
+    let e = &v["estimate"];
+    assert_eq!((e["tracking"].as_bool(), e["measurement_rejected"].as_bool()), (Some(false), Some(false)), "{e}");
+    assert_eq!(e["step"], "0");
+    assert_eq!(e["components"], serde_json::json!([]));
+    assert!(e["measurements_needed"].as_u64().unwrap() > 0);
+    // SceneInfo: u64 counters as strings, the options' seed too.
+    let info = http(server.http, "GET", "/v1/scenes/json-1", None, &[]).unwrap().json();
+    assert_eq!(info["measurements"], "1");
+    assert!(info["options"]["seed"].is_string(), "{info}");
+    assert_eq!(info["evictable"], false);
+}
+
+/// Python's protobuf JSON (json_format.MessageToJson: lowerCamelCase, 64-bit
+/// integers as strings) is accepted, and the answers parse strictly with
+/// json_format.Parse (unknown fields would fail it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_message_to_json_bodies_are_accepted() {
+    let Some(python) = ensure_python(&["grpc_tools", "google.protobuf"], &["grpcio==1.86.0", "grpcio-tools==1.85.4"])
+    else {
+        eprintln!("SKIPPED python_message_to_json_bodies_are_accepted: python with grpcio-tools is not available");
+        return;
+    };
+    let server = Server::start(&shipped_models(), &[]);
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let stubs = temp_dir("python-json");
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(python)
+            .arg(root.join("examples/python/client.py"))
+            .args(["--http", &format!("http://{}", server.http), "--http-only", "--stubs-dir", stubs.to_str().unwrap()])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("http predict (MessageToJson): 20 samples, seed 18446744073709551615"), "{stdout}");
+    assert!(stdout.contains("http track (MessageToJson): 30 updates"), "{stdout}");
+}
+
+/// Sends one HTTP request as raw text (for requests the helper cannot make).
+fn raw_http(addr: std::net::SocketAddr, request: &str) -> String {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    stream.write_all(request.as_bytes()).unwrap();
+    let mut out = String::new();
+    let _ = stream.read_to_string(&mut out);
+    out
+}
+
+/// Every HTTP error has the `{"error": ...}` body and the documented status, and
+/// the metrics count client mistakes as client errors (405 was an empty body
+/// counted as INTERNAL; 414 an empty body; 415 undocumented).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_errors_have_bodies_and_client_mistakes_are_client_errors() {
+    let server = Server::start(&shipped_models(), &[]);
+    let error_of = |r: &common::HttpResponse| r.json()["error"]["code"].as_str().map(str::to_string);
+    // Wrong method on a known route: 405 with Allow and a body.
+    let r = http(server.http, "GET", "/v1/predict", None, &[]).unwrap();
+    assert_eq!((r.status, error_of(&r).as_deref()), (405, Some("UNIMPLEMENTED")), "{}", r.body);
+    assert!(r.headers.to_ascii_lowercase().contains("allow: post"), "{}", r.headers);
+    let r = http(server.http, "DELETE", "/v1/models", None, &[]).unwrap();
+    assert_eq!(r.status, 405);
+    // A request target over 8 KiB: 414 with a body.
+    let long = format!("/v1/scenes/{}", "x".repeat(9000));
+    let r = http(server.http, "GET", &long, None, &[]).unwrap();
+    assert_eq!((r.status, error_of(&r).as_deref()), (414, Some("INVALID_ARGUMENT")), "{}", r.body);
+    // No content type: 415 with a body that says what to send.
+    let addr = server.http;
+    let text = raw_http(
+        addr,
+        &format!("POST /v1/predict HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: 2\r\n\r\n{{}}"),
+    );
+    assert!(text.starts_with("HTTP/1.1 415"), "{text}");
+    assert!(text.contains("Content-Type: application/json"), "{text}");
+    // Unknown route: 404 with a body.
+    let r = http(server.http, "POST", "/v1/nothing", Some("{}"), &[]).unwrap();
+    assert_eq!((r.status, error_of(&r).as_deref()), (404, Some("NOT_FOUND")));
+
+    let metrics = http(server.http, "GET", "/metrics", None, &[]).unwrap().body;
+    for line in [
+        r#"method="GET /v1/predict",outcome="UNIMPLEMENTED",class="client_error"}"#,
+        r#"method="GET unmatched",outcome="INVALID_ARGUMENT",class="client_error"}"#,
+        r#"method="POST /v1/predict",outcome="INVALID_ARGUMENT",class="client_error"}"#,
+        r#"method="POST unmatched",outcome="NOT_FOUND",class="client_error"}"#,
+    ] {
+        assert!(metrics.contains(line), "{line} missing in\n{metrics}");
+    }
+    // The only server-side outcome: readiness answering 503 while the models loaded.
+    assert!(!metrics.contains("INTERNAL"), "{metrics}");
+    for line in metrics.lines().filter(|l| l.contains("server_error")) {
+        assert!(line.contains(r#"method="GET /readyz",outcome="UNAVAILABLE""#), "{line}");
+    }
+}
+
+/// A gRPC request that does not decode is INVALID_ARGUMENT (was INTERNAL), one
+/// over the size limit RESOURCE_EXHAUSTED (was OUT_OF_RANGE); both are counted
+/// as client errors.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_undecodable_and_oversized_requests_are_client_errors() {
+    // Field 2 of PredictRequest (history) is a message; this client sends a number there.
+    #[derive(Clone, PartialEq, prost::Message)]
+    struct WrongPredictRequest {
+        #[prost(uint64, tag = "2")]
+        history: u64,
+    }
+    let server = Server::start(&shipped_models(), &["--max-request-bytes", "65536"]);
+    let channel = Channel::from_shared(server.grpc_url()).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel.clone());
+    grpc.ready().await.unwrap();
+    let codec = tonic_prost::ProstCodec::<WrongPredictRequest, pb::PredictResponse>::default();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/gantrack.v1.PredictionService/Predict");
+    let status = grpc.unary(tonic::Request::new(WrongPredictRequest { history: 7 }), path, codec).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("PredictRequest"), "{status:?}");
+
+    let mut c = PredictionServiceClient::new(channel);
+    let huge = pb::PredictRequest {
+        history: vec![pb::HistoryStep {
+            agents: vec![pb::AgentObservation { values: vec![1.0; 20_000], ..Default::default() }],
+        }],
+        ..Default::default()
+    };
+    let status = c.predict(huge).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    // The server is fine and says so.
+    assert!(c.list_models(pb::ListModelsRequest {}).await.is_ok());
+    let metrics = http(server.http, "GET", "/metrics", None, &[]).unwrap().body;
+    for line in [
+        r#"protocol="grpc",method="Predict",outcome="INVALID_ARGUMENT",class="client_error"}"#,
+        r#"protocol="grpc",method="Predict",outcome="RESOURCE_EXHAUSTED",class="client_error"}"#,
+    ] {
+        assert!(metrics.contains(line), "{line} missing in\n{metrics}");
+    }
+    assert!(!metrics.contains("INTERNAL") && !metrics.contains("OUT_OF_RANGE"), "{metrics}");
+}
+
+/// A reload never switches the default model: with the default's card removed
+/// (another model remains) it answers 412 and the old set keeps serving, so the
+/// README's predict example still works (the reload answered 200 and served the
+/// other model before).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_without_the_default_model_is_refused() {
+    let dir = temp_dir("reload-default");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("lotka-volterra");
+    copy_dir(&shipped, &dir.join("lotka-volterra"));
+    copy_dir(&shipped, &dir.join("second"));
+    let server = Server::start(&dir, &[]);
+    std::fs::remove_file(dir.join("lotka-volterra").join("card.json")).unwrap();
+    let r = http(server.http, "POST", "/v1/admin/reload", Some(""), &[]).unwrap();
+    assert_eq!(r.status, 412, "{}", r.body);
+    assert_eq!(r.json()["error"]["code"], "FAILED_PRECONDITION");
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("default model 'lotka-volterra'"), "{}", r.body);
+    let models = http(server.http, "GET", "/v1/models", None, &[]).unwrap().json();
+    assert_eq!(models["default_model"], "lotka-volterra");
+    assert_eq!(models["models"].as_array().unwrap().len(), 2);
+    let predict = format!(r#"{{"history": {}, "options": {{"horizon": 3}}}}"#, history_json(false));
+    let r = http(server.http, "POST", "/v1/predict", Some(&predict), &[]).unwrap();
+    assert_eq!((r.status, r.json()["prediction"]["model"].as_str()), (200, Some("lotka-volterra")), "{}", r.body);
+}
+
+/// An explicit --default-model that is not there fails start-up (it silently
+/// served the only other model before).
+#[test]
+fn a_missing_default_model_fails_start_up() {
+    let mut server = Server::start_with(&shipped_models(), &["--default-model", "nope"], false);
+    let code = server.wait_exit(Duration::from_secs(60));
+    assert!(matches!(code, Some(c) if c != 0), "exit {code:?}; log:\n{}", server.log_text());
+    assert!(server.log_text().contains("default model 'nope'"), "{}", server.log_text());
+}
+
+/// A scene created by a Track stream stops holding its slot once the stream
+/// ends: with the scene cap reached, a new scene evicts it (it was refused with
+/// RESOURCE_EXHAUSTED until the idle timeout before).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ended_track_stream_frees_its_scene_slot() {
+    let server = Server::start(&shipped_models(), &["--max-scenes", "1"]);
+    let mut c = client(&server).await;
+    let (dt, _) = model_shape(&mut c).await;
+    let traj = LvTrajectory::sample(&LvSettings::default(), 0, &mut StdRng::seed_from_u64(4));
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut responses = c.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(pb::TrackRequest {
+        scene_id: "streamed".into(),
+        options: Some(pb::SceneOptions { initial_history: history_steps(&traj.history), ..Default::default() }),
+        measurement: Some(lv_measurement(dt, traj.history[9][0], traj.history[9][1])),
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    assert!(responses.next().await.unwrap().unwrap().created);
+    // While the stream runs the scene holds the only slot.
+    let refused = c.open_scene(pb::OpenSceneRequest { scene_id: "next".into(), options: None }).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted);
+    let info = c.get_scene(pb::GetSceneRequest { scene_id: "streamed".into() }).await.unwrap().into_inner();
+    assert!(!info.evictable);
+    drop(tx);
+    assert!(responses.next().await.is_none());
+    // The stream ended: the scene is still there, now evictable, and gives way to a new one.
+    let mut evictable = false;
+    for _ in 0..50 {
+        let info = c.get_scene(pb::GetSceneRequest { scene_id: "streamed".into() }).await.unwrap().into_inner();
+        if info.evictable {
+            evictable = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(evictable);
+    c.open_scene(pb::OpenSceneRequest { scene_id: "next".into(), options: None }).await.unwrap();
+    let gone = c.get_scene(pb::GetSceneRequest { scene_id: "streamed".into() }).await.unwrap_err();
+    assert_eq!(gone.code(), tonic::Code::NotFound);
+    let metrics = http(server.http, "GET", "/metrics", None, &[]).unwrap().body;
+    assert!(metrics.contains("gantrack_scenes_evicted_total 1"), "{metrics}");
 }

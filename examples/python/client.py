@@ -9,6 +9,11 @@ It generates the Python stubs from proto/gantrack/v1/gantrack.proto (into a
 temporary directory unless --stubs-dir is given), lists the models, makes a
 one-off prediction from a simulated Lotka-Volterra history, and streams 30 noisy
 measurements of the same system to a tracked scene, printing the tracking error.
+
+With --http URL (e.g. http://127.0.0.1:8080) it does the same over the HTTP/JSON
+API with the same protobuf messages: bodies written by json_format.MessageToJson
+(lowerCamelCase names, 64-bit integers as strings) and answers read back by
+json_format.Parse, which refuses unknown fields. --http-only skips gRPC.
 """
 
 import argparse
@@ -18,6 +23,8 @@ import random
 import subprocess
 import sys
 import tempfile
+import urllib.error
+import urllib.request
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PROTO_ROOT = os.path.join(HERE, "..", "..", "proto")
@@ -54,16 +61,79 @@ def lotka_volterra(start, steps, a=4.0, b=4.0, c=4.0, d=4.0, dt=0.01, substeps=5
     return states
 
 
+def step_message(pb, s):
+    """One history step of both agents."""
+    return pb.HistoryStep(agents=[pb.AgentObservation(agent_id="prey", values=[s[0]]),
+                                  pb.AgentObservation(agent_id="predator", values=[s[1]])])
+
+
+def measurement_message(pb, t, s, rng):
+    """A noisy measurement of both agents at time t."""
+    return pb.Measurement(
+        timestamp=t,
+        agents=[pb.AgentObservation(agent_id="prey", values=[s[0] + rng.gauss(0, 0.05)]),
+                pb.AgentObservation(agent_id="predator", values=[s[1] + rng.gauss(0, 0.05)])])
+
+
+def over_http(base, token, pb, history, truth):
+    """The prediction and the tracked scene over HTTP/JSON, in protobuf JSON."""
+    from google.protobuf import json_format
+
+    headers = {"Content-Type": "application/json"}
+    if token:
+        headers["Authorization"] = "Bearer " + token
+
+    def call(method, path, message, answer):
+        body = json_format.MessageToJson(message).encode() if message is not None else None
+        request = urllib.request.Request(base + path, data=body, method=method, headers=headers)
+        try:
+            with urllib.request.urlopen(request, timeout=60) as response:
+                text = response.read().decode()
+        except urllib.error.HTTPError as e:
+            raise SystemExit(f"HTTP {e.code} on {method} {path}: {e.read().decode()}")
+        return json_format.Parse(text, answer())  # strict: an unknown field fails
+
+    model = call("GET", "/v1/models/lotka-volterra", None, pb.ModelInfo)
+    # 2^64 - 1: MessageToJson writes it as a string, as the mapping says for 64-bit integers.
+    options = pb.PredictionOptions(horizon=10, num_samples=20, seed=2**64 - 1)
+    prediction = call("POST", "/v1/predict", pb.PredictRequest(history=[step_message(pb, s) for s in history],
+                                                               options=options), pb.PredictResponse).prediction
+    print(f"http predict (MessageToJson): {len(prediction.samples)} samples, seed {prediction.seed}")
+
+    rng = random.Random(1)
+    call("POST", "/v1/scenes", pb.OpenSceneRequest(
+        scene_id="python-http", options=pb.SceneOptions(initial_history=[step_message(pb, s) for s in history],
+                                                        measurement_std=[0.05], seed=2**63 + 1)), pb.SceneInfo)
+    errors = []
+    for k, s in enumerate(truth):
+        answer = call("POST", "/v1/scenes/python-http/measurements",
+                      pb.TrackRequest(measurement=measurement_message(pb, (k + 1) * model.time_step, s, rng)),
+                      pb.TrackResponse)
+        mean = answer.estimate.mean
+        errors.append(math.hypot(mean[0] - s[0], mean[1] - s[1]))
+    print(f"http track (MessageToJson): {len(errors)} updates, mean error of the last 10 {sum(errors[-10:]) / 10:.3f}")
+    call("DELETE", "/v1/scenes/python-http", None, pb.CloseSceneResponse)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--target", default="127.0.0.1:50051", help="gRPC address of gantrack-serve")
     parser.add_argument("--stubs-dir", default=None, help="where to generate the Python stubs")
     parser.add_argument("--token", default=os.environ.get("GANTRACK_AUTH_TOKEN"), help="bearer token, if the server needs one")
+    parser.add_argument("--http", default=None, help="also use the HTTP/JSON API at this base URL")
+    parser.add_argument("--http-only", action="store_true", help="with --http: skip the gRPC calls")
     args = parser.parse_args()
 
     generate_stubs(args.stubs_dir or tempfile.mkdtemp(prefix="gantrack-stubs-"))
-    import grpc
     from gantrack.v1 import gantrack_pb2 as pb
+
+    if args.http and args.http_only:
+        # The shipped model's window: 10 states of history, then the truth.
+        states = lotka_volterra((2.0, 1.5), 10 + 30)
+        over_http(args.http.rstrip("/"), args.token, pb, states[:10], states[10:])
+        return
+
+    import grpc
     from gantrack.v1 import gantrack_pb2_grpc as rpc
 
     metadata = [("authorization", "Bearer " + args.token)] if args.token else None
@@ -81,8 +151,7 @@ def main():
     history, truth = states[:history_len], states[history_len:]
 
     def step(s):
-        return pb.HistoryStep(agents=[pb.AgentObservation(agent_id="prey", values=[s[0]]),
-                                      pb.AgentObservation(agent_id="predator", values=[s[1]])])
+        return step_message(pb, s)
 
     prediction = stub.Predict(
         pb.PredictRequest(history=[step(s) for s in history],
@@ -102,10 +171,7 @@ def main():
                 scene_id="python-example" if k == 0 else "",
                 options=pb.SceneOptions(initial_history=[step(x) for x in history], measurement_std=[0.05])
                 if k == 0 else None,
-                measurement=pb.Measurement(
-                    timestamp=(k + 1) * time_step,
-                    agents=[pb.AgentObservation(agent_id="prey", values=[s[0] + rng.gauss(0, 0.05)]),
-                            pb.AgentObservation(agent_id="predator", values=[s[1] + rng.gauss(0, 0.05)])]),
+                measurement=measurement_message(pb, (k + 1) * time_step, s, rng),
             )
 
     errors = []
@@ -116,6 +182,8 @@ def main():
         errors.append(math.hypot(mean[0] - s[0], mean[1] - s[1]))
     print(f"track: {len(errors)} updates, mean error of the last 10 {sum(errors[-10:]) / 10:.3f}")
     stub.CloseScene(pb.CloseSceneRequest(scene_id="python-example"), metadata=metadata)
+    if args.http:
+        over_http(args.http.rstrip("/"), args.token, pb, history, truth)
 
 
 if __name__ == "__main__":

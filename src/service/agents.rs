@@ -6,6 +6,7 @@
 //! belongs to exactly one agent), so per-agent values can be scattered into and
 //! gathered from a full state without gaps.
 
+use crate::systems::ValueDomain;
 use crate::systems::highway::scenes::{
     NUM_SURROUNDING, Neighbour, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY, STATE_DIM as HIGHWAY_STATE_DIM,
     STATE_PRESENT, STATE_REL_D, STATE_REL_S, STATE_SURROUNDING_VELOCITY,
@@ -23,11 +24,11 @@ pub struct Agent {
 }
 
 /// The agents of a model, in state order of their first component.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct AgentLayout {
     agents: Vec<Agent>,
     state_components: Vec<String>,
-    positive_states: bool,
+    domains: Vec<ValueDomain>,
 }
 
 impl AgentLayout {
@@ -54,19 +55,44 @@ impl AgentLayout {
                 state_components[i] = format!("{}.{name}", agent.id);
             }
         }
-        Self { agents, state_components, positive_states: false }
+        let domains = vec![ValueDomain::Real; state_dim];
+        Self { agents, state_components, domains }
+    }
+
+    /// The same layout with the physically possible values of each state
+    /// component (the system's [`crate::systems::DynamicSystem::state_domains`]);
+    /// a list of the wrong length is ignored.
+    pub fn with_domains(self, domains: Vec<ValueDomain>) -> Self {
+        if domains.len() == self.state_components.len() { Self { domains, ..self } } else { self }
     }
 
     /// The same layout for a model that takes positive states only (its
-    /// normalisation is logarithmic): histories with a value at or below zero
-    /// are refused instead of being encoded at the log floor.
-    pub fn with_positive_states(self, positive_states: bool) -> Self {
-        Self { positive_states, ..self }
+    /// normalisation is logarithmic): every component that could be anything
+    /// must then be positive, so histories with a value at or below zero are
+    /// refused instead of being encoded at the log floor.
+    pub fn with_positive_states(mut self, positive_states: bool) -> Self {
+        if positive_states {
+            for d in &mut self.domains {
+                if *d == ValueDomain::Real {
+                    *d = ValueDomain::Positive;
+                }
+            }
+        }
+        self
     }
 
-    /// Whether histories must be positive (see [`Self::with_positive_states`]).
-    pub fn positive_states(&self) -> bool {
-        self.positive_states
+    /// The physically possible values of state component `i`.
+    pub fn domain(&self, i: usize) -> ValueDomain {
+        self.domains.get(i).copied().unwrap_or(ValueDomain::Real)
+    }
+
+    /// Checks a full state against the domains: the first component outside its
+    /// domain as `(index, message)`, e.g. `prey.x is -0.5; it must be positive`.
+    pub fn check_state(&self, state: &[f32]) -> Result<(), (usize, String)> {
+        match state.iter().enumerate().find(|(i, v)| !self.domain(*i).contains(f64::from(**v))) {
+            Some((i, v)) => Err((i, format!("{} is {v}; it {}", self.state_components[i], self.domain(i).describe()))),
+            None => Ok(()),
+        }
     }
 
     /// The agents.

@@ -126,9 +126,10 @@ pub struct ServeConfig {
     /// Directory of model directories (each with card.json and model.safetensors), or one model directory.
     #[arg(long, env = "GANTRACK_MODELS_DIR", default_value = "models")]
     pub models_dir: PathBuf,
-    /// Model id used when a request names none (the model directory's name).
-    #[arg(long, env = "GANTRACK_DEFAULT_MODEL", default_value = "lotka-volterra")]
-    pub default_model: String,
+    /// Model id used when a request names none (a model directory's name); it must exist, or start-up fails.
+    /// Unset: `lotka-volterra` if the models directory has it, else its only model. Reloads keep the default.
+    #[arg(long, env = "GANTRACK_DEFAULT_MODEL")]
+    pub default_model: Option<String>,
     /// gRPC listen address (port 0 = any free port; the bound address is logged).
     #[arg(long, env = "GANTRACK_GRPC_ADDR", default_value = "127.0.0.1:50051")]
     pub grpc_addr: SocketAddr,

@@ -221,6 +221,7 @@ pub fn scene_info(v: &SceneView, with_estimate: bool) -> pb::SceneInfo {
         idle_seconds: v.idle_seconds,
         expires_in_seconds: v.expires_in_seconds,
         estimate: with_estimate.then(|| estimate(&v.estimate, layout)),
+        evictable: v.evictable,
     }
 }
 

@@ -8,6 +8,15 @@
 //! scenes run in parallel. The table enforces the scene cap and the server-wide
 //! particle budget; idle scenes are removed by [`Engine::expire_idle`], which a
 //! background task calls.
+//!
+//! Scene lifetime: a scene lives until it is closed or idle for the idle
+//! timeout. A scene created by a Track stream's message is *bound* to that
+//! stream while it runs ([`Engine::bind_stream`]); when its last stream ends it
+//! becomes *evictable*: it stays (a client that reconnects finds it), but when
+//! the scene cap or the particle budget is reached, a new scene evicts the
+//! least recently used evictable scenes first instead of being refused. Scenes
+//! opened explicitly (OpenScene, `POST /v1/scenes`) or created by unary
+//! messages are never evicted, only closed or expired.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -26,10 +35,27 @@ use super::pool::WorkerPool;
 use super::prediction::{PredictionOutput, predict_from_history, summarise};
 use super::request::{MeasurementInput, OneOffRequest, PredictionSpec, ScenePlan, SceneSpec, check_scene_id};
 use super::scene::{SceneEstimate, SceneState};
+use super::time::check_timestamp;
+
+/// How a scene came to exist (decides whether it can be evicted, see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SceneOrigin {
+    /// OpenScene or `POST /v1/scenes`.
+    Explicit,
+    /// The first message of a Track stream.
+    Stream,
+    /// UpdateScene or `POST /v1/scenes/{id}/measurements`.
+    Unary,
+}
 
 /// A scene in the table.
 pub struct SceneSlot {
     id: String,
+    origin: SceneOrigin,
+    // Track streams bound to the scene now.
+    streams: AtomicU64,
+    // Set when the last stream of a stream-created scene ended (cleared when one binds again).
+    released: AtomicBool,
     model: Arc<ServedModel>,
     plan: ScenePlan,
     span: tracing::Span,
@@ -57,6 +83,32 @@ pub struct SceneView {
     pub expires_in_seconds: f64,
     /// Latest estimate.
     pub estimate: SceneEstimate,
+    /// Whether a new scene may evict it when the server is full.
+    pub evictable: bool,
+}
+
+impl SceneSlot {
+    fn evictable(&self) -> bool {
+        self.released.load(Ordering::SeqCst) && self.streams.load(Ordering::SeqCst) == 0
+    }
+}
+
+/// A Track stream's hold on its scene ([`Engine::bind_stream`]); dropping it
+/// (the stream ended) releases the scene.
+pub struct StreamBinding {
+    slot: Arc<SceneSlot>,
+    epoch: Instant,
+}
+
+impl Drop for StreamBinding {
+    fn drop(&mut self) {
+        let slot = &self.slot;
+        slot.last_used_ms.store(self.epoch.elapsed().as_millis() as u64, Ordering::SeqCst);
+        if slot.streams.fetch_sub(1, Ordering::SeqCst) == 1 && slot.origin == SceneOrigin::Stream {
+            slot.released.store(true, Ordering::SeqCst);
+            slot.span.in_scope(|| info!("track stream ended; the scene is evictable"));
+        }
+    }
 }
 
 /// The answer to one scene message.
@@ -189,6 +241,7 @@ impl Engine {
     /// One-off prediction from a given history; also returns the model used.
     pub async fn predict(&self, request: OneOffRequest) -> Result<(Arc<ServedModel>, PredictionOutput), ServiceError> {
         let model = self.models()?.get(&request.model)?;
+        check_timestamp("timestamp", request.timestamp, model.time_step)?;
         let window = request.history_window(&model.layout, model.history_len(), &self.limits)?;
         let plan = request
             .options
@@ -214,7 +267,7 @@ impl Engine {
 
     /// Creates a scene; ALREADY_EXISTS if the id is taken.
     pub async fn open_scene(&self, id: &str, spec: &SceneSpec) -> Result<SceneView, ServiceError> {
-        let (slot, created) = self.get_or_create(id, Some(spec), true).await?;
+        let (slot, created) = self.get_or_create(id, Some(spec), true, SceneOrigin::Explicit).await?;
         debug_assert!(created);
         Ok(self.view(&slot))
     }
@@ -225,6 +278,7 @@ impl Engine {
         id: &str,
         spec: Option<&SceneSpec>,
         must_create: bool,
+        origin: SceneOrigin,
     ) -> Result<(Arc<SceneSlot>, bool), ServiceError> {
         check_scene_id(id)?;
         if let Some(slot) = self.lookup(id) {
@@ -244,11 +298,17 @@ impl Engine {
         let spec = spec.unwrap_or(&default_spec);
         let model = self.models()?.get(&spec.model).map_err(|e| ServiceError { field: "options.model".into(), ..e })?;
         let plan = spec.plan(&self.limits, &self.defaults, &model.layout, model.history_len(), || self.draw_seed())?;
+        if plan.initial_history.is_some() {
+            check_timestamp("options.initial_timestamp", spec.initial_timestamp, model.time_step)?;
+        }
         // Building the filter draws the initial particles: CPU work for large scenes.
         let (model_for_job, plan_for_job) = (model.clone(), plan.clone());
         let state = self.pool.run(move || SceneState::new(model_for_job, plan_for_job)).await??;
         let slot = Arc::new(SceneSlot {
             id: id.to_string(),
+            origin,
+            streams: AtomicU64::new(0),
+            released: AtomicBool::new(false),
             span: info_span!("scene", scene_id = %id, model = %model.id),
             latest: Mutex::new(state.estimate().clone()),
             model,
@@ -269,6 +329,8 @@ impl Engine {
             }
             return Ok((existing.clone(), false));
         }
+        let particles = slot.plan.num_particles as u64;
+        self.evict_for(&mut table, particles);
         if table.len() >= self.limits.max_scenes {
             return Err(ServiceError::exhausted(format!(
                 "{} scenes are open (limit {}); close one or wait for idle scenes to expire",
@@ -276,7 +338,6 @@ impl Engine {
                 self.limits.max_scenes
             )));
         }
-        let particles = slot.plan.num_particles as u64;
         let in_use = self.particles_in_use.load(Ordering::SeqCst);
         if in_use + particles > self.limits.max_total_particles as u64 {
             return Err(ServiceError::exhausted(format!(
@@ -300,8 +361,9 @@ impl Engine {
         spec: Option<&SceneSpec>,
         measurement: Option<MeasurementInput>,
         predict: Option<PredictionSpec>,
+        origin: SceneOrigin,
     ) -> Result<UpdateOutput, ServiceError> {
-        let (slot, created) = self.get_or_create(id, spec, false).await?;
+        let (slot, created) = self.get_or_create(id, spec, false, origin).await?;
         let span = slot.span.clone();
         let result = self.run_update(slot, created, measurement, predict).instrument(span).await;
         if created && result.is_err() {
@@ -321,7 +383,10 @@ impl Engine {
         let model = slot.model.clone();
         let validated = match &measurement {
             Some(m) => {
-                Some(m.observed_state(&model.layout, &slot.plan.measurement_std).map_err(|e| e.under("measurement"))?)
+                let checked =
+                    m.observed_state(&model.layout, &slot.plan.measurement_std).map_err(|e| e.under("measurement"))?;
+                check_timestamp("measurement.timestamp", checked.0, model.time_step)?;
+                Some(checked)
             }
             None => None,
         };
@@ -388,7 +453,53 @@ impl Engine {
             idle_seconds: idle,
             expires_in_seconds: (self.idle_timeout.as_secs_f64() - idle).max(0.0),
             estimate: slot.latest.lock().unwrap_or_else(|p| p.into_inner()).clone(),
+            evictable: slot.evictable(),
         }
+    }
+
+    /// Binds a Track stream to the scene `id` (if it exists): while the binding
+    /// lives the scene is not evictable; when the last binding of a scene a
+    /// stream created is dropped, the scene becomes evictable.
+    pub fn bind_stream(&self, id: &str) -> Option<StreamBinding> {
+        let slot = self.lookup(id)?;
+        slot.streams.fetch_add(1, Ordering::SeqCst);
+        slot.released.store(false, Ordering::SeqCst);
+        Some(StreamBinding { slot, epoch: self.epoch })
+    }
+
+    /// Evicts the least recently used evictable scenes (not busy) until a new
+    /// scene of `particles` fits under the scene cap and the particle budget,
+    /// or none is left (the caller then refuses the new scene).
+    fn evict_for(&self, table: &mut HashMap<String, Arc<SceneSlot>>, particles: u64) {
+        let full = |table: &HashMap<String, Arc<SceneSlot>>| {
+            table.len() >= self.limits.max_scenes
+                || self.particles_in_use.load(Ordering::SeqCst) + particles > self.limits.max_total_particles as u64
+        };
+        if !full(table) {
+            return;
+        }
+        let mut candidates: Vec<(u64, String)> = table
+            .values()
+            .filter(|s| s.evictable() && s.state.try_lock().is_ok())
+            .map(|s| (s.last_used_ms.load(Ordering::SeqCst), s.id.clone()))
+            .collect();
+        candidates.sort();
+        for (_, id) in candidates {
+            if !full(table) {
+                break;
+            }
+            if let Some(slot) = table.remove(&id) {
+                self.particles_in_use.fetch_sub(slot.plan.num_particles as u64, Ordering::SeqCst);
+                metrics::counter!("gantrack_scenes_evicted_total").increment(1);
+                slot.span.in_scope(|| {
+                    info!(
+                        measurements = slot.measurements.load(Ordering::SeqCst),
+                        "scene evicted: its track stream had ended and the server was full"
+                    )
+                });
+            }
+        }
+        metrics::gauge!("gantrack_active_scenes").set(table.len() as f64);
     }
 
     /// One scene.
@@ -495,26 +606,29 @@ mod tests {
         // The first measurement must observe every agent.
         let mut partial = lv(0.0, 1.0, 1.0);
         partial.agents.pop();
-        let err = e.update_scene("s", Some(&spec(50)), Some(partial), None).await.unwrap_err();
+        let err = e.update_scene("s", Some(&spec(50)), Some(partial), None, SceneOrigin::Unary).await.unwrap_err();
         assert_eq!(err.field, "measurement.agents", "{err}");
         // A rejected creating message leaves no scene behind.
         assert_eq!(e.scene("s").unwrap_err().kind, ErrorKind::NotFound);
         e.open_scene("s", &spec(50)).await.unwrap();
         for k in 0..h {
-            let out =
-                e.update_scene("s", None, Some(lv(k as f64 * dt, 1.0, 1.0 + 0.01 * k as f64)), None).await.unwrap();
+            let out = e
+                .update_scene("s", None, Some(lv(k as f64 * dt, 1.0, 1.0 + 0.01 * k as f64)), None, SceneOrigin::Unary)
+                .await
+                .unwrap();
             assert_eq!(out.estimate.tracking, k + 1 == h, "step {k}");
             assert_eq!(out.estimate.measurements_needed, h - k - 1);
         }
         let last = (h - 1) as f64 * dt;
         for (t, what) in [(last, "repeats"), (last - dt, "before"), (last + 0.5 * dt, "whole number")] {
-            let err = e.update_scene("s", None, Some(lv(t, 1.0, 1.0)), None).await.unwrap_err();
+            let err = e.update_scene("s", None, Some(lv(t, 1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
             assert_eq!(err.field, "measurement.timestamp");
             assert!(err.message.contains(what), "{err}");
         }
         assert_eq!(e.scene("s").unwrap().measurements, h as u64);
         // A gap of three steps predicts through it.
-        let out = e.update_scene("s", None, Some(lv(last + 3.0 * dt, 1.0, 1.1)), None).await.unwrap();
+        let out =
+            e.update_scene("s", None, Some(lv(last + 3.0 * dt, 1.0, 1.1)), None, SceneOrigin::Unary).await.unwrap();
         assert_eq!(out.estimate.step, 3);
         assert_eq!(out.estimate.num_particles, 50);
         let total: f64 = out.estimate.components.iter().map(|c| c.weight).sum();
@@ -522,17 +636,27 @@ mod tests {
         // Too long a gap is refused.
         let far = last + 3.0 * dt + 1000.0 * dt;
         assert!(
-            e.update_scene("s", None, Some(lv(far, 1.0, 1.0)), None).await.unwrap_err().message.contains("at most")
+            e.update_scene("s", None, Some(lv(far, 1.0, 1.0)), None, SceneOrigin::Unary)
+                .await
+                .unwrap_err()
+                .message
+                .contains("at most")
         );
         // A prediction from the posterior.
         let predict = PredictionSpec { horizon: 5, num_samples: 12, ..Default::default() };
-        let out = e.update_scene("s", None, None, Some(predict)).await.unwrap();
+        let out = e.update_scene("s", None, None, Some(predict), SceneOrigin::Unary).await.unwrap();
         let p = out.prediction.unwrap();
         assert_eq!((p.samples.len(), p.times.len()), (12 * 5 * 2, 5));
         assert!((p.times[0] - (last + 4.0 * dt)).abs() < 1e-9);
         // A horizon of 0 with other prediction options is an error, not a silent no-op.
         let err = e
-            .update_scene("s", None, None, Some(PredictionSpec { num_samples: 3, ..Default::default() }))
+            .update_scene(
+                "s",
+                None,
+                None,
+                Some(PredictionSpec { num_samples: 3, ..Default::default() }),
+                SceneOrigin::Unary,
+            )
             .await
             .unwrap_err();
         assert_eq!(err.field, "predict.horizon");
@@ -575,6 +699,97 @@ mod tests {
         assert!(e.scenes().is_empty());
         // The budget was returned: the same scene fits again.
         e.open_scene("a", &spec(10)).await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn scenes_of_ended_track_streams_make_room_for_new_ones() {
+        let e = engine("evict", |c| {
+            c.limits.max_scenes = 2;
+            c.limits.max_total_particles = 300;
+        })
+        .await;
+        let h = e.models().unwrap().get("").unwrap().history_len();
+        let first = |id: &'static str, origin| {
+            let e = &e;
+            async move { e.update_scene(id, Some(&spec(100)), Some(lv(0.0, 1.0, 1.0)), None, origin).await.unwrap() }
+        };
+        // A scene created by a stream, bound while the stream runs.
+        assert!(first("streamed", SceneOrigin::Stream).await.created);
+        let binding = e.bind_stream("streamed").unwrap();
+        e.open_scene("explicit", &spec(100)).await.unwrap();
+        assert!(!e.scene("streamed").unwrap().evictable);
+        // Full while the stream runs: refused.
+        let err = e.open_scene("new", &spec(10)).await.unwrap_err();
+        assert_eq!(err.kind, ErrorKind::ResourceExhausted, "{err}");
+        // The stream ends: the scene stays (a reconnecting client finds it) but is evictable.
+        drop(binding);
+        let view = e.scene("streamed").unwrap();
+        assert!(view.evictable && view.measurements == 1);
+        // A new scene evicts it instead of being refused; the explicit one stays.
+        e.open_scene("new", &spec(10)).await.unwrap();
+        assert_eq!(e.scene("streamed").unwrap_err().kind, ErrorKind::NotFound);
+        let ids: Vec<String> = e.scenes().iter().map(|v| v.id.clone()).collect();
+        assert_eq!(ids, vec!["explicit", "new"]);
+        // Particles count too: a stream scene released, then a scene that needs its particles.
+        e.close_scene("new").unwrap();
+        first("streamed-2", SceneOrigin::Stream).await;
+        drop(e.bind_stream("streamed-2"));
+        e.open_scene("big", &spec(150)).await.unwrap();
+        assert_eq!(e.scene("streamed-2").unwrap_err().kind, ErrorKind::NotFound);
+        // Scenes of unary messages are never evicted, and a stream that binds again holds its scene.
+        e.close_scene("big").unwrap();
+        first("unary", SceneOrigin::Unary).await;
+        assert!(!e.scene("unary").unwrap().evictable);
+        assert_eq!(e.open_scene("refused", &spec(10)).await.unwrap_err().kind, ErrorKind::ResourceExhausted);
+        e.close_scene("unary").unwrap();
+        first("again", SceneOrigin::Stream).await;
+        drop(e.bind_stream("again"));
+        let _held = e.bind_stream("again").unwrap();
+        assert!(!e.scene("again").unwrap().evictable);
+        assert_eq!(e.open_scene("refused", &spec(10)).await.unwrap_err().kind, ErrorKind::ResourceExhausted);
+        assert!(h > 1);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn absurd_timestamps_and_impossible_states_are_refused() {
+        let e = engine("domains", |_| {}).await;
+        let h = e.models().unwrap().get("").unwrap().history_len();
+        let step = |x: f64| lv(0.0, x, 1.0).agents;
+        let mut request = OneOffRequest {
+            history: (0..h).map(|k| step(1.0 + 0.01 * k as f64)).collect(),
+            options: PredictionSpec { horizon: 3, num_samples: 2, ..Default::default() },
+            timestamp: 0.45,
+            ..Default::default()
+        };
+        let (_, out) = e.predict(request.clone()).await.unwrap();
+        assert_eq!(out.times, vec![0.5, 0.55, 0.6]);
+        request.timestamp = 1e308;
+        assert_eq!(e.predict(request.clone()).await.unwrap_err().field, "timestamp");
+        request.timestamp = 0.0;
+        request.history[h - 1][0].values = vec![-0.2];
+        let err = e.predict(request).await.unwrap_err();
+        assert_eq!(
+            (err.kind, err.field.as_str()),
+            (ErrorKind::InvalidArgument, format!("history[{}]", h - 1).as_str())
+        );
+        assert!(err.message.contains("prey.x is -0.2; it must be positive"), "{err}");
+        // Measurements: far outside is refused, within the noise accepted.
+        e.open_scene("s", &spec(20)).await.unwrap();
+        let err = e.update_scene("s", None, Some(lv(1e308, 1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
+        assert_eq!(err.field, "measurement.timestamp");
+        let err = e.update_scene("s", None, Some(lv(0.0, -1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
+        assert_eq!(err.field, "measurement.agents[0].values[0]", "{err}");
+        // While collecting, measurements become the history: they must be possible states.
+        let err = e.update_scene("s", None, Some(lv(0.0, -0.05, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
+        assert_eq!(err.field, "measurement.agents", "{err}");
+        for k in 0..h {
+            let t = k as f64 * 0.05;
+            e.update_scene("s", None, Some(lv(t, 1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap();
+        }
+        // Tracking: a measurement 1 standard deviation below zero is noise, not impossible.
+        let t = h as f64 * 0.05;
+        let out = e.update_scene("s", None, Some(lv(t, -0.05, 1.0)), None, SceneOrigin::Unary).await.unwrap();
+        assert!(out.estimate.tracking);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -1,5 +1,24 @@
 //! The service's error type: a kind that maps one-to-one onto gRPC status codes
 //! and HTTP status codes, a message for humans, and the offending request field.
+//!
+//! The whole table (the README's service section repeats it); the HTTP layer
+//! adds the rows without a kind, and every HTTP error has the body
+//! `{"error": {"code", "message", "field"}}`:
+//!
+//! | when | gRPC code | HTTP | kind |
+//! |---|---|---|---|
+//! | a malformed or impossible request: bad value, unknown or mistyped JSON field, impossible state, absurd timestamp | INVALID_ARGUMENT | 400 | `InvalidArgument` |
+//! | no or wrong bearer token | UNAUTHENTICATED | 401 | `Unauthenticated` |
+//! | unknown scene, model or HTTP route | NOT_FOUND | 404 | `NotFound` |
+//! | an HTTP route without this method | (UNIMPLEMENTED) | 405 | HTTP only, code UNIMPLEMENTED |
+//! | the scene id is taken | ALREADY_EXISTS | 409 | `AlreadyExists` |
+//! | a reload that failed validation or lacks the default model; a scene whose filter diverged | FAILED_PRECONDITION | 412 | `FailedPrecondition` |
+//! | a request over `--max-request-bytes` | RESOURCE_EXHAUSTED | 413 | HTTP: code RESOURCE_EXHAUSTED |
+//! | a request target over 8 KiB | - | 414 | HTTP only, code INVALID_ARGUMENT |
+//! | a body that is not `application/json` | - | 415 | HTTP only, code INVALID_ARGUMENT |
+//! | the scene cap, the particle budget or the worker queue is full | RESOURCE_EXHAUSTED | 429 | `ResourceExhausted` |
+//! | a bug | INTERNAL | 500 | `Internal` |
+//! | models not loaded yet, or shutting down | UNAVAILABLE | 503 | `Unavailable` |
 
 use std::fmt;
 

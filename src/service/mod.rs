@@ -16,6 +16,7 @@
 
 pub mod agents;
 pub mod auth;
+pub mod codec;
 pub mod config;
 pub mod convert;
 pub mod engine;
@@ -30,6 +31,7 @@ pub mod request;
 pub mod scene;
 pub mod server;
 pub mod telemetry;
+pub mod time;
 
 pub use config::ServeConfig;
 pub use engine::Engine;

@@ -51,6 +51,7 @@ impl ServedModel {
     pub fn load(id: &str, dir: &Path) -> Result<Self, String> {
         let model = load_model(dir, None).map_err(|e| e.to_string())?;
         let layout = AgentLayout::for_system(&model.card.system.kind, model.card.config.state_dim)
+            .with_domains(model.system.state_domains())
             .with_positive_states(model.card.normaliser.log_scale);
         let time_step = model.system.sample_period();
         if !(time_step.is_finite() && time_step > 0.0) {
@@ -88,6 +89,20 @@ fn smoke_test(model: &LoadedModel) -> Result<(), String> {
     }
 }
 
+/// Which model answers requests that name none.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DefaultModel {
+    /// This id (given with `--default-model`, or pinned by the first load): a
+    /// set without it is refused.
+    Required(String),
+    /// No `--default-model`: [`IMPLICIT_DEFAULT_MODEL`] if the set has it, else
+    /// its only model; a set of several models without it is refused.
+    Implicit,
+}
+
+/// The default model's id when none is configured.
+pub const IMPLICIT_DEFAULT_MODEL: &str = "lotka-volterra";
+
 /// All served models and the default one.
 #[derive(Debug)]
 pub struct ModelSet {
@@ -98,9 +113,9 @@ pub struct ModelSet {
 }
 
 impl ModelSet {
-    /// Loads every model under `dir` (see the module docs). The default is
-    /// `default_id` if present, else the only model; anything else is an error.
-    pub fn load(dir: &Path, default_id: &str) -> Result<Self, String> {
+    /// Loads every model under `dir` (see the module docs) with the default
+    /// chosen by `default`; a default that is not in the set is an error.
+    pub fn load(dir: &Path, default: &DefaultModel) -> Result<Self, String> {
         let mut entries: Vec<(String, PathBuf)> = Vec::new();
         if dir.join(CARD_FILE).is_file() {
             let id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
@@ -119,18 +134,29 @@ impl ModelSet {
             return Err(format!("no model directory (with {CARD_FILE}) in {}", dir.display()));
         }
         entries.sort();
+        let ids: Vec<&str> = entries.iter().map(|(id, _)| id.as_str()).collect();
+        // Check the default before loading anything: a missing one is the likelier mistake.
+        let default_id = match default {
+            DefaultModel::Required(id) if ids.contains(&id.as_str()) => id.clone(),
+            DefaultModel::Required(id) => {
+                return Err(format!(
+                    "the default model '{id}' is not in {} (found {ids:?}); pass --default-model with one of them",
+                    dir.display()
+                ));
+            }
+            DefaultModel::Implicit if ids.contains(&IMPLICIT_DEFAULT_MODEL) => IMPLICIT_DEFAULT_MODEL.to_string(),
+            DefaultModel::Implicit if ids.len() == 1 => ids[0].to_string(),
+            DefaultModel::Implicit => {
+                return Err(format!(
+                    "no --default-model given and {} has no '{IMPLICIT_DEFAULT_MODEL}' model but several others {ids:?}; pass --default-model with one of them",
+                    dir.display()
+                ));
+            }
+        };
         let mut models = Vec::with_capacity(entries.len());
         for (id, path) in &entries {
             models.push(Arc::new(ServedModel::load(id, path)?));
         }
-        let default_id = if models.iter().any(|m| m.id == default_id) {
-            default_id.to_string()
-        } else if models.len() == 1 {
-            models[0].id.clone()
-        } else {
-            let ids: Vec<&str> = models.iter().map(|m| m.id.as_str()).collect();
-            return Err(format!("default model '{default_id}' is not among the loaded models {ids:?}"));
-        };
         Ok(Self { models, default_id })
     }
 
@@ -144,20 +170,24 @@ impl ModelSet {
     }
 }
 
-/// The current model set behind a lock, swapped whole on reload.
+/// The current model set behind a lock, swapped whole on reload. The first
+/// successful load pins the default model: every later set must contain it (a
+/// reload never switches the default silently).
 #[derive(Debug)]
 pub struct ModelRegistry {
     dir: PathBuf,
-    default_id: String,
+    default: DefaultModel,
     current: RwLock<Option<Arc<ModelSet>>>,
     // Serialises reloads so two concurrent reloads cannot interleave their swaps.
     reloading: std::sync::Mutex<()>,
 }
 
 impl ModelRegistry {
-    /// A registry for `dir` with nothing loaded yet (not ready).
-    pub fn new(dir: PathBuf, default_id: String) -> Self {
-        Self { dir, default_id, current: RwLock::new(None), reloading: std::sync::Mutex::new(()) }
+    /// A registry for `dir` with nothing loaded yet (not ready); `default_id` is
+    /// the configured default model, if any.
+    pub fn new(dir: PathBuf, default_id: Option<String>) -> Self {
+        let default = default_id.map_or(DefaultModel::Implicit, DefaultModel::Required);
+        Self { dir, default, current: RwLock::new(None), reloading: std::sync::Mutex::new(()) }
     }
 
     /// Where the models are loaded from.
@@ -180,8 +210,18 @@ impl ModelRegistry {
     /// it in; on failure the old set keeps serving and the error says why.
     pub fn reload(&self) -> Result<Arc<ModelSet>, ServiceError> {
         let _serial = self.reloading.lock().unwrap_or_else(|p| p.into_inner());
-        let set = ModelSet::load(&self.dir, &self.default_id).map_err(|e| {
-            ServiceError::new(ErrorKind::FailedPrecondition, format!("model load failed, keeping the old models: {e}"))
+        let old = self.current.read().unwrap_or_else(|p| p.into_inner()).clone();
+        let default = match &old {
+            Some(set) => DefaultModel::Required(set.default_id.clone()),
+            None => self.default.clone(),
+        };
+        let set = ModelSet::load(&self.dir, &default).map_err(|e| {
+            let message = if old.is_some() {
+                format!("model load failed, keeping the old models: {e}")
+            } else {
+                format!("model load failed: {e}")
+            };
+            ServiceError::new(ErrorKind::FailedPrecondition, message)
         })?;
         let set = Arc::new(set);
         *self.current.write().unwrap_or_else(|p| p.into_inner()) = Some(set.clone());
@@ -238,24 +278,36 @@ pub(crate) mod tests {
         write_toy_model(&root.join("lotka-volterra"), 1);
         write_toy_model(&root.join("other"), 2);
         std::fs::create_dir_all(root.join("not-a-model")).unwrap();
-        let set = ModelSet::load(&root, "lotka-volterra").unwrap();
+        let required = |id: &str| DefaultModel::Required(id.into());
+        let set = ModelSet::load(&root, &required("lotka-volterra")).unwrap();
         assert_eq!(set.models.len(), 2);
         assert_eq!(set.get("").unwrap().id, "lotka-volterra");
         assert_eq!(set.get("other").unwrap().id, "other");
         let err = set.get("nope").unwrap_err();
         assert_eq!(err.kind, ErrorKind::NotFound);
         assert!(err.message.contains("lotka-volterra, other"), "{err}");
-        assert!(ModelSet::load(&root, "missing").unwrap_err().contains("default model 'missing'"));
-        // A single model directory works too, whatever the default is called.
-        let single = ModelSet::load(&root.join("other"), "lotka-volterra").unwrap();
-        assert_eq!(single.default_id, "other");
+        assert_eq!(ModelSet::load(&root, &DefaultModel::Implicit).unwrap().default_id, "lotka-volterra");
+        assert_eq!(ModelSet::load(&root, &required("other")).unwrap().default_id, "other");
+        // A given default that is missing is an error, never another model.
+        assert!(ModelSet::load(&root, &required("missing")).unwrap_err().contains("default model 'missing'"));
+        let single = root.join("other");
+        let e = ModelSet::load(&single, &required("lotka-volterra")).unwrap_err();
+        assert!(e.contains("default model 'lotka-volterra'"), "{e}");
+        // Without a configured default, a single model directory serves its model.
+        assert_eq!(ModelSet::load(&single, &DefaultModel::Implicit).unwrap().default_id, "other");
+        // Several models, none of them the implicit default: refused, with the choices.
+        let two = temp("models-two");
+        write_toy_model(&two.join("a"), 1);
+        write_toy_model(&two.join("b"), 2);
+        let e = ModelSet::load(&two, &DefaultModel::Implicit).unwrap_err();
+        assert!(e.contains("--default-model") && e.contains("\"a\""), "{e}");
     }
 
     #[test]
     fn a_failed_reload_keeps_the_old_models() {
         let root = temp("models-reload");
         write_toy_model(&root.join("lotka-volterra"), 1);
-        let registry = ModelRegistry::new(root.clone(), "lotka-volterra".into());
+        let registry = ModelRegistry::new(root.clone(), Some("lotka-volterra".into()));
         assert_eq!(registry.current().unwrap_err().kind, ErrorKind::Unavailable);
         let first = registry.reload().unwrap();
         let sha = first.models[0].model.card.weights_sha256.clone();
@@ -270,5 +322,34 @@ pub(crate) mod tests {
         let new = registry.reload().unwrap();
         assert_ne!(new.models[0].model.card.weights_sha256, sha);
         assert!(registry.is_ready());
+        // Removing the default model's card: the reload is refused and the old set kept,
+        // even though the remaining model alone would make a valid set.
+        write_toy_model(&root.join("other"), 3);
+        let set = registry.reload().unwrap();
+        assert_eq!((set.models.len(), set.default_id.as_str()), (2, "lotka-volterra"));
+        std::fs::remove_file(root.join("lotka-volterra").join(CARD_FILE)).unwrap();
+        let err = registry.reload().unwrap_err();
+        assert_eq!(err.kind, ErrorKind::FailedPrecondition);
+        assert!(err.message.contains("default model 'lotka-volterra'"), "{err}");
+        assert_eq!(registry.current().unwrap().models.len(), 2);
+        assert_eq!(registry.current().unwrap().get("").unwrap().id, "lotka-volterra");
+    }
+
+    #[test]
+    fn the_first_load_pins_an_implicit_default() {
+        let root = temp("models-pin");
+        write_toy_model(&root.join("only"), 1);
+        let registry = ModelRegistry::new(root.clone(), None);
+        assert_eq!(registry.reload().unwrap().default_id, "only");
+        // A second model appears and the first goes: the default does not move to it.
+        write_toy_model(&root.join("second"), 2);
+        std::fs::remove_dir_all(root.join("only")).unwrap();
+        let err = registry.reload().unwrap_err();
+        assert!(err.message.contains("'only'") && err.message.contains("keeping the old models"), "{err}");
+        assert_eq!(registry.current().unwrap().default_id, "only");
+        // The first failed start-up load says so without claiming old models.
+        let empty = ModelRegistry::new(temp("models-pin-empty"), Some("x".into()));
+        let err = empty.reload().unwrap_err();
+        assert!(!err.message.contains("keeping"), "{err}");
     }
 }

@@ -8,6 +8,7 @@ use rand::rngs::StdRng;
 use super::error::ServiceError;
 use super::models::ServedModel;
 use super::request::PredictionPlan;
+use super::time::grid_times;
 use crate::rollout::ActionSampler;
 use crate::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
 
@@ -81,7 +82,7 @@ pub fn summarise(
         .map(|r| WeightedPath { probability: r.probability, values: set.agent_block(r.sample, &all) })
         .collect();
     let sample_weights = if plan.omit_samples { Vec::new() } else { set.weights().to_vec() };
-    let times = (1..=plan.horizon).map(|k| start_time + k as f64 * model.time_step).collect();
+    let times = grid_times(start_time, model.time_step, plan.horizon);
     let samples = if plan.omit_samples { Vec::new() } else { samples };
     Ok(PredictionOutput {
         model: model.id.clone(),

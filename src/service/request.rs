@@ -435,6 +435,35 @@ fn check_agents(
     Ok(out)
 }
 
+/// A measured value may lie this many of its measurement standard deviations
+/// outside its component's physical domain (noise can push a small population
+/// below zero); farther out it is refused as impossible.
+pub const MEASUREMENT_DOMAIN_SIGMAS: f64 = 6.0;
+
+/// Checks one agent's values against the domains of its components: exactly
+/// (`sd` = None: states that are used as they are), or with a tolerance of
+/// [`MEASUREMENT_DOMAIN_SIGMAS`] standard deviations per value (measurements).
+fn check_domain(layout: &AgentLayout, pos: usize, values: &[f64], sd: Option<&[f64]>) -> Result<(), ServiceError> {
+    let agent = &layout.agents()[pos];
+    for (j, (&i, &v)) in agent.state_indices.iter().zip(values).enumerate() {
+        let domain = layout.domain(i);
+        let tolerance = sd.map_or(0.0, |sd| MEASUREMENT_DOMAIN_SIGMAS * sd[j]);
+        if !domain.contains(v) && domain.distance(v) > tolerance {
+            let name = &layout.state_components()[i];
+            let message = match sd {
+                None => format!("{name} is {v}; it {}", domain.describe()),
+                Some(sd) => format!(
+                    "{name} is {v}, more than {MEASUREMENT_DOMAIN_SIGMAS} measurement standard deviations ({}) from a possible value; it {}",
+                    sd[j],
+                    domain.describe()
+                ),
+            };
+            return Err(ServiceError::invalid(format!("values[{j}]"), message));
+        }
+    }
+    Ok(())
+}
+
 impl MeasurementInput {
     /// Validates the observed agents (the timestamp's order is checked by the
     /// scene, which knows the previous one) into a partial observation of the
@@ -452,6 +481,10 @@ impl MeasurementInput {
         };
         let mut exterior = ExteriorState::default();
         let exterior_agents = check_agents("exterior", &self.exterior, layout, measurement_std)?;
+        for (n, (pos, values, _)) in exterior_agents.iter().enumerate() {
+            // Exterior values are written into the particles as they are: they must be possible states.
+            check_domain(layout, *pos, values, None).map_err(|e| e.under(&format!("exterior[{n}]")))?;
+        }
         for (pos, values, _) in exterior_agents {
             if let Some(n) = self.agents.iter().position(|o| o.agent_id == layout.agents()[pos].id) {
                 return Err(ServiceError::invalid(
@@ -466,6 +499,11 @@ impl MeasurementInput {
             return Err(ServiceError::invalid("exterior", format!("value {i} overflows f32")));
         }
         let checked = check_agents("agents", &self.agents, layout, measurement_std)?;
+        for (n, (pos, values, cov)) in checked.iter().enumerate() {
+            let d = values.len();
+            let sd: Vec<f64> = (0..d).map(|i| cov[i * d + i].sqrt()).collect();
+            check_domain(layout, *pos, values, Some(&sd)).map_err(|e| e.under(&format!("agents[{n}]")))?;
+        }
         let m: usize = checked.iter().map(|(_, v, _)| v.len()).sum();
         let mut observed = ObservedState {
             indices: Vec::with_capacity(m),
@@ -537,17 +575,8 @@ impl OneOffRequest {
                 if let Some(i) = state.iter().position(|v| !v.is_finite()) {
                     return Err(ServiceError::invalid(format!("history[{k}]"), format!("component {i} overflows f32")));
                 }
-                if layout.positive_states()
-                    && let Some(i) = state.iter().position(|v| *v <= 0.0)
-                {
-                    return Err(ServiceError::invalid(
-                        format!("history[{k}]"),
-                        format!(
-                            "{} is {}; this model takes positive states only (logarithmic encoding)",
-                            layout.state_components()[i],
-                            state[i]
-                        ),
-                    ));
+                if let Err((_, message)) = layout.check_state(&state) {
+                    return Err(ServiceError::invalid(format!("history[{k}]"), message));
                 }
                 window.extend_from_slice(&state);
             }

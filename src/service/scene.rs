@@ -243,6 +243,14 @@ impl SceneState {
                 if let Some(i) = state.iter().position(|v| !v.is_finite()) {
                     return Err(ServiceError::invalid("measurement.agents", format!("component {i} overflows f32")));
                 }
+                if let Err((_, message)) = self.model.layout.check_state(&state) {
+                    return Err(ServiceError::invalid(
+                        "measurement.agents",
+                        format!(
+                            "{message} (until the scene tracks, its measurements become the history window and must be possible states)"
+                        ),
+                    ));
+                }
                 if let Some(p) = &previous {
                     // Fill skipped steps linearly between the previous and this state.
                     for k in 1..steps {

@@ -1,10 +1,14 @@
 //! Logs and Prometheus metrics.
 //!
 //! Metric names (all prefixed `gantrack_`):
-//! - `requests_total{protocol, method, outcome}` and
-//!   `request_duration_seconds{protocol, method, outcome}` (histogram): one per
-//!   unary call, HTTP request or Track stream message; `outcome` is the status
-//!   code name (`OK`, `INVALID_ARGUMENT`, ...);
+//! - `requests_total{protocol, method, outcome, class}` and
+//!   `request_duration_seconds{protocol, method, outcome, class}` (histogram): one
+//!   per unary call, HTTP request or Track stream message, also those refused
+//!   before a handler ran (authentication, undecodable or oversized gRPC
+//!   messages, unknown HTTP routes); `outcome` is the status code name (`OK`,
+//!   `INVALID_ARGUMENT`, ...) and `class` is [`outcome_class`] of it: `ok`,
+//!   `client_error` or `server_error`, so error-rate alerts can watch
+//!   `class="server_error"` and ignore callers' mistakes;
 //! - `active_scenes` (gauge), `scenes_created_total`, `scenes_expired_total`;
 //! - `filter_update_duration_seconds` (histogram), `effective_sample_size`
 //!   (histogram of the ESS after each update, in particles);
@@ -73,9 +77,27 @@ fn describe() {
     describe_counter!("gantrack_model_reloads_total", "Model reloads by outcome");
 }
 
+/// The class of a status code name: `ok` for `OK`; `server_error` for the codes
+/// that stand for a fault or overload of the server (`INTERNAL`, `UNAVAILABLE`,
+/// `UNKNOWN`, `DATA_LOSS`, `DEADLINE_EXCEEDED`: HTTP 5xx); `client_error` for
+/// every other code (HTTP 4xx): the caller can fix the request. Capacity
+/// refusals (RESOURCE_EXHAUSTED, 429) count as client errors; watch their `outcome`.
+pub fn outcome_class(outcome: &str) -> &'static str {
+    match outcome {
+        "OK" => "ok",
+        "INTERNAL" | "UNAVAILABLE" | "UNKNOWN" | "DATA_LOSS" | "DEADLINE_EXCEEDED" => "server_error",
+        _ => "client_error",
+    }
+}
+
 /// Records one request.
-pub fn record_request(protocol: &'static str, method: &'static str, outcome: &'static str, elapsed: Duration) {
-    let labels = [("protocol", protocol), ("method", method), ("outcome", outcome)];
+pub fn record_request(protocol: &'static str, method: &str, outcome: &'static str, elapsed: Duration) {
+    let labels = [
+        ("protocol", protocol.to_string()),
+        ("method", method.to_string()),
+        ("outcome", outcome.to_string()),
+        ("class", outcome_class(outcome).to_string()),
+    ];
     metrics::counter!("gantrack_requests_total", &labels).increment(1);
     metrics::histogram!("gantrack_request_duration_seconds", &labels).record(elapsed.as_secs_f64());
 }
@@ -107,10 +129,17 @@ mod tests {
         record_request("grpc", "Predict", "OK", Duration::from_millis(3));
         let text = handle.render();
         assert!(
-            text.contains("gantrack_requests_total{protocol=\"grpc\",method=\"Predict\",outcome=\"OK\"}"),
+            text.contains("gantrack_requests_total{protocol=\"grpc\",method=\"Predict\",outcome=\"OK\",class=\"ok\"}"),
             "{text}"
         );
         assert!(text.contains("gantrack_request_duration_seconds_bucket"), "{text}");
+        record_request("http", "POST /v1/predict", "INVALID_ARGUMENT", Duration::from_millis(1));
+        let text = handle.render();
+        assert!(text.contains("outcome=\"INVALID_ARGUMENT\",class=\"client_error\"}"), "{text}");
+        assert_eq!(outcome_class("INTERNAL"), "server_error");
+        assert_eq!(outcome_class("UNAVAILABLE"), "server_error");
+        assert_eq!(outcome_class("UNIMPLEMENTED"), "client_error");
+        assert_eq!(outcome_class("RESOURCE_EXHAUSTED"), "client_error");
         // A second call returns the same recorder.
         assert!(metrics_handle().is_some());
     }

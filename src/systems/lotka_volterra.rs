@@ -335,6 +335,10 @@ impl DynamicSystem for LotkaVolterra {
     fn sample_period(&self) -> f64 {
         self.settings.sample_period()
     }
+    /// Populations are positive.
+    fn state_domains(&self) -> Vec<super::ValueDomain> {
+        vec![super::ValueDomain::Positive; 2]
+    }
     fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
         for ((n, s), a) in next.iter_mut().zip(state).zip(action) {
             *n = s + a;

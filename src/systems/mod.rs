@@ -32,6 +32,63 @@ pub trait DynamicSystem: Send + Sync {
     fn action_reference(&self) -> Vec<Option<usize>> {
         vec![None; self.action_dim()]
     }
+
+    /// Where each state component can physically be (a population is positive,
+    /// a presence flag 0 or 1). The service refuses histories outside it and
+    /// measurements far outside it. The default is any finite value everywhere.
+    fn state_domains(&self) -> Vec<ValueDomain> {
+        vec![ValueDomain::Real; self.state_dim()]
+    }
+}
+
+/// The physically possible values of one state component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ValueDomain {
+    /// Any finite value.
+    Real,
+    /// Greater than zero.
+    Positive,
+    /// Between `min` and `max`, both included.
+    Interval {
+        /// Smallest value.
+        min: f64,
+        /// Largest value.
+        max: f64,
+    },
+    /// Exactly 0 or 1 (a flag).
+    Flag,
+}
+
+impl ValueDomain {
+    /// Whether `v` lies in the domain.
+    pub fn contains(self, v: f64) -> bool {
+        match self {
+            ValueDomain::Real => v.is_finite(),
+            ValueDomain::Positive => v.is_finite() && v > 0.0,
+            ValueDomain::Interval { min, max } => v >= min && v <= max,
+            ValueDomain::Flag => v == 0.0 || v == 1.0,
+        }
+    }
+
+    /// How far `v` lies outside the domain (0 inside and on an open boundary).
+    pub fn distance(self, v: f64) -> f64 {
+        match self {
+            ValueDomain::Real => 0.0,
+            ValueDomain::Positive => (-v).max(0.0),
+            ValueDomain::Interval { min, max } => (min - v).max(v - max).max(0.0),
+            ValueDomain::Flag => v.abs().min((v - 1.0).abs()),
+        }
+    }
+
+    /// The domain in words, for error messages ("must be positive").
+    pub fn describe(self) -> String {
+        match self {
+            ValueDomain::Real => "must be finite".into(),
+            ValueDomain::Positive => "must be positive".into(),
+            ValueDomain::Interval { min, max } => format!("must be in [{min}, {max}]"),
+            ValueDomain::Flag => "must be 0 or 1".into(),
+        }
+    }
 }
 
 /// Which system a model was trained on and with what constants: stored in
@@ -105,6 +162,26 @@ mod tests {
         let system = build_system(&back).unwrap();
         assert_eq!((system.state_dim(), system.action_dim()), (STATE_DIM, ACTION_DIM));
         assert_eq!(system.sample_period(), STEP_PERIOD_S);
+    }
+
+    #[test]
+    fn value_domains_contain_and_measure_distances() {
+        assert!(ValueDomain::Positive.contains(0.1) && !ValueDomain::Positive.contains(0.0));
+        assert_eq!(ValueDomain::Positive.distance(-0.5), 0.5);
+        assert_eq!(ValueDomain::Positive.distance(0.0), 0.0);
+        let speed = ValueDomain::Interval { min: 0.0, max: 100.0 };
+        assert!(speed.contains(0.0) && speed.contains(100.0) && !speed.contains(100.5));
+        assert_eq!((speed.distance(-2.0), speed.distance(101.0), speed.distance(50.0)), (2.0, 1.0, 0.0));
+        assert!(ValueDomain::Flag.contains(1.0) && !ValueDomain::Flag.contains(0.5));
+        assert!((ValueDomain::Flag.distance(0.9) - 0.1).abs() < 1e-12);
+        assert!(ValueDomain::Real.contains(-1e30) && !ValueDomain::Real.contains(f64::NAN));
+        let lv = build_system(&SystemSpec::lotka_volterra(&lotka_volterra::LvSettings::default())).unwrap();
+        assert_eq!(lv.state_domains(), vec![ValueDomain::Positive; 2]);
+        let hw = build_system(&SystemSpec::highway(&HighwaySceneSettings::default())).unwrap();
+        let domains = hw.state_domains();
+        assert_eq!(domains.len(), STATE_DIM);
+        assert_eq!(domains[highway::scenes::STATE_PRESENT[0]], ValueDomain::Flag);
+        assert!(!domains[highway::scenes::STATE_CENTRE_VELOCITY].contains(-5.0));
     }
 
     #[test]

@@ -68,7 +68,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::track::{MAINLINE_LANES, Recording, TrackError, TrackPoint, VehicleTrack};
-use crate::systems::DynamicSystem;
+use crate::systems::{DynamicSystem, ValueDomain};
 use crate::train::dataset::WindowedDataset;
 
 /// Number of surrounding cars in a scene.
@@ -912,6 +912,12 @@ impl HighwaySceneSettings {
     }
 }
 
+/// Lowest longitudinal velocity a scene state may have, m/s: cars do not reverse
+/// on a highway; the small negative margin takes estimation noise at standstill.
+pub const MIN_VELOCITY_M_S: f64 = -1.0;
+/// Highest longitudinal velocity a scene state may have, m/s (360 km/h).
+pub const MAX_VELOCITY_M_S: f64 = 100.0;
+
 impl DynamicSystem for HighwayScene {
     fn name(&self) -> &str {
         "highway-scene"
@@ -937,6 +943,19 @@ impl DynamicSystem for HighwayScene {
             reference[ACTION_SURROUNDING_VELOCITY[i]] = Some(STATE_SURROUNDING_VELOCITY[i]);
         }
         reference
+    }
+
+    /// Velocities (m/s) between [`MIN_VELOCITY_M_S`] and [`MAX_VELOCITY_M_S`],
+    /// presence flags 0 or 1; offsets and relative positions anything finite.
+    fn state_domains(&self) -> Vec<ValueDomain> {
+        let mut domains = vec![ValueDomain::Real; STATE_DIM];
+        let speed = ValueDomain::Interval { min: MIN_VELOCITY_M_S, max: MAX_VELOCITY_M_S };
+        domains[STATE_CENTRE_VELOCITY] = speed;
+        for slot in 0..NUM_SURROUNDING {
+            domains[STATE_SURROUNDING_VELOCITY[slot]] = speed;
+            domains[STATE_PRESENT[slot]] = ValueDomain::Flag;
+        }
+        domains
     }
 
     fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
