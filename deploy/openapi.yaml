@@ -4,10 +4,21 @@ info:
   version: "1"
   description: |
     HTTP/JSON face of `gantrack-serve`. Bodies are the protobuf messages of
-    `proto/gantrack/v1/gantrack.proto` as JSON with snake_case field names;
-    absent fields take their defaults. States are per agent, in the components
-    order of `ModelInfo.agents[].components`; trajectory blocks `values` are
-    row-major [horizon, d]. Errors are `{"error": {"code", "message", "field"}}`.
+    `proto/gantrack/v1/gantrack.proto` in the canonical protobuf JSON mapping:
+    requests take the proto field names listed here or their lowerCamelCase
+    JSON names (`num_samples` or `numSamples`), 64-bit integers as strings or
+    numbers, and a field a message does not have is a 400 naming it; absent
+    fields take their defaults. Answers use the proto names, write every field
+    (defaults included, absent messages as null) and 64-bit integers as strings.
+    States are per agent, in the components order of
+    `ModelInfo.agents[].components`; trajectory blocks `values` are row-major
+    [horizon, d]. Every error is `{"error": {"code", "message", "field"}}` with
+    the status of the README's table: 400 a bad request (field named), 401 no or
+    a wrong token, 404 an unknown scene, model or route, 405 a route without
+    this method (code UNIMPLEMENTED), 409 a taken scene id, 412 a failed
+    reload or a diverged scene, 413 a body over --max-request-bytes, 414 a
+    request target over 8 KiB, 415 a body that is not application/json, 429
+    a server-wide capacity, 500 a bug, 503 not ready or shutting down.
     With `--auth-token`, every `/v1/*` route needs `Authorization: Bearer <token>`;
     `/healthz`, `/readyz` and `/metrics` stay open.
 servers:
@@ -33,6 +44,7 @@ paths:
         "400": { $ref: "#/components/responses/Error" }
         "404": { $ref: "#/components/responses/Error" }
         "413": { $ref: "#/components/responses/Error" }
+        "415": { $ref: "#/components/responses/Error" }
         "429": { $ref: "#/components/responses/Error" }
   /v1/scenes:
     post:
@@ -50,6 +62,8 @@ paths:
               schema: { $ref: "#/components/schemas/SceneInfo" }
         "400": { $ref: "#/components/responses/Error" }
         "409": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "415": { $ref: "#/components/responses/Error" }
         "429": { $ref: "#/components/responses/Error" }
     get:
       summary: List open scenes (without estimates)
@@ -58,10 +72,7 @@ paths:
           description: Scenes
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  scenes: { type: array, items: { $ref: "#/components/schemas/SceneInfo" } }
+              schema: { $ref: "#/components/schemas/ListScenesResponse" }
   /v1/scenes/{id}:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
@@ -81,10 +92,7 @@ paths:
           description: Closed
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  closed: { type: boolean }
+              schema: { $ref: "#/components/schemas/CloseSceneResponse" }
         "404": { $ref: "#/components/responses/Error" }
   /v1/scenes/{id}/measurements:
     parameters:
@@ -106,6 +114,7 @@ paths:
         "404": { $ref: "#/components/responses/Error" }
         "412": { $ref: "#/components/responses/Error" }
         "413": { $ref: "#/components/responses/Error" }
+        "415": { $ref: "#/components/responses/Error" }
         "429": { $ref: "#/components/responses/Error" }
   /v1/models:
     get:
@@ -115,11 +124,7 @@ paths:
           description: Models
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
-                  default_model: { type: string }
+              schema: { $ref: "#/components/schemas/ListModelsResponse" }
   /v1/models/{id}:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string } }
@@ -140,11 +145,7 @@ paths:
           description: The new model set
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
-                  default_model: { type: string }
+              schema: { $ref: "#/components/schemas/ReloadModelsResponse" }
         "412": { $ref: "#/components/responses/Error" }
   /healthz:
     get:
@@ -196,57 +197,14 @@ components:
       type: object
       properties:
         error: { $ref: "#/components/schemas/ErrorDetail" }
-    ErrorDetail:
-      type: object
-      properties:
-        code: { type: string, example: INVALID_ARGUMENT }
-        message: { type: string }
-        field: { type: string }
-    AgentObservation:
-      type: object
-      properties:
-        agent_id: { type: string, example: prey }
-        values: { type: array, items: { type: number }, description: "the agent's components in ModelInfo order" }
-        covariance:
-          type: array
-          items: { type: number }
-          description: empty = scene default; d values = diagonal variances; d*d = full row-major covariance
-    Measurement:
-      type: object
-      properties:
-        timestamp: { type: number, description: "required; strictly increasing, on the model's time grid" }
-        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
-        exterior: { type: array, items: { $ref: "#/components/schemas/AgentObservation" }, description: "agents observed but not predicted" }
-    PredictionOptions:
-      type: object
-      properties:
-        horizon: { type: integer, minimum: 0, description: "steps; 0 = no prediction (scene) or the server default (predict)" }
-        num_samples: { type: integer, minimum: 0 }
-        num_representatives: { type: integer, minimum: 0 }
-        quantiles: { type: array, items: { type: number, exclusiveMinimum: true, minimum: 0, exclusiveMaximum: true, maximum: 1 } }
-        omit_samples: { type: boolean }
-        seed: { type: integer, format: uint64 }
-    HistoryStep:
-      type: object
-      properties:
-        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
-    SceneOptions:
-      type: object
-      properties:
-        model: { type: string }
-        num_particles: { type: integer }
-        max_components: { type: integer }
-        measurement_std: { type: array, items: { type: number } }
-        seed: { type: integer, format: uint64 }
-        initial_history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" } }
-        initial_timestamp: { type: number }
-        initial_spread: { type: array, items: { type: number } }
+    # The schemas below mirror the proto messages field by field (proto names);
+    # tests/service_docs.rs checks them against the compiled descriptor set.
     PredictRequest:
       type: object
       properties:
         model: { type: string }
-        history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" }, description: "oldest first, at least ModelInfo.history_len steps, every agent in each" }
-        timestamp: { type: number }
+        history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" } }
+        timestamp: { type: number, format: double }
         options: { $ref: "#/components/schemas/PredictionOptions" }
     PredictResponse:
       type: object
@@ -257,6 +215,17 @@ components:
       properties:
         scene_id: { type: string }
         options: { $ref: "#/components/schemas/SceneOptions" }
+    SceneInfo:
+      type: object
+      properties:
+        scene_id: { type: string }
+        model: { type: string }
+        options: { $ref: "#/components/schemas/SceneOptions" }
+        measurements: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        idle_seconds: { type: number, format: double }
+        expires_in_seconds: { type: number, format: double }
+        estimate: { $ref: "#/components/schemas/SceneEstimate" }
+        evictable: { type: boolean }
     TrackRequest:
       type: object
       properties:
@@ -268,114 +237,165 @@ components:
       type: object
       properties:
         scene_id: { type: string }
-        sequence: { type: integer }
+        sequence: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
         created: { type: boolean }
         estimate: { $ref: "#/components/schemas/SceneEstimate" }
         prediction: { $ref: "#/components/schemas/Prediction" }
         error: { $ref: "#/components/schemas/ErrorDetail" }
-    MixtureComponent:
+    ListScenesResponse:
       type: object
       properties:
-        weight: { type: number }
-        mean: { type: array, items: { type: number } }
-        covariance: { type: array, items: { type: number } }
-        effective_sample_size: { type: number }
-        num_particles: { type: integer }
-    AgentDistribution:
+        scenes: { type: array, items: { $ref: "#/components/schemas/SceneInfo" } }
+    CloseSceneResponse:
       type: object
       properties:
-        agent_id: { type: string }
-        mean: { type: array, items: { type: number } }
-        covariance: { type: array, items: { type: number } }
-    SceneEstimate:
+        closed: { type: boolean }
+    ListModelsResponse:
       type: object
       properties:
-        timestamp: { type: number }
-        step: { type: integer }
-        tracking: { type: boolean, description: "false while the scene collects its first history window" }
-        components: { type: array, items: { $ref: "#/components/schemas/MixtureComponent" } }
-        effective_sample_size: { type: number }
-        agents: { type: array, items: { $ref: "#/components/schemas/AgentDistribution" } }
-        num_particles: { type: integer }
-        measurements_needed: { type: integer }
-        measurement_rejected: { type: boolean }
-        log_evidence: { type: number }
-        mean: { type: array, items: { type: number } }
-        covariance: { type: array, items: { type: number } }
-    AgentTrajectory:
-      type: object
-      properties:
-        agent_id: { type: string }
-        values: { type: array, items: { type: number }, description: "row-major [horizon, d]" }
-    JointTrajectory:
-      type: object
-      properties:
-        probability: { type: number }
-        agents: { type: array, items: { $ref: "#/components/schemas/AgentTrajectory" } }
-    QuantileBand:
-      type: object
-      properties:
-        level: { type: number }
-        values: { type: array, items: { type: number } }
-    AgentSummary:
-      type: object
-      properties:
-        agent_id: { type: string }
-        mean: { type: array, items: { type: number }, description: "[horizon, d]" }
-        covariance: { type: array, items: { type: number }, description: "[horizon, d, d]" }
-        quantiles: { type: array, items: { $ref: "#/components/schemas/QuantileBand" } }
-    WeightedTrajectory:
-      type: object
-      properties:
-        probability: { type: number }
-        values: { type: array, items: { type: number } }
-    AgentModes:
-      type: object
-      properties:
-        agent_id: { type: string }
-        modes: { type: array, items: { $ref: "#/components/schemas/WeightedTrajectory" } }
-    Prediction:
-      type: object
-      properties:
-        model: { type: string }
-        times: { type: array, items: { type: number } }
-        samples: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
-        summary: { type: array, items: { $ref: "#/components/schemas/AgentSummary" } }
-        representatives: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
-        agent_modes: { type: array, items: { $ref: "#/components/schemas/AgentModes" } }
-        num_samples: { type: integer }
-        seed: { type: integer, format: uint64 }
-    SceneInfo:
-      type: object
-      properties:
-        scene_id: { type: string }
-        model: { type: string }
-        options: { $ref: "#/components/schemas/SceneOptions" }
-        measurements: { type: integer }
-        idle_seconds: { type: number }
-        expires_in_seconds: { type: number }
-        estimate: { $ref: "#/components/schemas/SceneEstimate" }
-    AgentInfo:
-      type: object
-      properties:
-        agent_id: { type: string }
-        components: { type: array, items: { type: string } }
-        state_indices: { type: array, items: { type: integer } }
+        models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
+        default_model: { type: string }
     ModelInfo:
       type: object
       properties:
         id: { type: string }
         name: { type: string }
         system: { type: string }
-        state_dim: { type: integer }
-        action_dim: { type: integer }
-        noise_dim: { type: integer }
-        history_len: { type: integer }
-        time_step: { type: number }
+        state_dim: { type: integer, format: uint32, minimum: 0 }
+        action_dim: { type: integer, format: uint32, minimum: 0 }
+        noise_dim: { type: integer, format: uint32, minimum: 0 }
+        history_len: { type: integer, format: uint32, minimum: 0 }
+        time_step: { type: number, format: double }
         agents: { type: array, items: { $ref: "#/components/schemas/AgentInfo" } }
         state_components: { type: array, items: { type: string } }
         weights_sha256: { type: string }
-        metrics: { type: object, additionalProperties: { type: number } }
+        metrics: { type: object, additionalProperties: { type: number, format: double } }
         notes: { type: array, items: { type: string } }
         crate_version: { type: string }
-        loaded_at_unix_ms: { type: integer }
+        loaded_at_unix_ms: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    ReloadModelsResponse:
+      type: object
+      properties:
+        models: { type: array, items: { $ref: "#/components/schemas/ModelInfo" } }
+        default_model: { type: string }
+    HistoryStep:
+      type: object
+      properties:
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
+    PredictionOptions:
+      type: object
+      properties:
+        horizon: { type: integer, format: uint32, minimum: 0, description: "steps; 0 = no prediction (scene) or the server default (predict)" }
+        num_samples: { type: integer, format: uint32, minimum: 0 }
+        num_representatives: { type: integer, format: uint32, minimum: 0 }
+        quantiles: { type: array, items: { type: number, format: double } }
+        omit_samples: { type: boolean }
+        seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    Prediction:
+      type: object
+      properties:
+        model: { type: string }
+        times: { type: array, items: { type: number, format: double } }
+        samples: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
+        summary: { type: array, items: { $ref: "#/components/schemas/AgentSummary" } }
+        representatives: { type: array, items: { $ref: "#/components/schemas/JointTrajectory" } }
+        agent_modes: { type: array, items: { $ref: "#/components/schemas/AgentModes" } }
+        num_samples: { type: integer, format: uint32, minimum: 0 }
+        seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    SceneOptions:
+      type: object
+      properties:
+        model: { type: string }
+        num_particles: { type: integer, format: uint32, minimum: 0 }
+        max_components: { type: integer, format: uint32, minimum: 0 }
+        measurement_std: { type: array, items: { type: number, format: double } }
+        seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        initial_history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" } }
+        initial_timestamp: { type: number, format: double }
+        initial_spread: { type: array, items: { type: number, format: double } }
+        process_noise: { type: array, items: { type: number, format: double } }
+    SceneEstimate:
+      type: object
+      properties:
+        timestamp: { type: number, format: double }
+        step: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        tracking: { type: boolean, description: "false while the scene collects its first history window" }
+        components: { type: array, items: { $ref: "#/components/schemas/MixtureComponent" } }
+        effective_sample_size: { type: number, format: double }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentDistribution" } }
+        num_particles: { type: integer, format: uint32, minimum: 0 }
+        measurements_needed: { type: integer, format: uint32, minimum: 0 }
+        measurement_rejected: { type: boolean }
+        log_evidence: { type: number, format: double }
+        mean: { type: array, items: { type: number, format: double } }
+        covariance: { type: array, items: { type: number, format: double } }
+    Measurement:
+      type: object
+      properties:
+        timestamp: { type: number, format: double, description: "required; strictly increasing, on the model's time grid" }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
+        exterior: { type: array, items: { $ref: "#/components/schemas/AgentObservation" } }
+    ErrorDetail:
+      type: object
+      properties:
+        code: { type: string }
+        message: { type: string }
+        field: { type: string }
+    AgentInfo:
+      type: object
+      properties:
+        agent_id: { type: string }
+        components: { type: array, items: { type: string } }
+        state_indices: { type: array, items: { type: integer, format: uint32, minimum: 0 } }
+    AgentObservation:
+      type: object
+      properties:
+        agent_id: { type: string }
+        values: { type: array, items: { type: number, format: double }, description: "the agent's components in ModelInfo order" }
+        covariance: { type: array, items: { type: number, format: double }, description: "empty = scene default; d values = diagonal variances; d*d = full row-major covariance" }
+    JointTrajectory:
+      type: object
+      properties:
+        probability: { type: number, format: double }
+        agents: { type: array, items: { $ref: "#/components/schemas/AgentTrajectory" } }
+    AgentSummary:
+      type: object
+      properties:
+        agent_id: { type: string }
+        mean: { type: array, items: { type: number, format: double }, description: "[horizon, d]" }
+        covariance: { type: array, items: { type: number, format: double }, description: "[horizon, d, d]" }
+        quantiles: { type: array, items: { $ref: "#/components/schemas/QuantileBand" } }
+    AgentModes:
+      type: object
+      properties:
+        agent_id: { type: string }
+        modes: { type: array, items: { $ref: "#/components/schemas/WeightedTrajectory" } }
+    MixtureComponent:
+      type: object
+      properties:
+        weight: { type: number, format: double }
+        mean: { type: array, items: { type: number, format: double } }
+        covariance: { type: array, items: { type: number, format: double } }
+        effective_sample_size: { type: number, format: double }
+        num_particles: { type: integer, format: uint32, minimum: 0 }
+    AgentDistribution:
+      type: object
+      properties:
+        agent_id: { type: string }
+        mean: { type: array, items: { type: number, format: double } }
+        covariance: { type: array, items: { type: number, format: double } }
+    AgentTrajectory:
+      type: object
+      properties:
+        agent_id: { type: string }
+        values: { type: array, items: { type: number, format: float }, description: "row-major [horizon, d]" }
+    QuantileBand:
+      type: object
+      properties:
+        level: { type: number, format: double }
+        values: { type: array, items: { type: number, format: double } }
+    WeightedTrajectory:
+      type: object
+      properties:
+        probability: { type: number, format: double }
+        values: { type: array, items: { type: number, format: float } }

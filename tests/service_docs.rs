@@ -81,3 +81,115 @@ fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
         }
     }
 }
+
+/// The component schemas of `deploy/openapi.yaml`: schema name -> property name ->
+/// the property's text (its line and any more-indented lines below it). The file
+/// keeps one layout: schemas at 4 spaces, `properties:` at 6, properties at 8.
+fn openapi_schemas(text: &str) -> std::collections::BTreeMap<String, Vec<(String, String)>> {
+    let mut schemas = std::collections::BTreeMap::new();
+    let start = text.find("\n  schemas:\n").expect("openapi.yaml has components.schemas");
+    let mut current: Option<String> = None;
+    for line in text[start..].lines().skip(2) {
+        let indent = line.len() - line.trim_start().len();
+        let trimmed = line.trim();
+        if trimmed.is_empty() || trimmed.starts_with('#') {
+            continue;
+        }
+        if indent == 4 {
+            let name = trimmed.trim_end_matches(':').to_string();
+            schemas.insert(name.clone(), Vec::new());
+            current = Some(name);
+        } else if indent == 8
+            && let Some(name) = &current
+            && let Some((property, rest)) = trimmed.split_once(':')
+        {
+            schemas.get_mut(name).unwrap().push((property.to_string(), rest.to_string()));
+        } else if indent > 8
+            && let Some(name) = &current
+            && let Some(last) = schemas.get_mut(name).unwrap().last_mut()
+        {
+            last.1.push_str(trimmed);
+        }
+    }
+    schemas
+}
+
+/// `deploy/openapi.yaml` describes every message the HTTP routes exchange, with
+/// exactly the proto's fields and the JSON types of the protobuf mapping
+/// (64-bit integers as strings, repeated fields as arrays, messages by reference).
+#[test]
+fn the_openapi_schemas_mirror_the_proto_messages() {
+    use prost::Message;
+    use prost_types::field_descriptor_proto::{Label, Type};
+    let fds = prost_types::FileDescriptorSet::decode(gantrack::service::pb::FILE_DESCRIPTOR_SET).unwrap();
+    let messages: std::collections::BTreeMap<String, prost_types::DescriptorProto> = fds
+        .file
+        .iter()
+        .filter(|f| f.package() == "gantrack.v1")
+        .flat_map(|f| f.message_type.iter().cloned())
+        .map(|m| (m.name().to_string(), m))
+        .collect();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/openapi.yaml")).unwrap();
+    let schemas = openapi_schemas(&text);
+    // The messages of the HTTP routes and everything they contain.
+    let mut todo: Vec<String> = [
+        "PredictRequest",
+        "PredictResponse",
+        "OpenSceneRequest",
+        "SceneInfo",
+        "TrackRequest",
+        "TrackResponse",
+        "ListScenesResponse",
+        "CloseSceneResponse",
+        "ListModelsResponse",
+        "ModelInfo",
+        "ReloadModelsResponse",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut checked = std::collections::BTreeSet::new();
+    while let Some(name) = todo.pop() {
+        if !checked.insert(name.clone()) {
+            continue;
+        }
+        let message = &messages[&name];
+        let properties = schemas.get(&name).unwrap_or_else(|| panic!("openapi.yaml has no schema {name}"));
+        let fields: Vec<&str> = message.field.iter().map(|f| f.name()).collect();
+        let names: Vec<&str> = properties.iter().map(|(p, _)| p.as_str()).collect();
+        assert_eq!(names, fields, "schema {name}: properties differ from the proto's fields");
+        for (field, (_, schema)) in message.field.iter().zip(properties) {
+            let repeated = field.label() == Label::Repeated;
+            let what = format!("{name}.{}: {schema}", field.name());
+            let nested = field.type_name().rsplit('.').next().unwrap_or("").to_string();
+            let map = message
+                .nested_type
+                .iter()
+                .any(|m| m.name() == nested && m.options.as_ref().is_some_and(|o| o.map_entry()));
+            if map {
+                assert!(schema.contains("type: object") && schema.contains("additionalProperties"), "{what}");
+                continue;
+            }
+            if repeated {
+                assert!(schema.contains("type: array"), "{what}");
+            }
+            let expected = match field.r#type() {
+                Type::Message => {
+                    todo.push(nested.clone());
+                    format!("$ref: \"#/components/schemas/{nested}\"")
+                }
+                Type::Uint64 | Type::Int64 | Type::Fixed64 | Type::Sint64 | Type::Sfixed64 => "type: string".into(),
+                Type::Uint32 | Type::Int32 | Type::Sint32 | Type::Fixed32 | Type::Sfixed32 => "type: integer".into(),
+                Type::Double | Type::Float => "type: number".into(),
+                Type::Bool => "type: boolean".into(),
+                Type::String => "type: string".into(),
+                other => panic!("{what}: no JSON type for {other:?}"),
+            };
+            assert!(schema.contains(&expected), "{what} should say {expected}");
+        }
+    }
+    // Every route's error statuses are described, and each of the table's statuses in the overview.
+    for status in ["400", "401", "404", "405", "409", "412", "413", "414", "415", "429", "500", "503"] {
+        let described = text.contains(&format!(" {status} ")) || text.contains(&format!(" {status}\n"));
+        assert!(described, "openapi.yaml does not describe HTTP {status}");
+    }
+}
