@@ -487,11 +487,15 @@ async fn bad_inputs_get_clear_errors_and_never_break_the_server() {
 /// A models directory without a usable model: the server says why and exits non-zero.
 #[test]
 fn a_failed_initial_model_load_exits_non_zero() {
-    let empty = temp_dir("no-models");
-    let mut server = Server::start_with(&empty, &[], false);
+    assert_start_up_fails(&temp_dir("no-models"), &[], "no model directory");
+}
+
+/// Starts the server and checks that it exits non-zero with `reason` in its log.
+fn assert_start_up_fails(models: &std::path::Path, flags: &[&str], reason: &str) {
+    let mut server = Server::start_with(models, flags, false);
     let code = server.wait_exit(Duration::from_secs(60));
     assert!(matches!(code, Some(c) if c != 0), "exit {code:?}; log:\n{}", server.log_text());
-    assert!(server.log_text().contains("no model directory"), "{}", server.log_text());
+    assert!(server.log_text().contains(reason), "{}", server.log_text());
 }
 
 /// Bearer tokens on gRPC and HTTP; health, readiness and metrics stay open.
@@ -795,19 +799,7 @@ async fn python_example_client_runs() {
         return;
     };
     let server = Server::start(&shipped_models(), &[]);
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = temp_dir("python");
-    let out = tokio::task::spawn_blocking(move || {
-        std::process::Command::new(python)
-            .arg(root.join("examples/python/client.py"))
-            .args(["--target", &server.grpc.to_string(), "--stubs-dir", out.to_str().unwrap()])
-            .output()
-            .unwrap()
-    })
-    .await
-    .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = run_python_client(python, vec!["--target".into(), server.grpc.to_string()], "python").await;
     assert!(stdout.contains("models: lotka-volterra"), "{stdout}");
     assert!(stdout.contains("predict: 20 samples"), "{stdout}");
     assert!(stdout.contains("track: 30 updates"), "{stdout}");
@@ -908,21 +900,30 @@ async fn python_message_to_json_bodies_are_accepted() {
         return;
     };
     let server = Server::start(&shipped_models(), &[]);
+    let args = vec!["--http".into(), format!("http://{}", server.http), "--http-only".into()];
+    let stdout = run_python_client(python, args, "python-json").await;
+    assert!(stdout.contains("http predict (MessageToJson): 20 samples, seed 18446744073709551615"), "{stdout}");
+    assert!(stdout.contains("http track (MessageToJson): 30 updates"), "{stdout}");
+}
+
+/// Runs `examples/python/client.py` with `args` (stubs generated into a fresh
+/// temporary directory named after `stubs`) and returns its output; it must succeed.
+async fn run_python_client(python: std::path::PathBuf, args: Vec<String>, stubs: &str) -> String {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let stubs = temp_dir("python-json");
+    let stubs = temp_dir(stubs);
     let out = tokio::task::spawn_blocking(move || {
         std::process::Command::new(python)
             .arg(root.join("examples/python/client.py"))
-            .args(["--http", &format!("http://{}", server.http), "--http-only", "--stubs-dir", stubs.to_str().unwrap()])
+            .args(&args)
+            .args(["--stubs-dir", stubs.to_str().unwrap()])
             .output()
             .unwrap()
     })
     .await
     .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("http predict (MessageToJson): 20 samples, seed 18446744073709551615"), "{stdout}");
-    assert!(stdout.contains("http track (MessageToJson): 30 updates"), "{stdout}");
+    stdout
 }
 
 /// Sends one HTTP request as raw text (for requests the helper cannot make).
@@ -1050,10 +1051,7 @@ async fn a_reload_without_the_default_model_is_refused() {
 /// served the only other model before).
 #[test]
 fn a_missing_default_model_fails_start_up() {
-    let mut server = Server::start_with(&shipped_models(), &["--default-model", "nope"], false);
-    let code = server.wait_exit(Duration::from_secs(60));
-    assert!(matches!(code, Some(c) if c != 0), "exit {code:?}; log:\n{}", server.log_text());
-    assert!(server.log_text().contains("default model 'nope'"), "{}", server.log_text());
+    assert_start_up_fails(&shipped_models(), &["--default-model", "nope"], "default model 'nope'");
 }
 
 /// A scene created by a Track stream stops holding its slot once the stream

@@ -594,6 +594,15 @@ mod tests {
         }
     }
 
+    /// A one-off request from an `h`-step history of slowly rising prey.
+    fn one_off(h: usize, horizon: usize, num_samples: usize) -> OneOffRequest {
+        OneOffRequest {
+            history: (0..h).map(|k| lv(0.0, 1.0 + 0.01 * k as f64, 1.0).agents).collect(),
+            options: PredictionSpec { horizon, num_samples, ..Default::default() },
+            ..Default::default()
+        }
+    }
+
     fn spec(particles: usize) -> SceneSpec {
         SceneSpec { num_particles: particles, seed: Some(1), ..Default::default() }
     }
@@ -708,7 +717,6 @@ mod tests {
             c.limits.max_total_particles = 300;
         })
         .await;
-        let h = e.models().unwrap().get("").unwrap().history_len();
         let first = |id: &'static str, origin| {
             let e = &e;
             async move { e.update_scene(id, Some(&spec(100)), Some(lv(0.0, 1.0, 1.0)), None, origin).await.unwrap() }
@@ -747,20 +755,13 @@ mod tests {
         let _held = e.bind_stream("again").unwrap();
         assert!(!e.scene("again").unwrap().evictable);
         assert_eq!(e.open_scene("refused", &spec(10)).await.unwrap_err().kind, ErrorKind::ResourceExhausted);
-        assert!(h > 1);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn absurd_timestamps_and_impossible_states_are_refused() {
         let e = engine("domains", |_| {}).await;
         let h = e.models().unwrap().get("").unwrap().history_len();
-        let step = |x: f64| lv(0.0, x, 1.0).agents;
-        let mut request = OneOffRequest {
-            history: (0..h).map(|k| step(1.0 + 0.01 * k as f64)).collect(),
-            options: PredictionSpec { horizon: 3, num_samples: 2, ..Default::default() },
-            timestamp: 0.45,
-            ..Default::default()
-        };
+        let mut request = OneOffRequest { timestamp: 0.45, ..one_off(h, 3, 2) };
         let (_, out) = e.predict(request.clone()).await.unwrap();
         assert_eq!(out.times, vec![0.5, 0.55, 0.6]);
         request.timestamp = 1e308;
@@ -796,12 +797,7 @@ mod tests {
     async fn one_off_predictions_validate_their_history() {
         let e = engine("oneoff", |_| {}).await;
         let h = e.models().unwrap().get("").unwrap().history_len();
-        let step = |x: f64| lv(0.0, x, 1.0).agents;
-        let mut request = OneOffRequest {
-            history: (0..h).map(|k| step(1.0 + 0.01 * k as f64)).collect(),
-            options: PredictionSpec { horizon: 4, num_samples: 6, ..Default::default() },
-            ..Default::default()
-        };
+        let mut request = one_off(h, 4, 6);
         let (model, out) = e.predict(request.clone()).await.unwrap();
         assert_eq!(model.id, "lotka-volterra");
         assert_eq!(out.samples.len(), 6 * 4 * 2);

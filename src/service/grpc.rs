@@ -425,12 +425,13 @@ pub async fn edge(mut request: axum::extract::Request, next: axum::middleware::N
         code = tonic::Code::ResourceExhausted;
         response.headers_mut().insert("grpc-status", HeaderValue::from(code as i32));
     }
-    if code != tonic::Code::Ok && !reached.0.load(Ordering::SeqCst) {
-        if let Some(service_method) = path.strip_prefix("/gantrack.v1.") {
-            let name = service_method.rsplit('/').next().unwrap_or("");
-            let method = METHODS.iter().find(|m| **m == name).copied().unwrap_or("unknown");
-            record_request("grpc", method, code_name(code), started.elapsed());
-        }
+    if code != tonic::Code::Ok
+        && !reached.0.load(Ordering::SeqCst)
+        && let Some(service_method) = path.strip_prefix("/gantrack.v1.")
+    {
+        let name = service_method.rsplit('/').next().unwrap_or("");
+        let method = METHODS.iter().find(|m| **m == name).copied().unwrap_or("unknown");
+        record_request("grpc", method, code_name(code), started.elapsed());
     }
     response
 }

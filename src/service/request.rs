@@ -749,6 +749,30 @@ mod tests {
     }
 
     #[test]
+    fn impossible_values_are_refused_and_measurements_get_their_noise() {
+        let layout = lv().with_domains(vec![crate::systems::ValueDomain::Positive; 2]);
+        let std = [0.05, 0.05];
+        let m = |agents: Vec<Observation>, exterior: Vec<Observation>| MeasurementInput {
+            timestamp: Some(1.0),
+            agents,
+            exterior,
+        };
+        // Up to 6 standard deviations below zero is noise; farther is impossible.
+        assert!(m(vec![obs("prey", &[-0.29])], vec![]).observed_state(&layout, &std).is_ok());
+        let e = m(vec![obs("predator", &[1.0]), obs("prey", &[-0.31])], vec![]).observed_state(&layout, &std);
+        let e = e.unwrap_err();
+        assert_eq!(e.field, "agents[1].values[0]");
+        assert!(e.message.contains("prey.x is -0.31") && e.message.contains("must be positive"), "{}", e.message);
+        // A wider measurement covariance widens the tolerance.
+        let mut wide = obs("prey", &[-0.5]);
+        wide.covariance = vec![0.01];
+        assert!(m(vec![wide], vec![]).observed_state(&layout, &std).is_ok());
+        // Exterior values go into the particles as they are: no tolerance.
+        let e = m(vec![], vec![obs("prey", &[-0.01])]).observed_state(&layout, &std).unwrap_err();
+        assert_eq!(e.field, "exterior[0].values[0]");
+    }
+
+    #[test]
     fn scene_ids_are_checked() {
         assert!(check_scene_id("scene-1.a_b:c").is_ok());
         assert!(check_scene_id("").is_err());

@@ -25,7 +25,7 @@ pub fn check_timestamp(field: &str, t: f64, time_step: f64) -> Result<(), Servic
         return Err(ServiceError::invalid(
             field,
             format!(
-                "{t} is out of range: at most {limit:e} in absolute value ({MAX_TIME_STEPS:e} time steps of {time_step}); beyond that a double cannot resolve the model's time grid"
+                "{t:e} is out of range: at most {limit:e} in absolute value ({MAX_TIME_STEPS:e} time steps of {time_step}); beyond that a double cannot resolve the model's time grid"
             ),
         ));
     }
@@ -92,6 +92,7 @@ mod tests {
         for bad in [1e308, -1e300, f64::INFINITY, f64::NAN, 0.05 * MAX_TIME_STEPS * 1.01] {
             let e = check_timestamp("measurement.timestamp", bad, 0.05).unwrap_err();
             assert_eq!((e.kind, e.field.as_str()), (ErrorKind::InvalidArgument, "measurement.timestamp"), "{bad}");
+            assert!(e.message.len() < 200, "{}", e.message);
         }
     }
 }
