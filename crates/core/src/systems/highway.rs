@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Agent, DynamicSystem};
+use super::{Agent, DynamicSystem, ValueDomain};
 
 /// System kind of the six-car scene in model cards.
 pub const KIND: &str = "highway";
@@ -195,6 +195,12 @@ impl HighwaySceneSettings {
     }
 }
 
+/// Lowest longitudinal velocity a scene state may have, m/s: cars do not reverse
+/// on a highway; the small negative margin takes estimation noise at standstill.
+pub const MIN_VELOCITY_M_S: f64 = -1.0;
+/// Highest longitudinal velocity a scene state may have, m/s (360 km/h).
+pub const MAX_VELOCITY_M_S: f64 = 100.0;
+
 impl DynamicSystem for HighwayScene {
     fn name(&self) -> &str {
         "highway-scene"
@@ -220,6 +226,19 @@ impl DynamicSystem for HighwayScene {
             reference[ACTION_SURROUNDING_VELOCITY[i]] = Some(STATE_SURROUNDING_VELOCITY[i]);
         }
         reference
+    }
+
+    /// Velocities (m/s) between [`MIN_VELOCITY_M_S`] and [`MAX_VELOCITY_M_S`],
+    /// presence flags 0 or 1; offsets and relative positions anything finite.
+    fn state_domains(&self) -> Vec<ValueDomain> {
+        let mut domains = vec![ValueDomain::Real; STATE_DIM];
+        let speed = ValueDomain::Interval { min: MIN_VELOCITY_M_S, max: MAX_VELOCITY_M_S };
+        domains[STATE_CENTRE_VELOCITY] = speed;
+        for slot in 0..NUM_SURROUNDING {
+            domains[STATE_SURROUNDING_VELOCITY[slot]] = speed;
+            domains[STATE_PRESENT[slot]] = ValueDomain::Flag;
+        }
+        domains
     }
 
     /// The centre car (lateral offset, velocity) and its five neighbours
