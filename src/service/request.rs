@@ -602,10 +602,12 @@ pub fn check_scene_id(id: &str) -> Result<(), ServiceError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::DynamicSystem;
     use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     fn lv() -> AgentLayout {
-        AgentLayout::for_system(&LotkaVolterra { settings: LvSettings::default() })
+        // The agents alone: every value allowed (the tests add domains where they test them).
+        AgentLayout::new(LotkaVolterra { settings: LvSettings::default() }.agents(), 2)
     }
 
     fn obs(id: &str, values: &[f64]) -> Observation {
