@@ -751,8 +751,6 @@ mod tests {
     use crate::track::{DEFAULT_MIN_LANE_RUN_FRAMES, MAINLINE_LANES};
     use std::io::Write;
 
-    const REAL_CSV: &str = "/work/shared/data/ngsim/us101_commonroad_tracks.csv";
-
     /// Rotation used by the synthetic window (US-101 runs at about -0.7 rad).
     const THETA: f64 = -0.7;
 
@@ -969,11 +967,12 @@ mod tests {
 
     #[test]
     fn real_file_is_consistent_with_lane_indices() {
-        if !Path::new(REAL_CSV).is_file() {
-            println!("note: {REAL_CSV} absent, skipping the real-data test");
+        let Some(real_csv) =
+            gantrack_core::data_dir::require_or_skip(&crate::dataset::default_real_csv(), "the real US-101 windows")
+        else {
             return;
-        }
-        let windows = load_commonroad_windows(REAL_CSV, &LoadOptions::default()).expect("real CSV loads");
+        };
+        let windows = load_commonroad_windows(&real_csv, &LoadOptions::default()).expect("real CSV loads");
         assert_eq!(windows.len(), 22);
         let tracks: usize = windows.iter().map(|w| w.recording.tracks.len()).sum();
         let rows: usize = windows.iter().map(|w| w.recording.num_points()).sum();
@@ -999,7 +998,7 @@ mod tests {
         };
         assert_eq!(count(&windows), (48, 40));
         let uncorrected = LoadOptions { correct_ramp_lanes: false, ..LoadOptions::default() };
-        let raw_labels = load_commonroad_windows(REAL_CSV, &uncorrected).expect("loads");
+        let raw_labels = load_commonroad_windows(&real_csv, &uncorrected).expect("loads");
         assert_eq!(count(&raw_labels), (50, 42));
         let (mut steps, mut off_by_3, mut off_by_1) = (0usize, 0usize, 0usize);
         for w in &windows {

@@ -48,8 +48,15 @@ use super::smoothing::{EkfConfig, SmoothingError, smooth_recording};
 use super::track::Recording;
 use gantrack_core::dataset::WindowedDataset;
 
-/// Path of the real US-101 windows on this machine.
-pub const DEFAULT_REAL_CSV: &str = "/work/shared/data/ngsim/us101_commonroad_tracks.csv";
+/// The real US-101 windows' CSV, relative to the shared data directory.
+pub const REAL_CSV: &str = "ngsim/us101_commonroad_tracks.csv";
+
+/// Where the real US-101 windows are: [`REAL_CSV`] in the shared data
+/// directory beside the repository, or under `$GANTRACK_DATA_DIR`
+/// (see [`gantrack_core::data_dir::shared_data_path`]).
+pub fn default_real_csv() -> PathBuf {
+    gantrack_core::data_dir::shared_data_path(REAL_CSV)
+}
 
 /// Errors of the data pipeline.
 #[derive(Debug, Error)]
@@ -235,39 +242,15 @@ pub struct RealDataConfig {
     pub fold: Option<CrossValidationFold>,
 }
 
-/// One fold of a cross-validation by window over the real data: the test side
-/// is fold `index` of `folds` (see [`crate::scenes::fold_recordings`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct CrossValidationFold {
-    /// The test fold, 0-based.
-    pub index: usize,
-    /// Number of folds (at least 2).
-    pub folds: usize,
-}
-
-impl std::str::FromStr for CrossValidationFold {
-    type Err = String;
-
-    /// Parses the 1-based form `K/N` (fold K of N), as the command line writes it.
-    fn from_str(text: &str) -> Result<Self, Self::Err> {
-        let parse = |part: &str| part.trim().parse::<usize>().ok();
-        match text.split_once('/').map(|(k, n)| (parse(k), parse(n))) {
-            Some((Some(k), Some(n))) if n >= 2 && (1..=n).contains(&k) => Ok(Self { index: k - 1, folds: n }),
-            _ => Err(format!("expected fold K/N with 1 <= K <= N and N >= 2, got '{text}'")),
-        }
-    }
-}
-
-impl std::fmt::Display for CrossValidationFold {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}/{}", self.index + 1, self.folds)
-    }
-}
+/// One fold of a cross-validation by window over the real data (see
+/// [`crate::scenes::fold_recordings`]); defined in core, since model cards
+/// record it.
+pub use gantrack_core::model::CrossValidationFold;
 
 impl Default for RealDataConfig {
     fn default() -> Self {
         Self {
-            csv_path: PathBuf::from(DEFAULT_REAL_CSV),
+            csv_path: default_real_csv(),
             scenes: SceneConfig::default(),
             test_fraction: 0.2,
             split_seed: 2019,
@@ -343,6 +326,9 @@ pub struct SourceData {
     pub reports: [SplitReport; 3],
     /// One-line provenance, for model cards.
     pub description: String,
+    /// The cross-validation fold whose windows are the test set, when the
+    /// split is one (recorded as a typed field on the cards of its models).
+    pub fold: Option<CrossValidationFold>,
 }
 
 /// The simulated and the real sets together.
@@ -474,6 +460,7 @@ pub fn build_simulated_data(config: &SimulatedDataConfig) -> Result<SourceData, 
         test,
         reports: [train_report, validation_report, test_report],
         description,
+        fold: None,
     })
 }
 
@@ -554,7 +541,7 @@ pub fn real_data_from_recordings(
     if let Some(fold) = config.fold {
         description.push_str(&format!("; test windows = cross-validation fold {fold}"));
     }
-    Ok(SourceData { cases, train, validation, test, reports, description })
+    Ok(SourceData { cases, train, validation, test, reports, description, fold: config.fold })
 }
 
 /// Loads the real windows from `config.csv_path` and builds the real sets.
@@ -654,9 +641,7 @@ mod tests {
 
     #[test]
     fn real_data_is_split_by_window_and_validation_comes_from_training_windows() {
-        let path = Path::new(DEFAULT_REAL_CSV);
-        if !path.exists() {
-            eprintln!("skipping: {DEFAULT_REAL_CSV} not present");
+        if gantrack_core::data_dir::require_or_skip(&default_real_csv(), "the real US-101 windows").is_none() {
             return;
         }
         let data = build_real_data(&RealDataConfig::default()).unwrap();
@@ -686,12 +671,11 @@ mod tests {
         for bad in ["0/5", "6/5", "1/1", "5", "a/5", "1/"] {
             assert!(bad.parse::<CrossValidationFold>().is_err(), "{bad}");
         }
-        let path = Path::new(DEFAULT_REAL_CSV);
-        if !path.exists() {
-            eprintln!("skipping the real-data part: {DEFAULT_REAL_CSV} not present");
+        let Some(path) = gantrack_core::data_dir::require_or_skip(&default_real_csv(), "the real US-101 windows")
+        else {
             return;
-        }
-        let recordings = load_commonroad_csv(path).unwrap();
+        };
+        let recordings = load_commonroad_csv(&path).unwrap();
         let mut tested: Vec<String> = Vec::new();
         let mut test_cases = 0;
         let mut all_cases = None;

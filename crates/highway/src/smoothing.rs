@@ -938,12 +938,12 @@ mod tests {
     /// must not distort the tracks: report how far it moves them and how long it takes.
     #[test]
     fn real_commonroad_tracks_are_smoothed_without_distortion() {
-        let path = "/work/shared/data/ngsim/us101_commonroad_tracks.csv";
-        if !std::path::Path::new(path).exists() {
-            eprintln!("skipping real-data smoothing test: {path} not found");
+        let Some(path) =
+            gantrack_core::data_dir::require_or_skip(&crate::dataset::default_real_csv(), "the real US-101 windows")
+        else {
             return;
-        }
-        let recordings = crate::commonroad::load_commonroad_csv(path).unwrap();
+        };
+        let recordings = crate::commonroad::load_commonroad_csv(&path).unwrap();
         let config = EkfConfig::default();
         let started = std::time::Instant::now();
         let smoothed: Vec<Recording> = recordings.iter().map(|r| smooth_recording(r, &config).unwrap()).collect();

@@ -20,7 +20,7 @@ use std::time::Instant;
 use gantrack_core::model::normaliser::Normaliser;
 use gantrack_core::systems::highway::{ACTION_DIM, CURRENT_STEP, FUTURE_STEPS, HighwayScene, STATE_DIM};
 use gantrack_highway::commonroad::load_commonroad_csv;
-use gantrack_highway::dataset::DEFAULT_REAL_CSV;
+use gantrack_highway::dataset::default_real_csv;
 use gantrack_highway::scenes::{SceneConfig, extract_cases};
 use gantrack_highway::smoothing::{EkfConfig, smooth_recording};
 use gantrack_infer::inference::GeneratorWeights;
@@ -59,7 +59,7 @@ fn main() {
     let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
     let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(10);
     let warmup: usize = arg("--warmup").and_then(|v| v.parse().ok()).unwrap_or(1);
-    let csv = arg("--csv").unwrap_or_else(|| DEFAULT_REAL_CSV.to_string());
+    let csv = arg("--csv").unwrap_or_else(|| default_real_csv().display().to_string());
     let model_dir =
         arg("--model").unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/highway").to_string());
     if !Path::new(&csv).exists() {

@@ -25,7 +25,7 @@ fn main() -> anyhow::Result<()> {
         Err(_) => SimulatorConfig::default(),
     };
     let mut args = std::env::args().skip(1);
-    let csv = args.next().unwrap_or_else(|| "/work/shared/data/ngsim/us101_commonroad_tracks.csv".into());
+    let csv = args.next().unwrap_or_else(|| gantrack_highway::dataset::default_real_csv().display().to_string());
     let duration_s: f64 = args.next().map_or(Ok(600.0), |a| a.parse()).context("DURATION_S")?;
     let seeds: u64 = args.next().map_or(Ok(3), |a| a.parse()).context("SEEDS")?;
 

@@ -74,10 +74,7 @@ fn server_like_session_with_a_real_generator() -> Result<(), TrackingError> {
 #[test]
 fn shipped_model_tracks_lotka_volterra() {
     let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")).join("models/lotka-volterra");
-    if !dir.join("card.json").exists() {
-        println!("note: {} is not in the repository; skipping the shipped-model tracking test", dir.display());
-        return;
-    }
+    // The model is part of the repository: a missing one fails the test.
     let model = StudyModel::from_loaded(load_model(&dir, Some(lotka_volterra::KIND)).unwrap()).unwrap();
     let options = TrackingStudyOptions { systems: 10, horizon: 30, ambiguous_runs: 0, ..Default::default() };
     let study = run_tracking_study(&model, &options, &mut |_| {}).unwrap();

@@ -129,9 +129,13 @@ fn a_model_of_another_system_is_refused() {
 /// validation rollout errors and exports the averaged generator.
 #[test]
 fn highway_finetune_selects_by_rollout_and_averages_the_generator() {
-    let csv = Path::new(gantrack_highway::dataset::DEFAULT_REAL_CSV);
-    if !csv.exists() {
-        eprintln!("skipping: {} not present", csv.display());
+    // The trainer finds the same CSV by default (its `--csv` default).
+    if gantrack_core::data_dir::require_or_skip(
+        &gantrack_highway::dataset::default_real_csv(),
+        "the real US-101 windows",
+    )
+    .is_none()
+    {
         return;
     }
     let dir = temp("hw-finetune");
@@ -192,9 +196,13 @@ fn fold_finetune(init: &str, run_dir: &Path, model: &Path, fold: &str, extra: &[
 /// the pretrain phase).
 #[test]
 fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
-    let csv = Path::new(gantrack_highway::dataset::DEFAULT_REAL_CSV);
-    if !csv.exists() {
-        eprintln!("skipping: {} not present", csv.display());
+    // The trainer finds the same CSV by default (its `--csv` default).
+    if gantrack_core::data_dir::require_or_skip(
+        &gantrack_highway::dataset::default_real_csv(),
+        "the real US-101 windows",
+    )
+    .is_none()
+    {
         return;
     }
     let dir = temp("hw-crossval");
@@ -209,6 +217,10 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
         assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("cross-validation fold {fold}")));
         let card = std::fs::read_to_string(model.join("card.json")).unwrap();
         assert!(card.contains(&format!("cross-validation fold {fold}")), "{card}");
+        // The fold is a typed field of the card (the leakage guard compares it exactly).
+        let (number, count) = fold.split_once('/').unwrap();
+        let typed = format!("\"fold\": {{\n    \"number\": {number},\n    \"count\": {count}\n  }}");
+        assert!(card.contains(&typed), "{card}");
         models.push(model.to_str().unwrap().to_string());
     }
     let out = dir.join("cv.md");

@@ -11,6 +11,7 @@
 //! against the card, and every tensor's name, shape and dtype against the
 //! configuration; any mismatch is a [`ModelError`] naming what is wrong.
 
+pub mod fold;
 pub mod normaliser;
 pub mod params;
 pub mod tensor_file;
@@ -23,6 +24,7 @@ use sha2::{Digest, Sha256};
 
 use crate::config::ModelConfig;
 use crate::systems::{DynamicSystem, SystemSpec, build_system};
+pub use fold::{CrossValidationFold, FoldMismatch};
 use normaliser::Normaliser;
 use params::{Network, param_specs};
 use tensor_file::{NamedTensor, TensorFileError};
@@ -59,6 +61,11 @@ pub struct ModelCard {
     pub weights_file: String,
     /// SHA-256 of the weights file, hex.
     pub weights_sha256: String,
+    /// The cross-validation fold whose test windows were held out of its
+    /// training, for a model trained for one fold (absent otherwise and in
+    /// cards written before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fold: Option<CrossValidationFold>,
 }
 
 impl ModelCard {
@@ -78,6 +85,7 @@ impl ModelCard {
             notes: Vec::new(),
             weights_file: String::new(),
             weights_sha256: String::new(),
+            fold: None,
         }
     }
 }
@@ -313,6 +321,25 @@ mod tests {
         assert_eq!(weights.generator, init_values(&card.config, Network::Generator, &mut rng));
         assert_eq!(weights.discriminator, init_values(&card.config, Network::Discriminator, &mut rng));
         assert_eq!(system.name(), "lotka-volterra");
+    }
+
+    /// A card records its fold as a typed field; a card without one (every
+    /// card written before the field existed, and the shipped served models)
+    /// reads as `None`.
+    #[test]
+    fn cards_record_the_fold_and_older_cards_read_without_one() {
+        let (dir, card) = saved("fold");
+        assert_eq!(card.fold, None);
+        let text = std::fs::read_to_string(dir.join(CARD_FILE)).unwrap();
+        assert!(!text.contains("\"fold\""), "{text}");
+        let fold = CrossValidationFold::new(0, 50);
+        let mut with_fold = card.clone();
+        with_fold.fold = fold;
+        let json = serde_json::to_string_pretty(&with_fold).unwrap();
+        assert!(json.contains("\"fold\": {\n    \"number\": 1,\n    \"count\": 50\n  }"), "{json}");
+        assert_eq!(serde_json::from_str::<ModelCard>(&json).unwrap().fold, fold);
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/lotka-volterra");
+        assert_eq!(read_card(&shipped).unwrap().fold, None);
     }
 
     #[test]

@@ -31,6 +31,7 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use gantrack_core::model::CrossValidationFold;
 use gantrack_core::model::tensor_file::{self, NamedTensor, TensorFileError};
 use gantrack_core::systems::DynamicSystem;
 use gantrack_infer::rollout::{ActionSampler, RolloutError};
@@ -189,6 +190,11 @@ pub struct BaselineCard {
     pub weights_file: Option<String>,
     /// SHA-256 of the weights file, hex.
     pub weights_sha256: Option<String>,
+    /// The cross-validation fold whose test windows were held out of its
+    /// training, for a baseline trained for one fold (absent otherwise and in
+    /// cards written before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fold: Option<CrossValidationFold>,
 }
 
 /// Training provenance written into a card by [`save`].
@@ -202,6 +208,8 @@ pub struct TrainingRecord {
     pub metrics: BTreeMap<String, f64>,
     /// Notes.
     pub notes: Vec<String>,
+    /// The cross-validation fold it was trained for, if any.
+    pub fold: Option<CrossValidationFold>,
 }
 
 /// A baseline model of any kind.
@@ -321,6 +329,7 @@ pub fn save(dir: &Path, model: &Baseline, record: TrainingRecord) -> Result<Base
         notes: record.notes,
         weights_file,
         weights_sha256,
+        fold: record.fold,
     };
     let card_path = dir.join(CARD_FILE);
     let text = serde_json::to_string_pretty(&card)

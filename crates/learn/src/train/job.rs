@@ -12,7 +12,7 @@ use super::trainer::{TrainError, Trainer, evaluate_predictor, mix_seed};
 use crate::model::save_model;
 use crate::nn::params::generator_weights;
 use gantrack_core::dataset::WindowedDataset;
-use gantrack_core::model::{ModelCard, ModelError};
+use gantrack_core::model::{CrossValidationFold, ModelCard, ModelError};
 use gantrack_core::systems::lotka_volterra::{LvSettings, held_out_set, training_set_with_history_noise};
 use gantrack_infer::rollout::{ActionSampler, Predictor};
 
@@ -27,6 +27,9 @@ pub struct JobData {
     pub test: WindowedDataset,
     /// Where the data came from, for the card.
     pub description: String,
+    /// The cross-validation fold whose windows are `test`, for the card
+    /// ([`ModelCard::fold`]); `None` for an ordinary split.
+    pub fold: Option<CrossValidationFold>,
 }
 
 /// Sizes of the Lotka-Volterra data sets.
@@ -83,6 +86,7 @@ pub fn lotka_volterra_data(
             "Lotka-Volterra, {} training windows (offsets 0..={} after the drawn state),{augmented} {} validation and {} test windows ending at the drawn state; seed {seed}",
             sizes.train, settings.train_offset_span, sizes.validation, sizes.test
         ),
+        fold: None,
     }
 }
 
@@ -173,6 +177,7 @@ pub fn export(
         notes,
         weights_file: String::new(),
         weights_sha256: String::new(),
+        fold: data.fold,
     };
     Ok(save_model(out_dir, card, &generator, &discriminator)?)
 }

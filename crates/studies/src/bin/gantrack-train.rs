@@ -74,7 +74,7 @@ struct HighwayCrossvalArgs {
     #[arg(long, default_value = "models/highway/baselines/cam")]
     cam: PathBuf,
     /// The real US-101 windows (CommonRoad-derived CSV).
-    #[arg(long, default_value = gantrack_highway::dataset::DEFAULT_REAL_CSV)]
+    #[arg(long, default_value_os_t = gantrack_highway::dataset::default_real_csv())]
     csv: PathBuf,
     #[command(flatten)]
     scoring: ScoringArgs,
@@ -110,7 +110,7 @@ struct HighwayStudyArgs {
     #[arg(long = "baseline", value_parser = parse_baseline)]
     baselines: Vec<(gantrack_learn::baselines::BaselineKind, PathBuf)>,
     /// The real US-101 windows (CommonRoad-derived CSV).
-    #[arg(long, default_value = gantrack_highway::dataset::DEFAULT_REAL_CSV)]
+    #[arg(long, default_value_os_t = gantrack_highway::dataset::default_real_csv())]
     csv: PathBuf,
     #[command(flatten)]
     scoring: ScoringArgs,
@@ -277,7 +277,7 @@ struct TrainBaselineArgs {
     #[arg(long, required = true, value_delimiter = ',')]
     kind: Vec<gantrack_learn::baselines::BaselineKind>,
     /// The real US-101 windows (CommonRoad-derived CSV).
-    #[arg(long, default_value = gantrack_highway::dataset::DEFAULT_REAL_CSV)]
+    #[arg(long, default_value_os_t = gantrack_highway::dataset::default_real_csv())]
     csv: PathBuf,
     /// Run state (checkpoints) goes to <run-dir>/<kind>; an existing checkpoint is resumed.
     #[arg(long)]
@@ -461,7 +461,7 @@ struct HighwayTrainArgs {
     #[arg(long, required_if_eq("phase", "finetune"))]
     init_model: Option<PathBuf>,
     /// The real US-101 windows (CommonRoad-derived CSV).
-    #[arg(long, default_value = gantrack_highway::dataset::DEFAULT_REAL_CSV)]
+    #[arg(long, default_value_os_t = gantrack_highway::dataset::default_real_csv())]
     csv: PathBuf,
     /// Run directory (checkpoint and evaluation log).
     #[arg(long)]
@@ -947,9 +947,7 @@ fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
     for source in [&simulated, &real] {
         println!("{}\n{}", source.description, label_table(source));
     }
-    let sim_stage =
-        Stage { train: &simulated.train, validation: &simulated.validation, description: &simulated.description };
-    let real_stage = Stage { train: &real.train, validation: &real.validation, description: &real.description };
+    let (sim_stage, real_stage) = (Stage::of(&simulated), Stage::of(&real));
     for kind in args.kind {
         let (run_dir, out) = (args.run_dir.join(kind.name()), args.out.join(kind.name()));
         ensure_writable_dir(&run_dir)?;
@@ -975,18 +973,25 @@ fn describe_model(card: &gantrack_core::model::ModelCard, dir: &Path) -> String 
     )
 }
 
-/// Refuses a model whose card does not say it was fine-tuned with the real
-/// test windows set to fold `index` of `folds` (a model that saw its fold's
-/// test windows, or one given in the wrong order, would make the page a lie).
-fn ensure_trained_for_fold(description: &str, index: usize, folds: usize, dir: &Path) -> Result<()> {
-    let fold = gantrack_highway::dataset::CrossValidationFold { index, folds };
-    if !description.contains(&format!("cross-validation fold {fold}")) {
-        bail!(
-            "{} was not fine-tuned for cross-validation fold {fold} (its card does not say so): train it with --fold {fold} and give the fold models in fold order",
+/// Refuses a model whose card does not record that it was fine-tuned with the
+/// real test windows set to fold `index` of `folds` (a model that saw its
+/// fold's test windows, or one given in the wrong order, would make the page a
+/// lie). The card's typed fold is compared exactly, never its prose.
+fn ensure_trained_for_fold(
+    recorded: Option<gantrack_core::model::CrossValidationFold>,
+    index: usize,
+    folds: usize,
+    dir: &Path,
+) -> Result<()> {
+    let Some(fold) = gantrack_core::model::CrossValidationFold::new(index, folds) else {
+        bail!("fold {} of {folds} is not a cross-validation fold", index + 1);
+    };
+    fold.check_recorded(recorded).map_err(|why| {
+        anyhow::anyhow!(
+            "{} was not fine-tuned for cross-validation fold {fold} ({why}): train it with --fold {fold} and give the fold models in fold order",
             dir.display()
-        );
-    }
-    Ok(())
+        )
+    })
 }
 
 /// The proposed column of a nested selection from `--fold-candidate LABEL=DIR`
@@ -1024,7 +1029,7 @@ fn nested_fold_column(
             let model = gantrack_infer::model::load_model(dir, Some(HIGHWAY_KIND))
                 .with_context(|| format!("loading {}", dir.display()))?;
             let description = describe_model(&model.card, dir);
-            ensure_trained_for_fold(&description, k, folds, dir)?;
+            ensure_trained_for_fold(model.card.fold, k, folds, dir)?;
             let Some(&score) = model.card.metrics.get("validation_selection_score") else {
                 bail!("{} records no validation selection score (train it with --select-by-rollout)", dir.display());
             };
@@ -1079,7 +1084,7 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
         for (k, dir) in args.fold_models.iter().enumerate() {
             let model = load(dir)?;
             let description = describe_model(&model.card, dir);
-            ensure_trained_for_fold(&description, k, folds, dir)?;
+            ensure_trained_for_fold(model.card.fold, k, folds, dir)?;
             descriptions.push(format!("fold {}: {description}", k + 1));
             samplers.push(Box::new(model.predictor));
         }
@@ -1106,7 +1111,7 @@ fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
                 bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
             }
             let description = loaded.card.notes.join("; ");
-            ensure_trained_for_fold(&description, k, folds, dir)?;
+            ensure_trained_for_fold(loaded.card.fold, k, folds, dir)?;
             notes.push(format!("fold {}: {} ({description})", k + 1, dir.display()));
             samplers.push(Box::new(loaded.model));
         }

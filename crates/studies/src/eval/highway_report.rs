@@ -664,11 +664,14 @@ mod tests {
         use gantrack_core::config::ModelConfig;
         use gantrack_core::model::normaliser::Normaliser;
         use gantrack_core::systems::highway::{ACTION_DIM, HISTORY_STEPS, STATE_DIM};
-        use gantrack_highway::dataset::DEFAULT_REAL_CSV;
         use gantrack_infer::inference::GeneratorWeights;
         use gantrack_infer::rollout::Predictor;
-        if !Path::new(DEFAULT_REAL_CSV).exists() {
-            eprintln!("skipping: {DEFAULT_REAL_CSV} not present");
+        if gantrack_core::data_dir::require_or_skip(
+            &gantrack_highway::dataset::default_real_csv(),
+            "the real US-101 windows",
+        )
+        .is_none()
+        {
             return;
         }
         let config = ModelConfig {

@@ -47,6 +47,21 @@ pub struct Stage<'a> {
     pub validation: &'a WindowedDataset,
     /// Where they came from, for the card.
     pub description: &'a str,
+    /// The cross-validation fold whose windows were held out of this stage,
+    /// if any (recorded on the card; see [`BaselineCard::fold`]).
+    pub fold: Option<gantrack_core::model::CrossValidationFold>,
+}
+
+impl<'a> Stage<'a> {
+    /// The training and validation sets of a data source, with its provenance and fold.
+    pub fn of(source: &'a gantrack_highway::dataset::SourceData) -> Self {
+        Self {
+            train: &source.train,
+            validation: &source.validation,
+            description: &source.description,
+            fold: source.fold,
+        }
+    }
 }
 
 /// Settings of a baseline job.
@@ -214,7 +229,9 @@ pub fn train_baseline(
     }
     metrics.insert("job_wall_s".into(), started.elapsed().as_secs_f64());
     let training = serde_json::json!({ "options": options, "stages": training });
-    save(out, &model, TrainingRecord { system: crate::jobs::highway::HIGHWAY_KIND.into(), training, metrics, notes })
+    // A fold of the real stage (the simulated stage has none) names the held-out windows.
+    let fold = real.as_ref().and_then(|r| r.fold).or(simulated.fold);
+    save(out, &model, TrainingRecord { system: crate::jobs::highway::HIGHWAY_KIND.into(), training, metrics, notes, fold })
 }
 
 fn train_gmr(
@@ -399,8 +416,8 @@ mod tests {
             gmr_finetune_iterations: 2,
             ..BaselineTrainOptions::default()
         };
-        let sim = Stage { train: &sim_train, validation: &sim_val, description: "synthetic sim" };
-        let real = Stage { train: &real_train, validation: &real_val, description: "synthetic real" };
+        let sim = Stage { train: &sim_train, validation: &sim_val, description: "synthetic sim", fold: None };
+        let real = Stage { train: &real_train, validation: &real_val, description: "synthetic real", fold: None };
         for kind in BaselineKind::ALL {
             let run = temp_dir(&format!("job-run-{kind}"));
             let out = temp_dir(&format!("job-out-{kind}"));

@@ -120,6 +120,7 @@ pub fn job_data(source: &SourceData) -> JobData {
         validation: source.validation.clone(),
         test: source.test.clone(),
         description: source.description.clone(),
+        fold: source.fold,
     }
 }
 
