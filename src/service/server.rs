@@ -78,13 +78,11 @@ fn read_token(config: &ServeConfig) -> Result<Option<String>, ServeError> {
 }
 
 /// Builds a runtime and serves until SIGTERM/SIGINT (the binary's entry point).
-/// Sets RAYON_NUM_THREADS=1 unless already set: on two cores one gemm thread per
-/// worker is faster than workers competing for a shared rayon pool.
+/// The process environment is the caller's: `gantrack-serve`'s `main` sets
+/// `RAYON_NUM_THREADS=1` unless it is set (see the binary for why and why
+/// only `main` may), and a library function cannot know that no other thread
+/// runs, so this one changes nothing of the environment.
 pub fn run(config: ServeConfig) -> Result<(), ServeError> {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: called before the runtime or any other thread is started.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
-    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("gantrack-io")
