@@ -8,14 +8,16 @@
 #
 # No Docker engine and no registry are needed: podman (runc runtime, lowered
 # ulimits: this sandbox lacks CAP_SYS_RESOURCE and crun's cgroup support) and a
-# local Debian base image made with mmdebstrap. The builder stage of the
+# local Debian base image made with mmdebstrap from this machine's apt sources
+# (or APT_SOURCES=files). The builder stage of the
 # Dockerfile is replaced by a tiny image holding the host-built binary at the
 # path the runtime stage copies from (build arg BUILDER). Needs root.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 WORK=${TMPDIR:-/tmp}/gantrack-podman-smoke
-BASE_IMAGE=localhost/debian:bookworm-slim
+SUITE=bookworm # deploy/Dockerfile's runtime base is debian:bookworm-slim
+BASE_IMAGE=localhost/debian:$SUITE-slim
 IMAGE=localhost/gantrack:smoke
 NAME=gantrack-smoke-$$
 GRPC_PORT=${GRPC_PORT:-15051}
@@ -30,9 +32,25 @@ if ! need podman || ! need runc || ! need mmdebstrap; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman buildah runc mmdebstrap
 fi
 
+# The base image is built from the apt sources this machine is configured
+# with (the files of /etc/apt that serve $SUITE, the Dockerfile's Debian
+# release), or from the sources.list / deb822 .sources files named in
+# APT_SOURCES (space-separated): the script names no package archive itself.
+apt_sources() {
+  local f
+  for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list /etc/apt/sources.list.d/*.sources; do
+    [[ -f "$f" ]] && grep -Eq "^[^#]*\b$SUITE(-[a-z]+)?\b" "$f" && echo "$f"
+  done
+  return 0
+}
 if ! podman image exists "$BASE_IMAGE"; then
-  echo "== making the base image with mmdebstrap"
-  mmdebstrap --variant=minbase --include=ca-certificates bookworm "$WORK/base.tar" http://deb.debian.org/debian
+  read -r -a SOURCES <<<"${APT_SOURCES:-$(apt_sources | tr '\n' ' ')}"
+  if [[ ${#SOURCES[@]} -eq 0 ]]; then
+    echo "no apt source of this machine serves $SUITE: set APT_SOURCES to a sources.list or .sources file that does" >&2
+    exit 1
+  fi
+  echo "== making the base image with mmdebstrap from ${SOURCES[*]}"
+  mmdebstrap --variant=minbase --include=ca-certificates "$SUITE" "$WORK/base.tar" "${SOURCES[@]}"
   podman import "$WORK/base.tar" "$BASE_IMAGE"
   rm -f "$WORK/base.tar"
 fi
