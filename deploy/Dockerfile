@@ -1,6 +1,7 @@
 # gantrack-serve: multi-stage build.
 #   builder: compiles the release binary (protox compiles the protos: no protoc needed).
-#   runtime: a slim Debian with the binary and the shipped models, as a non-root user.
+#   runtime: a slim Debian with the binary and the served models (models/; the
+#   studies' models in study-models/ stay out of the build context), as a non-root user.
 #
 #   docker build -f deploy/Dockerfile -t gantrack:latest .
 #

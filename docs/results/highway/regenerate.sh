@@ -3,13 +3,13 @@
 # (about 6 minutes on one core). Run from the repository root.
 set -euo pipefail
 cargo run --release --bin gantrack-train -- highway-study \
-  --model models/highway --pretrained-model models/highway/pretrained \
+  --model models/highway --pretrained-model study-models/highway/pretrained \
   --baseline cam=models/highway/baselines/cam --baseline gmr=models/highway/baselines/gmr \
   --baseline p-mlp=models/highway/baselines/p-mlp --baseline p-lstm=models/highway/baselines/p-lstm \
-  --extra-model "Proposed (one-step selection)=models/highway/one-step-selection" \
-  --extra-model "Proposed (paper inputs)=models/highway/paper-inputs" \
-  --extra-baseline "P-MLP (state changes)=models/highway/baselines/p-mlp-deltas" \
-  --extra-baseline "P-LSTM (state changes)=models/highway/baselines/p-lstm-deltas" \
+  --extra-model "Proposed (one-step selection)=study-models/highway/one-step-selection" \
+  --extra-model "Proposed (paper inputs)=study-models/highway/paper-inputs" \
+  --extra-baseline "P-MLP (state changes)=study-models/highway/baselines/p-mlp-deltas" \
+  --extra-baseline "P-LSTM (state changes)=study-models/highway/baselines/p-lstm-deltas" \
   --curve "pre-training (simulated, lr 1e-4; shipped)=docs/results/highway/runs/pretrain" \
   --curve "fine-tuning (real, averaged, by rollout, seed 4; shipped)=docs/results/highway/runs/finetune-average" \
   --curve "fine-tuning (real, not averaged, by rollout, seed 4; not chosen)=docs/results/highway/runs/finetune-plain-by-rollout" \
