@@ -294,7 +294,7 @@ impl SceneState {
                 }
                 let (rejected, evidence) = match report.measurement {
                     MeasurementOutcome::Applied { log_evidence } => (false, log_evidence),
-                    MeasurementOutcome::Rejected => (true, 0.0),
+                    MeasurementOutcome::Rejected { .. } => (true, 0.0),
                     MeasurementOutcome::NoMeasurement => (false, 0.0),
                 };
                 self.last_timestamp = Some(timestamp);

@@ -31,10 +31,24 @@
 //!   is rejected ([`MeasurementOutcome::Rejected`]) and the step is a pure prediction step;
 //!   the caller may [`MixtureFilter::reinitialise`] from a new belief.
 //!
+//! # Staying locked (all optional, see [`FilterOptions`])
+//! - **Roughening** ([`Roughening`]): after resampling, the copies are jittered by a fraction of
+//!   their component's spread, so a too-sharp proposal does not shrink a component to a few
+//!   distinct histories.
+//! - **Gating** ([`GatingOptions`], [`super::gating`]): between the prior update and the
+//!   measurement update, each channel group and then the accepted channels jointly are tested
+//!   against the predictive distribution (particle spread plus measurement noise); rejected
+//!   channels are left out of the update. A measurement rejected outright leaves the step a
+//!   pure prediction step, bit for bit (the gate draws no random numbers).
+//! - **Re-acquisition**: after `reacquire_after` consecutive rejected measurements the next
+//!   measurement that fails is not rejected: the particles are re-seeded around it (each window
+//!   shifted rigidly so its newest state is the measurement plus a draw of its noise) and it is
+//!   applied.
+//!
 //! # Memory
 //! A filter holds, per particle, its history window (`H · S · 4` bytes) and one log weight
 //! (8 bytes): 88 bytes for the Lotka-Volterra sizes (H = 10, S = 2), 488 bytes for the vehicle
-//! sizes (H = 10, S = 12); plus 32 bytes per component and under 640 bytes fixed (options, the
+//! sizes (H = 10, S = 12); plus 32 bytes per component and under 768 bytes fixed (options, the
 //! random generator, two `Arc`s). 100 LV particles take under 10 kB, so a server can hold
 //! thousands. A step temporarily needs about twice that (the working copy and buffers).
 
@@ -47,8 +61,9 @@ use serde::{Deserialize, Serialize};
 
 use super::TrackingError;
 use super::clustering::{self, ClusteringOptions};
+use super::gating::{self, ComponentMoments, GateDecision, GatingOptions};
 use super::measurement::{Measurement, MeasurementModel};
-use super::proposal::{Exterior, Proposal, slide_windows};
+use super::proposal::{Exterior, Proposal, StateScale, slide_windows};
 use super::resampling::{self, ResamplingScheme};
 use crate::eval::stats::{log_sum_exp, weighted_quantiles};
 
@@ -70,6 +85,17 @@ pub struct FilterOptions {
     pub ess_threshold: f64,
     /// Re-clustering, merge/split rules and the component cap.
     pub clustering: ClusteringOptions,
+    /// Roughening (jitter) of the particles of every component that was resampled; off when
+    /// `None`.
+    #[serde(default)]
+    pub roughening: Option<Roughening>,
+    /// Outlier gating of measurements and re-acquisition after a run of rejections; off when
+    /// `None` (then only a measurement of zero likelihood everywhere is rejected).
+    #[serde(default)]
+    pub gating: Option<GatingOptions>,
+    /// How roughening and re-acquisition move each state component (empty: all absolute).
+    #[serde(default)]
+    pub scales: Vec<StateScale>,
 }
 
 impl Default for FilterOptions {
@@ -80,7 +106,30 @@ impl Default for FilterOptions {
             resampling: ResamplingScheme::Systematic,
             ess_threshold: 0.5,
             clustering: ClusteringOptions::default(),
+            roughening: None,
+            gating: None,
+            scales: Vec::new(),
         }
+    }
+}
+
+/// Roughening after resampling (Gordon, Salmond and Smith 1993, "Novel approach to
+/// nonlinear/non-Gaussian Bayesian state estimation", section 4): every particle of a
+/// component that was just resampled is shifted, its whole history window rigidly, by
+/// `N(0, σ_k²)` per state component `k` with `σ_k = K · E_k · n^(-1/d)`, where `E_k` is the
+/// range of the component's current states in `k` (in log space for a relative component),
+/// `n` its particles and `d` the number of perturbed components. Resampling copies particles;
+/// roughening gives the copies back a spread of their own, so a component does not shrink to a
+/// few distinct histories (sample impoverishment) when its proposal is too sharp.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Roughening {
+    /// The tuning constant `K` (Gordon et al. use 0.2); 0 turns roughening off.
+    pub constant: f64,
+}
+
+impl Default for Roughening {
+    fn default() -> Self {
+        Self { constant: 0.2 }
     }
 }
 
@@ -112,7 +161,35 @@ impl FilterOptions {
                 self.ess_threshold
             )));
         }
+        if let Some(r) = &self.roughening
+            && !(r.constant.is_finite() && r.constant >= 0.0)
+        {
+            return Err(TrackingError::InvalidOptions(format!(
+                "roughening constant {} must be finite and >= 0",
+                r.constant
+            )));
+        }
         self.clustering.validate()
+    }
+
+    /// Checks the options that depend on the state size.
+    fn validate_for(&self, state_dim: usize) -> Result<(), TrackingError> {
+        self.validate()?;
+        if !self.scales.is_empty() && self.scales.len() != state_dim {
+            return Err(TrackingError::InvalidOptions(format!(
+                "{} state scales for state dimension {state_dim}",
+                self.scales.len()
+            )));
+        }
+        if let Some(g) = &self.gating {
+            g.validate(state_dim)?;
+        }
+        Ok(())
+    }
+
+    /// The scale of component `k`.
+    fn scale(&self, k: usize) -> StateScale {
+        self.scales.get(k).copied().unwrap_or(StateScale::Absolute)
     }
 }
 
@@ -162,13 +239,27 @@ impl InitialBelief {
 pub enum MeasurementOutcome {
     /// No measurement (or an empty one): a pure prediction step.
     NoMeasurement,
-    /// Applied; `log_evidence = ln f(z_k | z^{k-1})` under the filter's prior.
+    /// Applied (possibly only the channels that passed the gate, see
+    /// [`StepReport::gate`]); `log_evidence = ln f(z_k | z^{k-1})` of what was applied, under
+    /// the filter's prior.
     Applied {
         /// Log predictive likelihood of the measurement.
         log_evidence: f64,
     },
-    /// Every particle had zero likelihood: the measurement was ignored (prediction step).
-    Rejected,
+    /// The measurement was ignored: the step is exactly a pure prediction step.
+    Rejected {
+        /// Why.
+        reason: Rejection,
+    },
+}
+
+/// Why a measurement was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Rejection {
+    /// Every channel group failed the gate (or the joint test failed).
+    Gate,
+    /// Every particle had zero likelihood.
+    ZeroLikelihood,
 }
 
 /// Estimate of one mixture component.
@@ -223,6 +314,18 @@ pub struct StepReport {
     pub pruned: Vec<u64>,
     /// Particles whose proposed state was non-finite (given zero weight).
     pub dropped_particles: usize,
+    /// Components roughened after resampling.
+    #[serde(default)]
+    pub roughened_components: usize,
+    /// The gate's decision, when gating is on and a measurement was given.
+    #[serde(default)]
+    pub gate: Option<GateDecision>,
+    /// The filter re-seeded its particles around this measurement after a run of rejections.
+    #[serde(default)]
+    pub reacquired: bool,
+    /// Consecutive rejected measurements after this step (0 after an applied one).
+    #[serde(default)]
+    pub consecutive_rejections: usize,
     /// Estimate after the step.
     pub estimate: Estimate,
 }
@@ -284,6 +387,7 @@ struct State {
     step: u64,
     next_label: u64,
     since_clustering: usize,
+    consecutive_rejections: usize,
 }
 
 /// The mixture particle filter (see the module docs). `Send + Sync`; cheap to hold by the
@@ -395,14 +499,14 @@ impl State {
         1.0 / lw.iter().map(|l| (2.0 * l).exp()).sum::<f64>()
     }
 
-    /// Resamples the components for which `target(c)` gives a count.
+    /// Resamples the components for which `target(c)` gives a count; returns their labels.
     fn resample_where(
         &mut self,
         scheme: ResamplingScheme,
         target: impl Fn(&State, usize) -> Option<usize>,
-    ) -> Result<usize, TrackingError> {
+    ) -> Result<Vec<u64>, TrackingError> {
         let mut drafts = self.drafts();
-        let mut count = 0;
+        let mut labels = Vec::new();
         for (c, draft) in drafts.iter_mut().enumerate() {
             let Some(n_out) = target(self, c) else { continue };
             let comp = &self.components[c];
@@ -410,18 +514,18 @@ impl State {
             let ancestors = resampling::resample_log(scheme, lw, n_out, &mut self.rng)?;
             let uniform = -(n_out as f64).ln();
             draft.particles = ancestors.into_iter().map(|a| (comp.start + a, uniform)).collect();
-            count += 1;
+            labels.push(comp.label);
         }
-        if count > 0 {
+        if !labels.is_empty() {
             self.assemble(drafts);
         }
-        Ok(count)
+        Ok(labels)
     }
 
     /// Step 1 of the module docs.
     fn maintain(&mut self, options: &FilterOptions, report: &mut StepReport) -> Result<(), TrackingError> {
         let threshold = options.ess_threshold;
-        report.resampled_components += self.resample_where(options.resampling, |st, c| {
+        let mut resampled = self.resample_where(options.resampling, |st, c| {
             let comp = &st.components[c];
             (st.ess(comp) < threshold * comp.len as f64).then_some(comp.len)
         })?;
@@ -433,9 +537,121 @@ impl State {
             report.reclustered = true;
         }
         let shares = budgets(options.particles, self.components.len());
-        report.resampled_components +=
+        let rebalanced =
             self.resample_where(options.resampling, |st, c| (st.components[c].len != shares[c]).then_some(shares[c]))?;
+        report.resampled_components += resampled.len() + rebalanced.len();
+        if let Some(r) = options.roughening.as_ref().filter(|r| r.constant > 0.0) {
+            resampled.extend(rebalanced);
+            for c in 0..self.components.len() {
+                if resampled.contains(&self.components[c].label) {
+                    self.roughen(c, r.constant, options);
+                    report.roughened_components += 1;
+                }
+            }
+        }
         Ok(())
+    }
+
+    /// Shifts every particle window of component `c` by the roughening jitter (see
+    /// [`Roughening`]).
+    fn roughen(&mut self, c: usize, constant: f64, options: &FilterOptions) {
+        let (h, s) = (self.h, self.s);
+        let (start, len) = (self.components[c].start, self.components[c].len);
+        if len < 2 {
+            return;
+        }
+        // Per component: the scale actually used (relative falls back to absolute if a state
+        // is not positive) and the jitter's standard deviation.
+        let mut plan: Vec<(StateScale, f64)> = Vec::with_capacity(s);
+        for k in 0..s {
+            let mut scale = options.scale(k);
+            let values: Vec<f64> = (start..start + len).map(|i| self.newest(i)[k] as f64).collect();
+            if scale == StateScale::Relative && values.iter().any(|v| v.is_nan() || *v <= 0.0) {
+                scale = StateScale::Absolute;
+            }
+            let mapped: Vec<f64> = match scale {
+                StateScale::Relative => values.iter().map(|v| v.ln()).collect(),
+                _ => values,
+            };
+            let (lo, hi) = mapped.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+            plan.push((scale, if hi > lo { hi - lo } else { 0.0 }));
+        }
+        let d = plan.iter().filter(|(scale, range)| *scale != StateScale::Fixed && *range > 0.0).count();
+        if d == 0 {
+            return;
+        }
+        let factor = constant * (len as f64).powf(-1.0 / d as f64);
+        for i in start..start + len {
+            for (k, &(scale, range)) in plan.iter().enumerate() {
+                if scale == StateScale::Fixed || range == 0.0 {
+                    continue;
+                }
+                let delta = factor * range * self.rng.sample::<f64, _>(StandardNormal);
+                let window = &mut self.windows[i * h * s..(i + 1) * h * s];
+                for t in 0..h {
+                    let v = &mut window[t * s + k];
+                    let moved = match scale {
+                        StateScale::Relative => (*v as f64 * delta.exp()) as f32,
+                        _ => (*v as f64 + delta) as f32,
+                    };
+                    if moved.is_finite() {
+                        *v = moved;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Predictive moments of every component (for the gate).
+    fn component_moments(&self) -> Vec<ComponentMoments> {
+        self.components
+            .iter()
+            .map(|c| {
+                let (mean, covariance) = self.moments(c);
+                ComponentMoments { weight: c.log_weight.exp(), mean, covariance }
+            })
+            .collect()
+    }
+
+    /// Re-seeds every particle around a measurement after a run of rejections: each window is
+    /// shifted rigidly (per measured component, in the component's scale) so that its newest
+    /// state equals the measured value plus a draw of the measurement noise; unmeasured and
+    /// fixed components keep their values. All particles then form one component with equal
+    /// weights.
+    fn reacquire(&mut self, channels: &[usize], values: &[f64], noise: &[f64], options: &FilterOptions) {
+        let (h, s, n) = (self.h, self.s, self.particle_count());
+        let m = channels.len();
+        for i in 0..n {
+            for (p, &k) in channels.iter().enumerate() {
+                let scale = options.scale(k);
+                let eps: f64 = self.rng.sample(StandardNormal);
+                if scale == StateScale::Fixed {
+                    continue;
+                }
+                let target = values[p] + noise[p * m + p].max(0.0).sqrt() * eps;
+                let current = self.newest(i)[k] as f64;
+                let window = &mut self.windows[i * h * s..(i + 1) * h * s];
+                let relative = scale == StateScale::Relative;
+                if relative && !(target > 0.0 && current > 0.0) {
+                    continue;
+                }
+                for t in 0..h {
+                    let v = &mut window[t * s + k];
+                    let moved = if relative {
+                        (*v as f64 * target / current) as f32
+                    } else {
+                        (*v as f64 + target - current) as f32
+                    };
+                    if moved.is_finite() {
+                        *v = moved;
+                    }
+                }
+            }
+        }
+        let label = self.next_label;
+        self.next_label += 1;
+        self.log_weights = vec![-(n as f64).ln(); n];
+        self.components = vec![Component { label, log_weight: 0.0, start: 0, len: n }];
     }
 
     fn recluster(&mut self, options: &FilterOptions, report: &mut StepReport) -> Result<(), TrackingError> {
@@ -570,7 +786,7 @@ impl State {
         let joint: Vec<f64> = self.components.iter().zip(&masses).map(|(c, m)| c.log_weight + m).collect();
         let log_evidence = log_sum_exp(&joint);
         if !log_evidence.is_finite() {
-            return Ok(MeasurementOutcome::Rejected);
+            return Ok(MeasurementOutcome::Rejected { reason: Rejection::ZeroLikelihood });
         }
         for (c, comp) in self.components.iter_mut().enumerate() {
             comp.log_weight = joint[c] - log_evidence;
@@ -621,8 +837,8 @@ impl MixtureFilter {
         belief: &InitialBelief,
         options: FilterOptions,
     ) -> Result<Self, TrackingError> {
-        options.validate()?;
         let (h, s) = (proposal.history_len(), proposal.state_dim());
+        options.validate_for(s)?;
         if s == 0 || h == 0 {
             return Err(TrackingError::InvalidConfig(format!(
                 "proposal '{}' has state dimension {s} and history {h}: nothing to track",
@@ -657,6 +873,7 @@ impl MixtureFilter {
             step: 0,
             next_label: 0,
             since_clustering: 0,
+            consecutive_rejections: 0,
         };
         match belief {
             InitialBelief::Particles { windows, log_weights } => {
@@ -774,23 +991,66 @@ impl MixtureFilter {
         st.maintain(&self.options, &mut report)?;
         st.propagate(&*self.proposal, exterior, &mut report)?;
         if let Some(z) = measurement {
-            report.measurement = st.measure(&*self.measurement, z, &mut report)?;
+            self.apply_measurement(&mut st, z, &mut report)?;
         }
         st.step += 1;
         self.state = st;
         report.step = self.state.step;
+        report.consecutive_rejections = self.state.consecutive_rejections;
         report.estimate = self.estimate();
         Ok(report)
     }
 
+    /// The measurement update with gating and re-acquisition (see [`super::gating`]).
+    fn apply_measurement(&self, st: &mut State, z: &Measurement, report: &mut StepReport) -> Result<(), TrackingError> {
+        if z.is_empty() {
+            return Ok(());
+        }
+        let gating = self.options.gating.as_ref();
+        let view = match gating {
+            Some(_) => self.measurement.gate_view(z)?,
+            None => None,
+        };
+        let mut outcome = match (gating, &view) {
+            (Some(g), Some((channels, noise))) => {
+                let decision = gating::gate(g, channels, &z.values, noise, &st.component_moments(), st.s)?;
+                let outcome = if decision.rejected_all() {
+                    MeasurementOutcome::Rejected { reason: Rejection::Gate }
+                } else if decision.accepted.len() < z.components.len() {
+                    st.measure(&*self.measurement, &z.select(&decision.accepted), report)?
+                } else {
+                    st.measure(&*self.measurement, z, report)?
+                };
+                report.gate = Some(decision);
+                outcome
+            }
+            _ => st.measure(&*self.measurement, z, report)?,
+        };
+        if let (Some(g), Some((channels, noise)), MeasurementOutcome::Rejected { .. }) = (gating, &view, outcome)
+            && st.consecutive_rejections >= g.reacquire_after
+        {
+            st.reacquire(channels, &z.values, noise, &self.options);
+            report.reacquired = true;
+            outcome = st.measure(&*self.measurement, z, report)?;
+        }
+        match outcome {
+            MeasurementOutcome::Rejected { .. } => st.consecutive_rejections += 1,
+            MeasurementOutcome::Applied { .. } => st.consecutive_rejections = 0,
+            MeasurementOutcome::NoMeasurement => {}
+        }
+        report.measurement = outcome;
+        Ok(())
+    }
+
     /// A measurement update at the current time, without prediction (e.g. a measurement taken
-    /// at the time of the initial belief). On error the filter is unchanged.
+    /// at the time of the initial belief), gated like a step's. On error the filter is unchanged.
     pub fn update(&mut self, measurement: &Measurement) -> Result<StepReport, TrackingError> {
         self.measurement.validate(measurement)?;
         let mut st = self.state.clone();
         let mut report = self.empty_report();
-        report.measurement = st.measure(&*self.measurement, measurement, &mut report)?;
+        self.apply_measurement(&mut st, measurement, &mut report)?;
         self.state = st;
+        report.consecutive_rejections = self.state.consecutive_rejections;
         report.estimate = self.estimate();
         Ok(report)
     }
@@ -803,6 +1063,10 @@ impl MixtureFilter {
             reclustered: false,
             pruned: Vec::new(),
             dropped_particles: 0,
+            roughened_components: 0,
+            gate: None,
+            reacquired: false,
+            consecutive_rejections: 0,
             estimate: Estimate { step: 0, mean: Vec::new(), covariance: Vec::new(), components: Vec::new() },
         }
     }
@@ -1074,7 +1338,7 @@ mod tests {
         let bytes = f.memory_bytes();
         let fixed = std::mem::size_of::<MixtureFilter>();
         assert!((100 * 88..100 * 88 + 1024).contains(&bytes), "{bytes} bytes ({fixed} fixed)");
-        assert!(fixed < 640, "{fixed} bytes fixed");
+        assert!(fixed < 768, "{fixed} bytes fixed");
     }
 
     #[test]
@@ -1303,7 +1567,7 @@ mod tests {
         let mut f = MixtureFilter::new(cv(0.0), Arc::new(Gate(0.5)), &belief, FilterOptions::new(20, 0)).unwrap();
         let before = f.estimate();
         let report = f.step(Some(&Measurement::full(vec![10.0, 10.0])), None).unwrap();
-        assert_eq!(report.measurement, MeasurementOutcome::Rejected);
+        assert_eq!(report.measurement, MeasurementOutcome::Rejected { reason: Rejection::ZeroLikelihood });
         assert_eq!(f.component_count(), 1);
         assert_eq!(f.mixture_weights(), before.mixture_weights());
         assert!((report.estimate.mean[0] - before.mean[0]).abs() < 1e-6, "a prediction step (zero velocity)");
@@ -1407,6 +1671,125 @@ mod tests {
         assert!(f.credible_intervals(f64::NAN).is_err());
     }
 
+    fn gated(particles: usize, seed: u64, reacquire_after: usize) -> MixtureFilter {
+        let belief = InitialBelief::history(line_window([1.0, 1.0], [0.05, 0.0]), vec![0.05; 2]);
+        let options = FilterOptions {
+            gating: Some(GatingOptions { groups: vec![vec![0], vec![1]], reacquire_after, ..Default::default() }),
+            roughening: Some(Roughening::default()),
+            ..FilterOptions::new(particles, seed)
+        };
+        MixtureFilter::new(cv(0.02), gaussian(0.05), &belief, options).unwrap()
+    }
+
+    #[test]
+    fn a_gated_outlier_leaves_the_filter_exactly_as_a_prediction_step() {
+        for outlier in [vec![1.45 + 20.0 * 0.05, 1.0 - 20.0 * 0.05], vec![1e6, 1e6], vec![-1e6, 1e3]] {
+            let mut f = gated(50, 3, 5);
+            let mut twin = gated(50, 3, 5);
+            for k in 1..=5 {
+                let z = Measurement::full(vec![1.0 + 0.05 * (k + 3) as f64, 1.0]);
+                f.step(Some(&z), None).unwrap();
+                twin.step(Some(&z), None).unwrap();
+            }
+            let report = f.step(Some(&Measurement::full(outlier.clone())), None).unwrap();
+            let predicted = twin.step(None, None).unwrap();
+            assert_eq!(report.measurement, MeasurementOutcome::Rejected { reason: Rejection::Gate }, "{outlier:?}");
+            assert!(report.gate.as_ref().unwrap().rejected_all());
+            assert!(!report.gate.as_ref().unwrap().reason().is_empty());
+            assert_eq!(report.consecutive_rejections, 1);
+            // Bit-identical: particles, weights, estimate, and the random stream (next steps agree).
+            assert_eq!(f.particles(), twin.particles());
+            assert_eq!(report.estimate, predicted.estimate);
+            let z = Measurement::full(vec![1.55, 1.0]);
+            let a = f.step(Some(&z), None).unwrap();
+            let b = twin.step(Some(&z), None).unwrap();
+            assert_eq!(a.estimate, b.estimate);
+            assert_eq!(a.consecutive_rejections, 0);
+        }
+    }
+
+    #[test]
+    fn a_rejected_agent_is_left_out_and_the_other_applied() {
+        let mut f = gated(50, 4, 5);
+        let mut twin = gated(50, 4, 5);
+        f.step(Some(&Measurement::full(vec![1.2, 1.0])), None).unwrap();
+        twin.step(Some(&Measurement::full(vec![1.2, 1.0])), None).unwrap();
+        let a = f.step(Some(&Measurement::full(vec![1.25, 40.0])), None).unwrap();
+        twin.step(Some(&Measurement::new(vec![0], vec![1.25])), None).unwrap();
+        let gate = a.gate.as_ref().unwrap();
+        assert!(gate.rejected_some() && gate.accepted == vec![0]);
+        assert!(gate.reason().contains("group 1"), "{}", gate.reason());
+        assert!(matches!(a.measurement, MeasurementOutcome::Applied { .. }));
+        assert_eq!(f.particles(), twin.particles(), "the same as measuring the accepted agent alone");
+    }
+
+    #[test]
+    fn a_run_of_rejections_reacquires_around_the_measurements() {
+        let n = 3;
+        let mut f = gated(60, 5, n);
+        f.step(Some(&Measurement::full(vec![1.2, 1.0])), None).unwrap();
+        // The truth jumps by 40 sigma and stays there.
+        let mut last = None;
+        for k in 0..n + 1 {
+            let report = f.step(Some(&Measurement::full(vec![3.0, 3.0])), None).unwrap();
+            if k < n {
+                assert!(matches!(report.measurement, MeasurementOutcome::Rejected { .. }), "step {k}");
+                assert_eq!(report.consecutive_rejections, k + 1);
+                assert!(!report.reacquired);
+            }
+            last = Some(report);
+        }
+        let report = last.unwrap();
+        assert!(report.reacquired, "the measurement after {n} rejections re-acquires");
+        assert!(matches!(report.measurement, MeasurementOutcome::Applied { .. }));
+        assert_eq!(report.consecutive_rejections, 0);
+        assert_eq!(f.component_count(), 1);
+        assert_eq!(f.particle_count(), 60);
+        check_normalised(&f);
+        assert!((report.estimate.mean[0] - 3.0).abs() < 0.1 && (report.estimate.mean[1] - 3.0).abs() < 0.1);
+        // And it tracks from there.
+        let report = f.step(Some(&Measurement::full(vec![3.0, 3.0])), None).unwrap();
+        assert!(matches!(report.measurement, MeasurementOutcome::Applied { .. }));
+    }
+
+    #[test]
+    fn roughening_spreads_resampled_copies_and_respects_scales() {
+        // Two distinct particles, one of them nearly weightless: resampling copies the other.
+        let windows: Vec<f32> = [line_window([1.0, 2.0], [0.0, 0.0]), line_window([1.5, 2.5], [0.0, 0.0])].concat();
+        let belief = InitialBelief::Particles { windows: windows.clone(), log_weights: vec![0.0, 0.0] };
+        let run = |roughening: Option<Roughening>, scales: Vec<StateScale>| {
+            let options = FilterOptions { roughening, scales, ..FilterOptions::single(40, 1) };
+            let mut f = MixtureFilter::new(cv(0.0), gaussian(0.1), &belief, options).unwrap();
+            let report = f.step(None, None).unwrap();
+            (report, f.particles())
+        };
+        let (report, plain) = run(None, vec![]);
+        assert_eq!(report.roughened_components, 0);
+        let distinct = |p: &ParticleSnapshot, k: usize| {
+            let mut v: Vec<f32> = p.states.chunks_exact(2).map(|x| x[k]).collect();
+            v.sort_by(f32::total_cmp);
+            v.dedup();
+            v.len()
+        };
+        assert!(distinct(&plain, 0) <= 2);
+        let (report, rough) = run(Some(Roughening::default()), vec![StateScale::Relative, StateScale::Fixed]);
+        assert_eq!(report.roughened_components, 1);
+        assert!(distinct(&rough, 0) > 30, "relative component jittered");
+        assert!(distinct(&rough, 1) <= 2, "fixed component untouched");
+        assert!(rough.states.chunks_exact(2).all(|x| x[0] > 0.0));
+        // The jitter is a fraction of the spread (GSS: K E n^(-1/d), E = range 0.405 in log space).
+        let xs: Vec<f64> = rough.states.chunks_exact(2).map(|x| x[0] as f64).collect();
+        let sd = {
+            let m = xs.iter().sum::<f64>() / xs.len() as f64;
+            (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64).sqrt()
+        };
+        assert!(sd < 0.4, "{sd}");
+        let bad = FilterOptions { scales: vec![StateScale::Absolute], ..FilterOptions::single(40, 1) };
+        assert!(MixtureFilter::new(cv(0.0), gaussian(0.1), &belief, bad).is_err());
+        let bad = FilterOptions { roughening: Some(Roughening { constant: -1.0 }), ..FilterOptions::single(40, 1) };
+        assert!(MixtureFilter::new(cv(0.0), gaussian(0.1), &belief, bad).is_err());
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(48))]
 
@@ -1441,6 +1824,45 @@ mod tests {
                 }
                 for c in &report.estimate.components {
                     prop_assert!(c.ess >= 1.0 - 1e-9 && c.ess <= c.particles as f64 + 1e-9);
+                }
+            }
+        }
+
+        /// With roughening, gating and re-acquisition on: weights stay normalised, the budget
+        /// holds, a rejected step equals a prediction step bit for bit, seeds reproduce.
+        #[test]
+        fn production_options_keep_the_invariants(
+            seed in 0u64..1000,
+            particles in 10usize..60,
+            zs in prop::collection::vec((prop::option::of(-3.0f64..3.0), prop::option::of(-3.0f64..3.0), prop::bool::weighted(0.15)), 1..20),
+        ) {
+            let make = || {
+                let belief = InitialBelief::history(line_window([0.0, 0.0], [0.02, 0.0]), vec![0.1, 0.1]);
+                let options = FilterOptions {
+                    roughening: Some(Roughening::default()),
+                    gating: Some(GatingOptions { groups: vec![vec![0], vec![1]], reacquire_after: 2, ..Default::default() }),
+                    clustering: ClusteringOptions { every: 3, ..Default::default() },
+                    ..FilterOptions::new(particles, seed)
+                };
+                MixtureFilter::new(cv(0.05), gaussian(0.1), &belief, options).unwrap()
+            };
+            let (mut f, mut g) = (make(), make());
+            for (x, y, wild) in zs {
+                let z = if wild { Measurement::full(vec![1e3, -1e3]) } else { Measurement::from_optional(&[x, y]) };
+                let before = f.clone();
+                let report = f.step(Some(&z), None).unwrap();
+                let again = g.step(Some(&z), None).unwrap();
+                prop_assert_eq!(&report, &again, "same seed, same steps");
+                check_normalised(&f);
+                let counted: usize = report.estimate.components.iter().map(|c| c.particles).sum();
+                prop_assert!(counted <= particles);
+                if report.pruned.is_empty() {
+                    prop_assert_eq!(counted, particles);
+                }
+                if matches!(report.measurement, MeasurementOutcome::Rejected { .. }) {
+                    let mut predicted = before;
+                    predicted.step(None, None).unwrap();
+                    prop_assert_eq!(f.particles(), predicted.particles());
                 }
             }
         }

@@ -4,6 +4,8 @@
 //! partial measurement (some state components or agents missing) is simply a shorter one, and
 //! an empty measurement is a pure prediction step. For [`GaussianMeasurement`] the channels are
 //! state component indices; a measurement may carry its own covariance for the channels it has.
+//! [`StudentTMeasurement`] is the heavy-tailed alternative with the same channels and scale: an
+//! outlier costs a particle a polynomial, not an exponential, factor of weight.
 
 use super::TrackingError;
 
@@ -42,6 +44,20 @@ impl Measurement {
         self
     }
 
+    /// The measurement restricted to the channels at `positions` (indices into `components`,
+    /// increasing), with the matching sub-block of its own covariance if it has one.
+    pub fn select(&self, positions: &[usize]) -> Self {
+        let m = self.components.len();
+        Self {
+            components: positions.iter().map(|&p| self.components[p]).collect(),
+            values: positions.iter().map(|&p| self.values[p]).collect(),
+            covariance: self
+                .covariance
+                .as_ref()
+                .map(|cov| positions.iter().flat_map(|&r| positions.iter().map(move |&c| cov[r * m + c])).collect()),
+        }
+    }
+
     /// True if no channel is measured (the update is then a pure prediction step).
     pub fn is_empty(&self) -> bool {
         self.components.is_empty()
@@ -77,6 +93,10 @@ impl Measurement {
     }
 }
 
+/// What the gate needs of a measurement: the state component of each channel and the noise
+/// covariance `[m, m]`.
+pub type GateView = (Vec<usize>, Vec<f64>);
+
 /// A measurement likelihood `f(z | x)`, evaluated for many particle states at once.
 pub trait MeasurementModel: Send + Sync {
     /// State components the model expects per particle.
@@ -95,6 +115,14 @@ pub trait MeasurementModel: Send + Sync {
         rows: usize,
         out: &mut [f64],
     ) -> Result<(), TrackingError>;
+
+    /// For outlier gating: the state component each channel of `measurement` observes and the
+    /// covariance `[m, m]` of its noise (for a heavy-tailed model the covariance of the
+    /// distribution, or its scale where that is infinite). `None`: the model cannot be gated.
+    fn gate_view(&self, measurement: &Measurement) -> Result<Option<GateView>, TrackingError> {
+        let _ = measurement;
+        Ok(None)
+    }
 }
 
 /// Lower Cholesky factor of a symmetric positive definite `[m, m]` matrix, or `None` if it is
@@ -213,6 +241,63 @@ impl GaussianMeasurement {
             .collect()
     }
 
+    /// The covariance `[m, m]` that applies to `measurement` (its own, or the model's sub-block).
+    pub fn covariance_for(&self, measurement: &Measurement) -> Result<Vec<f64>, TrackingError> {
+        if let Some(cov) = &measurement.covariance {
+            return Ok(cov.clone());
+        }
+        let pos = self.positions(measurement)?;
+        let full = self.components.len();
+        Ok(pos
+            .iter()
+            .flat_map(|&r| pos.iter().map(move |&c| (r, c)))
+            .map(|(r, c)| self.covariance[r * full + c])
+            .collect())
+    }
+
+    /// Squared Mahalanobis distance of every state's residual and the log normalising constant
+    /// `-½ (m ln 2π + ln |R|)`; `None` for an empty measurement.
+    fn distances(
+        &self,
+        measurement: &Measurement,
+        states: &[f32],
+        rows: usize,
+        out: &mut [f64],
+    ) -> Result<Option<f64>, TrackingError> {
+        self.validate(measurement)?;
+        let s = self.state_dim;
+        if states.len() != rows * s || out.len() != rows {
+            return Err(TrackingError::InvalidConfig(format!(
+                "likelihood buffers: {} state values and {} outputs for {rows} rows of {s}",
+                states.len(),
+                out.len()
+            )));
+        }
+        let m = measurement.components.len();
+        if m == 0 {
+            out.iter_mut().for_each(|o| *o = 0.0);
+            return Ok(None);
+        }
+        let l = self.factor(measurement)?;
+        let log_det: f64 = (0..m).map(|i| 2.0 * l[i * m + i].ln()).sum();
+        let constant = -0.5 * (m as f64 * (2.0 * std::f64::consts::PI).ln() + log_det);
+        let mut y = vec![0.0; m];
+        for (state, o) in states.chunks_exact(s).zip(out.iter_mut()) {
+            // Forward substitution L y = z - h(x); the Mahalanobis distance is |y|².
+            let mut dist = 0.0;
+            for r in 0..m {
+                let mut v = measurement.values[r] - state[measurement.components[r]] as f64;
+                for k in 0..r {
+                    v -= l[r * m + k] * y[k];
+                }
+                y[r] = v / l[r * m + r];
+                dist += y[r] * y[r];
+            }
+            *o = dist;
+        }
+        Ok(Some(constant))
+    }
+
     /// Cholesky factor of the covariance that applies to `measurement`.
     fn factor(&self, measurement: &Measurement) -> Result<Vec<f64>, TrackingError> {
         let m = measurement.components.len();
@@ -257,38 +342,81 @@ impl MeasurementModel for GaussianMeasurement {
         rows: usize,
         out: &mut [f64],
     ) -> Result<(), TrackingError> {
-        self.validate(measurement)?;
-        let s = self.state_dim;
-        if states.len() != rows * s || out.len() != rows {
-            return Err(TrackingError::InvalidConfig(format!(
-                "likelihood buffers: {} state values and {} outputs for {rows} rows of {s}",
-                states.len(),
-                out.len()
-            )));
-        }
-        let m = measurement.components.len();
-        if m == 0 {
-            out.iter_mut().for_each(|o| *o = 0.0);
-            return Ok(());
-        }
-        let l = self.factor(measurement)?;
-        let log_det: f64 = (0..m).map(|i| 2.0 * l[i * m + i].ln()).sum();
-        let constant = -0.5 * (m as f64 * (2.0 * std::f64::consts::PI).ln() + log_det);
-        let mut y = vec![0.0; m];
-        for (state, o) in states.chunks_exact(s).zip(out.iter_mut()) {
-            // Forward substitution L y = z - h(x); the Mahalanobis distance is |y|².
-            let mut dist = 0.0;
-            for r in 0..m {
-                let mut v = measurement.values[r] - state[measurement.components[r]] as f64;
-                for k in 0..r {
-                    v -= l[r * m + k] * y[k];
-                }
-                y[r] = v / l[r * m + r];
-                dist += y[r] * y[r];
-            }
-            *o = constant - 0.5 * dist;
+        if let Some(constant) = self.distances(measurement, states, rows, out)? {
+            out.iter_mut().for_each(|o| *o = constant - 0.5 * *o);
         }
         Ok(())
+    }
+
+    fn gate_view(&self, measurement: &Measurement) -> Result<Option<GateView>, TrackingError> {
+        Ok(Some((measurement.components.clone(), self.covariance_for(measurement)?)))
+    }
+}
+
+/// Multivariate Student-t measurement with `dof` degrees of freedom and the scale matrix of a
+/// [`GaussianMeasurement`]:
+/// `ln f = ln Γ((ν+m)/2) - ln Γ(ν/2) - (m/2) ln(νπ) - ½ ln|R| - ((ν+m)/2) ln(1 + d²/ν)`,
+/// `d²` the residual's Mahalanobis distance under the scale `R`.
+/// Tends to the Gaussian as `ν → ∞`; small `ν` (3-5) keeps one wild measurement from
+/// wiping out the particles near the truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StudentTMeasurement {
+    scale: GaussianMeasurement,
+    dof: f64,
+}
+
+impl StudentTMeasurement {
+    /// Wraps the scale model; `dof` must be finite and positive.
+    pub fn new(scale: GaussianMeasurement, dof: f64) -> Result<Self, TrackingError> {
+        if !(dof.is_finite() && dof > 0.0) {
+            return Err(TrackingError::InvalidConfig(format!("Student-t degrees of freedom {dof} must be positive")));
+        }
+        Ok(Self { scale, dof })
+    }
+
+    /// Degrees of freedom.
+    pub fn dof(&self) -> f64 {
+        self.dof
+    }
+}
+
+impl MeasurementModel for StudentTMeasurement {
+    fn state_dim(&self) -> usize {
+        self.scale.state_dim
+    }
+
+    fn validate(&self, measurement: &Measurement) -> Result<(), TrackingError> {
+        self.scale.validate(measurement)
+    }
+
+    fn log_likelihood(
+        &self,
+        measurement: &Measurement,
+        states: &[f32],
+        rows: usize,
+        out: &mut [f64],
+    ) -> Result<(), TrackingError> {
+        let Some(gaussian_constant) = self.scale.distances(measurement, states, rows, out)? else {
+            return Ok(());
+        };
+        let (m, nu) = (measurement.components.len() as f64, self.dof);
+        // The Gaussian constant holds -½ (m ln 2π + ln|R|); swap its 2π part for the t's.
+        let half_log_det = -gaussian_constant - 0.5 * m * (2.0 * std::f64::consts::PI).ln();
+        let constant = super::gating::ln_gamma(0.5 * (nu + m))
+            - super::gating::ln_gamma(0.5 * nu)
+            - 0.5 * m * (nu * std::f64::consts::PI).ln()
+            - half_log_det;
+        out.iter_mut().for_each(|o| *o = constant - 0.5 * (nu + m) * (*o / nu).ln_1p());
+        Ok(())
+    }
+
+    fn gate_view(&self, measurement: &Measurement) -> Result<Option<GateView>, TrackingError> {
+        let mut cov = self.scale.covariance_for(measurement)?;
+        if self.dof > 2.0 {
+            let inflate = self.dof / (self.dof - 2.0);
+            cov.iter_mut().for_each(|c| *c *= inflate);
+        }
+        Ok(Some((measurement.components.clone(), cov)))
     }
 }
 
@@ -348,6 +476,43 @@ mod tests {
         let only_x = GaussianMeasurement::isotropic(2, vec![0], 0.1).unwrap();
         assert!(only_x.validate(&Measurement::full(vec![1.0, 2.0])).unwrap_err().to_string().contains("not measured"));
         assert!(model.validate(&Measurement::new(vec![], vec![])).is_ok());
+    }
+
+    #[test]
+    fn student_t_matches_its_closed_form_and_has_heavy_tails() {
+        let scale = GaussianMeasurement::diagonal(2, vec![0, 1], &[0.1, 0.2]).unwrap();
+        let t = StudentTMeasurement::new(scale.clone(), 4.0).unwrap();
+        let z = Measurement::full(vec![1.0, 2.0]);
+        let states = [1.05f32, 2.3, 1.0, 2.0, 3.0, 9.0];
+        let mut out = [0.0; 3];
+        t.log_likelihood(&z, &states, 3, &mut out).unwrap();
+        // Closed form for m = 2, ν = 4: Γ(3)/Γ(2) = 2, so f = 2 / (4π |R|^½) (1 + d²/4)^-3.
+        for (i, o) in out.iter().enumerate() {
+            let dx = (1.0 - states[2 * i] as f64) / 0.1;
+            let dy = (2.0 - states[2 * i + 1] as f64) / 0.2;
+            let d2 = dx * dx + dy * dy;
+            let expected = (2.0 / (4.0 * std::f64::consts::PI * 0.1 * 0.2)).ln() - 3.0 * (1.0 + d2 / 4.0).ln();
+            assert!((o - expected).abs() < 1e-9, "{o} vs {expected}");
+        }
+        // A far-off state loses far less weight than under the Gaussian.
+        let mut g = [0.0; 3];
+        scale.log_likelihood(&z, &states, 3, &mut g).unwrap();
+        assert!(out[1] - out[2] < g[1] - g[2]);
+        // Gating sees the t's covariance ν / (ν - 2) R.
+        let (channels, cov) = t.gate_view(&z).unwrap().unwrap();
+        assert_eq!(channels, vec![0, 1]);
+        assert!((cov[0] - 2.0 * 0.01).abs() < 1e-12 && (cov[3] - 2.0 * 0.04).abs() < 1e-12);
+        assert!(StudentTMeasurement::new(scale, 0.0).is_err());
+    }
+
+    #[test]
+    fn select_keeps_the_chosen_channels_and_their_covariance() {
+        let z = Measurement::new(vec![3, 1, 0], vec![1.0, 2.0, 3.0])
+            .with_covariance(vec![1.0, 0.1, 0.2, 0.1, 2.0, 0.3, 0.2, 0.3, 3.0]);
+        let s = z.select(&[0, 2]);
+        assert_eq!((s.components, s.values), (vec![3, 0], vec![1.0, 3.0]));
+        assert_eq!(s.covariance, Some(vec![1.0, 0.2, 0.2, 3.0]));
+        assert_eq!(Measurement::full(vec![1.0, 2.0]).select(&[1]).covariance, None);
     }
 
     #[test]

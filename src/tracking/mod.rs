@@ -15,8 +15,10 @@
 //!   ([`GeneratorProposal`]), the true Lotka-Volterra dynamics with process noise
 //!   ([`LvOracleProposal`]) and a naive constant-velocity model ([`ConstantVelocityProposal`]);
 //!   optional extra [`ProcessNoise`] on the generator.
-//! - [`measurement`]: the [`MeasurementModel`] trait, [`Measurement`] (possibly partial) and
-//!   the Gaussian model on any subset of state components ([`GaussianMeasurement`]).
+//! - [`measurement`]: the [`MeasurementModel`] trait, [`Measurement`] (possibly partial), the
+//!   Gaussian model on any subset of state components ([`GaussianMeasurement`]) and its
+//!   heavy-tailed Student-t counterpart ([`StudentTMeasurement`]).
+//! - [`gating`]: the chi-square outlier gate per channel group and jointly, re-acquisition.
 //! - [`resampling`]: systematic (default), stratified, residual and multinomial offspring counts.
 //! - [`clustering`]: k-means re-clustering with merge and split rules and a component cap.
 //!
@@ -44,6 +46,7 @@
 
 pub mod clustering;
 pub mod filter;
+pub mod gating;
 pub mod measurement;
 pub mod proposal;
 pub mod resampling;
@@ -51,10 +54,14 @@ pub mod resampling;
 pub use clustering::ClusteringOptions;
 pub use filter::{
     ComponentEstimate, Estimate, FilterOptions, Futures, Hypothesis, InitialBelief, MeasurementOutcome, MixtureFilter,
-    ParticleSnapshot, StepReport,
+    ParticleSnapshot, Rejection, Roughening, StepReport,
 };
-pub use measurement::{GaussianMeasurement, Measurement, MeasurementModel};
-pub use proposal::{ConstantVelocityProposal, Exterior, GeneratorProposal, LvOracleProposal, ProcessNoise, Proposal};
+pub use gating::{GateDecision, GatingOptions, GroupTest};
+pub use measurement::{GaussianMeasurement, Measurement, MeasurementModel, StudentTMeasurement};
+pub use proposal::{
+    ComponentNoise, ConstantVelocityProposal, Exterior, GeneratorProposal, LvOracleProposal, ProcessNoise, Proposal,
+    StateScale,
+};
 pub use resampling::ResamplingScheme;
 
 use crate::rollout::RolloutError;
@@ -97,6 +104,7 @@ mod tests {
         let sources = [
             ("mod.rs", include_str!("mod.rs")),
             ("filter.rs", include_str!("filter.rs")),
+            ("gating.rs", include_str!("gating.rs")),
             ("proposal.rs", include_str!("proposal.rs")),
             ("measurement.rs", include_str!("measurement.rs")),
             ("resampling.rs", include_str!("resampling.rs")),

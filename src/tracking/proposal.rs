@@ -133,6 +133,66 @@ pub fn default_rollout<P: Proposal + ?Sized>(
     Ok(out)
 }
 
+/// How one state component is perturbed: by process noise, roughening and re-acquisition.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StateScale {
+    /// Additive perturbations in the component's own unit (positions, offsets, velocities).
+    Absolute,
+    /// Multiplicative (log-normal) perturbations: for positive quantities (populations).
+    Relative,
+    /// Never perturbed (discrete flags such as a neighbour's presence).
+    Fixed,
+}
+
+/// Extra process noise on one state component.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ComponentNoise {
+    /// None.
+    None,
+    /// `x += q ε`, `ε ~ N(0, 1)`.
+    Additive(f32),
+    /// `x *= exp(q ε - q² / 2)`.
+    Relative(f32),
+}
+
+impl ComponentNoise {
+    /// The standard deviation `q` (0 for none).
+    pub fn std(self) -> f32 {
+        match self {
+            ComponentNoise::None => 0.0,
+            ComponentNoise::Additive(q) | ComponentNoise::Relative(q) => q,
+        }
+    }
+
+    /// The scale this noise acts on.
+    pub fn scale(self) -> StateScale {
+        match self {
+            ComponentNoise::None => StateScale::Fixed,
+            ComponentNoise::Additive(_) => StateScale::Absolute,
+            ComponentNoise::Relative(_) => StateScale::Relative,
+        }
+    }
+
+    /// The same kind with standard deviation `q`.
+    pub fn with_std(self, q: f32) -> Self {
+        match self {
+            ComponentNoise::None => ComponentNoise::None,
+            ComponentNoise::Additive(_) => ComponentNoise::Additive(q),
+            ComponentNoise::Relative(_) => ComponentNoise::Relative(q),
+        }
+    }
+
+    fn apply(self, v: &mut f32, rng: &mut StdRng) {
+        match self {
+            ComponentNoise::None => {}
+            ComponentNoise::Additive(q) => *v += q * rng.sample::<f32, _>(StandardNormal),
+            ComponentNoise::Relative(q) => *v *= (q * rng.sample::<f32, _>(StandardNormal) - 0.5 * q * q).exp(),
+        }
+    }
+}
+
 /// Extra process noise on top of a proposal's samples, per state component.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum ProcessNoise {
@@ -143,14 +203,24 @@ pub enum ProcessNoise {
     /// `x *= exp(q ε - q² / 2)`: relative (log-normal, mean-preserving, sign-keeping), as the
     /// Lotka-Volterra system's own process noise.
     Relative(Vec<f32>),
+    /// One kind and level per component (e.g. relative on positive states, additive on
+    /// positions, none on presence flags).
+    PerComponent(Vec<ComponentNoise>),
 }
 
 impl ProcessNoise {
-    fn values(&self) -> &[f32] {
+    /// The noise of every component as a list (empty for [`ProcessNoise::None`]).
+    pub fn components(&self) -> Vec<ComponentNoise> {
         match self {
-            ProcessNoise::None => &[],
-            ProcessNoise::Additive(q) | ProcessNoise::Relative(q) => q,
+            ProcessNoise::None => Vec::new(),
+            ProcessNoise::Additive(q) => q.iter().map(|q| ComponentNoise::Additive(*q)).collect(),
+            ProcessNoise::Relative(q) => q.iter().map(|q| ComponentNoise::Relative(*q)).collect(),
+            ProcessNoise::PerComponent(c) => c.clone(),
         }
+    }
+
+    fn values(&self) -> Vec<f32> {
+        self.components().iter().map(|c| c.std()).collect()
     }
 
     fn is_active(&self) -> bool {
@@ -162,12 +232,17 @@ impl ProcessNoise {
             ProcessNoise::None => {}
             ProcessNoise::Additive(q) => {
                 for (v, q) in state.iter_mut().zip(q) {
-                    *v += q * rng.sample::<f32, _>(StandardNormal);
+                    ComponentNoise::Additive(*q).apply(v, rng);
                 }
             }
             ProcessNoise::Relative(q) => {
                 for (v, q) in state.iter_mut().zip(q) {
-                    *v *= (q * rng.sample::<f32, _>(StandardNormal) - 0.5 * q * q).exp();
+                    ComponentNoise::Relative(*q).apply(v, rng);
+                }
+            }
+            ProcessNoise::PerComponent(c) => {
+                for (v, c) in state.iter_mut().zip(c) {
+                    c.apply(v, rng);
                 }
             }
         }
