@@ -13,6 +13,7 @@
 
 pub mod normaliser;
 pub mod tensor_file;
+pub mod tracking;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -61,6 +62,10 @@ pub struct ModelCard {
     pub weights_file: String,
     /// SHA-256 of the weights file, hex.
     pub weights_sha256: String,
+    /// The proposal settings that make the model's filter work (see [`tracking`]); cards
+    /// without them still load, and the service then uses its own defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<tracking::TrackingDefaults>,
 }
 
 /// Errors loading or saving models.
@@ -178,6 +183,9 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     }
     card.config.validate().map_err(|e| bad(e.to_string()))?;
     card.normaliser.validate_for(&card.config).map_err(bad)?;
+    if let Some(tracking) = &card.tracking {
+        tracking.validate(card.config.state_dim).map_err(bad)?;
+    }
     if card.weights_file.contains('/') || card.weights_file.contains('\\') || card.weights_file.starts_with('.') {
         return Err(bad(format!("weights file name '{}' must be a plain file name", card.weights_file)));
     }
@@ -297,6 +305,7 @@ mod tests {
             notes: vec![],
             weights_file: String::new(),
             weights_sha256: String::new(),
+            tracking: None,
         };
         let dir = temp(name);
         let card = save_model(&dir, card, &g, &d).unwrap();

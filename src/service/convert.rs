@@ -52,6 +52,9 @@ pub fn scene_spec(o: pb::SceneOptions) -> SceneSpec {
         initial_timestamp: o.initial_timestamp,
         initial_spread: o.initial_spread,
         process_noise: o.process_noise,
+        gate_level: o.gate_level,
+        student_t_dof: o.student_t_dof,
+        reacquire_after: o.reacquire_after.map(|n| n as usize),
     }
 }
 
@@ -177,6 +180,10 @@ pub fn estimate(e: &SceneEstimate, layout: &AgentLayout) -> pb::SceneEstimate {
         log_evidence: e.log_evidence,
         mean: e.mean.clone(),
         covariance: e.covariance.clone(),
+        rejection_reason: e.rejection_reason.clone(),
+        rejected_agents: e.rejected_agents.clone(),
+        reacquired: e.reacquired,
+        consecutive_rejections: e.consecutive_rejections as u32,
     }
 }
 
@@ -216,6 +223,9 @@ pub fn scene_info(v: &SceneView, with_estimate: bool) -> pb::SceneInfo {
             initial_timestamp,
             initial_spread: v.plan.initial_spread.clone(),
             process_noise: v.plan.process_noise.clone(),
+            gate_level: Some(v.plan.tracking.gate_level),
+            student_t_dof: v.plan.student_t_dof,
+            reacquire_after: Some(v.plan.tracking.reacquire_after as u32),
         }),
         measurements: v.measurements,
         idle_seconds: v.idle_seconds,
@@ -291,6 +301,10 @@ mod tests {
             measurements_needed: 0,
             measurement_rejected: false,
             log_evidence: -1.0,
+            rejection_reason: String::new(),
+            rejected_agents: vec![],
+            reacquired: false,
+            consecutive_rejections: 0,
         };
         let pb = estimate(&e, &layout);
         assert_eq!(pb.timestamp, 0.0);

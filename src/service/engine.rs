@@ -243,7 +243,11 @@ impl Engine {
         let default_spec = SceneSpec::default();
         let spec = spec.unwrap_or(&default_spec);
         let model = self.models()?.get(&spec.model).map_err(|e| ServiceError { field: "options.model".into(), ..e })?;
-        let plan = spec.plan(&self.limits, &self.defaults, &model.layout, model.history_len(), || self.draw_seed())?;
+        let card = model.model.card.tracking.as_ref();
+        let plan =
+            spec.plan_for_model(&self.limits, &self.defaults, card, &model.layout, model.history_len(), || {
+                self.draw_seed()
+            })?;
         // Building the filter draws the initial particles: CPU work for large scenes.
         let (model_for_job, plan_for_job) = (model.clone(), plan.clone());
         let state = self.pool.run(move || SceneState::new(model_for_job, plan_for_job)).await??;

@@ -9,6 +9,8 @@
 use super::agents::AgentLayout;
 use super::config::{Defaults, Limits};
 use super::error::ServiceError;
+use crate::model::tracking::TrackingDefaults;
+use crate::tracking::TrackingSetup;
 
 /// One agent's observed state.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -68,8 +70,15 @@ pub struct SceneSpec {
     pub initial_timestamp: f64,
     /// Initial particle spread: one value or one per state component (empty = measurement std).
     pub initial_spread: Vec<f64>,
-    /// Relative process noise added to the proposal: one value or one per state component (empty = none).
+    /// Process noise added to the proposal: one value or one per state component (empty = the
+    /// model card's fitted defaults, or none for a card without them).
     pub process_noise: Vec<f64>,
+    /// Level of the outlier gate (`None` = the card's; `Some(0.0)` = no gate).
+    pub gate_level: Option<f64>,
+    /// Student-t likelihood with this many degrees of freedom (`None` = Gaussian).
+    pub student_t_dof: Option<f64>,
+    /// Consecutive rejections before re-acquisition (`None` = the card's).
+    pub reacquire_after: Option<usize>,
 }
 
 /// A one-off prediction request.
@@ -187,11 +196,19 @@ pub struct ScenePlan {
     pub seed: u64,
     /// Initial particle spread per state component.
     pub initial_spread: Vec<f64>,
-    /// Relative process noise per state component (all zero = none).
+    /// Process noise per state component (all zero = none), of the kind the model card gives
+    /// each component (relative without a card).
     pub process_noise: Vec<f64>,
     /// Known initial window `[history_len, S]` and the time of its last step.
     pub initial_history: Option<(Vec<f32>, f64)>,
+    /// The filter settings: the card's tracking defaults with this scene's overrides.
+    pub tracking: TrackingSetup,
+    /// Student-t likelihood with this many degrees of freedom (`None` = Gaussian).
+    pub student_t_dof: Option<f64>,
 }
+
+/// Most consecutive rejections a scene may ask to tolerate before re-acquisition.
+pub const MAX_REACQUIRE_AFTER: usize = 1000;
 
 /// Expands "one value or one per component" with a default, checking positivity
 /// (`allow_zero` also accepts 0).
@@ -227,7 +244,7 @@ fn per_component(
 }
 
 impl SceneSpec {
-    /// Applies defaults and limits for a model with this layout and history length.
+    /// Applies the server's defaults and limits for a model without tracking defaults.
     pub fn plan(
         &self,
         limits: &Limits,
@@ -236,8 +253,24 @@ impl SceneSpec {
         history_len: usize,
         seed: impl FnOnce() -> u64,
     ) -> Result<ScenePlan, ServiceError> {
+        self.plan_for_model(limits, defaults, None, layout, history_len, seed)
+    }
+
+    /// Applies defaults and limits for a model with this layout, history length and (from its
+    /// card) tracking defaults: a value the scene leaves unset comes from the card, then from
+    /// the server's defaults.
+    pub fn plan_for_model(
+        &self,
+        limits: &Limits,
+        defaults: &Defaults,
+        card: Option<&TrackingDefaults>,
+        layout: &AgentLayout,
+        history_len: usize,
+        seed: impl FnOnce() -> u64,
+    ) -> Result<ScenePlan, ServiceError> {
         let state_dim = layout.state_dim();
-        let num_particles = if self.num_particles == 0 { defaults.particles } else { self.num_particles };
+        let mut tracking = TrackingSetup::for_card(card, state_dim, defaults.particles);
+        let num_particles = if self.num_particles == 0 { tracking.particles } else { self.num_particles };
         if num_particles > limits.max_particles {
             return Err(ServiceError::invalid(
                 "options.num_particles",
@@ -263,8 +296,46 @@ impl SceneSpec {
         )?;
         let initial_spread =
             per_component("options.initial_spread", &self.initial_spread, &measurement_std, state_dim, true)?;
-        let process_noise =
-            per_component("options.process_noise", &self.process_noise, &vec![0.0; state_dim], state_dim, true)?;
+        let card_noise: Vec<f64> = match card {
+            Some(c) => c.process_noise.iter().map(|n| n.std).collect(),
+            None => vec![0.0; state_dim],
+        };
+        let mut process_noise =
+            per_component("options.process_noise", &self.process_noise, &card_noise, state_dim, true)?;
+        tracking = tracking.with_noise_std(&process_noise);
+        // A component the card perturbs never (a flag) reports no noise.
+        for (q, c) in process_noise.iter_mut().zip(&tracking.noise) {
+            if c.scale() == crate::tracking::StateScale::Fixed {
+                *q = 0.0;
+            }
+        }
+        tracking.particles = num_particles;
+        if let Some(level) = self.gate_level {
+            if !(level.is_finite() && (0.0..1.0).contains(&level)) {
+                return Err(ServiceError::invalid(
+                    "options.gate_level",
+                    format!("{level} is not in [0, 1) (0 turns the outlier gate off)"),
+                ));
+            }
+            tracking.gate_level = level;
+        }
+        if let Some(n) = self.reacquire_after {
+            if n > MAX_REACQUIRE_AFTER {
+                return Err(ServiceError::invalid(
+                    "options.reacquire_after",
+                    format!("{n} exceeds the limit {MAX_REACQUIRE_AFTER}"),
+                ));
+            }
+            tracking.reacquire_after = n;
+        }
+        if let Some(dof) = self.student_t_dof
+            && !(dof.is_finite() && dof > 0.0 && dof <= 1e6)
+        {
+            return Err(ServiceError::invalid(
+                "options.student_t_dof",
+                format!("{dof} is not a number of degrees of freedom in (0, 1e6]"),
+            ));
+        }
         let initial_history = if self.initial_history.is_empty() {
             None
         } else {
@@ -292,6 +363,8 @@ impl SceneSpec {
             initial_spread,
             process_noise,
             initial_history,
+            tracking,
+            student_t_dof: self.student_t_dof,
         })
     }
 }
@@ -690,6 +763,45 @@ mod tests {
             bad(SceneSpec { num_particles: 2, max_components: 3, ..Default::default() }),
             "options.max_components"
         );
+    }
+
+    #[test]
+    fn scene_plans_take_the_cards_tracking_defaults_unless_overridden() {
+        use crate::model::tracking::{ComponentNoiseSpec, NoiseKind};
+        use crate::tracking::ComponentNoise;
+        let (l, d) = (Limits::default(), Defaults::default());
+        let card = TrackingDefaults {
+            particles: 250,
+            process_noise: vec![ComponentNoiseSpec { kind: NoiseKind::Relative, std: 0.03 }; 2],
+            roughening: 0.1,
+            gate_level: 0.99,
+            reacquire_after: 7,
+            fit: None,
+        };
+        let plan = |s: SceneSpec| s.plan_for_model(&l, &d, Some(&card), &lv(), 3, || 0);
+        let p = plan(SceneSpec::default()).unwrap();
+        assert_eq!((p.num_particles, p.tracking.particles), (250, 250));
+        assert_eq!(p.process_noise, vec![0.03; 2]);
+        assert_eq!((p.tracking.gate_level, p.tracking.reacquire_after, p.tracking.roughening), (0.99, 7, 0.1));
+        let o = plan(SceneSpec {
+            num_particles: 50,
+            process_noise: vec![0.1],
+            gate_level: Some(0.0),
+            reacquire_after: Some(2),
+            student_t_dof: Some(4.0),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!((o.num_particles, o.tracking.particles, o.tracking.gate_level), (50, 50, 0.0));
+        assert_eq!(o.tracking.noise, vec![ComponentNoise::Relative(0.1); 2]);
+        assert_eq!((o.tracking.reacquire_after, o.student_t_dof), (2, Some(4.0)));
+        let bad = |s: SceneSpec| plan(s).unwrap_err().field;
+        assert_eq!(bad(SceneSpec { gate_level: Some(1.0), ..Default::default() }), "options.gate_level");
+        assert_eq!(bad(SceneSpec { student_t_dof: Some(0.0), ..Default::default() }), "options.student_t_dof");
+        assert_eq!(bad(SceneSpec { reacquire_after: Some(5000), ..Default::default() }), "options.reacquire_after");
+        // Without a card: the server's particle default, no process noise, the standard gate.
+        let p = SceneSpec::default().plan(&l, &d, &lv(), 3, || 0).unwrap();
+        assert_eq!((p.num_particles, p.tracking.gate_level), (100, 0.999));
     }
 
     #[test]

@@ -29,8 +29,8 @@ use super::models::ServedModel;
 use super::request::{ExteriorState, ObservedState, PredictionPlan, ScenePlan};
 use crate::eval::stats::effective_sample_size;
 use crate::tracking::{
-    ClusteringOptions, ComponentEstimate, Exterior, FilterOptions, GaussianMeasurement, InitialBelief, Measurement,
-    MeasurementOutcome, MixtureFilter, ProcessNoise, TrackingError,
+    ClusteringOptions, ComponentEstimate, Exterior, GateDecision, GaussianMeasurement, InitialBelief, Measurement,
+    MeasurementModel, MeasurementOutcome, MixtureFilter, Rejection, StepReport, StudentTMeasurement, TrackingError,
 };
 
 /// A measurement time may be off the grid by this fraction of a time step (clock jitter).
@@ -57,10 +57,29 @@ pub struct SceneEstimate {
     pub num_particles: usize,
     /// Measurements needed before tracking starts.
     pub measurements_needed: usize,
-    /// The last measurement was rejected (zero likelihood everywhere).
+    /// The last measurement was rejected outright (the step was a pure prediction).
     pub measurement_rejected: bool,
     /// Log predictive likelihood of the last applied measurement (0 if none).
     pub log_evidence: f64,
+    /// Why (part of) the last measurement was rejected (empty if it was applied whole).
+    pub rejection_reason: String,
+    /// Agents whose part of the last measurement was rejected by the outlier gate.
+    pub rejected_agents: Vec<String>,
+    /// The last measurement re-acquired the filter after a run of rejections.
+    pub reacquired: bool,
+    /// Consecutive rejected measurements.
+    pub consecutive_rejections: usize,
+}
+
+/// What the last measurement update did, for the estimate.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct UpdateNote {
+    rejected: bool,
+    log_evidence: f64,
+    reason: String,
+    rejected_agents: Vec<String>,
+    reacquired: bool,
+    consecutive_rejections: usize,
 }
 
 enum Tracker {
@@ -73,7 +92,7 @@ enum Tracker {
 pub struct SceneState {
     model: Arc<ServedModel>,
     plan: ScenePlan,
-    measurement_model: Arc<GaussianMeasurement>,
+    measurement_model: Arc<dyn MeasurementModel>,
     tracker: Tracker,
     last_timestamp: Option<f64>,
     estimate: SceneEstimate,
@@ -98,8 +117,15 @@ impl SceneState {
     /// when the plan has an initial history.
     pub fn new(model: Arc<ServedModel>, plan: ScenePlan) -> Result<Self, ServiceError> {
         let s = model.state_dim();
-        let measurement_model = GaussianMeasurement::diagonal(s, (0..s).collect(), &plan.measurement_std)
+        let gaussian = GaussianMeasurement::diagonal(s, (0..s).collect(), &plan.measurement_std)
             .map_err(|e| ServiceError::invalid("options.measurement_std", e.to_string()))?;
+        let measurement_model: Arc<dyn MeasurementModel> = match plan.student_t_dof {
+            Some(dof) => Arc::new(
+                StudentTMeasurement::new(gaussian, dof)
+                    .map_err(|e| ServiceError::invalid("options.student_t_dof", e.to_string()))?,
+            ),
+            None => Arc::new(gaussian),
+        };
         let estimate = SceneEstimate {
             timestamp: f64::NAN,
             step: 0,
@@ -112,11 +138,15 @@ impl SceneState {
             measurements_needed: model.history_len(),
             measurement_rejected: false,
             log_evidence: 0.0,
+            rejection_reason: String::new(),
+            rejected_agents: Vec::new(),
+            reacquired: false,
+            consecutive_rejections: 0,
         };
         let mut scene = Self {
             model,
             plan,
-            measurement_model: Arc::new(measurement_model),
+            measurement_model,
             tracker: Tracker::Collecting(Vec::new()),
             last_timestamp: None,
             estimate,
@@ -124,7 +154,7 @@ impl SceneState {
         if let Some((window, timestamp)) = scene.plan.initial_history.clone() {
             scene.start_filter(window)?;
             scene.last_timestamp = Some(timestamp);
-            scene.refresh_estimate(timestamp, false, 0.0)?;
+            scene.refresh_estimate(timestamp, UpdateNote::default())?;
         }
         Ok(scene)
     }
@@ -149,12 +179,12 @@ impl SceneState {
 
     fn start_filter(&mut self, window: Vec<f32>) -> Result<(), ServiceError> {
         let spread: Vec<f32> = self.plan.initial_spread.iter().map(|v| *v as f32).collect();
-        let options = FilterOptions {
-            clustering: ClusteringOptions { max_components: self.plan.max_components, ..ClusteringOptions::default() },
-            ..FilterOptions::new(self.plan.num_particles, self.plan.seed)
-        };
+        // The gate tests each agent's components, then the accepted agents jointly.
+        let groups: Vec<Vec<usize>> = self.model.layout.agents().iter().map(|a| a.state_indices.clone()).collect();
+        let clustering = ClusteringOptions { max_components: self.plan.max_components, ..ClusteringOptions::default() };
+        let options = self.plan.tracking.filter_options(self.plan.seed, clustering, groups).map_err(tracking_error)?;
         // All-zero noise is inactive: the proposal then keeps the cached rollout.
-        let noise = ProcessNoise::Relative(self.plan.process_noise.iter().map(|v| *v as f32).collect());
+        let noise = self.plan.tracking.process_noise();
         let proposal = self.model.proposal.clone().with_process_noise(noise).map_err(tracking_error)?;
         let filter = MixtureFilter::new(
             Arc::new(proposal),
@@ -259,7 +289,7 @@ impl SceneState {
                 if states.len() / s == h {
                     let window = std::mem::take(states);
                     self.start_filter(window)?;
-                    self.refresh_estimate(timestamp, false, 0.0)?;
+                    self.refresh_estimate(timestamp, UpdateNote::default())?;
                 } else {
                     let mut covariance = vec![0.0; s * s];
                     for (i, sd) in self.plan.measurement_std.iter().enumerate() {
@@ -292,18 +322,67 @@ impl SceneState {
                 if let Some(w) = working {
                     *filter = w;
                 }
-                let (rejected, evidence) = match report.measurement {
-                    MeasurementOutcome::Applied { log_evidence } => (false, log_evidence),
-                    MeasurementOutcome::Rejected { .. } => (true, 0.0),
-                    MeasurementOutcome::NoMeasurement => (false, 0.0),
-                };
+                let note = self.note(&report);
                 self.last_timestamp = Some(timestamp);
-                self.refresh_estimate(timestamp, rejected, evidence)
+                self.refresh_estimate(timestamp, note)
             }
         }
     }
 
-    fn refresh_estimate(&mut self, timestamp: f64, rejected: bool, log_evidence: f64) -> Result<(), ServiceError> {
+    /// What the report says about the measurement, in the layout's agent names.
+    fn note(&self, report: &StepReport) -> UpdateNote {
+        let agents = self.model.layout.agents();
+        let rejected_agents = |gate: &GateDecision| -> Vec<String> {
+            let accepted = gate.accepted_channels();
+            agents
+                .iter()
+                .filter(|a| {
+                    let measured = gate.groups.iter().any(|g| g.channels.iter().any(|c| a.state_indices.contains(c)));
+                    measured && !a.state_indices.iter().any(|c| accepted.contains(c))
+                })
+                .map(|a| a.id.clone())
+                .collect()
+        };
+        let mut note = UpdateNote {
+            reacquired: report.reacquired,
+            consecutive_rejections: report.consecutive_rejections,
+            ..UpdateNote::default()
+        };
+        match report.measurement {
+            MeasurementOutcome::Applied { log_evidence } => {
+                note.log_evidence = log_evidence;
+                if let Some(gate) = report.gate.as_ref().filter(|g| g.rejected_some() || report.reacquired) {
+                    note.rejected_agents = if report.reacquired { Vec::new() } else { rejected_agents(gate) };
+                    note.reason = if report.reacquired {
+                        format!(
+                            "re-acquired: the filter was re-seeded around this measurement after {} rejected in a row (gate: {})",
+                            self.plan.tracking.reacquire_after,
+                            gate.reason()
+                        )
+                    } else {
+                        format!("outlier gate at level {}: {}", self.plan.tracking.gate_level, gate.reason())
+                    };
+                }
+            }
+            MeasurementOutcome::Rejected { reason } => {
+                note.rejected = true;
+                note.reason = match (reason, &report.gate) {
+                    (Rejection::Gate, Some(gate)) => {
+                        note.rejected_agents = rejected_agents(gate);
+                        format!("outlier gate at level {}: {}", self.plan.tracking.gate_level, gate.reason())
+                    }
+                    _ => "the measurement has zero likelihood under every particle".into(),
+                };
+            }
+            MeasurementOutcome::NoMeasurement => {}
+        }
+        if note.rejected_agents.is_empty() && note.rejected {
+            note.rejected_agents = agents.iter().map(|a| a.id.clone()).collect();
+        }
+        note
+    }
+
+    fn refresh_estimate(&mut self, timestamp: f64, note: UpdateNote) -> Result<(), ServiceError> {
         let Tracker::Tracking(filter) = &self.tracker else {
             return Ok(());
         };
@@ -320,8 +399,12 @@ impl SceneState {
             covariance: estimate.covariance,
             num_particles: filter.particle_count(),
             measurements_needed: 0,
-            measurement_rejected: rejected,
-            log_evidence,
+            measurement_rejected: note.rejected,
+            log_evidence: note.log_evidence,
+            rejection_reason: note.reason,
+            rejected_agents: note.rejected_agents,
+            reacquired: note.reacquired,
+            consecutive_rejections: note.consecutive_rejections,
         };
         Ok(())
     }

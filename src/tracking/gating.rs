@@ -108,9 +108,16 @@ pub struct GateDecision {
     pub joint: Option<GroupTest>,
     /// Positions (in the measurement) of the channels that passed.
     pub accepted: Vec<usize>,
+    /// The measurement's channels (state components), in its order.
+    pub channels: Vec<usize>,
 }
 
 impl GateDecision {
+    /// The state components that passed.
+    pub fn accepted_channels(&self) -> Vec<usize> {
+        self.accepted.iter().filter_map(|&p| self.channels.get(p).copied()).collect()
+    }
+
     /// True if no channel passed.
     pub fn rejected_all(&self) -> bool {
         self.accepted.is_empty()
@@ -236,7 +243,7 @@ pub(crate) fn gate(
     } else {
         None
     };
-    Ok(GateDecision { groups, joint, accepted })
+    Ok(GateDecision { groups, joint, accepted, channels: channels.to_vec() })
 }
 
 /// `νᵀ S⁻¹ ν` by Cholesky; `+inf` when `S` is not positive definite (or not finite).

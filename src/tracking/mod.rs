@@ -21,6 +21,8 @@
 //! - [`gating`]: the chi-square outlier gate per channel group and jointly, re-acquisition.
 //! - [`resampling`]: systematic (default), stratified, residual and multinomial offspring counts.
 //! - [`clustering`]: k-means re-clustering with merge and split rules and a component cap.
+//! - [`setup`]: [`TrackingSetup`], a model card's tracking defaults (and a scene's overrides)
+//!   turned into process noise and filter options.
 //!
 //! Use (one filter per tracked scene; `tests/tracking.rs` has the same as a compiled test):
 //!
@@ -50,6 +52,7 @@ pub mod gating;
 pub mod measurement;
 pub mod proposal;
 pub mod resampling;
+pub mod setup;
 
 pub use clustering::ClusteringOptions;
 pub use filter::{
@@ -63,6 +66,7 @@ pub use proposal::{
     StateScale,
 };
 pub use resampling::ResamplingScheme;
+pub use setup::TrackingSetup;
 
 use crate::rollout::RolloutError;
 
@@ -109,6 +113,7 @@ mod tests {
             ("measurement.rs", include_str!("measurement.rs")),
             ("resampling.rs", include_str!("resampling.rs")),
             ("clustering.rs", include_str!("clustering.rs")),
+            ("setup.rs", include_str!("setup.rs")),
         ];
         // Built from pieces so that this test's own source does not match.
         let forbidden = [["candle", "_core"].concat(), ["candle", "_nn"].concat(), ["crate::", "nn"].concat()];
