@@ -43,6 +43,11 @@ enum Command {
     LvReport(LvReportArgs),
     /// Regenerate docs/results/tracking.md (Fig. 2d and the ambiguous-start experiment).
     TrackingStudy(TrackingStudyArgs),
+    /// Fit a model's tracking defaults (process noise, particles, gate) on held-out data of its
+    /// own system and write them into its card (weights and checksum untouched).
+    TrackingDefaults(TrackingDefaultsArgs),
+    /// Regenerate docs/results/tracking-defaults.md: the service's default path on long scenes.
+    TrackingDefaultsStudy(TrackingDefaultsStudyArgs),
     /// Train highway baselines (CAM, GMR, P-MLP, P-LSTM): simulated pre-training, real fine-tuning, export.
     TrainBaseline(TrainBaselineArgs),
     /// Regenerate docs/results/highway.md (Table I on real and simulated test cases, Fig. 4, smoothing, calibration).
@@ -269,6 +274,51 @@ struct TrackingStudyArgs {
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+}
+
+#[derive(Args)]
+struct TrackingDefaultsArgs {
+    /// Model directories (Lotka-Volterra models).
+    #[arg(long = "model", required = true)]
+    models: Vec<PathBuf>,
+    /// Validation scenes of the fit.
+    #[arg(long, default_value_t = 12)]
+    scenes: usize,
+    /// Steps per validation scene.
+    #[arg(long, default_value_t = 600)]
+    steps: usize,
+    /// Write the fitted defaults into each card (otherwise only print them).
+    #[arg(long)]
+    write: bool,
+}
+
+#[derive(Args)]
+struct TrackingDefaultsStudyArgs {
+    /// Model directories (each with its card's tracking defaults).
+    #[arg(long = "model", default_values_t = [
+        "models/lotka-volterra".to_string(),
+        "models/lotka-volterra-rollout".to_string(),
+        "models/lotka-volterra-stochastic".to_string(),
+    ])]
+    models: Vec<String>,
+    /// Scenes per orbit-size range.
+    #[arg(long, default_value_t = 20)]
+    scenes: usize,
+    /// Steps per scene.
+    #[arg(long, default_value_t = 1800)]
+    steps: usize,
+    /// Report to write.
+    #[arg(long, default_value = "docs/results/tracking-defaults.md")]
+    out: PathBuf,
+    /// Directory of its figures.
+    #[arg(long, default_value = "docs/results/tracking-defaults")]
+    figures: PathBuf,
+    /// Master seed.
+    #[arg(long, default_value_t = 15)]
+    seed: u64,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args)]
@@ -901,6 +951,74 @@ fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
     Ok(())
 }
 
+fn model_name(dir: &std::path::Path) -> String {
+    dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string())
+}
+
+fn tracking_defaults(args: TrackingDefaultsArgs) -> Result<()> {
+    use gantrack::eval::tracking_defaults::{FitOptions, LvModel, fit_lv_defaults};
+    for dir in &args.models {
+        let loaded =
+            load_model(dir, Some("lotka-volterra")).with_context(|| format!("cannot load {}", dir.display()))?;
+        let model = LvModel::from_loaded(&model_name(dir), loaded)?;
+        let options = FitOptions { scenes: args.scenes, steps: args.steps, ..FitOptions::default() };
+        let defaults = fit_lv_defaults(&model, &options, &mut |line| eprintln!("{line}"))?;
+        println!("{}: {}", dir.display(), serde_json::to_string(&defaults)?);
+        if args.write {
+            let mut card = gantrack::model::read_card(dir)?;
+            card.tracking = Some(defaults);
+            let text = serde_json::to_string_pretty(&card)?;
+            gantrack::model::tensor_file::write_atomically(
+                &dir.join(gantrack::model::CARD_FILE),
+                format!("{text}\n").as_bytes(),
+            )?;
+            // The weights and their checksum are untouched: the card must still load.
+            load_model(dir, None).with_context(|| format!("{} does not load after the update", dir.display()))?;
+            println!("wrote the tracking defaults into {}", dir.join(gantrack::model::CARD_FILE).display());
+        }
+    }
+    Ok(())
+}
+
+fn tracking_defaults_study(args: TrackingDefaultsStudyArgs) -> Result<()> {
+    use gantrack::eval::tracking_defaults::{LvModel, StudyOptions, study_model, write_defaults_report};
+    let options =
+        StudyOptions { scenes_per_range: args.scenes, steps: args.steps, seed: args.seed, ..StudyOptions::default() };
+    let total = (args.models.len() * options.ranges.len() * options.scenes_per_range) as u64;
+    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} scenes, {elapsed} elapsed, ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let started = std::time::Instant::now();
+    let mut studies = Vec::new();
+    for dir in &args.models {
+        let dir = PathBuf::from(dir);
+        let loaded =
+            load_model(&dir, Some("lotka-volterra")).with_context(|| format!("cannot load {}", dir.display()))?;
+        let model = LvModel::from_loaded(&model_name(&dir), loaded)?;
+        let study = study_model(&model, &options, &mut |line| {
+            bar.inc(1);
+            bar.set_message(line.to_string());
+            if args.quiet {
+                eprintln!("{line}");
+            }
+        })?;
+        studies.push(study);
+    }
+    bar.finish();
+    let command = format!(
+        "gantrack-train tracking-defaults-study {} --scenes {} --steps {} --seed {}",
+        args.models.iter().map(|m| format!("--model {m}")).collect::<Vec<_>>().join(" "),
+        args.scenes,
+        args.steps,
+        args.seed
+    );
+    write_defaults_report(&studies, &options, &command, started.elapsed().as_secs_f64(), &args.out, &args.figures)?;
+    println!("wrote {} and figures in {}", args.out.display(), args.figures.display());
+    Ok(())
+}
+
 /// Prints each validation of a baseline run.
 struct BaselineProgress(String);
 
@@ -1269,6 +1387,8 @@ fn main() -> Result<()> {
         Command::HighwayCrossval(args) => highway_crossval(args),
         Command::LvReport(args) => lv_report(args),
         Command::TrackingStudy(args) => tracking_study(args),
+        Command::TrackingDefaults(args) => tracking_defaults(args),
+        Command::TrackingDefaultsStudy(args) => tracking_defaults_study(args),
         Command::TrainBaseline(args) => train_baseline(args),
         Command::HighwayStudy(args) => highway_study(args),
         Command::Selftest => {

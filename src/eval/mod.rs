@@ -6,3 +6,4 @@ pub mod highway_report;
 pub mod lotka_volterra;
 pub mod stats;
 pub mod tracking;
+pub mod tracking_defaults;

@@ -1033,12 +1033,12 @@ fn run_ambiguous(
     Ok((metrics, examples, run))
 }
 
-fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StudyError + '_ {
+pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StudyError + '_ {
     move |source| StudyError::Io { path: path.display().to_string(), source }
 }
 
 /// The link to a figure from the report: relative to the report's directory if possible.
-fn link(markdown: &Path, figure: &Path) -> String {
+pub(crate) fn link(markdown: &Path, figure: &Path) -> String {
     let dir = markdown.parent().unwrap_or_else(|| Path::new(""));
     figure.strip_prefix(dir).unwrap_or(figure).display().to_string()
 }
