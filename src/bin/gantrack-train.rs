@@ -274,6 +274,13 @@ struct TrackingStudyArgs {
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The paper's claim: this model tracks the stochastic system it was trained on with no added
+    /// noise (a second run of the Fig. 2d study; empty = skip).
+    #[arg(long, default_value = "models/lotka-volterra-stochastic")]
+    claim_model: String,
+    /// Process noise of the truth of the claim's run (the claim model's training noise).
+    #[arg(long, default_value_t = 0.2)]
+    claim_process_noise: f64,
 }
 
 #[derive(Args)]
@@ -943,7 +950,18 @@ fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
         ..TrackingStudyOptions::default()
     };
     let study = run_tracking_study(&model, &options, &mut |line| eprintln!("{line}"))?;
-    write_tracking_report(&study, &args.out, &args.figures)?;
+    let claim = if args.claim_model.is_empty() {
+        None
+    } else {
+        let dir = PathBuf::from(&args.claim_model);
+        let loaded =
+            load_model(&dir, Some("lotka-volterra")).with_context(|| format!("cannot load {}", dir.display()))?;
+        let claim_model = StudyModel::from_loaded(loaded)?;
+        let claim_options =
+            TrackingStudyOptions { process_noise: args.claim_process_noise, ambiguous_runs: 0, ..options.clone() };
+        Some(run_tracking_study(&claim_model, &claim_options, &mut |line| eprintln!("claim: {line}"))?)
+    };
+    write_tracking_report(&study, claim.as_ref(), &args.out, &args.figures)?;
     for p in &study.proposals {
         println!("{:<40} RMSE {:.4}  coverage {:.3}  ESS {:.1}", p.proposal, p.rmse, p.coverage, p.mean_ess);
     }

@@ -1058,7 +1058,12 @@ fn band_panels(example: &TrackExample) -> Vec<BandPanel> {
 }
 
 /// Writes the figures into `figures` and the report to `markdown`.
-pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &Path) -> Result<(), StudyError> {
+pub fn write_tracking_report(
+    study: &TrackingStudy,
+    claim: Option<&TrackingStudy>,
+    markdown: &Path,
+    figures: &Path,
+) -> Result<(), StudyError> {
     std::fs::create_dir_all(figures).map_err(io_error(figures))?;
     let o = &study.options;
     let mut fig_links = Vec::new();
@@ -1133,7 +1138,7 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
             &LinePlotOptions { y_range: Some((0.0, 1.0)), legend: LegendPosition::LowerRight, ..Default::default() },
         )?;
     }
-    let text = render_markdown(
+    let mut text = render_markdown(
         study,
         &fig_links,
         &link(markdown, &rmse_file),
@@ -1141,10 +1146,77 @@ pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &P
         &ambiguous_links,
         &link(markdown, &mass_file),
     );
+    if let Some(claim) = claim {
+        let section = render_claim(claim);
+        text = match text.find("## Reproduce") {
+            Some(at) => format!("{}{section}\n{}", &text[..at], &text[at..]),
+            None => format!("{text}\n{section}"),
+        };
+    }
     if let Some(dir) = markdown.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(io_error(dir))?;
     }
     std::fs::write(markdown, text).map_err(io_error(markdown))
+}
+
+/// The section on the paper's claim that the generator alone is a sufficient implicit proposal:
+/// the stochastic system tracked at the process noise the stochastic model was trained on.
+pub fn render_claim(claim: &TrackingStudy) -> String {
+    use std::fmt::Write as _;
+    let o = &claim.options;
+    let mut md = String::new();
+    let _ = writeln!(md, "## The paper's claim: the generator alone as the proposal\n");
+    let _ = writeln!(
+        md,
+        "The paper uses the generator as a sufficient implicit proposal. Its fair test is a truth the generator was trained on: the stochastic system at the process noise σ = {} that {} was trained on (the card's training process noise: {}), tracked with that model and no added noise, {} systems x {} steps, {} particles, the same measurements (σ_z = {}) and filter as above; beside it the same generator with relative noise calibrated as above, the oracle (the exact model) and constant velocity. Raw measurement RMSE {:.4}.\n",
+        o.process_noise,
+        claim.model,
+        claim.model_process_noise,
+        o.systems,
+        o.horizon,
+        o.particles,
+        o.measurement_std,
+        claim.measurement_rmse
+    );
+    let _ =
+        writeln!(md, "| proposal | RMSE | per-system RMSE: median / p90 / max | 90 % coverage | mean ESS | failed |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    for p in &claim.proposals {
+        let q = p.system_rmse_quantiles;
+        let _ = writeln!(
+            md,
+            "| {} | {:.4} | {:.4} / {:.4} / {:.4} | {:.1} % | {:.1} | {} |",
+            p.proposal,
+            p.rmse,
+            q[0],
+            q[1],
+            q[2],
+            100.0 * p.coverage,
+            p.mean_ess,
+            p.failures
+        );
+    }
+    let oracle = claim.proposals.iter().find(|p| p.proposal.starts_with("oracle")).map_or(f64::NAN, |p| p.rmse);
+    if let Some(g) = claim.proposals.iter().find(|p| p.proposal == "generator") {
+        let c = &claim.calibration;
+        let _ = writeln!(
+            md,
+            "\nThe generator alone: RMSE {:.4} = {:.2} x the oracle's, coverage {:.1} % (target 85-95 %). On 2000 simulated windows of this very system its one-step spread (log scale) is ({:.4}, {:.4}) against an error of its mean prediction of ({:.4}, {:.4}): trained on the truth's own noise, {}.",
+            g.rmse,
+            g.rmse / oracle,
+            100.0 * g.coverage,
+            c.spread[0],
+            c.spread[1],
+            c.mean_error_rms[0],
+            c.mean_error_rms[1],
+            if g.coverage >= 0.85 && g.rmse <= 1.5 * oracle {
+                "its samples are as wide as its error and the claim holds here"
+            } else {
+                "its samples are still narrower than its error, so as the filter's only noise they leave the posterior too narrow and the claim does not hold at this particle count"
+            }
+        );
+    }
+    md
 }
 
 /// A path as closely spaced points (the scatter figure has no lines): 8 per interval.
@@ -1534,9 +1606,11 @@ mod tests {
         assert!(study.ambiguous.iter().all(|m| m.runs == 2));
         assert!(lines.iter().any(|l| l.contains("3/3 systems")));
         let md = dir.join("tracking.md");
-        write_tracking_report(&study, &md, &dir.join("tracking")).unwrap();
+        write_tracking_report(&study, Some(&study), &md, &dir.join("tracking")).unwrap();
         let text = std::fs::read_to_string(&md).unwrap();
         assert!(text.contains("| generator |") && text.contains("tracking/fig2d-generator.svg"), "{text}");
+        let claim_at = text.find("## The paper's claim").expect("the claim section");
+        assert!(claim_at < text.find("## Reproduce").unwrap(), "the claim comes before the reproduce section");
         for f in [
             "fig2d-generator.svg",
             "fig2d-generator-relative-process-noise.svg",
