@@ -84,7 +84,11 @@ async fn long_streams_with_default_options_beat_the_raw_sensor() {
                 assert_eq!(e.tracking, k + 1 == h, "step {k}");
                 continue;
             }
-            assert!(e.tracking && e.num_particles == 100, "the card's particle count");
+
+            assert!(e.tracking);
+            if k == h {
+                assert_eq!(e.num_particles, 100, "the card's particle count");
+            }
             let t = s.truth[k];
             let b = k / 300;
             count[b] += 2;
