@@ -67,6 +67,8 @@ use super::proposal::{Exterior, Proposal, StateScale, slide_windows};
 use super::resampling::{self, ResamplingScheme};
 use crate::eval::stats::{log_sum_exp, weighted_quantiles};
 
+/// Smallest value of a relative (positive) state component in an initial belief.
+pub const POSITIVE_FLOOR: f32 = 1e-3;
 /// Most particles one filter may hold (bounds the memory a request can ask for).
 pub const MAX_PARTICLES: usize = 1 << 20;
 /// Most values `K · horizon · S` one [`MixtureFilter::sample_futures`] call may return.
@@ -958,6 +960,12 @@ impl MixtureFilter {
                 }
             }
         }
+        // A relative (positive) component stays positive: a raw measured window near zero, or
+        // the initial spread, may have pushed it to or below zero, where the proposal (a
+        // log-encoded generator) cannot go.
+        for k in (0..s).filter(|&k| options.scale(k) == StateScale::Relative) {
+            state.windows.iter_mut().skip(k).step_by(s).for_each(|v| *v = v.max(POSITIVE_FLOOR));
+        }
         state.rng = rng;
         Ok(state)
     }
@@ -1750,6 +1758,17 @@ mod tests {
         // And it tracks from there.
         let report = f.step(Some(&Measurement::full(vec![3.0, 3.0])), None).unwrap();
         assert!(matches!(report.measurement, MeasurementOutcome::Applied { .. }));
+    }
+
+    #[test]
+    fn relative_components_start_positive() {
+        let belief = InitialBelief::history(line_window([-0.02, 0.01], [0.0, 0.0]), vec![0.05; 2]);
+        let options =
+            FilterOptions { scales: vec![StateScale::Relative, StateScale::Absolute], ..FilterOptions::new(50, 0) };
+        let f = MixtureFilter::new(cv(0.0), gaussian(0.1), &belief, options).unwrap();
+        let p = f.particles();
+        assert!(p.states.chunks_exact(2).all(|x| x[0] >= POSITIVE_FLOOR));
+        assert!(p.states.chunks_exact(2).any(|x| x[1] < 0.0), "absolute components are left alone");
     }
 
     #[test]
