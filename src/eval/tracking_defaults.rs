@@ -351,8 +351,22 @@ pub fn fit_lv_defaults(
         let (mut evidence, mut sq, mut inside, mut n) = (0.0, 0.0, 0usize, 0usize);
         for (i, scene) in scenes.iter().enumerate() {
             let (proposal, filter_options) = default_filter(model, Some(&defaults), FIT_SEED + 10 + i as u64)?;
-            let run =
-                run_default_path(proposal, measurement.clone(), filter_options, scene, options.measurement_std, &[])?;
+            let run = match run_default_path(
+                proposal,
+                measurement.clone(),
+                filter_options,
+                scene,
+                options.measurement_std,
+                &[],
+            ) {
+                Ok(run) => run,
+                Err(e) => {
+                    // A failed scene makes the candidate unusable (its evidence is -inf).
+                    progress(&format!("{}: scale {scale}: scene {i} failed: {e}", model.name));
+                    evidence = f64::NEG_INFINITY;
+                    continue;
+                }
+            };
             evidence += run.log_evidence.iter().sum::<f64>();
             sq += run.sq_error.iter().sum::<f64>();
             inside += run.inside.iter().map(|v| *v as usize).sum::<usize>();
@@ -463,6 +477,8 @@ pub struct ModelStudy {
     pub orbit_sizes: Vec<Vec<f64>>,
     /// Outlier checks: injected, rejected, bit-identical.
     pub outliers: (usize, usize, usize),
+    /// Scenes whose default filter failed (left out of the metrics), per range.
+    pub failures: Vec<usize>,
     /// Re-acquisitions over all scenes.
     pub reacquisitions: usize,
     /// Mean ESS.
@@ -540,7 +556,9 @@ pub fn study_model(
     let (mut injected, mut rejected, mut identical, mut reacq) = (0, 0, 0, 0);
     let (mut ess, mut ess_n, mut seconds, mut steps) = (0.0, 0usize, 0.0, 0usize);
     let mut example = Vec::new();
+    let mut failures = Vec::new();
     for (r, &range) in options.ranges.iter().enumerate() {
+        let mut failed = 0;
         let mut acc = vec![BlockAcc::default(); blocks];
         let mut sizes = Vec::new();
         for i in 0..options.scenes_per_range {
@@ -549,14 +567,21 @@ pub fn study_model(
             let scene = draw_scene(&model.settings, range, options.steps, options.measurement_std, &mut rng)?;
             sizes.push(scene.orbit_size);
             let (proposal, filter_options) = default_filter(model, model.tracking.as_ref(), seed)?;
-            let run = run_default_path(
+            let run = match run_default_path(
                 proposal,
                 measurement.clone(),
                 filter_options,
                 &scene,
                 options.measurement_std,
                 &[[20.0, -20.0], [1e6, 1e6]],
-            )?;
+            ) {
+                Ok(run) => run,
+                Err(e) => {
+                    failed += 1;
+                    progress(&format!("{}: range {} scene {} failed: {e}", model.name, r + 1, i + 1));
+                    continue;
+                }
+            };
             let (op, oo) = oracle_filter(&scene, &model.settings, oracle_noise, particles, seed)?;
             let oracle = run_default_path(op, measurement.clone(), oo, &scene, options.measurement_std, &[])?;
             for (k, sq) in run.sq_error.iter().enumerate() {
@@ -615,6 +640,7 @@ pub fn study_model(
                 .collect(),
         );
         orbit_sizes.push(sizes);
+        failures.push(failed);
     }
     Ok(ModelStudy {
         model: model.name.clone(),
@@ -624,6 +650,7 @@ pub fn study_model(
         ranges,
         orbit_sizes,
         outliers: (injected, rejected, identical),
+        failures,
         reacquisitions: reacq,
         mean_ess: ess / ess_n.max(1) as f64,
         ms_per_step: 1e3 * seconds / steps.max(1) as f64,
@@ -760,19 +787,20 @@ pub fn render_defaults_report(
     let _ = writeln!(md);
     let _ = writeln!(
         md,
-        "| model | outliers rejected | left the filter bit-identical | re-acquisitions | mean ESS | ms / step |"
+        "| model | outliers rejected | left the filter bit-identical | re-acquisitions | failed scenes per range | mean ESS | ms / step |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for s in studies {
         let _ = writeln!(
             md,
-            "| {} | {} of {} | {} of {} | {} | {:.1} | {:.2} |",
+            "| {} | {} of {} | {} of {} | {} | {:?} | {:.1} | {:.2} |",
             s.model,
             s.outliers.1,
             s.outliers.0,
             s.outliers.2,
             s.outliers.0,
             s.reacquisitions,
+            s.failures,
             s.mean_ess,
             s.ms_per_step
         );
