@@ -348,7 +348,7 @@ pub fn fit_lv_defaults(
     for &scale in &SCALE_GRID {
         let q = [scale * shape[0], scale * shape[1]];
         let defaults = TrackingDefaults { gate_level: 0.0, ..lv_defaults(q, None) };
-        let (mut evidence, mut sq, mut inside, mut n) = (0.0, 0.0, 0usize, 0usize);
+        let (mut evidence, mut sq, mut inside, mut n, mut failed) = (0.0, 0.0, 0usize, 0usize, 0usize);
         for (i, scene) in scenes.iter().enumerate() {
             let (proposal, filter_options) = default_filter(model, Some(&defaults), FIT_SEED + 10 + i as u64)?;
             let run = match run_default_path(
@@ -361,9 +361,9 @@ pub fn fit_lv_defaults(
             ) {
                 Ok(run) => run,
                 Err(e) => {
-                    // A failed scene makes the candidate unusable (its evidence is -inf).
+                    // A failed scene makes the candidate ineligible.
                     progress(&format!("{}: scale {scale}: scene {i} failed: {e}", model.name));
-                    evidence = f64::NEG_INFINITY;
+                    failed += 1;
                     continue;
                 }
             };
@@ -377,19 +377,39 @@ pub fn fit_lv_defaults(
             log_evidence: evidence / n.max(1) as f64,
             rmse: (sq / (2 * n.max(1)) as f64).sqrt(),
             coverage90: inside as f64 / (2 * n.max(1)) as f64,
+            failed_scenes: failed,
         };
         progress(&format!(
-            "{}: scale {scale}: log evidence {:.4}, RMSE {:.4}, coverage {:.3}",
+            "{}: scale {scale}: log evidence {:.4}, RMSE {:.4}, coverage {:.3}, failed scenes {failed}",
             model.name, c.log_evidence, c.rmse, c.coverage90
         ));
         candidates.push(c);
     }
     let best = candidates
         .iter()
-        .filter(|c| c.log_evidence.is_finite())
+        .filter(|c| c.log_evidence.is_finite() && c.failed_scenes == 0)
         .max_by(|a, b| a.log_evidence.total_cmp(&b.log_evidence))
-        .ok_or_else(|| StudyError::Model("no candidate noise level tracked".into()))?
+        .ok_or_else(|| {
+            StudyError::Model(format!(
+                "{}: the default path failed on a validation scene at every noise level of {SCALE_GRID:?}; no defaults",
+                model.name
+            ))
+        })?
         .clone();
+    let h = model.settings.history_len;
+    let (raw_sq, raw_n) = scenes.iter().fold((0.0, 0usize), |(sq, n), s| {
+        let e: f64 = (h..s.truth.len())
+            .map(|k| (0..2).map(|a| (s.measurements[k][a] - s.truth[k][a]).powi(2)).sum::<f64>())
+            .sum();
+        (sq + e, n + 2 * s.truth.len().saturating_sub(h))
+    });
+    let raw_rmse = (raw_sq / raw_n.max(1) as f64).sqrt();
+    if best.rmse >= raw_rmse {
+        return Err(StudyError::Model(format!(
+            "{}: the best candidate (scale {}) has validation RMSE {:.4}, not below the raw measurements' {raw_rmse:.4}: the default path does not track this model; no defaults",
+            model.name, best.scale, best.rmse
+        )));
+    }
     let q = [best.scale * shape[0], best.scale * shape[1]];
     let fit = TrackingFit {
         data: format!(

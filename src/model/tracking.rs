@@ -56,6 +56,10 @@ pub struct FitCandidate {
     pub rmse: f64,
     /// Validation coverage of the 90 % posterior interval.
     pub coverage90: f64,
+    /// Validation scenes on which the filter failed (the metrics cover the others; a candidate
+    /// with failures is never chosen).
+    #[serde(default)]
+    pub failed_scenes: usize,
 }
 
 /// The defaults themselves.
