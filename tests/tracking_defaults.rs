@@ -5,12 +5,12 @@
 mod common;
 
 use common::{Server, shipped_models};
-use gantrack::eval::tracking_defaults::{LvScene, draw_scene};
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack::systems::lotka_volterra::LvSettings;
-use rand::SeedableRng;
+use gantrack_core::systems::lotka_volterra::{LvParams, LvSettings};
 use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
@@ -59,8 +59,35 @@ impl Stream {
     }
 }
 
+/// A deterministic Lotka-Volterra scene and its measurements.
+struct LvScene {
+    truth: Vec<[f64; 2]>,
+    measurements: Vec<[f64; 2]>,
+}
+
+/// A scene whose orbit size `ΔV = V(x, y) - V(d/c, a/b)` lies in `range` (as the
+/// tracking-defaults study draws them): parameters from the training range, the start by
+/// rejection.
 fn scene(range: (f64, f64), steps: usize, seed: u64) -> LvScene {
-    draw_scene(&LvSettings::default(), range, steps, SIGMA, &mut StdRng::seed_from_u64(seed)).unwrap()
+    let settings = LvSettings::default();
+    let mut rng = StdRng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, SIGMA).unwrap();
+    loop {
+        let params = LvParams::sample(&settings, &mut rng);
+        let s0 = [rng.random_range(0.2..6.0), rng.random_range(0.2..6.0)];
+        let size = params.invariant(s0) - params.invariant([params.d / params.c, params.a / params.b]);
+        if !(size >= range.0 && size < range.1) {
+            continue;
+        }
+        let mut truth = vec![s0];
+        while truth.len() < steps {
+            let last = truth[truth.len() - 1];
+            truth.push(params.advance(&settings, last, false));
+        }
+        let measurements =
+            truth.iter().map(|x| [x[0] + noise.sample(&mut rng), x[1] + noise.sample(&mut rng)]).collect();
+        return LvScene { truth, measurements };
+    }
 }
 
 /// 1,800 steps in each of three orbit sizes, default options and particle count: every

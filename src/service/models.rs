@@ -18,10 +18,11 @@ use rand::rngs::StdRng;
 
 use super::agents::AgentLayout;
 use super::error::{ErrorKind, ServiceError};
-use crate::model::{CARD_FILE, LoadedModel, load_model};
-use crate::rollout::ActionSampler;
-use crate::systems::build_system;
-use crate::tracking::GeneratorProposal;
+use gantrack_core::model::CARD_FILE;
+use gantrack_core::systems::build_system;
+use gantrack_infer::model::{LoadedModel, load_model};
+use gantrack_infer::rollout::ActionSampler;
+use gantrack_infer::tracking::GeneratorProposal;
 
 /// One loaded, validated model.
 pub struct ServedModel {
@@ -50,9 +51,8 @@ impl ServedModel {
     /// Loads and validates one model directory under the given id.
     pub fn load(id: &str, dir: &Path) -> Result<Self, String> {
         let model = load_model(dir, None).map_err(|e| e.to_string())?;
-        let layout = AgentLayout::for_system(&model.card.system.kind, model.card.config.state_dim)
-            .with_domains(model.system.state_domains())
-            .with_positive_states(model.card.normaliser.log_scale);
+        let layout =
+            AgentLayout::for_system(model.system.as_ref()).with_positive_states(model.card.normaliser.log_scale);
         let time_step = model.system.sample_period();
         if !(time_step.is_finite() && time_step > 0.0) {
             return Err(format!("{}: system time step {time_step} is not positive", dir.display()));
@@ -232,39 +232,31 @@ impl ModelRegistry {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::config::ModelConfig;
-    use crate::model::normaliser::Normaliser;
-    use crate::model::{ModelCard, save_model};
-    use crate::nn::params::{Network, ParamSet};
-    use crate::systems::SystemSpec;
-    use crate::systems::lotka_volterra::LvSettings;
-    use candle_core::DType;
-    use std::collections::BTreeMap;
+    use gantrack_core::config::ModelConfig;
+    use gantrack_core::model::normaliser::Normaliser;
+    use gantrack_core::model::params::{Network, init_values};
+    use gantrack_core::model::{ModelCard, ModelWeights, write_model};
+    use gantrack_core::systems::SystemSpec;
+    use gantrack_core::systems::lotka_volterra::{self, LvSettings};
 
     /// Writes a small random-weight Lotka-Volterra model to `dir`.
     pub(crate) fn write_toy_model(dir: &Path, seed: u64) {
         let config = ModelConfig { noise_dim: 3, lstm_hidden: 8, fc_width: 8, ..ModelConfig::toy() };
         let mut rng = StdRng::seed_from_u64(seed);
-        let g = ParamSet::init(&config, Network::Generator, DType::F32, &mut rng).unwrap();
-        let d = ParamSet::init(&config, Network::Discriminator, DType::F32, &mut rng).unwrap();
+        let generator = init_values(&config, Network::Generator, &mut rng);
+        let discriminator = init_values(&config, Network::Discriminator, &mut rng);
         let mut normaliser = Normaliser::identity(2, 2);
         normaliser.state_mean = vec![1.0, 1.0];
         normaliser.action_std = vec![0.01, 0.01];
-        let card = ModelCard {
-            format: String::new(),
-            name: "lotka-volterra".into(),
-            crate_version: env!("CARGO_PKG_VERSION").into(),
-            system: SystemSpec::lotka_volterra(&LvSettings::default()),
+        let mut card = ModelCard::new(
+            lotka_volterra::KIND,
+            SystemSpec::lotka_volterra(&LvSettings::default()),
             config,
             normaliser,
-            training: serde_json::json!({"iterations": 0}),
-            metrics: BTreeMap::new(),
-            notes: vec!["random weights for tests".into()],
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-            tracking: None,
-        };
-        save_model(dir, card, &g, &d).unwrap();
+        );
+        card.training = serde_json::json!({"iterations": 0});
+        card.notes.push("random weights for tests".into());
+        write_model(dir, card, &ModelWeights { generator, discriminator }).unwrap();
     }
 
     pub(crate) fn temp(name: &str) -> PathBuf {

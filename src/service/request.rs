@@ -9,8 +9,8 @@
 use super::agents::AgentLayout;
 use super::config::{Defaults, Limits};
 use super::error::ServiceError;
-use crate::model::tracking::TrackingDefaults;
-use crate::tracking::TrackingSetup;
+use gantrack_core::model::tracking::TrackingDefaults;
+use gantrack_infer::tracking::TrackingSetup;
 
 /// One agent's observed state.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -305,7 +305,7 @@ impl SceneSpec {
         tracking = tracking.with_noise_std(&process_noise);
         // A component the card perturbs never (a flag) reports no noise.
         for (q, c) in process_noise.iter_mut().zip(&tracking.noise) {
-            if c.scale() == crate::tracking::StateScale::Fixed {
+            if c.scale() == gantrack_infer::tracking::StateScale::Fixed {
                 *q = 0.0;
             }
         }
@@ -675,9 +675,12 @@ pub fn check_scene_id(id: &str) -> Result<(), ServiceError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::DynamicSystem;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     fn lv() -> AgentLayout {
-        AgentLayout::for_system("lotka-volterra", 2)
+        // The agents alone: every value allowed (the tests add domains where they test them).
+        AgentLayout::new(LotkaVolterra { settings: LvSettings::default() }.agents(), 2)
     }
 
     fn obs(id: &str, values: &[f64]) -> Observation {
@@ -728,7 +731,7 @@ mod tests {
 
     #[test]
     fn full_covariances_must_be_symmetric_positive_definite() {
-        let layout = AgentLayout::for_system("x", 2);
+        let layout = AgentLayout::new(gantrack_core::systems::single_agent(2), 2);
         let with = |cov: Vec<f64>| Observation { agent_id: "agent".into(), values: vec![0.0, 0.0], covariance: cov };
         let run = |o: Observation| {
             MeasurementInput { timestamp: Some(0.0), agents: vec![o], exterior: vec![] }
@@ -796,8 +799,8 @@ mod tests {
 
     #[test]
     fn scene_plans_take_the_cards_tracking_defaults_unless_overridden() {
-        use crate::model::tracking::{ComponentNoiseSpec, NoiseKind};
-        use crate::tracking::ComponentNoise;
+        use gantrack_core::model::tracking::{ComponentNoiseSpec, NoiseKind};
+        use gantrack_infer::tracking::ComponentNoise;
         let (l, d) = (Limits::default(), Defaults::default());
         let card = TrackingDefaults {
             particles: 250,
@@ -862,7 +865,7 @@ mod tests {
 
     #[test]
     fn impossible_values_are_refused_and_measurements_get_their_noise() {
-        let layout = lv().with_domains(vec![crate::systems::ValueDomain::Positive; 2]);
+        let layout = lv().with_domains(vec![gantrack_core::systems::ValueDomain::Positive; 2]);
         let std = [0.05, 0.05];
         let m = |agents: Vec<Observation>, exterior: Vec<Observation>| MeasurementInput {
             timestamp: Some(1.0),
