@@ -313,7 +313,10 @@ components:
         initial_history: { type: array, items: { $ref: "#/components/schemas/HistoryStep" } }
         initial_timestamp: { type: number, format: double }
         initial_spread: { type: array, items: { type: number, format: double } }
-        process_noise: { type: array, items: { type: number, format: double } }
+        process_noise: { type: array, items: { type: number, format: double }, description: "empty = the model card's fitted default; each component keeps the card's kind (relative, absolute or none)" }
+        gate_level: { type: number, format: double, description: "chi-square outlier gate level per agent and jointly; unset = the model's default (0.999), 0 = no gate" }
+        student_t_dof: { type: number, format: double, description: "heavy-tailed Student-t likelihood with this many degrees of freedom; unset = Gaussian" }
+        reacquire_after: { type: integer, format: uint32, minimum: 0, description: "consecutive rejected measurements before the filter re-seeds around the next one; unset = 5" }
     SceneEstimate:
       type: object
       properties:
@@ -329,6 +332,10 @@ components:
         log_evidence: { type: number, format: double }
         mean: { type: array, items: { type: number, format: double } }
         covariance: { type: array, items: { type: number, format: double } }
+        rejection_reason: { type: string, description: "why the last measurement, or part of it, was rejected, or why it re-acquired; empty when applied whole" }
+        rejected_agents: { type: array, items: { type: string }, description: "agents whose part of the last measurement the outlier gate left out" }
+        reacquired: { type: boolean, description: "the last measurement re-seeded the filter after a run of rejections" }
+        consecutive_rejections: { type: integer, format: uint32, minimum: 0 }
     Measurement:
       type: object
       properties:

@@ -297,7 +297,11 @@ impl Engine {
         let default_spec = SceneSpec::default();
         let spec = spec.unwrap_or(&default_spec);
         let model = self.models()?.get(&spec.model).map_err(|e| ServiceError { field: "options.model".into(), ..e })?;
-        let plan = spec.plan(&self.limits, &self.defaults, &model.layout, model.history_len(), || self.draw_seed())?;
+        let card = model.model.card.tracking.as_ref();
+        let plan =
+            spec.plan_for_model(&self.limits, &self.defaults, card, &model.layout, model.history_len(), || {
+                self.draw_seed()
+            })?;
         if plan.initial_history.is_some() {
             check_timestamp("options.initial_timestamp", spec.initial_timestamp, model.time_step)?;
         }

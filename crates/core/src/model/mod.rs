@@ -15,6 +15,7 @@ pub mod fold;
 pub mod normaliser;
 pub mod params;
 pub mod tensor_file;
+pub mod tracking;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -66,6 +67,10 @@ pub struct ModelCard {
     /// cards written before the field existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fold: Option<CrossValidationFold>,
+    /// The proposal settings that make the model's filter work (see [`tracking`]); cards
+    /// without them still load, and the service then uses its own defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<tracking::TrackingDefaults>,
 }
 
 impl ModelCard {
@@ -86,6 +91,7 @@ impl ModelCard {
             weights_file: String::new(),
             weights_sha256: String::new(),
             fold: None,
+            tracking: None,
         }
     }
 }
@@ -194,6 +200,9 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     }
     card.config.validate().map_err(|e| bad(e.to_string()))?;
     card.normaliser.validate_for(&card.config).map_err(bad)?;
+    if let Some(tracking) = &card.tracking {
+        tracking.validate(card.config.state_dim).map_err(bad)?;
+    }
     if card.weights_file.contains('/') || card.weights_file.contains('\\') || card.weights_file.starts_with('.') {
         return Err(bad(format!("weights file name '{}' must be a plain file name", card.weights_file)));
     }

@@ -178,6 +178,7 @@ pub fn export(
         weights_file: String::new(),
         weights_sha256: String::new(),
         fold: data.fold,
+        tracking: None,
     };
     Ok(save_model(out_dir, card, &generator, &discriminator)?)
 }

@@ -5,3 +5,4 @@ pub mod highway_crossval;
 pub mod highway_report;
 pub mod lotka_volterra;
 pub mod tracking;
+pub mod tracking_defaults;
