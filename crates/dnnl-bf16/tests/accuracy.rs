@@ -1,0 +1,242 @@
+//! The bf16 path's one-step actions against gantrack's f32 inference path on the same weights.
+//!
+//! Tolerances, fixed before the first measurement (commit "accuracy test: tolerances fixed
+//! before measuring"), in normalised action units, for each output component `j`:
+//!
+//! - bf16 rounds each input and weight with a relative error of at most `u = 2^-8`, uniformly
+//!   spread, so about `u/sqrt(3) = 2.3e-3` rms. A product `sum_i x_i w_i` then carries an rms
+//!   error of about `sqrt(2) * 2.3e-3 * ||x o w||_2`, i.e. about 0.33 % of its own size when the
+//!   terms do not line up. The action passes through about 15 such products in series (the
+//!   input projection, the recurrent product at 9 steps, 4 dense layers); with independent
+//!   errors and gains near one that is `sqrt(15) * 0.33 % = 1.3 %` rms of the output's size,
+//!   and trained layers' gains above one could add a factor 2. Hence
+//!   `rms(e_j) <= 3 % of rms(y_j)` and, for the largest of a few thousand errors (about 4
+//!   sigma), `max |e_j| <= 15 % of rms(y_j)`.
+//! - What the filter and the rollouts need is that the error is small against the spread the
+//!   noise gives an action for a fixed history (the proposal's own width): a shift of a tenth
+//!   of a standard deviation changes a Gaussian by a KL divergence of 0.005 nats. Hence
+//!   `rms(e_j) <= 0.1 * sigma_j`, `sigma_j` the f32 outputs' standard deviation over noise
+//!   redraws, averaged over histories.
+//! - oneDNN's f32 kernel differs from gantrack's only in the order of f32 additions:
+//!   `|e| <= 1e-4 (1 + |y|)`. The native bf16 kernel differs from the emulation likewise, except
+//!   that a last-bit difference in a hidden state can flip its rounding to bf16 at the next step
+//!   (one bf16 ulp): `rms(e_j) <= 0.1 %` and `max |e_j| <= 1 %` of `rms(y_j)`.
+
+mod common;
+
+use common::{Owned, cell, inputs, redraw_noise};
+use dnnl_bf16::generator::{Generator, Scratch};
+use dnnl_bf16::{Kernel, test_policy};
+use gantrack::config::ModelConfig;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+const ROWS: usize = 100;
+const BATCHES: usize = 4;
+const REDRAWS: usize = 8;
+
+/// Per output component: rms of the f32 outputs, noise-induced spread, rms and max of the error.
+#[derive(Debug, Clone)]
+struct Stats {
+    rms_y: Vec<f64>,
+    sigma: Vec<f64>,
+    rms_e: Vec<f64>,
+    max_e: Vec<f64>,
+}
+
+fn f32_actions(model: &Owned, x: &[f32], rows: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; rows * model.config.action_dim];
+    model.gantrack().forward(x, model.config.history_len, rows, &mut out).expect("f32 forward");
+    out
+}
+
+fn kernel_actions(generator: &Generator, config: &ModelConfig, x: &[f32], rows: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; rows * config.action_dim];
+    let (mut scratch, mut proj, mut h) = (Scratch::default(), Vec::new(), Vec::new());
+    generator.forward(x, config.history_len, rows, &mut out, &mut scratch, &mut proj, &mut h).expect("forward");
+    out
+}
+
+/// Compares `kernel` (against `reference`, or gantrack's f32 path if `None`) on the model.
+fn measure(model: &Owned, kernel: Kernel, reference: Option<Kernel>) -> Stats {
+    let config = &model.config;
+    let a = config.action_dim;
+    let generator = Generator::new(&model.as_ref(), kernel, cell).expect("generator");
+    let reference = reference.map(|k| Generator::new(&model.as_ref(), k, cell).expect("reference generator"));
+    let (mut sum_y, mut sum_e, mut max_e, mut count) = (vec![0.0f64; a], vec![0.0f64; a], vec![0.0f64; a], 0usize);
+    let mut rng = StdRng::seed_from_u64(20);
+    let mut first = Vec::new();
+    for b in 0..BATCHES {
+        let x = inputs(config, ROWS, &mut rng);
+        if b == 0 {
+            first = x.clone();
+        }
+        let want = match &reference {
+            Some(r) => kernel_actions(r, config, &x, ROWS),
+            None => f32_actions(model, &x, ROWS),
+        };
+        let got = kernel_actions(&generator, config, &x, ROWS);
+        for (r, (w, g)) in want.chunks_exact(a).zip(got.chunks_exact(a)).enumerate() {
+            for j in 0..a {
+                let e = (g[j] - w[j]) as f64;
+                assert!(e.is_finite(), "non-finite output at row {r}");
+                sum_y[j] += (w[j] as f64).powi(2);
+                sum_e[j] += e * e;
+                max_e[j] = max_e[j].max(e.abs());
+            }
+            count += 1;
+        }
+    }
+    // Noise-induced spread of the f32 outputs for the first batch's histories.
+    let draws: Vec<Vec<f32>> =
+        (0..REDRAWS).map(|_| f32_actions(model, &redraw_noise(config, &first, &mut rng), ROWS)).collect();
+    let mut sigma = vec![0.0f64; a];
+    for r in 0..ROWS {
+        for (j, s) in sigma.iter_mut().enumerate() {
+            let v: Vec<f64> = draws.iter().map(|d| d[r * a + j] as f64).collect();
+            let mean = v.iter().sum::<f64>() / REDRAWS as f64;
+            let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (REDRAWS - 1) as f64;
+            *s += var.sqrt() / ROWS as f64;
+        }
+    }
+    let n = count as f64;
+    Stats {
+        rms_y: sum_y.iter().map(|s| (s / n).sqrt()).collect(),
+        sigma,
+        rms_e: sum_e.iter().map(|s| (s / n).sqrt()).collect(),
+        max_e,
+    }
+}
+
+fn report(name: &str, kernel: Kernel, s: &Stats) {
+    eprintln!("{name} {}: per action component", kernel.name());
+    eprintln!("  j   rms(y)    sigma     rms(e)    max|e|    rms(e)/rms(y)  max|e|/rms(y)  rms(e)/sigma");
+    for j in 0..s.rms_y.len() {
+        eprintln!(
+            "  {j}  {:8.4}  {:8.4}  {:.2e}  {:.2e}  {:12.2e}  {:12.2e}  {:12.2e}",
+            s.rms_y[j],
+            s.sigma[j],
+            s.rms_e[j],
+            s.max_e[j],
+            s.rms_e[j] / s.rms_y[j],
+            s.max_e[j] / s.rms_y[j],
+            s.rms_e[j] / s.sigma[j]
+        );
+    }
+}
+
+fn assert_bf16_tolerance(name: &str, s: &Stats) {
+    for j in 0..s.rms_y.len() {
+        assert!(
+            s.rms_e[j] <= 0.03 * s.rms_y[j],
+            "{name} component {j}: rms error {} > 3 % of {}",
+            s.rms_e[j],
+            s.rms_y[j]
+        );
+        assert!(
+            s.max_e[j] <= 0.15 * s.rms_y[j],
+            "{name} component {j}: max error {} > 15 % of {}",
+            s.max_e[j],
+            s.rms_y[j]
+        );
+        assert!(
+            s.rms_e[j] <= 0.1 * s.sigma[j],
+            "{name} component {j}: rms error {} > 0.1 sigma {}",
+            s.rms_e[j],
+            s.sigma[j]
+        );
+    }
+}
+
+fn models() -> Vec<(&'static str, Owned)> {
+    vec![
+        ("highway (shipped)", Owned::shipped("highway")),
+        ("lotka-volterra (shipped)", Owned::shipped("lotka-volterra")),
+        ("vehicle sizes (random init)", Owned::random(&ModelConfig::vehicle(12, 7), 3)),
+    ]
+}
+
+#[test]
+fn emulated_bf16_is_within_the_tolerance_of_f32() {
+    for (name, model) in models() {
+        let s = measure(&model, Kernel::EmulatedBf16, None);
+        report(name, Kernel::EmulatedBf16, &s);
+        assert_bf16_tolerance(name, &s);
+    }
+}
+
+#[test]
+fn native_bf16_is_within_the_tolerance_of_f32_and_matches_the_emulation() {
+    if test_policy::bf16_missing_is_ok() {
+        return;
+    }
+    for (name, model) in models() {
+        let s = measure(&model, Kernel::OnednnBf16, None);
+        report(name, Kernel::OnednnBf16, &s);
+        assert_bf16_tolerance(name, &s);
+        let d = measure(&model, Kernel::OnednnBf16, Some(Kernel::EmulatedBf16));
+        for j in 0..d.rms_y.len() {
+            assert!(d.rms_e[j] <= 1e-3 * d.rms_y[j], "{name} {j}: native vs emulated rms {}", d.rms_e[j]);
+            assert!(d.max_e[j] <= 1e-2 * d.rms_y[j], "{name} {j}: native vs emulated max {}", d.max_e[j]);
+        }
+    }
+}
+
+#[test]
+fn onednn_f32_computes_gantracks_function() {
+    if test_policy::library_missing_is_ok() {
+        return;
+    }
+    for (name, model) in models() {
+        let config = &model.config;
+        let generator = Generator::new(&model.as_ref(), Kernel::OnednnF32, cell).expect("generator");
+        let mut rng = StdRng::seed_from_u64(21);
+        for rows in [1, 7, ROWS] {
+            let x = inputs(config, rows, &mut rng);
+            let want = f32_actions(&model, &x, rows);
+            let got = kernel_actions(&generator, config, &x, rows);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{name}, {rows} rows: {g} vs {w}");
+            }
+        }
+    }
+}
+
+/// The pieces the rollout's projection cache uses (state-change projection, carried step)
+/// agree with gantrack's.
+#[test]
+fn onednn_f32_pieces_match_gantracks() {
+    if test_policy::library_missing_is_ok() {
+        return;
+    }
+    let model = Owned::shipped("highway");
+    let config = &model.config;
+    let (rows, s, g) = (13, config.state_dim, 4 * config.lstm_hidden);
+    let reference = model.gantrack();
+    let generator = Generator::new(&model.as_ref(), Kernel::OnednnF32, cell).expect("generator");
+    let mut rng = StdRng::seed_from_u64(22);
+    let x = inputs(config, rows, &mut rng);
+    let one = &x[rows * config.generator_input_dim()..2 * rows * config.generator_input_dim()];
+    let (mut want, mut got) = (vec![0.0f32; rows * g], vec![0.0f32; rows * g]);
+    reference.project_deltas(one, rows, s, &mut want).expect("f32 deltas");
+    generator.project_deltas(one, rows, &mut Scratch::default(), &mut got).expect("deltas");
+    for (a, b) in got.iter().zip(&want) {
+        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "deltas: {a} vs {b}");
+    }
+    // Two carried steps from a zero state.
+    let mut proj = vec![0.0f32; rows * g];
+    generator.project_inputs(one, rows, &mut proj).expect("projection");
+    let h0 = config.lstm_hidden;
+    let (mut hw, mut hg) = (vec![0.0f32; rows * h0], vec![0.0f32; rows * h0]);
+    let mut sw = gantrack::nn::inference::RecurScratch::default();
+    sw.reset_cell(rows, h0);
+    let mut sg = Scratch::default();
+    sg.reset_cell(rows, h0);
+    for _ in 0..2 {
+        reference.step(&proj, rows, &mut hw, &mut sw).expect("f32 step");
+        generator.step(&proj, rows, &mut hg, &mut sg).expect("step");
+    }
+    for (a, b) in hg.iter().zip(&hw) {
+        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "step: {a} vs {b}");
+    }
+}
