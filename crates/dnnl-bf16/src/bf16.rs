@@ -28,14 +28,30 @@ pub fn round(x: f32) -> f32 {
     from_bits(to_bits(x))
 }
 
-/// Converts `rows` rows of `k` values (row stride `k`) into rows of `k_pad` bf16 values, the
-/// last `k_pad - k` of each zero.
-pub fn convert_rows(src: &[f32], rows: usize, k: usize, k_pad: usize, dst: &mut [u16]) {
+/// `x` as the sum of two bf16 values `(hi, lo)`: `hi` nearest to `x`, `lo` nearest to the rest.
+/// Their sum carries about 16 significant bits (relative error at most `2^-16`).
+#[inline(always)]
+pub fn split(x: f32) -> (u16, u16) {
+    let hi = to_bits(x);
+    (hi, to_bits(x - from_bits(hi)))
+}
+
+/// Converts `rows` rows of `k` values (row stride `k`) into rows of `k_pad` bf16 values:
+/// the first `split` columns as their `hi` parts, the other `k - split` rounded, then the
+/// `split` columns' `lo` parts, then zeros (`k_pad >= k + split`). A row so converted times
+/// weights `[W; W[..split]; 0]` is the product with the first `split` inputs at 16 bits.
+pub fn convert_rows(src: &[f32], rows: usize, k: usize, split_columns: usize, k_pad: usize, dst: &mut [u16]) {
+    debug_assert!(split_columns <= k && k + split_columns <= k_pad);
     for (s, d) in src.chunks_exact(k).zip(dst.chunks_exact_mut(k_pad)).take(rows) {
-        for (o, &v) in d[..k].iter_mut().zip(s) {
+        let (head, tail) = d.split_at_mut(k);
+        let (lo, pad) = tail.split_at_mut(split_columns);
+        for ((h, l), &v) in head.iter_mut().zip(lo.iter_mut()).zip(&s[..split_columns]) {
+            (*h, *l) = split(v);
+        }
+        for (o, &v) in head[split_columns..].iter_mut().zip(&s[split_columns..]) {
             *o = to_bits(v);
         }
-        d[k..].fill(0);
+        pad.fill(0);
     }
 }
 
@@ -83,8 +99,21 @@ mod tests {
     fn pads_rows_with_zeros() {
         let src = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
         let mut dst = [7u16; 8];
-        convert_rows(&src, 2, 3, 4, &mut dst);
+        convert_rows(&src, 2, 3, 0, 4, &mut dst);
         let back: Vec<f32> = dst.iter().map(|&b| from_bits(b)).collect();
         assert_eq!(back, [1.0, 2.0, 3.0, 0.0, 4.0, 5.0, 6.0, 0.0]);
+    }
+
+    #[test]
+    fn split_columns_carry_sixteen_bits() {
+        let x = 1.238_123_4f32;
+        let (hi, lo) = split(x);
+        let sum = from_bits(hi) + from_bits(lo);
+        assert!(((sum - x) / x).abs() <= 2f32.powi(-16), "{sum} vs {x}");
+        assert!(((round(x) - x) / x).abs() > 2f32.powi(-12), "the example needs the low part");
+        let src = [x, -3.0, 0.5];
+        let mut dst = [9u16; 5];
+        convert_rows(&src, 1, 3, 1, 5, &mut dst);
+        assert_eq!(dst, [hi, to_bits(-3.0), to_bits(0.5), lo, 0]);
     }
 }

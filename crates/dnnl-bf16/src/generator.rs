@@ -3,6 +3,14 @@
 //! recurrence from a zero state, carried-state step, head) so the rollout's projection cache and
 //! the filter's batched call map one to one. The LSTM cell is the caller's kernel (gantrack's
 //! `nn::kernels::cell_forward_in_place::<f32>`), so there is one definition of it.
+//!
+//! Which kernel runs which product is a [`Plan`]. Measured on the shipped highway model with the
+//! emulation (`tests/accuracy.rs`), rounding everything to bf16 moves a one-step action by about
+//! 0.2 of the spread its noise gives it; the two dominant sources are the fully connected head
+//! (width 64; about 1 % of the FLOPs) and the rounding of the encoded state's input columns.
+//! The default plan for a bf16 kernel therefore runs the head in f32 and carries the encoded
+//! state's columns at 16 bits (two bf16 values each): `K` of the input projection grows from 172
+//! to 216 (224 padded) for the highway model, and the error drops to about 0.05 of the spread.
 
 use crate::{Error, Kernel, Matmul, check};
 
@@ -38,9 +46,39 @@ pub struct GeneratorRef<'a> {
     pub w_recurrent: &'a [f32],
     /// The fully connected layers, ReLU between them, none after the last.
     pub head: Vec<DenseRef<'a>>,
+    /// Width of the encoded state at the start of each input row (the rest is noise).
+    pub state_columns: usize,
     /// With `ModelConfig::input_deltas`: the state width `S`, whose change columns
     /// `[S, 2S)` of an input row [`Generator::project_deltas`] projects on their own.
     pub delta_state_dim: Option<usize>,
+}
+
+/// Which kernel computes which product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Plan {
+    /// Input projection and recurrence (about 99 % of the FLOPs).
+    pub body: Kernel,
+    /// The fully connected head.
+    pub head: Kernel,
+    /// Whether a bf16 body carries the encoded state's input columns at 16 bits.
+    pub split_state: bool,
+}
+
+impl Plan {
+    /// The plan to use with `kernel`: for a bf16 kernel the head in f32 (`gemm`) and the state
+    /// columns split; an f32 kernel runs everything.
+    pub fn for_kernel(kernel: Kernel) -> Self {
+        if kernel.is_bf16() {
+            Self { body: kernel, head: Kernel::GemmF32, split_state: true }
+        } else {
+            Self { body: kernel, head: kernel, split_state: false }
+        }
+    }
+
+    /// Everything in `kernel`, nothing split (for measuring what the default plan buys).
+    pub fn uniform(kernel: Kernel) -> Self {
+        Self { body: kernel, head: kernel, split_state: false }
+    }
 }
 
 /// The generator ready to run with one [`Kernel`].
@@ -75,20 +113,34 @@ impl Scratch {
 }
 
 impl Generator {
-    /// Converts the weights for `kernel`.
-    pub fn new(weights: &GeneratorRef<'_>, kernel: Kernel, cell: CellFn) -> Result<Self, Error> {
+    /// Converts the weights for `plan`.
+    pub fn new(weights: &GeneratorRef<'_>, plan: Plan, cell: CellFn) -> Result<Self, Error> {
         let (i, h) = (weights.input_dim, weights.hidden);
         let g = 4 * h;
         check("w_input", weights.w_input.len(), i * g)?;
         check("bias", weights.bias.len(), g)?;
         check("w_recurrent", weights.w_recurrent.len(), h * g)?;
-        let w_input = Matmul::new(kernel, (i, g), weights.w_input, Some(weights.bias), false)?;
-        let w_recurrent = Matmul::new(kernel, (h, g), weights.w_recurrent, None, false)?;
+        if weights.state_columns > i {
+            return Err(Error::BadShape(format!("{} state columns of {i}", weights.state_columns)));
+        }
+        let split = |columns: usize| if plan.split_state { columns } else { 0 };
+        let w_input = Matmul::with_split(
+            plan.body,
+            (i, g),
+            weights.w_input,
+            Some(weights.bias),
+            false,
+            split(weights.state_columns),
+        )?;
+        let w_recurrent = Matmul::new(plan.body, (h, g), weights.w_recurrent, None, false)?;
         let deltas = match weights.delta_state_dim {
             Some(s) if s == 0 || 2 * s > i => {
                 return Err(Error::BadShape(format!("state-change columns [{s}, {}) of {i}", 2 * s)));
             }
-            Some(s) => Some((s, Matmul::new(kernel, (s, g), &weights.w_input[s * g..2 * s * g], None, false)?)),
+            Some(s) => {
+                let rows = &weights.w_input[s * g..2 * s * g];
+                Some((s, Matmul::with_split(plan.body, (s, g), rows, None, false, split(s))?))
+            }
             None => None,
         };
         let mut head = Vec::new();
@@ -98,7 +150,7 @@ impl Generator {
                 return Err(Error::BadShape(format!("head layer {k} takes {} inputs, gets {width}", layer.inputs)));
             }
             let relu = k + 1 < weights.head.len();
-            head.push(Matmul::new(kernel, (layer.inputs, layer.outputs), layer.weight, Some(layer.bias), relu)?);
+            head.push(Matmul::new(plan.head, (layer.inputs, layer.outputs), layer.weight, Some(layer.bias), relu)?);
             width = layer.outputs;
         }
         if head.is_empty() {
@@ -122,7 +174,7 @@ impl Generator {
         self.action_dim
     }
 
-    /// The kernel.
+    /// The body's kernel.
     pub fn kernel(&self) -> Kernel {
         self.w_input.kernel()
     }

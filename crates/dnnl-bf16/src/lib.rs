@@ -13,7 +13,12 @@
 //!   to bf16 (round to nearest even) and multiplied in f32. The product of two bf16 values is exact
 //!   in f32, so this differs from the hardware kernels only by the order of f32 additions; it is
 //!   how the bf16 path's accuracy is measured where the hardware is missing. It is not faster
-//!   than f32.
+//!   than f32;
+//! - [`Kernel::GemmF32`]: plain f32 through `gemm`, for the layers too small to gain.
+//!
+//! With a bf16 kernel, the first `split` input columns of a [`Matmul`] can be carried as two
+//! bf16 values each (`x = hi + lo`, about 16 significant bits; the weights' rows repeated), for
+//! inputs whose rounding the result is sensitive to (the generator's encoded state).
 //!
 //! oneDNN (Debian's `libdnnl2`, v2 C API) is opened at run time ([`ffi`]); [`bf16_status`] says
 //! whether the native bf16 path can run here: the CPU has AVX-512-BF16 or AMX-BF16 (and the OS
@@ -44,6 +49,8 @@ pub enum Kernel {
     OnednnF32,
     /// bf16 rounding of inputs and weights, f32 products (`gemm`): the bf16 path's numerics on any CPU.
     EmulatedBf16,
+    /// Plain f32 through `gemm` (gantrack's own f32 kernel): for layers too small to gain from bf16.
+    GemmF32,
 }
 
 impl Kernel {
@@ -53,7 +60,13 @@ impl Kernel {
             Kernel::OnednnBf16 => "onednn-bf16",
             Kernel::OnednnF32 => "onednn-f32",
             Kernel::EmulatedBf16 => "emulated-bf16",
+            Kernel::GemmF32 => "gemm-f32",
         }
+    }
+
+    /// Whether the kernel rounds to bf16 (natively or emulated).
+    pub fn is_bf16(self) -> bool {
+        matches!(self, Kernel::OnednnBf16 | Kernel::EmulatedBf16)
     }
 }
 

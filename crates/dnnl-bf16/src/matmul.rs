@@ -39,7 +39,27 @@ impl std::fmt::Debug for Matmul {
 
 enum Inner {
     Onednn(Onednn),
-    Emulated(Emulated),
+    Portable(Portable),
+}
+
+/// How the input columns map onto the primitive's `K`: `[hi(x[..split]), x[split..], lo(x[..split]), 0]`.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    k: usize,
+    split: usize,
+    /// `k + split`, padded to a multiple of 32 for the native bf16 kernel.
+    k_pad: usize,
+}
+
+impl Layout {
+    /// `weights [k, n]` as `[W; W[..split]; 0] [k_pad, n]`.
+    fn weights(&self, weights: &[f32], n: usize) -> Vec<f32> {
+        let mut w = Vec::with_capacity(self.k_pad * n);
+        w.extend_from_slice(weights);
+        w.extend_from_slice(&weights[..self.split * n]);
+        w.resize(self.k_pad * n, 0.0);
+        w
+    }
 }
 
 impl Matmul {
@@ -52,20 +72,37 @@ impl Matmul {
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Result<Self, Error> {
-        if k == 0 || n == 0 || k > MAX_DIM || n > MAX_DIM {
-            return Err(Error::BadShape(format!("weights {k} x {n}")));
+        Self::with_split(kernel, (k, n), weights, bias, relu, 0)
+    }
+
+    /// As [`Matmul::new`], with the first `split` input columns carried at 16 bits (as two bf16
+    /// values each) by the bf16 kernels; f32 kernels ignore `split`.
+    pub fn with_split(
+        kernel: Kernel,
+        (k, n): (usize, usize),
+        weights: &[f32],
+        bias: Option<&[f32]>,
+        relu: bool,
+        split: usize,
+    ) -> Result<Self, Error> {
+        if k == 0 || n == 0 || k > MAX_DIM || n > MAX_DIM || split > k {
+            return Err(Error::BadShape(format!("weights {k} x {n}, {split} split columns")));
         }
         check("weights", weights.len(), k * n)?;
         if let Some(b) = bias {
             check("bias", b.len(), n)?;
         }
+        let split = if kernel.is_bf16() { split } else { 0 };
+        let k_pad = if kernel == Kernel::OnednnBf16 { (k + split).div_ceil(32) * 32 } else { k + split };
+        let layout = Layout { k, split, k_pad };
         let inner = match kernel {
-            Kernel::EmulatedBf16 => Inner::Emulated(Emulated::new(k, n, weights, bias, relu)),
+            Kernel::EmulatedBf16 => Inner::Portable(Portable::new(layout, n, weights, bias, relu, true)),
+            Kernel::GemmF32 => Inner::Portable(Portable::new(layout, n, weights, bias, relu, false)),
             Kernel::OnednnBf16 => {
                 crate::bf16_status()?;
-                Inner::Onednn(Onednn::new(runtime()?, ffi::DT_BF16, k, n, weights, bias, relu)?)
+                Inner::Onednn(Onednn::new(runtime()?, ffi::DT_BF16, layout, n, weights, bias, relu)?)
             }
-            Kernel::OnednnF32 => Inner::Onednn(Onednn::new(runtime()?, ffi::DT_F32, k, n, weights, bias, relu)?),
+            Kernel::OnednnF32 => Inner::Onednn(Onednn::new(runtime()?, ffi::DT_F32, layout, n, weights, bias, relu)?),
         };
         Ok(Self { kernel, k, n, inner })
     }
@@ -93,7 +130,7 @@ impl Matmul {
         }
         match &self.inner {
             Inner::Onednn(m) => m.apply(a, rows, c, accumulate),
-            Inner::Emulated(m) => m.apply(a, rows, c, accumulate),
+            Inner::Portable(m) => m.apply(a, rows, c, accumulate),
         }
     }
 
@@ -105,7 +142,7 @@ impl Matmul {
                 let prim = m.primitive(rows, accumulate)?;
                 Ok(impl_name(m.rt, prim.pd.raw))
             }
-            Inner::Emulated(_) => Ok("emulated".into()),
+            Inner::Portable(m) => Ok(if m.emulate { "emulated" } else { "gemm" }.into()),
         }
     }
 }
@@ -155,34 +192,47 @@ fn epilogue(c: &mut [f32], n: usize, bias: Option<&[f32]>, relu: bool) {
     }
 }
 
-/// bf16 numerics on any CPU: weights and inputs rounded to bf16, products and sums in f32.
-struct Emulated {
-    k: usize,
+/// f32 products through `gemm`; with `emulate`, of weights and inputs rounded to bf16 (the bf16
+/// kernels' numerics on any CPU).
+struct Portable {
+    layout: Layout,
     n: usize,
     weights: Vec<f32>,
     bias: Option<Vec<f32>>,
     relu: bool,
+    emulate: bool,
 }
 
 thread_local! {
-    static ROUNDED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static ROUNDED: RefCell<(Vec<u16>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
-impl Emulated {
-    fn new(k: usize, n: usize, weights: &[f32], bias: Option<&[f32]>, relu: bool) -> Self {
-        let mut w = weights.to_vec();
-        bf16::round_in_place(&mut w);
-        Self { k, n, weights: w, bias: bias.map(<[f32]>::to_vec), relu }
+impl Portable {
+    fn new(layout: Layout, n: usize, weights: &[f32], bias: Option<&[f32]>, relu: bool, emulate: bool) -> Self {
+        let mut w = layout.weights(weights, n);
+        if emulate {
+            bf16::round_in_place(&mut w);
+        }
+        Self { layout, n, weights: w, bias: bias.map(<[f32]>::to_vec), relu, emulate }
     }
 
     fn apply(&self, a: &[f32], rows: usize, c: &mut [f32], accumulate: bool) -> Result<(), Error> {
-        ROUNDED.with(|buf| {
-            let mut x = buf.try_borrow_mut().map_err(|_| Error::BadShape("re-entrant call on one thread".into()))?;
-            x.clear();
-            x.extend(a.iter().map(|&v| bf16::round(v)));
-            gemm_f32((rows, self.k, self.n), &x, &self.weights, c, accumulate);
-            Ok::<(), Error>(())
-        })?;
+        let Layout { k, split, k_pad } = self.layout;
+        if self.emulate {
+            ROUNDED.with(|buf| {
+                let mut buf =
+                    buf.try_borrow_mut().map_err(|_| Error::BadShape("re-entrant call on one thread".into()))?;
+                let (bits, x) = &mut *buf;
+                bits.resize(rows * k_pad, 0);
+                bf16::convert_rows(a, rows, k, split, k_pad, bits);
+                x.clear();
+                x.extend(bits.iter().map(|&b| bf16::from_bits(b)));
+                gemm_f32((rows, k_pad, self.n), x, &self.weights, c, accumulate);
+                Ok::<(), Error>(())
+            })?;
+        } else {
+            gemm_f32((rows, k, self.n), a, &self.weights, c, accumulate);
+        }
         epilogue(c, self.n, self.bias.as_deref(), self.relu);
         Ok(())
     }
@@ -217,9 +267,7 @@ struct Prim {
 struct Onednn {
     rt: &'static Runtime,
     dtype: std::ffi::c_int,
-    k: usize,
-    /// `K` as the primitive sees it: padded with zero rows to a multiple of 32 for bf16.
-    k_pad: usize,
+    layout: Layout,
     n: usize,
     /// `[k_pad, n]` f32, the source of every reorder.
     plain: Vec<f32>,
@@ -264,15 +312,13 @@ impl Onednn {
     fn new(
         rt: &'static Runtime,
         dtype: std::ffi::c_int,
-        k: usize,
+        layout: Layout,
         n: usize,
         weights: &[f32],
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Result<Self, Error> {
-        let k_pad = if dtype == ffi::DT_BF16 { k.div_ceil(32) * 32 } else { k };
-        let mut plain = weights.to_vec();
-        plain.resize(k_pad * n, 0.0);
+        let plain = layout.weights(weights, n);
         let bias = match bias {
             Some(b) => {
                 let data = b.to_vec();
@@ -285,8 +331,7 @@ impl Onednn {
         let m = Self {
             rt,
             dtype,
-            k,
-            k_pad,
+            layout,
             n,
             plain,
             bias,
@@ -319,8 +364,8 @@ impl Onednn {
     fn create(&self, rows: usize, accumulate: bool) -> Result<Prim, Error> {
         let rt = self.rt;
         let api = &rt.api;
-        let src_md = plain_md(rt, [rows, self.k_pad], self.dtype, ffi::TAG_AB)?;
-        let wei_md = plain_md(rt, [self.k_pad, self.n], self.dtype, ffi::TAG_ANY)?;
+        let src_md = plain_md(rt, [rows, self.layout.k_pad], self.dtype, ffi::TAG_AB)?;
+        let wei_md = plain_md(rt, [self.layout.k_pad, self.n], self.dtype, ffi::TAG_ANY)?;
         let dst_md = plain_md(rt, [rows, self.n], ffi::DT_F32, ffi::TAG_AB)?;
         let mut desc = Box::new(ffi::MatmulDesc([0; 4096]));
         let bias_md: *const MemoryDesc = self.bias.as_ref().map_or(std::ptr::null(), |(_, md, _)| &**md);
@@ -404,7 +449,7 @@ impl Onednn {
         let bytes = unsafe { (api.memory_desc_get_size)(wei) };
         let mut data = vec![Line([0; 64]); bytes.div_ceil(64).max(1)];
         let mem = memory(rt, wei, data.as_mut_ptr().cast())?;
-        let src_md = plain_md(rt, [self.k_pad, self.n], ffi::DT_F32, ffi::TAG_AB)?;
+        let src_md = plain_md(rt, [self.layout.k_pad, self.n], ffi::DT_F32, ffi::TAG_AB)?;
         let src = memory(rt, &*src_md, self.plain.as_ptr() as *mut c_void)?;
         let mut rpd = std::ptr::null_mut();
         // SAFETY: two valid descriptors on the process's engine, default attributes.
@@ -437,15 +482,16 @@ impl Onednn {
         let prim = self.primitive(rows, accumulate)?;
         let rt = self.rt;
         with_local(rt, |local: &mut Local| {
+            let Layout { k, split, k_pad } = self.layout;
             let src_ptr: *mut c_void = if self.dtype == ffi::DT_BF16 {
-                local.src_bf16.resize(rows * self.k_pad, 0);
-                bf16::convert_rows(a, rows, self.k, self.k_pad, &mut local.src_bf16);
+                local.src_bf16.resize(rows * k_pad, 0);
+                bf16::convert_rows(a, rows, k, split, k_pad, &mut local.src_bf16);
                 local.src_bf16.as_mut_ptr().cast()
-            } else if self.k_pad != self.k {
+            } else if k_pad != k {
                 local.src_f32.clear();
-                for row in a.chunks_exact(self.k) {
+                for row in a.chunks_exact(k) {
                     local.src_f32.extend_from_slice(row);
-                    local.src_f32.resize(local.src_f32.len() + self.k_pad - self.k, 0.0);
+                    local.src_f32.resize(local.src_f32.len() + k_pad - k, 0.0);
                 }
                 local.src_f32.as_mut_ptr().cast()
             } else {
@@ -483,8 +529,8 @@ impl Onednn {
     }
 }
 
-/// Compares a small bf16 product (K not a multiple of 32, bias, accumulation, ReLU) with the
-/// emulation: the two differ only by the order of f32 additions.
+/// Compares a small bf16 product (K not a multiple of 32, split columns, bias, accumulation,
+/// ReLU) with the emulation: the two differ only by the order of f32 additions.
 pub(crate) fn self_check() -> Result<(), Unavailable> {
     let (m, k, n) = (7, 40, 24);
     let mut state = 0x9E37_79B9_u32;
@@ -497,9 +543,11 @@ pub(crate) fn self_check() -> Result<(), Unavailable> {
     let b: Vec<f32> = (0..n).map(|_| next()).collect();
     let start: Vec<f32> = (0..m * n).map(|_| next()).collect();
     let rt = runtime()?;
-    let native =
-        Onednn::new(rt, ffi::DT_BF16, k, n, &w, Some(&b), true).map_err(|e| Unavailable::Dnnl(e.to_string()))?;
-    let emulated = Emulated::new(k, n, &w, Some(&b), true);
+    let split = 3;
+    let native_layout = Layout { k, split, k_pad: (k + split).div_ceil(32) * 32 };
+    let native = Onednn::new(rt, ffi::DT_BF16, native_layout, n, &w, Some(&b), true)
+        .map_err(|e| Unavailable::Dnnl(e.to_string()))?;
+    let emulated = Portable::new(Layout { k, split, k_pad: k + split }, n, &w, Some(&b), true, true);
     let (mut x, mut y) = (start.clone(), start);
     native.apply(&a, m, &mut x, true).map_err(|e| Unavailable::Dnnl(e.to_string()))?;
     emulated.apply(&a, m, &mut y, true).map_err(|e| Unavailable::Dnnl(e.to_string()))?;

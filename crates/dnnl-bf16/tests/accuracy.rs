@@ -25,7 +25,7 @@
 mod common;
 
 use common::{Owned, cell, inputs, redraw_noise};
-use dnnl_bf16::generator::{Generator, Scratch};
+use dnnl_bf16::generator::{Generator, Plan, Scratch};
 use dnnl_bf16::{Kernel, test_policy};
 use gantrack::config::ModelConfig;
 use rand::SeedableRng;
@@ -57,12 +57,12 @@ fn kernel_actions(generator: &Generator, config: &ModelConfig, x: &[f32], rows: 
     out
 }
 
-/// Compares `kernel` (against `reference`, or gantrack's f32 path if `None`) on the model.
-fn measure(model: &Owned, kernel: Kernel, reference: Option<Kernel>) -> Stats {
+/// Compares `plan` (against `reference`, or gantrack's f32 path if `None`) on the model.
+fn measure(model: &Owned, plan: Plan, reference: Option<Plan>) -> Stats {
     let config = &model.config;
     let a = config.action_dim;
-    let generator = Generator::new(&model.as_ref(), kernel, cell).expect("generator");
-    let reference = reference.map(|k| Generator::new(&model.as_ref(), k, cell).expect("reference generator"));
+    let generator = Generator::new(&model.as_ref(), plan, cell).expect("generator");
+    let reference = reference.map(|p| Generator::new(&model.as_ref(), p, cell).expect("reference generator"));
     let (mut sum_y, mut sum_e, mut max_e, mut count) = (vec![0.0f64; a], vec![0.0f64; a], vec![0.0f64; a], 0usize);
     let mut rng = StdRng::seed_from_u64(20);
     let mut first = Vec::new();
@@ -108,8 +108,8 @@ fn measure(model: &Owned, kernel: Kernel, reference: Option<Kernel>) -> Stats {
     }
 }
 
-fn report(name: &str, kernel: Kernel, s: &Stats) {
-    eprintln!("{name} {}: per action component", kernel.name());
+fn report(name: &str, plan: Plan, s: &Stats) {
+    eprintln!("{name} {plan:?}: per action component");
     eprintln!("  j   rms(y)    sigma     rms(e)    max|e|    rms(e)/rms(y)  max|e|/rms(y)  rms(e)/sigma");
     for j in 0..s.rms_y.len() {
         eprintln!(
@@ -159,8 +159,13 @@ fn models() -> Vec<(&'static str, Owned)> {
 #[test]
 fn emulated_bf16_is_within_the_tolerance_of_f32() {
     for (name, model) in models() {
-        let s = measure(&model, Kernel::EmulatedBf16, None);
-        report(name, Kernel::EmulatedBf16, &s);
+        // What rounding everything would cost (reported, not asserted: it fails the spread
+        // criterion on the highway model, which is why the default plan differs).
+        let plan = Plan::uniform(Kernel::EmulatedBf16);
+        report(name, plan, &measure(&model, plan, None));
+        let plan = Plan::for_kernel(Kernel::EmulatedBf16);
+        let s = measure(&model, plan, None);
+        report(name, plan, &s);
         assert_bf16_tolerance(name, &s);
     }
 }
@@ -171,10 +176,11 @@ fn native_bf16_is_within_the_tolerance_of_f32_and_matches_the_emulation() {
         return;
     }
     for (name, model) in models() {
-        let s = measure(&model, Kernel::OnednnBf16, None);
-        report(name, Kernel::OnednnBf16, &s);
+        let plan = Plan::for_kernel(Kernel::OnednnBf16);
+        let s = measure(&model, plan, None);
+        report(name, plan, &s);
         assert_bf16_tolerance(name, &s);
-        let d = measure(&model, Kernel::OnednnBf16, Some(Kernel::EmulatedBf16));
+        let d = measure(&model, plan, Some(Plan::for_kernel(Kernel::EmulatedBf16)));
         for j in 0..d.rms_y.len() {
             assert!(d.rms_e[j] <= 1e-3 * d.rms_y[j], "{name} {j}: native vs emulated rms {}", d.rms_e[j]);
             assert!(d.max_e[j] <= 1e-2 * d.rms_y[j], "{name} {j}: native vs emulated max {}", d.max_e[j]);
@@ -189,7 +195,7 @@ fn onednn_f32_computes_gantracks_function() {
     }
     for (name, model) in models() {
         let config = &model.config;
-        let generator = Generator::new(&model.as_ref(), Kernel::OnednnF32, cell).expect("generator");
+        let generator = Generator::new(&model.as_ref(), Plan::for_kernel(Kernel::OnednnF32), cell).expect("generator");
         let mut rng = StdRng::seed_from_u64(21);
         for rows in [1, 7, ROWS] {
             let x = inputs(config, rows, &mut rng);
@@ -213,7 +219,7 @@ fn onednn_f32_pieces_match_gantracks() {
     let config = &model.config;
     let (rows, s, g) = (13, config.state_dim, 4 * config.lstm_hidden);
     let reference = model.gantrack();
-    let generator = Generator::new(&model.as_ref(), Kernel::OnednnF32, cell).expect("generator");
+    let generator = Generator::new(&model.as_ref(), Plan::for_kernel(Kernel::OnednnF32), cell).expect("generator");
     let mut rng = StdRng::seed_from_u64(22);
     let x = inputs(config, rows, &mut rng);
     let one = &x[rows * config.generator_input_dim()..2 * rows * config.generator_input_dim()];

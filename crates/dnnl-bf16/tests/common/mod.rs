@@ -73,6 +73,7 @@ impl Owned {
                 .iter()
                 .map(|(w, b, i, o)| DenseRef { weight: w, bias: b, inputs: *i, outputs: *o })
                 .collect(),
+            state_columns: self.config.encoded_state_dim(),
             delta_state_dim: self.config.input_deltas.then_some(self.config.state_dim),
         }
     }
