@@ -38,19 +38,37 @@ pub fn split(x: f32) -> (u16, u16) {
 
 /// Converts `rows` rows of `k` values (row stride `k`) into rows of `k_pad` bf16 values:
 /// the first `split` columns as their `hi` parts, the other `k - split` rounded, then the
-/// `split` columns' `lo` parts, then zeros (`k_pad >= k + split`). A row so converted times
-/// weights `[W; W[..split]; 0]` is the product with the first `split` inputs at 16 bits.
-pub fn convert_rows(src: &[f32], rows: usize, k: usize, split_columns: usize, k_pad: usize, dst: &mut [u16]) {
-    debug_assert!(split_columns <= k && k + split_columns <= k_pad);
+/// `split` columns' `lo` parts, then (with `repeat_hi`) their `hi` parts again, then zeros. A
+/// row so converted times weights `[W; W[..split]; 0]` is the product with the first `split`
+/// inputs at 16 bits; times `[W; W[..split]; W[..split] - round(W[..split]); 0]` (with
+/// `repeat_hi`) their weights are carried at 16 bits too.
+pub fn convert_rows(
+    src: &[f32],
+    rows: usize,
+    k: usize,
+    split_columns: usize,
+    repeat_hi: bool,
+    k_pad: usize,
+    dst: &mut [u16],
+) {
+    let extra = split_columns * (1 + repeat_hi as usize);
+    debug_assert!(split_columns <= k && k + extra <= k_pad);
     for (s, d) in src.chunks_exact(k).zip(dst.chunks_exact_mut(k_pad)).take(rows) {
         let (head, tail) = d.split_at_mut(k);
-        let (lo, pad) = tail.split_at_mut(split_columns);
+        let (lo, tail) = tail.split_at_mut(split_columns);
         for ((h, l), &v) in head.iter_mut().zip(lo.iter_mut()).zip(&s[..split_columns]) {
             (*h, *l) = split(v);
         }
         for (o, &v) in head[split_columns..].iter_mut().zip(&s[split_columns..]) {
             *o = to_bits(v);
         }
+        let pad = if repeat_hi {
+            let (again, pad) = tail.split_at_mut(split_columns);
+            again.copy_from_slice(&head[..split_columns]);
+            pad
+        } else {
+            tail
+        };
         pad.fill(0);
     }
 }
@@ -99,7 +117,7 @@ mod tests {
     fn pads_rows_with_zeros() {
         let src = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
         let mut dst = [7u16; 8];
-        convert_rows(&src, 2, 3, 0, 4, &mut dst);
+        convert_rows(&src, 2, 3, 0, false, 4, &mut dst);
         let back: Vec<f32> = dst.iter().map(|&b| from_bits(b)).collect();
         assert_eq!(back, [1.0, 2.0, 3.0, 0.0, 4.0, 5.0, 6.0, 0.0]);
     }
@@ -113,7 +131,10 @@ mod tests {
         assert!(((round(x) - x) / x).abs() > 2f32.powi(-12), "the example needs the low part");
         let src = [x, -3.0, 0.5];
         let mut dst = [9u16; 5];
-        convert_rows(&src, 1, 3, 1, 5, &mut dst);
+        convert_rows(&src, 1, 3, 1, false, 5, &mut dst);
         assert_eq!(dst, [hi, to_bits(-3.0), to_bits(0.5), lo, 0]);
+        let mut dst = [9u16; 6];
+        convert_rows(&src, 1, 3, 1, true, 6, &mut dst);
+        assert_eq!(dst, [hi, to_bits(-3.0), to_bits(0.5), lo, hi, 0]);
     }
 }

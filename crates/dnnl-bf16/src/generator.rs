@@ -12,7 +12,7 @@
 //! state's columns at 16 bits (two bf16 values each): `K` of the input projection grows from 172
 //! to 216 (224 padded) for the highway model, and the error drops to about 0.05 of the spread.
 
-use crate::{Error, Kernel, Matmul, check};
+use crate::{Error, Kernel, Matmul, Split, check};
 
 /// The in-place LSTM cell: `gates [rows, 4H]` (i, f, g, o pre-activations), `cell [rows, H]`
 /// (previous state in, new state out), `h [rows, H]` (new hidden output), `H`.
@@ -53,6 +53,27 @@ pub struct GeneratorRef<'a> {
     pub delta_state_dim: Option<usize>,
 }
 
+/// How a bf16 body carries a group of input columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Carry {
+    /// Rounded to bf16.
+    Bf16,
+    /// Inputs at 16 bits (two bf16 values), weights in bf16: the group's share of `K` doubles.
+    Inputs16,
+    /// Inputs and weights at 16 bits: the group's share of `K` triples.
+    InputsAndWeights16,
+}
+
+impl Carry {
+    fn split(self, columns: usize) -> Split {
+        match self {
+            Carry::Bf16 => Split::NONE,
+            Carry::Inputs16 => Split { columns, weights: false },
+            Carry::InputsAndWeights16 => Split { columns, weights: true },
+        }
+    }
+}
+
 /// Which kernel computes which product.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Plan {
@@ -60,24 +81,27 @@ pub struct Plan {
     pub body: Kernel,
     /// The fully connected head.
     pub head: Kernel,
-    /// Whether a bf16 body carries the encoded state's input columns at 16 bits.
-    pub split_state: bool,
+    /// The encoded state's columns of the input projection (and the state-change projection).
+    pub state: Carry,
+    /// The hidden state's columns of the recurrent product.
+    pub hidden: Carry,
 }
 
 impl Plan {
-    /// The plan to use with `kernel`: for a bf16 kernel the head in f32 (`gemm`) and the state
-    /// columns split; an f32 kernel runs everything.
+    /// The plan to use with `kernel`: for a bf16 kernel the head in f32 (`gemm`), the state
+    /// columns and their weights at 16 bits, the hidden state at 16 bits; an f32 kernel runs
+    /// everything.
     pub fn for_kernel(kernel: Kernel) -> Self {
         if kernel.is_bf16() {
-            Self { body: kernel, head: Kernel::GemmF32, split_state: true }
+            Self { body: kernel, head: Kernel::GemmF32, state: Carry::InputsAndWeights16, hidden: Carry::Inputs16 }
         } else {
-            Self { body: kernel, head: kernel, split_state: false }
+            Self::uniform(kernel)
         }
     }
 
     /// Everything in `kernel`, nothing split (for measuring what the default plan buys).
     pub fn uniform(kernel: Kernel) -> Self {
-        Self { body: kernel, head: kernel, split_state: false }
+        Self { body: kernel, head: kernel, state: Carry::Bf16, hidden: Carry::Bf16 }
     }
 }
 
@@ -123,23 +147,23 @@ impl Generator {
         if weights.state_columns > i {
             return Err(Error::BadShape(format!("{} state columns of {i}", weights.state_columns)));
         }
-        let split = |columns: usize| if plan.split_state { columns } else { 0 };
         let w_input = Matmul::with_split(
             plan.body,
             (i, g),
             weights.w_input,
             Some(weights.bias),
             false,
-            split(weights.state_columns),
+            plan.state.split(weights.state_columns),
         )?;
-        let w_recurrent = Matmul::new(plan.body, (h, g), weights.w_recurrent, None, false)?;
+        let w_recurrent =
+            Matmul::with_split(plan.body, (h, g), weights.w_recurrent, None, false, plan.hidden.split(h))?;
         let deltas = match weights.delta_state_dim {
             Some(s) if s == 0 || 2 * s > i => {
                 return Err(Error::BadShape(format!("state-change columns [{s}, {}) of {i}", 2 * s)));
             }
             Some(s) => {
                 let rows = &weights.w_input[s * g..2 * s * g];
-                Some((s, Matmul::with_split(plan.body, (s, g), rows, None, false, split(s))?))
+                Some((s, Matmul::with_split(plan.body, (s, g), rows, None, false, plan.state.split(s))?))
             }
             None => None,
         };

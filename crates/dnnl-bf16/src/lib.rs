@@ -16,9 +16,10 @@
 //!   than f32;
 //! - [`Kernel::GemmF32`]: plain f32 through `gemm`, for the layers too small to gain.
 //!
-//! With a bf16 kernel, the first `split` input columns of a [`Matmul`] can be carried as two
-//! bf16 values each (`x = hi + lo`, about 16 significant bits; the weights' rows repeated), for
-//! inputs whose rounding the result is sensitive to (the generator's encoded state).
+//! With a bf16 kernel, the first input columns of a [`Matmul`] can be carried as two bf16 values
+//! each (`x = hi + lo`, about 16 significant bits; the weights' rows repeated), and their weights
+//! likewise ([`Split`]), for inputs whose rounding the result is sensitive to (the generator's
+//! encoded state, the LSTM's hidden state).
 //!
 //! oneDNN (Debian's `libdnnl2`, v2 C API) is opened at run time ([`ffi`]); [`bf16_status`] says
 //! whether the native bf16 path can run here: the CPU has AVX-512-BF16 or AMX-BF16 (and the OS
@@ -37,7 +38,7 @@ pub mod matmul;
 mod runtime;
 
 pub use cpu::CpuFeatures;
-pub use matmul::Matmul;
+pub use matmul::{Matmul, Split};
 pub use runtime::{Runtime, bf16_status, runtime};
 
 /// Which arithmetic a [`Matmul`] uses.

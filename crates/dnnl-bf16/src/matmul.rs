@@ -42,23 +42,53 @@ enum Inner {
     Portable(Portable),
 }
 
-/// How the input columns map onto the primitive's `K`: `[hi(x[..split]), x[split..], lo(x[..split]), 0]`.
+/// Input columns a bf16 kernel carries at 16 bits, as two bf16 values `hi + lo` each (the
+/// weights' rows repeated): rounding them would cost more accuracy than their share of `K`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Split {
+    /// The first `columns` input columns are split.
+    pub columns: usize,
+    /// Their weights are carried at 16 bits too (`x_hi w_hi + x_lo w_hi + x_hi w_lo`: three
+    /// copies of the columns instead of two).
+    pub weights: bool,
+}
+
+impl Split {
+    /// Nothing split.
+    pub const NONE: Split = Split { columns: 0, weights: false };
+
+    /// Extra `K` the split adds.
+    pub fn extra(&self) -> usize {
+        self.columns * (1 + self.weights as usize)
+    }
+}
+
+/// How the input columns map onto the primitive's `K`:
+/// `[hi(x[..c]), x[c..], lo(x[..c]), (hi(x[..c])), 0]` for `c` split columns.
 #[derive(Debug, Clone, Copy)]
 struct Layout {
     k: usize,
-    split: usize,
-    /// `k + split`, padded to a multiple of 32 for the native bf16 kernel.
+    split: Split,
+    /// `k + split.extra()`, padded to a multiple of 32 for the native bf16 kernel.
     k_pad: usize,
 }
 
 impl Layout {
-    /// `weights [k, n]` as `[W; W[..split]; 0] [k_pad, n]`.
+    /// `weights [k, n]` as `[W; W[..c]; (W[..c] - round(W[..c])); 0] [k_pad, n]`.
     fn weights(&self, weights: &[f32], n: usize) -> Vec<f32> {
+        let c = self.split.columns * n;
         let mut w = Vec::with_capacity(self.k_pad * n);
         w.extend_from_slice(weights);
-        w.extend_from_slice(&weights[..self.split * n]);
+        w.extend_from_slice(&weights[..c]);
+        if self.split.weights {
+            w.extend(weights[..c].iter().map(|&v| v - bf16::round(v)));
+        }
         w.resize(self.k_pad * n, 0.0);
         w
+    }
+
+    fn convert(&self, a: &[f32], rows: usize, dst: &mut [u16]) {
+        bf16::convert_rows(a, rows, self.k, self.split.columns, self.split.weights, self.k_pad, dst);
     }
 }
 
@@ -72,28 +102,29 @@ impl Matmul {
         bias: Option<&[f32]>,
         relu: bool,
     ) -> Result<Self, Error> {
-        Self::with_split(kernel, (k, n), weights, bias, relu, 0)
+        Self::with_split(kernel, (k, n), weights, bias, relu, Split::NONE)
     }
 
-    /// As [`Matmul::new`], with the first `split` input columns carried at 16 bits (as two bf16
-    /// values each) by the bf16 kernels; f32 kernels ignore `split`.
+    /// As [`Matmul::new`], with input columns carried at 16 bits by the bf16 kernels (f32
+    /// kernels ignore `split`).
     pub fn with_split(
         kernel: Kernel,
         (k, n): (usize, usize),
         weights: &[f32],
         bias: Option<&[f32]>,
         relu: bool,
-        split: usize,
+        split: Split,
     ) -> Result<Self, Error> {
-        if k == 0 || n == 0 || k > MAX_DIM || n > MAX_DIM || split > k {
-            return Err(Error::BadShape(format!("weights {k} x {n}, {split} split columns")));
+        if k == 0 || n == 0 || k > MAX_DIM || n > MAX_DIM || split.columns > k {
+            return Err(Error::BadShape(format!("weights {k} x {n}, {} split columns", split.columns)));
         }
         check("weights", weights.len(), k * n)?;
         if let Some(b) = bias {
             check("bias", b.len(), n)?;
         }
-        let split = if kernel.is_bf16() { split } else { 0 };
-        let k_pad = if kernel == Kernel::OnednnBf16 { (k + split).div_ceil(32) * 32 } else { k + split };
+        let split = if kernel.is_bf16() { split } else { Split::NONE };
+        let k_eff = k + split.extra();
+        let k_pad = if kernel == Kernel::OnednnBf16 { k_eff.div_ceil(32) * 32 } else { k_eff };
         let layout = Layout { k, split, k_pad };
         let inner = match kernel {
             Kernel::EmulatedBf16 => Inner::Portable(Portable::new(layout, n, weights, bias, relu, true)),
@@ -217,14 +248,14 @@ impl Portable {
     }
 
     fn apply(&self, a: &[f32], rows: usize, c: &mut [f32], accumulate: bool) -> Result<(), Error> {
-        let Layout { k, split, k_pad } = self.layout;
+        let Layout { k, k_pad, .. } = self.layout;
         if self.emulate {
             ROUNDED.with(|buf| {
                 let mut buf =
                     buf.try_borrow_mut().map_err(|_| Error::BadShape("re-entrant call on one thread".into()))?;
                 let (bits, x) = &mut *buf;
                 bits.resize(rows * k_pad, 0);
-                bf16::convert_rows(a, rows, k, split, k_pad, bits);
+                self.layout.convert(a, rows, bits);
                 x.clear();
                 x.extend(bits.iter().map(|&b| bf16::from_bits(b)));
                 gemm_f32((rows, k_pad, self.n), x, &self.weights, c, accumulate);
@@ -482,10 +513,10 @@ impl Onednn {
         let prim = self.primitive(rows, accumulate)?;
         let rt = self.rt;
         with_local(rt, |local: &mut Local| {
-            let Layout { k, split, k_pad } = self.layout;
+            let Layout { k, k_pad, .. } = self.layout;
             let src_ptr: *mut c_void = if self.dtype == ffi::DT_BF16 {
                 local.src_bf16.resize(rows * k_pad, 0);
-                bf16::convert_rows(a, rows, k, split, k_pad, &mut local.src_bf16);
+                self.layout.convert(a, rows, &mut local.src_bf16);
                 local.src_bf16.as_mut_ptr().cast()
             } else if k_pad != k {
                 local.src_f32.clear();
@@ -543,11 +574,11 @@ pub(crate) fn self_check() -> Result<(), Unavailable> {
     let b: Vec<f32> = (0..n).map(|_| next()).collect();
     let start: Vec<f32> = (0..m * n).map(|_| next()).collect();
     let rt = runtime()?;
-    let split = 3;
-    let native_layout = Layout { k, split, k_pad: (k + split).div_ceil(32) * 32 };
+    let split = Split { columns: 3, weights: true };
+    let native_layout = Layout { k, split, k_pad: (k + split.extra()).div_ceil(32) * 32 };
     let native = Onednn::new(rt, ffi::DT_BF16, native_layout, n, &w, Some(&b), true)
         .map_err(|e| Unavailable::Dnnl(e.to_string()))?;
-    let emulated = Portable::new(Layout { k, split, k_pad: k + split }, n, &w, Some(&b), true, true);
+    let emulated = Portable::new(Layout { k, split, k_pad: k + split.extra() }, n, &w, Some(&b), true, true);
     let (mut x, mut y) = (start.clone(), start);
     native.apply(&a, m, &mut x, true).map_err(|e| Unavailable::Dnnl(e.to_string()))?;
     emulated.apply(&a, m, &mut y, true).map_err(|e| Unavailable::Dnnl(e.to_string()))?;

@@ -24,8 +24,8 @@
 
 mod common;
 
-use common::{Owned, cell, inputs, redraw_noise};
-use dnnl_bf16::generator::{Generator, Plan, Scratch};
+use common::{Owned, cell, inputs, load_shipped, real_highway_inputs, redraw_noise};
+use dnnl_bf16::generator::{Carry, Generator, Plan, Scratch};
 use dnnl_bf16::{Kernel, test_policy};
 use gantrack::config::ModelConfig;
 use rand::SeedableRng;
@@ -57,8 +57,15 @@ fn kernel_actions(generator: &Generator, config: &ModelConfig, x: &[f32], rows: 
     out
 }
 
-/// Compares `plan` (against `reference`, or gantrack's f32 path if `None`) on the model.
+/// Compares `plan` (against `reference`, or gantrack's f32 path if `None`) on the model, with
+/// synthetic windows.
 fn measure(model: &Owned, plan: Plan, reference: Option<Plan>) -> Stats {
+    measure_on(model, plan, reference, None)
+}
+
+/// As [`measure`]; with `windows` (encoded states, noise columns ignored) those windows with
+/// fresh noise per batch instead of synthetic ones.
+fn measure_on(model: &Owned, plan: Plan, reference: Option<Plan>, windows: Option<&[f32]>) -> Stats {
     let config = &model.config;
     let a = config.action_dim;
     let generator = Generator::new(&model.as_ref(), plan, cell).expect("generator");
@@ -67,7 +74,10 @@ fn measure(model: &Owned, plan: Plan, reference: Option<Plan>) -> Stats {
     let mut rng = StdRng::seed_from_u64(20);
     let mut first = Vec::new();
     for b in 0..BATCHES {
-        let x = inputs(config, ROWS, &mut rng);
+        let x = match windows {
+            Some(w) => redraw_noise(config, w, &mut rng),
+            None => inputs(config, ROWS, &mut rng),
+        };
         if b == 0 {
             first = x.clone();
         }
@@ -165,6 +175,57 @@ fn emulated_bf16_is_within_the_tolerance_of_f32() {
         report(name, plan, &measure(&model, plan, None));
         let plan = Plan::for_kernel(Kernel::EmulatedBf16);
         let s = measure(&model, plan, None);
+        report(name, plan, &s);
+        assert_bf16_tolerance(name, &s);
+    }
+}
+
+/// The same criteria on real windows: the highway validation split with fresh noise.
+#[test]
+fn emulated_bf16_is_within_the_tolerance_of_f32_on_real_highway_windows() {
+    let loaded = load_shipped("highway");
+    let Some(windows) = real_highway_inputs(&loaded, ROWS) else { return };
+    let model = Owned::new(&loaded.card.config, loaded.generator.detached());
+    let name = "highway (shipped), real validation windows";
+    let plan = Plan::uniform(Kernel::EmulatedBf16);
+    report(name, plan, &measure_on(&model, plan, None, Some(&windows)));
+    // What each way of carrying the state and hidden columns buys (head in f32), and its cost in
+    // the K of the two large products.
+    let config = &model.config;
+    let (f, z, h) = (config.encoded_state_dim(), config.noise_dim, config.lstm_hidden);
+    let pad = |k: usize| k.div_ceil(32) * 32;
+    let extra = |c: Carry, columns: usize| match c {
+        Carry::Bf16 => 0,
+        Carry::Inputs16 => columns,
+        Carry::InputsAndWeights16 => 2 * columns,
+    };
+    eprintln!("{name}: plans with the head in f32; worst and mean over components of rms(e)/sigma");
+    eprintln!("  state               hidden              K proj (padded)  K rec (padded)  worst    mean");
+    for state in [Carry::Bf16, Carry::Inputs16, Carry::InputsAndWeights16] {
+        for hidden in [Carry::Bf16, Carry::Inputs16, Carry::InputsAndWeights16] {
+            let plan = Plan { body: Kernel::EmulatedBf16, head: Kernel::GemmF32, state, hidden };
+            let s = measure_on(&model, plan, None, Some(&windows));
+            let ratios: Vec<f64> = s.rms_e.iter().zip(&s.sigma).map(|(e, g)| e / g).collect();
+            let worst = ratios.iter().copied().fold(0.0, f64::max);
+            let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+            let kp = f + z + extra(state, f);
+            let kr = h + extra(hidden, h);
+            eprintln!(
+                "  {:<18}  {:<18}  {kp:>4} ({:>4})      {kr:>4} ({:>4})     {worst:.3}    {mean:.3}",
+                format!("{state:?}"),
+                format!("{hidden:?}"),
+                pad(kp),
+                pad(kr)
+            );
+        }
+    }
+    let plan = Plan::for_kernel(Kernel::EmulatedBf16);
+    let s = measure_on(&model, plan, None, Some(&windows));
+    report(name, plan, &s);
+    assert_bf16_tolerance(name, &s);
+    if !test_policy::bf16_missing_is_ok() {
+        let plan = Plan::for_kernel(Kernel::OnednnBf16);
+        let s = measure_on(&model, plan, None, Some(&windows));
         report(name, plan, &s);
         assert_bf16_tolerance(name, &s);
     }

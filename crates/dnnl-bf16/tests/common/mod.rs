@@ -56,8 +56,7 @@ impl Owned {
 
     /// A shipped model under the repository's `models/`.
     pub fn shipped(name: &str) -> Self {
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name);
-        let model = gantrack::model::load_model(&dir, None).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        let model = load_shipped(name);
         Self::new(&model.card.config, model.generator.detached())
     }
 
@@ -81,6 +80,12 @@ impl Owned {
     pub fn gantrack(&self) -> gantrack::nn::inference::GeneratorWeights {
         gantrack::nn::inference::GeneratorWeights::from_tensors(&self.config, &self.params).expect("weights")
     }
+}
+
+/// A shipped model under the repository's `models/`, as gantrack loads it.
+pub fn load_shipped(name: &str) -> gantrack::model::LoadedModel {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name);
+    gantrack::model::load_model(&dir, None).unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
 }
 
 /// The in-place cell kernel gantrack's inference path uses.
@@ -138,4 +143,41 @@ pub fn redraw_noise(config: &ModelConfig, base: &[f32], rng: &mut StdRng) -> Vec
         }
     }
     out
+}
+
+/// Encoded generator inputs of real highway windows: the validation split of the US-101 data
+/// (never the test split), every `stride`-th window, `rows` of them, time-major `[steps, rows,
+/// input_dim]` with zero noise columns (callers draw the noise). The CSV is
+/// `GANTRACK_NGSIM_CSV` or gantrack's default; under `GANTRACK_REQUIRE_TOOLS=1` missing data
+/// fails, otherwise `None` (the caller says what it did not check).
+pub fn real_highway_inputs(model: &gantrack::model::LoadedModel, rows: usize) -> Option<Vec<f32>> {
+    use gantrack::systems::highway::dataset::{DEFAULT_REAL_CSV, RealDataConfig, build_real_data};
+    let csv = std::env::var("GANTRACK_NGSIM_CSV").unwrap_or_else(|_| DEFAULT_REAL_CSV.to_string());
+    let data = match build_real_data(&RealDataConfig::with_csv(&csv)) {
+        Ok(d) => d,
+        Err(e) if std::env::var("GANTRACK_REQUIRE_TOOLS").is_ok_and(|v| v == "1") => {
+            panic!("real highway data required (GANTRACK_REQUIRE_TOOLS=1): {csv}: {e}")
+        }
+        Err(e) => {
+            eprintln!("NOT CHECKED (no real highway data at {csv}): {e}");
+            return None;
+        }
+    };
+    let config = &model.card.config;
+    let (h, s, width) = (config.history_len, config.state_dim, config.generator_input_dim());
+    let windows = &data.validation;
+    let stride = (windows.len() / rows).max(1);
+    let normaliser = model.predictor.normaliser();
+    let mut out = vec![0.0f32; h * rows * width];
+    let mut encoded = Vec::new();
+    for r in 0..rows.min(windows.len()) {
+        let history = windows.history((r * stride) % windows.len());
+        for t in 0..h {
+            let at = |j: usize| &history[j * s..(j + 1) * s];
+            encoded.clear();
+            normaliser.encode_state(at(t), t.checked_sub(1).map(at), &mut encoded);
+            out[(t * rows + r) * width..(t * rows + r) * width + encoded.len()].copy_from_slice(&encoded);
+        }
+    }
+    Some(out)
 }
