@@ -35,6 +35,7 @@ mod cpu;
 pub mod ffi;
 pub mod generator;
 pub mod matmul;
+pub mod noise;
 mod runtime;
 
 pub use cpu::CpuFeatures;
