@@ -184,13 +184,11 @@ fn main() {
             let generator = Generator::new(&model.as_ref(), plan, cell).expect("generator");
             let xs = x.clone();
             let mut out = vec![0.0f32; rows * config.action_dim];
-            let (mut scratch, mut proj, mut h) = (Scratch::default(), Vec::new(), Vec::new());
+            let mut scratch = Scratch::default();
             let tag = if plan == Plan::for_kernel(kernel) { "default plan" } else { "all bf16" };
             cases.push((
                 format!("update/{} ({tag})", kernel.name()),
-                Box::new(move || {
-                    generator.forward(&xs, steps, rows, &mut out, &mut scratch, &mut proj, &mut h).expect("forward")
-                }),
+                Box::new(move || generator.forward(&xs, steps, rows, &mut out, &mut scratch).expect("forward")),
             ));
         }
     }

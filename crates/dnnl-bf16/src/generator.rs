@@ -126,6 +126,9 @@ pub struct Scratch {
     layer_in: Vec<f32>,
     layer_out: Vec<f32>,
     columns: Vec<f32>,
+    /// [`Generator::forward`]'s projections and hidden output.
+    proj: Vec<f32>,
+    hidden: Vec<f32>,
 }
 
 impl Scratch {
@@ -275,7 +278,7 @@ impl Generator {
     }
 
     /// The whole generator on `rows` windows of `steps` rows each, time-major
-    /// `inputs [steps, rows, input_dim]`, into `out [rows, A]`; `proj` and `h` are reusable.
+    /// `inputs [steps, rows, input_dim]`, into `out [rows, A]`.
     pub fn forward(
         &self,
         inputs: &[f32],
@@ -283,8 +286,6 @@ impl Generator {
         rows: usize,
         out: &mut [f32],
         scratch: &mut Scratch,
-        proj: &mut Vec<f32>,
-        h: &mut Vec<f32>,
     ) -> Result<(), Error> {
         let g = 4 * self.hidden;
         check("inputs", inputs.len(), steps * rows * self.input_dim)?;
@@ -292,10 +293,16 @@ impl Generator {
         if rows == 0 {
             return Ok(());
         }
+        let mut proj = std::mem::take(&mut scratch.proj);
+        let mut h = std::mem::take(&mut scratch.hidden);
         proj.resize(steps * rows * g, 0.0);
-        self.project_inputs(inputs, steps * rows, proj)?;
         h.resize(rows * self.hidden, 0.0);
-        self.recur(proj.chunks_exact(rows * g), rows, h, scratch)?;
-        self.head(h, rows, out, scratch)
+        let result = self
+            .project_inputs(inputs, steps * rows, &mut proj)
+            .and_then(|()| self.recur(proj.chunks_exact(rows * g), rows, &mut h, scratch))
+            .and_then(|()| self.head(&h, rows, out, scratch));
+        scratch.proj = proj;
+        scratch.hidden = h;
+        result
     }
 }

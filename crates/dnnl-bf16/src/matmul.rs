@@ -285,6 +285,9 @@ unsafe impl Send for Packed {}
 // SAFETY: as above.
 unsafe impl Sync for Packed {}
 
+/// Primitives by `(rows, accumulate)`, oldest first.
+type PrimitiveCache = Vec<((usize, bool), Arc<Prim>)>;
+
 /// One primitive for one row count.
 struct Prim {
     pd: Arc<Handle>,
@@ -305,7 +308,7 @@ struct Onednn {
     bias: Option<(Vec<f32>, Box<MemoryDesc>, Handle)>,
     relu: bool,
     packs: Mutex<Vec<Arc<Packed>>>,
-    prims: Mutex<Vec<((usize, bool), Arc<Prim>)>>,
+    prims: Mutex<PrimitiveCache>,
 }
 
 // SAFETY: the bias memory object only points at `bias.0`, which is never mutated or moved after
@@ -674,6 +677,40 @@ mod tests {
             }
         }
         Ok(())
+    }
+
+    /// One `Matmul` serves several threads at once (each with its own stream and scratchpad),
+    /// with row counts that create primitives concurrently.
+    #[test]
+    fn onednn_f32_is_shared_by_threads() -> Result<(), Error> {
+        if crate::test_policy::library_missing_is_ok() {
+            return Ok(());
+        }
+        let (k, n) = (172, 512);
+        let (w, b) = (data(k * n, 13), data(n, 14));
+        let mm = Matmul::new(Kernel::OnednnF32, (k, n), &w, Some(&b), false)?;
+        let reference = Matmul::new(Kernel::GemmF32, (k, n), &w, Some(&b), false)?;
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..4)
+                .map(|t| {
+                    let (mm, reference) = (&mm, &reference);
+                    scope.spawn(move || -> Result<(), Error> {
+                        for round in 0..20 {
+                            let m = 1 + (t * 37 + round * 11) % 120;
+                            let a = data(m * k, (t * 100 + round) as u64);
+                            let (mut x, mut y) = (vec![0.0; m * n], vec![0.0; m * n]);
+                            mm.apply(&a, m, &mut x, false)?;
+                            reference.apply(&a, m, &mut y, false)?;
+                            for (p, q) in x.iter().zip(&y) {
+                                assert!((p - q).abs() < 1e-4 * (1.0 + q.abs()), "thread {t}, {m} rows: {p} vs {q}");
+                            }
+                        }
+                        Ok(())
+                    })
+                })
+                .collect();
+            handles.into_iter().try_for_each(|h| h.join().unwrap_or_else(|_| panic!("a thread panicked")))
+        })
     }
 
     /// Where the native bf16 path runs, it agrees with the emulation to f32 rounding.

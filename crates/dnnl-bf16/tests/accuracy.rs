@@ -52,8 +52,7 @@ fn f32_actions(model: &Owned, x: &[f32], rows: usize) -> Vec<f32> {
 
 fn kernel_actions(generator: &Generator, config: &ModelConfig, x: &[f32], rows: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; rows * config.action_dim];
-    let (mut scratch, mut proj, mut h) = (Scratch::default(), Vec::new(), Vec::new());
-    generator.forward(x, config.history_len, rows, &mut out, &mut scratch, &mut proj, &mut h).expect("forward");
+    generator.forward(x, config.history_len, rows, &mut out, &mut Scratch::default()).expect("forward");
     out
 }
 
