@@ -212,3 +212,20 @@ pub(crate) fn with_local<R>(rt: &Runtime, f: impl FnOnce(&mut Local) -> Result<R
         f(&mut local)
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// oneDNN (Debian's build) runs its parallel regions on OpenMP; without the team size set
+    /// per calling thread, every call would use all cores and oversubscribe the worker pool.
+    #[test]
+    fn the_openmp_team_size_can_be_set() {
+        if crate::test_policy::library_missing_is_ok() {
+            return;
+        }
+        let rt = runtime().unwrap_or_else(|e| panic!("{e}"));
+        assert!(rt.api.omp_set_num_threads.is_some(), "omp_set_num_threads not found beside oneDNN");
+        assert_eq!(rt.version().0, 2);
+    }
+}
