@@ -4,13 +4,17 @@
 //! the filter's batched call map one to one. The LSTM cell is the caller's kernel (gantrack's
 //! `nn::kernels::cell_forward_in_place::<f32>`), so there is one definition of it.
 //!
-//! Which kernel runs which product is a [`Plan`]. Measured on the shipped highway model with the
-//! emulation (`tests/accuracy.rs`), rounding everything to bf16 moves a one-step action by about
-//! 0.2 of the spread its noise gives it; the two dominant sources are the fully connected head
-//! (width 64; about 1 % of the FLOPs) and the rounding of the encoded state's input columns.
-//! The default plan for a bf16 kernel therefore runs the head in f32 and carries the encoded
-//! state's columns at 16 bits (two bf16 values each): `K` of the input projection grows from 172
-//! to 216 (224 padded) for the highway model, and the error drops to about 0.05 of the spread.
+//! Which kernel runs which product is a [`Plan`]. Measured with the emulation on the shipped
+//! highway model and real validation windows (`tests/accuracy.rs`, README), rounding everything
+//! to bf16 moves a one-step action by an rms 0.29-0.52 of the spread its noise gives it (the
+//! model's actions depend on the history far more than on the noise: the spread is about 1 % of
+//! the actions' size). By ablation the sources are the fully connected head (width 64, about
+//! 1 % of the FLOPs), the encoded state's input columns and their weights, and the hidden state
+//! fed back into the recurrence; the noise columns and the recurrent weights do not matter. The
+//! default plan for a bf16 kernel therefore runs the head in f32, carries the state columns and
+//! their weights at 16 bits (three bf16 copies of the 44 columns: `K` 172 -> 260, 288 padded)
+//! and the hidden state at 16 bits (`K` 128 -> 256): 0.014-0.023 of the spread, for about 1.7
+//! times the bf16 FLOPs of rounding everything.
 
 use crate::{Error, Kernel, Matmul, Split, check};
 
