@@ -333,10 +333,15 @@ fn plain_md(
     Ok(md)
 }
 
-fn memory(rt: &Runtime, md: *const MemoryDesc, handle: *mut c_void) -> Result<Handle, Error> {
+/// A memory object over `handle`.
+///
+/// # Safety
+/// `md` must be a valid initialised descriptor, and `handle` must point to a buffer of at least
+/// `dnnl_memory_desc_get_size(md)` bytes that stays valid (and is written only through oneDNN
+/// calls that use the object) for as long as the returned object is used.
+unsafe fn memory(rt: &Runtime, md: *const MemoryDesc, handle: *mut c_void) -> Result<Handle, Error> {
     let mut mem = std::ptr::null_mut();
-    // SAFETY: `md` is a valid initialised descriptor and `handle` points to a buffer of at least
-    // `dnnl_memory_desc_get_size(md)` bytes that outlives the memory object (callers' contract).
+    // SAFETY: the caller's contract above; `mem` is a valid out-pointer.
     let status = unsafe { (rt.api.memory_create)(&mut mem, md, rt.engine, handle) };
     rt.call("dnnl_memory_create", status)?;
     Ok(Handle::new(mem, rt.api.memory_destroy))
@@ -357,7 +362,9 @@ impl Onednn {
             Some(b) => {
                 let data = b.to_vec();
                 let md = plain_md(rt, [1, n], ffi::DT_F32, ffi::TAG_AB)?;
-                let mem = memory(rt, &*md, data.as_ptr() as *mut c_void)?;
+                // SAFETY: `md` describes `[1, n]` f32, which `data` holds; the Vec's buffer is
+                // kept with the memory object and never written or moved.
+                let mem = unsafe { memory(rt, &*md, data.as_ptr() as *mut c_void) }?;
                 Some((data, md, mem))
             }
             None => None,
@@ -482,9 +489,12 @@ impl Onednn {
         // SAFETY: `wei` is a valid descriptor.
         let bytes = unsafe { (api.memory_desc_get_size)(wei) };
         let mut data = vec![Line([0; 64]); bytes.div_ceil(64).max(1)];
-        let mem = memory(rt, wei, data.as_mut_ptr().cast())?;
+        // SAFETY: `data` has at least the descriptor's size and is kept with the memory object.
+        let mem = unsafe { memory(rt, wei, data.as_mut_ptr().cast()) }?;
         let src_md = plain_md(rt, [self.layout.k_pad, self.n], ffi::DT_F32, ffi::TAG_AB)?;
-        let src = memory(rt, &*src_md, self.plain.as_ptr() as *mut c_void)?;
+        // SAFETY: `plain` holds the `[k_pad, n]` f32 the descriptor gives; the reorder only
+        // reads its source, and the object is dropped at the end of this function.
+        let src = unsafe { memory(rt, &*src_md, self.plain.as_ptr() as *mut c_void) }?;
         let mut rpd = std::ptr::null_mut();
         // SAFETY: two valid descriptors on the process's engine, default attributes.
         let status = unsafe {
@@ -532,8 +542,12 @@ impl Onednn {
                 // oneDNN only reads its source; the pointer is cast to mutable for the C API.
                 a.as_ptr() as *mut c_void
             };
-            let src = memory(rt, &*prim.src_md, src_ptr)?;
-            let dst = memory(rt, &*prim.dst_md, c.as_mut_ptr().cast())?;
+            // SAFETY: `src_ptr` holds `rows·k_pad` values of the source type (built above, or `a`
+            // of `rows·k` = `rows·k_pad` f32 checked by `Matmul::apply`), `c` holds `rows·n` f32
+            // (checked there); both objects are dropped before this closure returns.
+            let src = unsafe { memory(rt, &*prim.src_md, src_ptr) }?;
+            // SAFETY: as above.
+            let dst = unsafe { memory(rt, &*prim.dst_md, c.as_mut_ptr().cast()) }?;
             let mut args = [ffi::ExecArg { arg: 0, memory: std::ptr::null_mut() }; 5];
             args[0] = ffi::ExecArg { arg: ffi::ARG_SRC, memory: src.raw };
             args[1] = ffi::ExecArg { arg: ffi::ARG_WEIGHTS, memory: prim.packed.mem.raw };
@@ -548,7 +562,9 @@ impl Onednn {
                 let ptr = local.scratchpad(prim.scratchpad_bytes);
                 // SAFETY: the primitive descriptor is live; its scratchpad descriptor is valid.
                 let md = unsafe { (rt.api.primitive_desc_query_md)(prim.pd.raw, ffi::QUERY_SCRATCHPAD_MD, 0) };
-                scratch = memory(rt, md, ptr)?;
+                // SAFETY: `ptr` has at least the scratchpad descriptor's size (this thread's
+                // buffer, not reused until the call returns).
+                scratch = unsafe { memory(rt, md, ptr) }?;
                 args[count] = ffi::ExecArg { arg: ffi::ARG_SCRATCHPAD, memory: scratch.raw };
                 count += 1;
             }
