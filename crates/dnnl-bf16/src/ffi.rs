@@ -90,68 +90,87 @@ pub const ISA_AVX512_CORE_BF16: u32 = 0xe7;
 /// `dnnl_cpu_isa_avx512_core_amx`.
 pub const ISA_AVX512_CORE_AMX: u32 = 0x3e7;
 
-/// The entry points, resolved from one open library.
-pub struct Api {
-    pub version: unsafe extern "C" fn() -> *const Version,
-    pub get_effective_cpu_isa: unsafe extern "C" fn() -> c_int,
-    pub engine_create: unsafe extern "C" fn(*mut Engine, c_int, usize) -> Status,
-    pub stream_create: unsafe extern "C" fn(*mut Stream, Engine, u32) -> Status,
-    pub stream_destroy: unsafe extern "C" fn(Stream) -> Status,
-    pub memory_desc_init_by_strides:
-        unsafe extern "C" fn(*mut MemoryDesc, c_int, *const i64, c_int, *const i64) -> Status,
-    pub memory_desc_init_by_tag: unsafe extern "C" fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status,
-    pub memory_desc_get_size: unsafe extern "C" fn(*const MemoryDesc) -> usize,
-    pub memory_desc_equal: unsafe extern "C" fn(*const MemoryDesc, *const MemoryDesc) -> c_int,
-    pub memory_create: unsafe extern "C" fn(*mut Memory, *const MemoryDesc, Engine, *mut c_void) -> Status,
-    pub memory_destroy: unsafe extern "C" fn(Memory) -> Status,
-    pub matmul_desc_init: unsafe extern "C" fn(
+/// Declares [`Api`] (one function pointer per entry point) and its resolver from one list, so
+/// each entry point's name, symbol and C signature are written once.
+macro_rules! dnnl_api {
+    ($($field:ident = $symbol:literal : $ty:ty),* $(,)?) => {
+        /// The entry points, resolved from one open library.
+        pub struct Api {
+            $(#[doc = concat!("`", $symbol, "`.")] pub $field: $ty,)*
+            /// `omp_set_num_threads` of the OpenMP runtime oneDNN was built with (Debian: libgomp),
+            /// if the process has it: sets the calling thread's team size for oneDNN's parallel regions.
+            pub omp_set_num_threads: Option<unsafe extern "C" fn(c_int)>,
+            /// Keeps the code behind the pointers above mapped.
+            _library: libloading::Library,
+        }
+
+        impl Api {
+            fn resolve(library: libloading::Library) -> Result<Self, Unavailable> {
+                $(
+                    // SAFETY: the symbol is the oneDNN v2 C API function of that name, and the
+                    // field's type is its C signature as declared in `dnnl.h` 2.6 (oneDNN keeps the
+                    // v2 ABI stable across 2.x; the version was checked before this lookup).
+                    let $field: $ty = *unsafe { library.get::<$ty>(concat!($symbol, "\0").as_bytes()) }
+                        .map_err(|e| Unavailable::Symbol { name: $symbol, reason: e.to_string() })?;
+                )*
+                // SAFETY: `omp_set_num_threads(int)` is the OpenMP API function of that signature;
+                // it is found through the library's own dependencies (libgomp) when oneDNN was
+                // built with OpenMP.
+                let omp_set_num_threads =
+                    unsafe { library.get::<unsafe extern "C" fn(c_int)>(b"omp_set_num_threads\0") }.ok().map(|s| *s);
+                Ok(Self { $($field,)* omp_set_num_threads, _library: library })
+            }
+        }
+    };
+}
+
+dnnl_api! {
+    version = "dnnl_version": unsafe extern "C" fn() -> *const Version,
+    get_effective_cpu_isa = "dnnl_get_effective_cpu_isa": unsafe extern "C" fn() -> c_int,
+    engine_create = "dnnl_engine_create": unsafe extern "C" fn(*mut Engine, c_int, usize) -> Status,
+    stream_create = "dnnl_stream_create": unsafe extern "C" fn(*mut Stream, Engine, u32) -> Status,
+    stream_destroy = "dnnl_stream_destroy": unsafe extern "C" fn(Stream) -> Status,
+    memory_desc_init_by_tag = "dnnl_memory_desc_init_by_tag":
+        unsafe extern "C" fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status,
+    memory_desc_get_size = "dnnl_memory_desc_get_size": unsafe extern "C" fn(*const MemoryDesc) -> usize,
+    memory_desc_equal = "dnnl_memory_desc_equal": unsafe extern "C" fn(*const MemoryDesc, *const MemoryDesc) -> c_int,
+    memory_create = "dnnl_memory_create":
+        unsafe extern "C" fn(*mut Memory, *const MemoryDesc, Engine, *mut c_void) -> Status,
+    memory_destroy = "dnnl_memory_destroy": unsafe extern "C" fn(Memory) -> Status,
+    matmul_desc_init = "dnnl_matmul_desc_init": unsafe extern "C" fn(
         *mut MatmulDesc,
         *const MemoryDesc,
         *const MemoryDesc,
         *const MemoryDesc,
         *const MemoryDesc,
     ) -> Status,
-    pub primitive_attr_create: unsafe extern "C" fn(*mut Attr) -> Status,
-    pub primitive_attr_destroy: unsafe extern "C" fn(Attr) -> Status,
-    pub primitive_attr_set_scratchpad_mode: unsafe extern "C" fn(Attr, c_int) -> Status,
-    pub primitive_attr_set_post_ops: unsafe extern "C" fn(Attr, PostOps) -> Status,
-    pub post_ops_create: unsafe extern "C" fn(*mut PostOps) -> Status,
-    pub post_ops_destroy: unsafe extern "C" fn(PostOps) -> Status,
-    pub post_ops_append_sum: unsafe extern "C" fn(PostOps, f32) -> Status,
-    pub post_ops_append_eltwise: unsafe extern "C" fn(PostOps, f32, c_int, f32, f32) -> Status,
-    pub primitive_desc_create:
+    primitive_attr_create = "dnnl_primitive_attr_create": unsafe extern "C" fn(*mut Attr) -> Status,
+    primitive_attr_destroy = "dnnl_primitive_attr_destroy": unsafe extern "C" fn(Attr) -> Status,
+    primitive_attr_set_scratchpad_mode = "dnnl_primitive_attr_set_scratchpad_mode":
+        unsafe extern "C" fn(Attr, c_int) -> Status,
+    primitive_attr_set_post_ops = "dnnl_primitive_attr_set_post_ops": unsafe extern "C" fn(Attr, PostOps) -> Status,
+    post_ops_create = "dnnl_post_ops_create": unsafe extern "C" fn(*mut PostOps) -> Status,
+    post_ops_destroy = "dnnl_post_ops_destroy": unsafe extern "C" fn(PostOps) -> Status,
+    post_ops_append_sum = "dnnl_post_ops_append_sum": unsafe extern "C" fn(PostOps, f32) -> Status,
+    post_ops_append_eltwise = "dnnl_post_ops_append_eltwise":
+        unsafe extern "C" fn(PostOps, f32, c_int, f32, f32) -> Status,
+    primitive_desc_create = "dnnl_primitive_desc_create":
         unsafe extern "C" fn(*mut PrimitiveDesc, *const c_void, Attr, Engine, PrimitiveDesc) -> Status,
-    pub reorder_primitive_desc_create:
+    reorder_primitive_desc_create = "dnnl_reorder_primitive_desc_create":
         unsafe extern "C" fn(*mut PrimitiveDesc, *const MemoryDesc, Engine, *const MemoryDesc, Engine, Attr) -> Status,
-    pub primitive_desc_query: unsafe extern "C" fn(PrimitiveDesc, c_int, c_int, *mut c_void) -> Status,
-    pub primitive_desc_query_md: unsafe extern "C" fn(PrimitiveDesc, c_int, c_int) -> *const MemoryDesc,
-    pub primitive_desc_destroy: unsafe extern "C" fn(PrimitiveDesc) -> Status,
-    pub primitive_create: unsafe extern "C" fn(*mut Primitive, PrimitiveDesc) -> Status,
-    pub primitive_execute: unsafe extern "C" fn(Primitive, Stream, c_int, *const ExecArg) -> Status,
-    pub primitive_destroy: unsafe extern "C" fn(Primitive) -> Status,
-    /// `omp_set_num_threads` of the OpenMP runtime oneDNN was built with (Debian: libgomp),
-    /// if the process has it: sets the calling thread's team size for oneDNN's parallel regions.
-    pub omp_set_num_threads: Option<unsafe extern "C" fn(c_int)>,
-    /// Keeps the code behind the pointers above mapped.
-    _library: libloading::Library,
+    primitive_desc_query = "dnnl_primitive_desc_query":
+        unsafe extern "C" fn(PrimitiveDesc, c_int, c_int, *mut c_void) -> Status,
+    primitive_desc_query_md = "dnnl_primitive_desc_query_md":
+        unsafe extern "C" fn(PrimitiveDesc, c_int, c_int) -> *const MemoryDesc,
+    primitive_desc_destroy = "dnnl_primitive_desc_destroy": unsafe extern "C" fn(PrimitiveDesc) -> Status,
+    primitive_create = "dnnl_primitive_create": unsafe extern "C" fn(*mut Primitive, PrimitiveDesc) -> Status,
+    primitive_execute = "dnnl_primitive_execute":
+        unsafe extern "C" fn(Primitive, Stream, c_int, *const ExecArg) -> Status,
+    primitive_destroy = "dnnl_primitive_destroy": unsafe extern "C" fn(Primitive) -> Status,
 }
 
 /// File names tried in order when no path is given: the runtime package's soname first.
 pub const LIBRARY_NAMES: [&str; 2] = ["libdnnl.so.2", "libdnnl.so"];
-
-macro_rules! resolve {
-    ($lib:expr, $($field:ident = $symbol:literal),* $(,)?) => {
-        ($(
-            {
-                // SAFETY: the symbol is the oneDNN v2 C API function of that name, and the field's
-                // type is its C signature as declared in `dnnl.h` 2.6 (oneDNN keeps the v2 ABI
-                // stable across 2.x; the version was checked before these lookups).
-                let symbol = unsafe { $lib.get(concat!($symbol, "\0").as_bytes()) };
-                *symbol.map_err(|e| Unavailable::Symbol { name: $symbol, reason: e.to_string() })?
-            }
-        ),*)
-    };
-}
 
 impl Api {
     /// Opens the library at `path` (or the first of [`LIBRARY_NAMES`] that loads) and resolves
@@ -176,106 +195,18 @@ impl Api {
             }
         }
         let library = library.ok_or_else(|| Unavailable::Library { reason: failures.join("; ") })?;
-        let version: unsafe extern "C" fn() -> *const Version = resolve!(library, version = "dnnl_version");
-        // SAFETY: `dnnl_version` returns a pointer to a static struct of the declared layout.
-        let v = unsafe { &*version() };
-        if v.major != 2 {
-            return Err(Unavailable::Version { major: v.major, minor: v.minor, patch: v.patch });
+        {
+            // SAFETY: `dnnl_version` takes no arguments and returns a pointer to a static struct
+            // of the declared layout (unchanged since oneDNN 1.0).
+            let version = *unsafe { library.get::<unsafe extern "C" fn() -> *const Version>(b"dnnl_version\0") }
+                .map_err(|e| Unavailable::Symbol { name: "dnnl_version", reason: e.to_string() })?;
+            // SAFETY: as above.
+            let v = unsafe { &*version() };
+            if v.major != 2 {
+                return Err(Unavailable::Version { major: v.major, minor: v.minor, patch: v.patch });
+            }
         }
-        let (
-            get_effective_cpu_isa,
-            engine_create,
-            stream_create,
-            stream_destroy,
-            memory_desc_init_by_strides,
-            memory_desc_init_by_tag,
-            memory_desc_get_size,
-            memory_desc_equal,
-            memory_create,
-            memory_destroy,
-            matmul_desc_init,
-            primitive_attr_create,
-            primitive_attr_destroy,
-            primitive_attr_set_scratchpad_mode,
-            primitive_attr_set_post_ops,
-            post_ops_create,
-            post_ops_destroy,
-            post_ops_append_sum,
-            post_ops_append_eltwise,
-            primitive_desc_create,
-            reorder_primitive_desc_create,
-            primitive_desc_query,
-            primitive_desc_query_md,
-            primitive_desc_destroy,
-            primitive_create,
-            primitive_execute,
-            primitive_destroy,
-        ) = resolve!(
-            library,
-            get_effective_cpu_isa = "dnnl_get_effective_cpu_isa",
-            engine_create = "dnnl_engine_create",
-            stream_create = "dnnl_stream_create",
-            stream_destroy = "dnnl_stream_destroy",
-            memory_desc_init_by_strides = "dnnl_memory_desc_init_by_strides",
-            memory_desc_init_by_tag = "dnnl_memory_desc_init_by_tag",
-            memory_desc_get_size = "dnnl_memory_desc_get_size",
-            memory_desc_equal = "dnnl_memory_desc_equal",
-            memory_create = "dnnl_memory_create",
-            memory_destroy = "dnnl_memory_destroy",
-            matmul_desc_init = "dnnl_matmul_desc_init",
-            primitive_attr_create = "dnnl_primitive_attr_create",
-            primitive_attr_destroy = "dnnl_primitive_attr_destroy",
-            primitive_attr_set_scratchpad_mode = "dnnl_primitive_attr_set_scratchpad_mode",
-            primitive_attr_set_post_ops = "dnnl_primitive_attr_set_post_ops",
-            post_ops_create = "dnnl_post_ops_create",
-            post_ops_destroy = "dnnl_post_ops_destroy",
-            post_ops_append_sum = "dnnl_post_ops_append_sum",
-            post_ops_append_eltwise = "dnnl_post_ops_append_eltwise",
-            primitive_desc_create = "dnnl_primitive_desc_create",
-            reorder_primitive_desc_create = "dnnl_reorder_primitive_desc_create",
-            primitive_desc_query = "dnnl_primitive_desc_query",
-            primitive_desc_query_md = "dnnl_primitive_desc_query_md",
-            primitive_desc_destroy = "dnnl_primitive_desc_destroy",
-            primitive_create = "dnnl_primitive_create",
-            primitive_execute = "dnnl_primitive_execute",
-            primitive_destroy = "dnnl_primitive_destroy",
-        );
-        // SAFETY: `omp_set_num_threads(int)` is the OpenMP API function of that signature; it is
-        // found through the library's own dependencies (libgomp) when oneDNN was built with OpenMP.
-        let omp_set_num_threads =
-            unsafe { library.get::<unsafe extern "C" fn(c_int)>(b"omp_set_num_threads\0") }.ok().map(|s| *s);
-        Ok(Self {
-            version,
-            get_effective_cpu_isa,
-            engine_create,
-            stream_create,
-            stream_destroy,
-            memory_desc_init_by_strides,
-            memory_desc_init_by_tag,
-            memory_desc_get_size,
-            memory_desc_equal,
-            memory_create,
-            memory_destroy,
-            matmul_desc_init,
-            primitive_attr_create,
-            primitive_attr_destroy,
-            primitive_attr_set_scratchpad_mode,
-            primitive_attr_set_post_ops,
-            post_ops_create,
-            post_ops_destroy,
-            post_ops_append_sum,
-            post_ops_append_eltwise,
-            primitive_desc_create,
-            reorder_primitive_desc_create,
-            primitive_desc_query,
-            primitive_desc_query_md,
-            primitive_desc_destroy,
-            primitive_create,
-            primitive_execute,
-            primitive_destroy,
-            omp_set_num_threads,
-            _library: library,
-        })
+        Self::resolve(library)
     }
 
     /// `(major, minor, patch)` of the loaded library.
