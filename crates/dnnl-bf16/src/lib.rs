@@ -1,9 +1,9 @@
 //! bf16 inference kernels for gantrack's generator: weights in bf16, products accumulated in f32.
 //!
 //! The unit of work is a [`Matmul`]: a fixed weight matrix `W [K, N]` (row-major f32, the layout
-//! of gantrack's `nn::inference::GeneratorWeights`: `x·W`, PyTorch gate order i, f, g, o along
+//! of `gantrack_infer::inference::GeneratorWeights`: `x·W`, PyTorch gate order i, f, g, o along
 //! `N` for the LSTM) converted once, applied to a batch of rows as `c = a·W` or `c += a·W`, the
-//! same contract as `gantrack::nn::inference::matmul`. Three kernels implement it:
+//! same contract as [`gemm_f32`]. Four kernels implement it:
 //!
 //! - [`Kernel::OnednnBf16`]: oneDNN's matmul in bf16 with f32 accumulation (AMX or AVX-512-BF16
 //!   kernels, chosen by oneDNN), `K` zero-padded to a multiple of 32 (AMX needs it);
@@ -26,20 +26,21 @@
 //! enabled it), the library loads, oneDNN's effective ISA includes native bf16, and a small bf16
 //! product agrees with the emulation. Callers use f32 when it reports [`Unavailable`].
 //!
-//! [`generator::Generator`] composes the generator's forward (input projection, LSTM recurrence
-//! with a caller-supplied cell kernel, fully connected head) over [`Matmul`]s, mirroring
-//! `GeneratorWeights`, for this crate's tests and benches.
+//! [`noise::Normals`] is a vectorised, seeded standard-normal generator (the generator's noise).
+//!
+//! The crate knows nothing of gantrack: `gantrack_infer::inference::GeneratorWeights` builds the
+//! generator's products on [`Matmul`]s (which kernel carries which product, and which columns at
+//! 16 bits, is decided there), so its recurrence, cell and head stay defined once.
 
 pub mod bf16;
 mod cpu;
 pub mod ffi;
-pub mod generator;
 pub mod matmul;
 pub mod noise;
 mod runtime;
 
 pub use cpu::CpuFeatures;
-pub use matmul::{Matmul, Split};
+pub use matmul::{Carry, Matmul, Split, gemm_f32};
 pub use runtime::{Runtime, bf16_status, runtime};
 
 /// Which arithmetic a [`Matmul`] uses.
@@ -158,26 +159,35 @@ pub(crate) fn check(what: &'static str, got: usize, expected: usize) -> Result<(
 }
 
 /// Whether a test that needs the library or the native bf16 path may pass without it (the
-/// policy of every test here and in `tests/`):
-/// - the library must load under `GANTRACK_REQUIRE_TOOLS=1` (CI installs it);
-/// - the native bf16 path must be available under `GANTRACK_REQUIRE_TOOLS=1` when the CPU has
-///   the instructions, and always under `GANTRACK_REQUIRE_BF16=1`;
-/// - otherwise the test says on stderr what it could not check and passes.
+/// policy of every test here, in `tests/` and in `gantrack-infer`'s bf16 tests):
+/// - where the CPU has AVX-512-BF16 or AMX-BF16, `GANTRACK_REQUIRE_TOOLS=1` requires both the
+///   library and the native bf16 path (CI on such a machine must exercise it);
+/// - `GANTRACK_REQUIRE_BF16=1` requires them on any CPU (and then fails where there is no bf16);
+/// - otherwise (no bf16 in the CPU, as on CI's 2-core AVX2 runners, where oneDNN is not
+///   installed either) the test says on stderr what it could not check and passes: the f32
+///   path those machines run is tested everywhere, and the bf16 arithmetic through the exact
+///   emulation.
 #[doc(hidden)]
 pub mod test_policy {
     fn set(var: &str) -> bool {
         std::env::var(var).is_ok_and(|v| v == "1")
     }
 
+    /// Whether this run must exercise the native path (see the module docs).
+    pub fn native_required() -> bool {
+        set("GANTRACK_REQUIRE_BF16")
+            || (set("GANTRACK_REQUIRE_TOOLS") && crate::CpuFeatures::detect().has_native_bf16())
+    }
+
     /// `true` if the library is missing and that is allowed (the caller returns early).
     pub fn library_missing_is_ok() -> bool {
         match crate::runtime() {
             Ok(_) => false,
-            Err(e) if set("GANTRACK_REQUIRE_TOOLS") || set("GANTRACK_REQUIRE_BF16") => {
-                panic!("oneDNN is required here (GANTRACK_REQUIRE_TOOLS=1): {e}")
+            Err(e) if native_required() => {
+                panic!("oneDNN is required here (the CPU has bf16, or GANTRACK_REQUIRE_BF16=1): {e}")
             }
             Err(e) => {
-                eprintln!("NOT CHECKED (oneDNN missing): {e}");
+                eprintln!("NOT CHECKED (oneDNN missing; not required on this CPU): {e}");
                 true
             }
         }
@@ -187,11 +197,8 @@ pub mod test_policy {
     pub fn bf16_missing_is_ok() -> bool {
         match crate::bf16_status() {
             Ok(()) => false,
+            Err(e) if native_required() => panic!("the native bf16 path is required here: {e}"),
             Err(e) => {
-                let capable = crate::CpuFeatures::detect().has_native_bf16();
-                if set("GANTRACK_REQUIRE_BF16") || (capable && set("GANTRACK_REQUIRE_TOOLS")) {
-                    panic!("the native bf16 path is required here: {e}");
-                }
                 eprintln!("NOT CHECKED (no native bf16 here): {e}");
                 true
             }

@@ -63,6 +63,28 @@ impl Split {
     }
 }
 
+/// How a bf16 kernel carries a group of input columns (a [`Split`] of them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Carry {
+    /// Rounded to bf16.
+    Bf16,
+    /// Inputs at 16 bits (two bf16 values), weights in bf16: the group's share of `K` doubles.
+    Inputs16,
+    /// Inputs and weights at 16 bits: the group's share of `K` triples.
+    InputsAndWeights16,
+}
+
+impl Carry {
+    /// The split of the first `columns` input columns.
+    pub fn split(self, columns: usize) -> Split {
+        match self {
+            Carry::Bf16 => Split::NONE,
+            Carry::Inputs16 => Split { columns, weights: false },
+            Carry::InputsAndWeights16 => Split { columns, weights: true },
+        }
+    }
+}
+
 /// How the input columns map onto the primitive's `K`:
 /// `[hi(x[..c]), x[c..], lo(x[..c]), (hi(x[..c])), 0]` for `c` split columns.
 #[derive(Debug, Clone, Copy)]
@@ -178,11 +200,29 @@ impl Matmul {
     }
 }
 
-/// Row-major `c = a·b` or `c += a·b` in f32 through `gemm` (one thread).
-fn gemm_f32((m, k, n): (usize, usize, usize), a: &[f32], b: &[f32], c: &mut [f32], accumulate: bool) {
-    debug_assert!(a.len() == m * k && b.len() == k * n && c.len() == m * n);
-    // SAFETY: `Matmul::apply` checked that the slices hold exactly the row-major m×k, k×n and
-    // m×n matrices the strides describe; `c` is exclusively borrowed.
+/// Row-major `c = a·b` or `c += a·b` in f32 through `gemm` (one thread) for `a [m, k]`,
+/// `b [k, n]`, `c [m, n]`: the one f32 product of gantrack's inference path.
+pub fn gemm_f32(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) -> Result<(), Error> {
+    check("lhs", a.len(), m * k)?;
+    check("rhs", b.len(), k * n)?;
+    check("dst", c.len(), m * n)?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(0.0);
+        }
+        return Ok(());
+    }
+    // SAFETY: the three slices were checked above to hold exactly the row-major m×k, k×n and
+    // m×n matrices the strides describe, and `c` is exclusively borrowed.
     unsafe {
         gemm::gemm(
             m,
@@ -206,6 +246,7 @@ fn gemm_f32((m, k, n): (usize, usize, usize), a: &[f32], b: &[f32], c: &mut [f32
             gemm::Parallelism::None,
         );
     }
+    Ok(())
 }
 
 fn epilogue(c: &mut [f32], n: usize, bias: Option<&[f32]>, relu: bool) {
@@ -258,11 +299,11 @@ impl Portable {
                 self.layout.convert(a, rows, bits);
                 x.clear();
                 x.extend(bits.iter().map(|&b| bf16::from_bits(b)));
-                gemm_f32((rows, k_pad, self.n), x, &self.weights, c, accumulate);
+                gemm_f32((rows, k_pad, self.n), x, &self.weights, c, accumulate)?;
                 Ok::<(), Error>(())
             })?;
         } else {
-            gemm_f32((rows, k, self.n), a, &self.weights, c, accumulate);
+            gemm_f32((rows, k, self.n), a, &self.weights, c, accumulate)?;
         }
         epilogue(c, self.n, self.bias.as_deref(), self.relu);
         Ok(())

@@ -1,7 +1,8 @@
 //! The opaque descriptor blobs of `ffi` are large enough, and the constants this crate hard-codes
 //! equal the installed header's: a C program compiled against `dnnl.h` (Debian's libdnnl-dev)
-//! prints both. Needs a C compiler and the header; under `GANTRACK_REQUIRE_TOOLS=1` their
-//! absence fails.
+//! prints both. Needs a C compiler and the header (Debian's libdnnl-dev); their absence fails
+//! only where the native path is required (`dnnl_bf16::test_policy::native_required`: a CPU with
+//! bf16 under `GANTRACK_REQUIRE_TOOLS=1`, or `GANTRACK_REQUIRE_BF16=1`).
 
 use std::path::Path;
 use std::process::Command;
@@ -26,7 +27,7 @@ int main(void) {
 
 #[test]
 fn descriptor_sizes_and_constants_match_the_header() {
-    let required = std::env::var("GANTRACK_REQUIRE_TOOLS").is_ok_and(|v| v == "1");
+    let required = dnnl_bf16::test_policy::native_required();
     if !Path::new(HEADER).exists() {
         assert!(!required, "{HEADER} is required here (apt-get install libdnnl-dev)");
         eprintln!("NOT CHECKED: {HEADER} missing (apt-get install libdnnl-dev)");

@@ -1,6 +1,7 @@
 //! gantrack-infer: what a trained model does at run time, without candle.
 //!
-//! The graph-free `f32` generator on `gemm` ([`inference`], [`kernels`]),
+//! The graph-free `f32` generator on `gemm`, or in bf16 where the CPU has it
+//! ([`inference`], [`kernels`]; the bf16 path's error measured by [`accuracy`]),
 //! loading a model directory straight into its weights ([`model`]), the
 //! autoregressive rollout ([`rollout`]), the mixture particle filter with the
 //! generator as proposal ([`tracking`]) and planner summaries ([`summary`]).
@@ -9,6 +10,7 @@
 //! the discriminator's weights), the studies, or a wire protocol. The service
 //! links it and `gantrack-core` only.
 
+pub mod accuracy;
 pub mod inference;
 pub mod kernels;
 pub mod model;

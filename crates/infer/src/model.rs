@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use gantrack_core::model::{ModelCard, ModelError, read_model};
 use gantrack_core::systems::DynamicSystem;
 
-use crate::inference::GeneratorWeights;
+use crate::inference::{GeneratorWeights, InferenceBackend, KernelChoice};
 use crate::rollout::Predictor;
 
 /// A loaded model, ready to predict.
@@ -47,6 +47,21 @@ impl LoadedModel {
         let predictor =
             Predictor::new(card.config.clone(), weights, card.normaliser.clone()).map_err(|e| bad(e.to_string()))?;
         Ok(Self { dir: dir.to_path_buf(), card, predictor, system })
+    }
+}
+
+impl LoadedModel {
+    /// The same model with the generator on the kernel `backend` selects here
+    /// ([`InferenceBackend::select`]); also returns the choice (to log why
+    /// `auto` runs `f32`, for one).
+    pub fn with_backend(self, backend: InferenceBackend) -> Result<(Self, KernelChoice), ModelError> {
+        let bad = |reason: String| ModelError::BadWeights {
+            path: self.dir.join(&self.card.weights_file).display().to_string(),
+            reason,
+        };
+        let choice = backend.select().map_err(|e| bad(e.to_string()))?;
+        let predictor = self.predictor.clone().with_kernel(choice.kernel).map_err(|e| bad(e.to_string()))?;
+        Ok((Self { predictor, ..self }, choice))
     }
 }
 

@@ -198,6 +198,17 @@ impl Predictor {
         &self.normaliser
     }
 
+    /// The generator's weights.
+    pub fn weights(&self) -> &GeneratorWeights {
+        &self.weights
+    }
+
+    /// The same predictor with the generator's large products on `kernel`
+    /// ([`GeneratorWeights::with_kernel`]).
+    pub fn with_kernel(self, kernel: dnnl_bf16::Kernel) -> Result<Self, RolloutError> {
+        Ok(Self { weights: self.weights.with_kernel(kernel)?, ..self })
+    }
+
     /// Writes `[encoded state, noise]` rows for one window position of `rows`
     /// rows; each state comes with the one before it in its window, if any.
     fn input_rows<'a>(
