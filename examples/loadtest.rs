@@ -16,7 +16,10 @@
 //! `--warmup-s` seconds, and stops the server with SIGTERM afterwards. A scene
 //! whose answer is late skips ticks (it never queues up), so an overloaded
 //! server shows as an achieved rate below the target. "Sustained" means: no
-//! errors, at least 99 % of the target rate and p99 latency under 100 ms.
+//! errors, at least 99 % of the target rate and p99 latency under 100 ms. The
+//! server's compute budget (overload policy) is off unless `--admission` is
+//! given; with it, scenes the server refuses are reported as `refused` and the
+//! target rate counts the admitted scenes only.
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
@@ -76,10 +79,16 @@ struct Args {
     /// Append one JSON line per run to this file.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Keep the server's default overload policy (compute budget) on: scenes it refuses are
+    /// counted as refused, and the rates and latencies are those of the admitted scenes.
+    /// Without it the budget is off (`--admission-update-hz 0`): the raw capacity.
+    #[arg(long)]
+    admission: bool,
 }
 
 struct RunResult {
     scenes: usize,
+    refused: usize,
     target_rate: f64,
     achieved_rate: f64,
     p50_ms: f64,
@@ -207,6 +216,7 @@ async fn start_server(args: &Args, scenes: usize) -> Result<(std::process::Child
         .args(["--log-filter", "warn,gantrack::service::server=info"])
         .args(["--workers", &args.workers.to_string(), "--max-scenes", &(scenes + 10).to_string()])
         .args(["--max-total-particles", &((scenes + 10) * args.particles as usize).to_string()])
+        .args(if args.admission { &[][..] } else { &["--admission-update-hz", "0"][..] })
         .env_remove("RUST_LOG")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -313,6 +323,10 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
                 let sent = Instant::now();
                 tx.send(request).await?;
                 let response = responses.next().await.context("stream ended")??;
+                if k == 0 && response.error.as_ref().is_some_and(|e| e.code == "RESOURCE_EXHAUSTED") {
+                    // Refused by the overload policy: not an error of an admitted scene.
+                    return anyhow::Ok((latencies, errors, 1usize));
+                }
                 let latency = sent.elapsed().as_secs_f64() * 1000.0;
                 if sent >= measure_from {
                     latencies.push(latency);
@@ -325,15 +339,16 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
                 }
                 k += 1;
             }
-            anyhow::Ok((latencies, errors))
+            anyhow::Ok((latencies, errors, 0usize))
         }));
     }
-    let (mut latencies, mut errors) = (Vec::new(), 0);
+    let (mut latencies, mut errors, mut refused) = (Vec::new(), 0, 0);
     for t in tasks {
         match t.await? {
-            Ok((l, e)) => {
+            Ok((l, e, r)) => {
                 latencies.extend(l);
                 errors += e;
+                refused += r;
             }
             Err(e) => {
                 eprintln!("scene task failed: {e}");
@@ -350,7 +365,8 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
     let wall = t0.elapsed().as_secs_f64();
     Ok(RunResult {
         scenes,
-        target_rate: scenes as f64 * args.rate_hz,
+        refused,
+        target_rate: (scenes - refused) as f64 * args.rate_hz,
         achieved_rate: latencies.len() as f64 / args.duration_s,
         p50_ms: percentile(&latencies, 0.5),
         p99_ms: percentile(&latencies, 0.99),
@@ -377,14 +393,15 @@ async fn main() -> Result<()> {
         args.predict_every
     );
     println!(
-        "| scenes | target/s | achieved/s | p50 ms | p99 ms | max ms | errors | server peak RSS MB | server CPU (cores) | load 1/5/15 before -> after | sustained |"
+        "| scenes | refused | target/s | achieved/s | p50 ms | p99 ms | max ms | errors | server peak RSS MB | server CPU (cores) | load 1/5/15 before -> after | sustained |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for &n in &args.scenes {
         let r = run(&args, n).await?;
         println!(
-            "| {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.0} | {:.2} | {} -> {} | {} |",
+            "| {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.0} | {:.2} | {} -> {} | {} |",
             r.scenes,
+            r.refused,
             r.target_rate,
             r.achieved_rate,
             r.p50_ms,
@@ -400,7 +417,7 @@ async fn main() -> Result<()> {
         if let Some(path) = &args.json {
             use std::io::Write;
             let line = serde_json::json!({
-                "scenes": r.scenes, "target_rate": r.target_rate, "achieved_rate": r.achieved_rate,
+                "scenes": r.scenes, "refused": r.refused, "admission": args.admission, "target_rate": r.target_rate, "achieved_rate": r.achieved_rate,
                 "p50_ms": r.p50_ms, "p99_ms": r.p99_ms, "max_ms": r.max_ms, "errors": r.errors,
                 "peak_rss_mb": r.peak_rss_mb, "server_cpu_cores": r.server_cpu_share,
                 "load_before": r.load_before, "load_after": r.load_after, "sustained": r.sustained(),

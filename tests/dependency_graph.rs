@@ -45,7 +45,7 @@ fn the_service_links_no_training_study_or_data_pipeline_crate() {
 }
 
 /// Each workspace crate depends (normally) on the workspace crates below it
-/// only: core on none; infer and highway on core; learn on core and infer;
+/// only: core and dnnl-bf16 on none; infer and highway on core (infer also on dnnl-bf16); learn on core and infer;
 /// studies on everything but the service; the service on core and infer.
 #[test]
 fn no_crate_depends_on_a_layer_above_it() {
@@ -54,6 +54,8 @@ fn no_crate_depends_on_a_layer_above_it() {
             .expect("cargo metadata is JSON");
     let allowed: BTreeMap<&str, &[&str]> = BTreeMap::from([
         ("gantrack-core", &[][..]),
+        // oneDNN by dlopen, the bf16 emulation and the vectorised normals: knows no gantrack crate.
+        ("dnnl-bf16", &[][..]),
         ("gantrack-infer", &["gantrack-core"][..]),
         ("gantrack-highway", &["gantrack-core"][..]),
         ("gantrack-learn", &["gantrack-core", "gantrack-infer"][..]),

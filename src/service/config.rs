@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
+use gantrack_infer::inference::InferenceBackend;
 use serde::Serialize;
 
 /// Log output format.
@@ -87,6 +88,30 @@ impl Default for Limits {
             max_response_bytes: 64 * 1024 * 1024,
             max_queue: 4096,
         }
+    }
+}
+
+/// The overload policy (`super::admission`): new scenes reserve their modelled compute and
+/// are refused with RESOURCE_EXHAUSTED once the worker pool's budget is full.
+#[derive(Debug, Clone, PartialEq, Serialize, clap::Args)]
+pub struct Admission {
+    /// Messages per second per scene the compute budget provisions for (0 = no compute budget:
+    /// only the scene cap and the particle budget limit admission).
+    #[arg(long, env = "GANTRACK_ADMISSION_UPDATE_HZ", default_value_t = 10.0)]
+    pub admission_update_hz: f64,
+    /// Share of the workers' time the admitted scenes may reserve (the rest absorbs
+    /// predictions, one-off requests and bursts).
+    #[arg(long, env = "GANTRACK_ADMISSION_UTILISATION", default_value_t = 0.75)]
+    pub admission_utilisation: f64,
+    /// Multiplies the modelled cost of an update (below 1 on a machine faster than the one the
+    /// cost model was measured on; README "Capacity and overload").
+    #[arg(long, env = "GANTRACK_ADMISSION_COST_SCALE", default_value_t = 1.0)]
+    pub admission_cost_scale: f64,
+}
+
+impl Default for Admission {
+    fn default() -> Self {
+        Self { admission_update_hz: 10.0, admission_utilisation: 0.75, admission_cost_scale: 1.0 }
     }
 }
 
@@ -170,6 +195,15 @@ pub struct ServeConfig {
     /// Request defaults.
     #[command(flatten)]
     pub defaults: Defaults,
+    /// Overload policy.
+    #[command(flatten)]
+    pub admission: Admission,
+    /// Arithmetic of the generator's large products: `auto` = bf16 where the CPU and oneDNN
+    /// run it natively (AMX / AVX-512-BF16), else f32; `f32` and `bf16` force one (`bf16`
+    /// fails start-up where it cannot run); `emulated-bf16` is bf16's arithmetic in software
+    /// (slow; for accuracy checks). The log says which runs and why.
+    #[arg(long, env = "GANTRACK_INFERENCE", default_value = "auto")]
+    pub inference: InferenceBackend,
 }
 
 impl ServeConfig {
@@ -217,6 +251,12 @@ impl ServeConfig {
         if l.max_request_bytes < 1024 || l.max_response_bytes < 1024 {
             return Err("--max-request-bytes and --max-response-bytes must be at least 1024".into());
         }
+        let a = &self.admission;
+        if !(a.admission_update_hz.is_finite() && (0.0..1e6).contains(&a.admission_update_hz)) {
+            return Err(format!("--admission-update-hz must be 0 or positive, got {}", a.admission_update_hz));
+        }
+        positive("--admission-utilisation", a.admission_utilisation)?;
+        positive("--admission-cost-scale", a.admission_cost_scale)?;
         if l.max_scenes == 0 || l.max_total_particles < d.particles {
             return Err("--max-scenes must be positive and --max-total-particles at least --default-particles".into());
         }
@@ -246,12 +286,19 @@ mod tests {
         assert!(c.validate().is_ok());
         assert_eq!(c.limits, Limits::default());
         assert_eq!(c.defaults, Defaults::default());
+        assert_eq!(c.admission, Admission::default());
+        assert_eq!(c.inference, InferenceBackend::Auto);
         let log = c.to_log_json();
         assert!(!log.contains("s3cret") && log.contains("\"auth\":true"), "{log}");
         c.defaults.particles = c.limits.max_particles + 1;
         assert!(c.validate().unwrap_err().contains("--default-particles"));
         let c = ServeConfig::parse_from(["gantrack-serve", "--scene-idle-timeout-s", "nan"]);
         assert!(c.validate().is_err());
+        let c = ServeConfig::parse_from(["gantrack-serve", "--admission-utilisation", "0"]);
+        assert!(c.validate().unwrap_err().contains("--admission-utilisation"));
+        let c = ServeConfig::parse_from(["gantrack-serve", "--admission-update-hz", "0", "--inference", "f32"]);
+        assert!(c.validate().is_ok() && c.inference == InferenceBackend::F32);
+        assert!(ServeConfig::try_parse_from(["gantrack-serve", "--inference", "amx"]).is_err());
     }
 
     #[test]

@@ -9,6 +9,12 @@
 //! particle budget; idle scenes are removed by [`Engine::expire_idle`], which a
 //! background task calls.
 //!
+//! Overload policy ([`super::admission`]): besides the scene cap and the particle
+//! budget, each scene reserves its modelled compute (worker-seconds per second at
+//! the expected message rate); a new scene that would take the reserved total
+//! beyond the pool's budget is refused with RESOURCE_EXHAUSTED (after evicting
+//! evictable scenes, as for the other caps), so accepted scenes keep their latency.
+//!
 //! Scene lifetime: a scene lives until it is closed or idle for the idle
 //! timeout. A scene created by a Track stream's message is *bound* to that
 //! stream while it runs ([`Engine::bind_stream`]); when its last stream ends it
@@ -28,6 +34,7 @@ use rand::{Rng, SeedableRng};
 use tokio::sync::watch;
 use tracing::{Instrument, info, info_span, warn};
 
+use super::admission::{Admission, to_micros};
 use super::config::{Defaults, Limits, ServeConfig};
 use super::error::{ErrorKind, ServiceError};
 use super::models::{ModelRegistry, ModelSet, ServedModel};
@@ -58,6 +65,8 @@ pub struct SceneSlot {
     released: AtomicBool,
     model: Arc<ServedModel>,
     plan: ScenePlan,
+    // Compute the scene reserves ([`Admission::scene_load`]), worker-microseconds per second.
+    load_micros: u64,
     span: tracing::Span,
     last_used_ms: AtomicU64,
     measurements: AtomicU64,
@@ -133,8 +142,11 @@ pub struct Engine {
     limits: Limits,
     defaults: Defaults,
     idle_timeout: Duration,
+    admission: Admission,
     scenes: Mutex<HashMap<String, Arc<SceneSlot>>>,
     particles_in_use: AtomicU64,
+    // Sum of the scenes' `load_micros`.
+    load_in_use: AtomicU64,
     seeds: Mutex<StdRng>,
     epoch: Instant,
     shutting_down: AtomicBool,
@@ -145,13 +157,18 @@ impl Engine {
     /// An engine for the configuration; models are not loaded yet (see [`Engine::load_models`]).
     pub fn new(config: &ServeConfig) -> Self {
         Self {
-            registry: Arc::new(ModelRegistry::new(config.models_dir.clone(), config.default_model.clone())),
+            registry: Arc::new(
+                ModelRegistry::new(config.models_dir.clone(), config.default_model.clone())
+                    .with_inference(config.inference),
+            ),
+            admission: Admission::new(&config.admission, config.worker_count()),
             pool: WorkerPool::new(config.worker_count(), config.limits.max_queue),
             limits: config.limits.clone(),
             defaults: config.defaults.clone(),
             idle_timeout: config.scene_idle_timeout(),
             scenes: Mutex::new(HashMap::new()),
             particles_in_use: AtomicU64::new(0),
+            load_in_use: AtomicU64::new(0),
             seeds: Mutex::new(StdRng::from_os_rng()),
             epoch: Instant::now(),
             shutting_down: AtomicBool::new(false),
@@ -220,11 +237,38 @@ impl Engine {
             Ok(set) => {
                 metrics::gauge!("gantrack_models_loaded").set(set.models.len() as f64);
                 for m in &set.models {
+                    let choice = &m.inference;
                     info!(
                         model = %m.id, system = %m.model.card.system.kind, state_dim = m.state_dim(),
                         history_len = m.history_len(), sha256 = %m.model.card.weights_sha256,
+                        inference = %choice.requested, kernel = choice.kernel.name(),
                         "model loaded"
                     );
+                    match &choice.fallback {
+                        Some(why) => info!(
+                            model = %m.id, inference = %choice.requested, kernel = choice.kernel.name(), reason = %why,
+                            "generator runs in f32: the native bf16 path is unavailable here"
+                        ),
+                        None => info!(
+                            model = %m.id, inference = %choice.requested, kernel = choice.kernel.name(),
+                            "generator kernel {} ({})", choice.kernel.name(),
+                            if choice.requested == gantrack_infer::inference::InferenceBackend::Auto {
+                                "auto: the CPU and oneDNN run bf16 natively"
+                            } else {
+                                "forced by --inference"
+                            }
+                        ),
+                    }
+                    let particles = self.defaults.particles;
+                    match self.admission.scenes_that_fit(m.flops_per_particle, particles) {
+                        Some(n) => info!(
+                            model = %m.id, particles, scenes = n,
+                            update_ms = self.admission.update_seconds(m.flops_per_particle, particles) * 1e3,
+                            capacity = self.admission.capacity(),
+                            "admission: about {n} scenes of {particles} particles fit the compute budget"
+                        ),
+                        None => info!(model = %m.id, "admission: no compute budget (--admission-update-hz 0)"),
+                    }
                 }
                 info!(dir = %registry_dir, default = %set.default_id, elapsed_ms = started.elapsed().as_millis() as u64, "models ready");
             }
@@ -311,6 +355,7 @@ impl Engine {
             released: AtomicBool::new(false),
             span: info_span!("scene", scene_id = %id, model = %model.id),
             latest: Mutex::new(state.estimate().clone()),
+            load_micros: to_micros(self.admission.scene_load(model.flops_per_particle, plan.num_particles)),
             model,
             plan,
             last_used_ms: AtomicU64::new(self.now_ms()),
@@ -330,8 +375,10 @@ impl Engine {
             return Ok((existing.clone(), false));
         }
         let particles = slot.plan.num_particles as u64;
-        self.evict_for(&mut table, particles);
+        let load = slot.load_micros;
+        self.evict_for(&mut table, particles, load);
         if table.len() >= self.limits.max_scenes {
+            metrics::counter!("gantrack_scenes_refused_total", "reason" => "scenes").increment(1);
             return Err(ServiceError::exhausted(format!(
                 "{} scenes are open (limit {}); close one or wait for idle scenes to expire",
                 table.len(),
@@ -340,12 +387,29 @@ impl Engine {
         }
         let in_use = self.particles_in_use.load(Ordering::SeqCst);
         if in_use + particles > self.limits.max_total_particles as u64 {
+            metrics::counter!("gantrack_scenes_refused_total", "reason" => "particles").increment(1);
             return Err(ServiceError::exhausted(format!(
                 "{in_use} particles are in use and this scene needs {particles} (server limit {})",
                 self.limits.max_total_particles
             )));
         }
+        let reserved = self.load_in_use.load(Ordering::SeqCst);
+        if !self.admission.fits(reserved as f64 * 1e-6, load as f64 * 1e-6) {
+            metrics::counter!("gantrack_scenes_refused_total", "reason" => "compute").increment(1);
+            return Err(ServiceError::exhausted(format!(
+                "the server is at capacity: its {} scenes reserve {:.2} of {:.2} worker-seconds per second and this \
+                 scene of {particles} particles needs {:.3} at the provisioned {} messages/s; retry later, with fewer \
+                 particles, or on another replica",
+                table.len(),
+                reserved as f64 * 1e-6,
+                self.admission.capacity(),
+                load as f64 * 1e-6,
+                self.admission.update_hz()
+            )));
+        }
         self.particles_in_use.fetch_add(particles, Ordering::SeqCst);
+        let total = self.load_in_use.fetch_add(load, Ordering::SeqCst) + load;
+        metrics::gauge!("gantrack_admitted_load").set(total as f64 * 1e-6);
         table.insert(id.to_string(), slot.clone());
         metrics::gauge!("gantrack_active_scenes").set(table.len() as f64);
         metrics::counter!("gantrack_scenes_created_total").increment(1);
@@ -467,13 +531,22 @@ impl Engine {
         Some(StreamBinding { slot, epoch: self.epoch })
     }
 
+    /// Returns a removed scene's particles and reserved load to the budgets.
+    fn release(&self, slot: &SceneSlot) {
+        self.particles_in_use.fetch_sub(slot.plan.num_particles as u64, Ordering::SeqCst);
+        let left = self.load_in_use.fetch_sub(slot.load_micros, Ordering::SeqCst) - slot.load_micros;
+        metrics::gauge!("gantrack_admitted_load").set(left as f64 * 1e-6);
+    }
+
     /// Evicts the least recently used evictable scenes (not busy) until a new
-    /// scene of `particles` fits under the scene cap and the particle budget,
-    /// or none is left (the caller then refuses the new scene).
-    fn evict_for(&self, table: &mut HashMap<String, Arc<SceneSlot>>, particles: u64) {
+    /// scene of `particles` reserving `load` fits under the scene cap, the
+    /// particle budget and the compute budget, or none is left (the caller then
+    /// refuses the new scene).
+    fn evict_for(&self, table: &mut HashMap<String, Arc<SceneSlot>>, particles: u64, load: u64) {
         let full = |table: &HashMap<String, Arc<SceneSlot>>| {
             table.len() >= self.limits.max_scenes
                 || self.particles_in_use.load(Ordering::SeqCst) + particles > self.limits.max_total_particles as u64
+                || !self.admission.fits(self.load_in_use.load(Ordering::SeqCst) as f64 * 1e-6, load as f64 * 1e-6)
         };
         if !full(table) {
             return;
@@ -489,7 +562,7 @@ impl Engine {
                 break;
             }
             if let Some(slot) = table.remove(&id) {
-                self.particles_in_use.fetch_sub(slot.plan.num_particles as u64, Ordering::SeqCst);
+                self.release(&slot);
                 metrics::counter!("gantrack_scenes_evicted_total").increment(1);
                 slot.span.in_scope(|| {
                     info!(
@@ -524,7 +597,7 @@ impl Engine {
         let Some(slot) = table.remove(id) else {
             return false;
         };
-        self.particles_in_use.fetch_sub(slot.plan.num_particles as u64, Ordering::SeqCst);
+        self.release(&slot);
         metrics::gauge!("gantrack_active_scenes").set(table.len() as f64);
         slot.span.in_scope(|| info!(reason, measurements = slot.measurements.load(Ordering::SeqCst), "scene removed"));
         true

@@ -16,7 +16,7 @@
 //! | a request over `--max-request-bytes` | RESOURCE_EXHAUSTED | 413 | HTTP: code RESOURCE_EXHAUSTED |
 //! | a request target over 8 KiB | - | 414 | HTTP only, code INVALID_ARGUMENT |
 //! | a body that is not `application/json` | - | 415 | HTTP only, code INVALID_ARGUMENT |
-//! | the scene cap, the particle budget or the worker queue is full | RESOURCE_EXHAUSTED | 429 | `ResourceExhausted` |
+//! | the scene cap, the particle budget, the compute budget (overload policy) or the worker queue is full | RESOURCE_EXHAUSTED | 429 | `ResourceExhausted` |
 //! | a bug | INTERNAL | 500 | `Internal` |
 //! | models not loaded yet, or shutting down | UNAVAILABLE | 503 | `Unavailable` |
 

@@ -5,7 +5,7 @@
 //!
 //! Layers, and the one rule between them: only the adapters know protobuf and JSON.
 //! - Protocol-free core: [`engine`] (scenes, models, worker pool, limits),
-//!   [`scene`] (one scene's filter and time grid), [`prediction`] (rollouts and
+//!   [`admission`] (the overload policy), [`scene`] (one scene's filter and time grid), [`prediction`] (rollouts and
 //!   summaries), [`request`] (request types and validation), [`models`] (the
 //!   served set and hot reload), [`agents`] (named agents over the flat state),
 //!   [`pool`], [`error`], [`config`], [`auth`], [`telemetry`].
@@ -14,6 +14,7 @@
 //! - [`server`]: binds both listeners, handles signals (SIGTERM/SIGINT: graceful
 //!   shutdown; SIGHUP: model reload), expires idle scenes.
 
+pub mod admission;
 pub mod agents;
 pub mod auth;
 pub mod codec;

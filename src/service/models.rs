@@ -20,6 +20,7 @@ use super::agents::AgentLayout;
 use super::error::{ErrorKind, ServiceError};
 use gantrack_core::model::CARD_FILE;
 use gantrack_core::systems::build_system;
+use gantrack_infer::inference::{InferenceBackend, KernelChoice};
 use gantrack_infer::model::{LoadedModel, load_model};
 use gantrack_infer::rollout::ActionSampler;
 use gantrack_infer::tracking::GeneratorProposal;
@@ -37,6 +38,11 @@ pub struct ServedModel {
     pub proposal: GeneratorProposal,
     /// Sample period (the system's time step).
     pub time_step: f64,
+    /// The kernel of the generator's large products, and why (`--inference`).
+    pub inference: KernelChoice,
+    /// FLOPs of the generator's products per particle per filter update (the window re-run),
+    /// what a scene's admission reserves per particle.
+    pub flops_per_particle: u64,
     /// When it was loaded, Unix milliseconds.
     pub loaded_at_unix_ms: u64,
 }
@@ -48,9 +54,12 @@ impl std::fmt::Debug for ServedModel {
 }
 
 impl ServedModel {
-    /// Loads and validates one model directory under the given id.
-    pub fn load(id: &str, dir: &Path) -> Result<Self, String> {
+    /// Loads and validates one model directory under the given id, with the generator on the
+    /// kernel `backend` selects here (the validation rollout runs on it).
+    pub fn load(id: &str, dir: &Path, backend: InferenceBackend) -> Result<Self, String> {
         let model = load_model(dir, None).map_err(|e| e.to_string())?;
+        let (model, inference) = model.with_backend(backend).map_err(|e| format!("--inference {backend}: {e}"))?;
+        let flops_per_particle = model.predictor.weights().flops_per_row(model.card.config.history_len);
         let layout =
             AgentLayout::for_system(model.system.as_ref()).with_positive_states(model.card.normaliser.log_scale);
         let time_step = model.system.sample_period();
@@ -63,7 +72,16 @@ impl ServedModel {
             .map_err(|e| format!("{}: {e}", dir.display()))?;
         let loaded_at_unix_ms =
             SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or_default();
-        Ok(Self { id: id.to_string(), model, layout, proposal, time_step, loaded_at_unix_ms })
+        Ok(Self {
+            id: id.to_string(),
+            model,
+            layout,
+            proposal,
+            time_step,
+            inference,
+            flops_per_particle,
+            loaded_at_unix_ms,
+        })
     }
 
     /// States per history window.
@@ -115,7 +133,7 @@ pub struct ModelSet {
 impl ModelSet {
     /// Loads every model under `dir` (see the module docs) with the default
     /// chosen by `default`; a default that is not in the set is an error.
-    pub fn load(dir: &Path, default: &DefaultModel) -> Result<Self, String> {
+    pub fn load(dir: &Path, default: &DefaultModel, backend: InferenceBackend) -> Result<Self, String> {
         let mut entries: Vec<(String, PathBuf)> = Vec::new();
         if dir.join(CARD_FILE).is_file() {
             let id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
@@ -155,7 +173,7 @@ impl ModelSet {
         };
         let mut models = Vec::with_capacity(entries.len());
         for (id, path) in &entries {
-            models.push(Arc::new(ServedModel::load(id, path)?));
+            models.push(Arc::new(ServedModel::load(id, path, backend)?));
         }
         Ok(Self { models, default_id })
     }
@@ -177,6 +195,7 @@ impl ModelSet {
 pub struct ModelRegistry {
     dir: PathBuf,
     default: DefaultModel,
+    backend: InferenceBackend,
     current: RwLock<Option<Arc<ModelSet>>>,
     // Serialises reloads so two concurrent reloads cannot interleave their swaps.
     reloading: std::sync::Mutex<()>,
@@ -187,7 +206,18 @@ impl ModelRegistry {
     /// the configured default model, if any.
     pub fn new(dir: PathBuf, default_id: Option<String>) -> Self {
         let default = default_id.map_or(DefaultModel::Implicit, DefaultModel::Required);
-        Self { dir, default, current: RwLock::new(None), reloading: std::sync::Mutex::new(()) }
+        Self {
+            dir,
+            default,
+            backend: InferenceBackend::Auto,
+            current: RwLock::new(None),
+            reloading: std::sync::Mutex::new(()),
+        }
+    }
+
+    /// The same registry loading generators onto the kernel `backend` selects.
+    pub fn with_inference(self, backend: InferenceBackend) -> Self {
+        Self { backend, ..self }
     }
 
     /// Where the models are loaded from.
@@ -215,7 +245,7 @@ impl ModelRegistry {
             Some(set) => DefaultModel::Required(set.default_id.clone()),
             None => self.default.clone(),
         };
-        let set = ModelSet::load(&self.dir, &default).map_err(|e| {
+        let set = ModelSet::load(&self.dir, &default, self.backend).map_err(|e| {
             let message = if old.is_some() {
                 format!("model load failed, keeping the old models: {e}")
             } else {
@@ -272,27 +302,37 @@ pub(crate) mod tests {
         write_toy_model(&root.join("other"), 2);
         std::fs::create_dir_all(root.join("not-a-model")).unwrap();
         let required = |id: &str| DefaultModel::Required(id.into());
-        let set = ModelSet::load(&root, &required("lotka-volterra")).unwrap();
+        let set = ModelSet::load(&root, &required("lotka-volterra"), InferenceBackend::F32).unwrap();
         assert_eq!(set.models.len(), 2);
         assert_eq!(set.get("").unwrap().id, "lotka-volterra");
         assert_eq!(set.get("other").unwrap().id, "other");
         let err = set.get("nope").unwrap_err();
         assert_eq!(err.kind, ErrorKind::NotFound);
         assert!(err.message.contains("lotka-volterra, other"), "{err}");
-        assert_eq!(ModelSet::load(&root, &DefaultModel::Implicit).unwrap().default_id, "lotka-volterra");
-        assert_eq!(ModelSet::load(&root, &required("other")).unwrap().default_id, "other");
+        assert_eq!(
+            ModelSet::load(&root, &DefaultModel::Implicit, InferenceBackend::F32).unwrap().default_id,
+            "lotka-volterra"
+        );
+        assert_eq!(ModelSet::load(&root, &required("other"), InferenceBackend::F32).unwrap().default_id, "other");
         // A given default that is missing is an error, never another model.
-        assert!(ModelSet::load(&root, &required("missing")).unwrap_err().contains("default model 'missing'"));
+        assert!(
+            ModelSet::load(&root, &required("missing"), InferenceBackend::F32)
+                .unwrap_err()
+                .contains("default model 'missing'")
+        );
         let single = root.join("other");
-        let e = ModelSet::load(&single, &required("lotka-volterra")).unwrap_err();
+        let e = ModelSet::load(&single, &required("lotka-volterra"), InferenceBackend::F32).unwrap_err();
         assert!(e.contains("default model 'lotka-volterra'"), "{e}");
         // Without a configured default, a single model directory serves its model.
-        assert_eq!(ModelSet::load(&single, &DefaultModel::Implicit).unwrap().default_id, "other");
+        assert_eq!(
+            ModelSet::load(&single, &DefaultModel::Implicit, InferenceBackend::F32).unwrap().default_id,
+            "other"
+        );
         // Several models, none of them the implicit default: refused, with the choices.
         let two = temp("models-two");
         write_toy_model(&two.join("a"), 1);
         write_toy_model(&two.join("b"), 2);
-        let e = ModelSet::load(&two, &DefaultModel::Implicit).unwrap_err();
+        let e = ModelSet::load(&two, &DefaultModel::Implicit, InferenceBackend::F32).unwrap_err();
         assert!(e.contains("--default-model") && e.contains("\"a\""), "{e}");
     }
 

@@ -138,7 +138,8 @@ mod tests {
     fn one_off_prediction_has_the_requested_shape_and_is_reproducible() {
         let dir = temp("prediction");
         write_toy_model(&dir, 3);
-        let model = ServedModel::load("lotka-volterra", &dir).unwrap();
+        let model =
+            ServedModel::load("lotka-volterra", &dir, gantrack_infer::inference::InferenceBackend::F32).unwrap();
         let h = model.history_len();
         let window: Vec<f32> = (0..h).flat_map(|k| [1.0 + 0.01 * k as f32, 2.0]).collect();
         let plan = PredictionPlan {
