@@ -70,15 +70,17 @@ impl ActionErrors {
 
     /// Every component within `tol`, or the first that is not.
     pub fn check(&self, tol: Tolerance) -> Result<(), String> {
+        // NaN is never within a limit.
+        let within = |v: f64, limit: f64| v <= limit;
         for j in 0..self.rms_y.len() {
             let (y, e, m, s) = (self.rms_y[j], self.rms_e[j], self.max_e[j], self.sigma[j]);
-            if !(e <= tol.rms * y) {
+            if !within(e, tol.rms * y) {
                 return Err(format!("component {j}: rms error {e:.3e} > {} of rms(y) {y:.3e}", tol.rms));
             }
-            if !(m <= tol.max * y) {
+            if !within(m, tol.max * y) {
                 return Err(format!("component {j}: max error {m:.3e} > {} of rms(y) {y:.3e}", tol.max));
             }
-            if !(e <= tol.sigma * s) {
+            if !within(e, tol.sigma * s) {
                 return Err(format!("component {j}: rms error {e:.3e} > {} sigma ({s:.3e})", tol.sigma));
             }
         }
