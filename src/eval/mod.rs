@@ -1,5 +1,6 @@
 //! Evaluation: distribution statistics and the paper's studies.
 
+pub mod calibration;
 pub mod highway;
 pub mod highway_crossval;
 pub mod highway_report;

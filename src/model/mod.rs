@@ -11,6 +11,7 @@
 //! against the card, and every tensor's name, shape and dtype against the
 //! configuration; any mismatch is a [`ModelError`] naming what is wrong.
 
+pub mod calibration;
 pub mod normaliser;
 pub mod tensor_file;
 
@@ -26,6 +27,7 @@ use crate::nn::inference::GeneratorWeights;
 use crate::nn::params::{Network, ParamSet, param_specs};
 use crate::rollout::Predictor;
 use crate::systems::{DynamicSystem, SystemSpec, build_system};
+use calibration::ModelCalibration;
 use normaliser::Normaliser;
 use tensor_file::{NamedTensor, TensorFileError};
 
@@ -61,6 +63,10 @@ pub struct ModelCard {
     pub weights_file: String,
     /// SHA-256 of the weights file, hex.
     pub weights_sha256: String,
+    /// Calibrated predictive spread (fitted on validation data after training;
+    /// absent in cards written before it existed, and then nothing is scaled).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<ModelCalibration>,
 }
 
 /// Errors loading or saving models.
@@ -160,11 +166,18 @@ pub fn save_model(
     card.format = MODEL_FORMAT.to_string();
     card.weights_file = WEIGHTS_FILE.to_string();
     card.weights_sha256 = sha256_hex(&bytes);
+    write_card(dir, &card)?;
+    Ok(card)
+}
+
+/// Writes `card` as the directory's `card.json` (atomically), leaving the weights
+/// alone: for fields added after training, such as the calibration.
+pub fn write_card(dir: &Path, card: &ModelCard) -> Result<(), ModelError> {
     let card_path = dir.join(CARD_FILE);
-    let text = serde_json::to_string_pretty(&card)
+    let text = serde_json::to_string_pretty(card)
         .map_err(|e| ModelError::BadCard { path: card_path.display().to_string(), reason: e.to_string() })?;
     tensor_file::write_atomically(&card_path, format!("{text}\n").as_bytes())?;
-    Ok(card)
+    Ok(())
 }
 
 /// Reads and validates a model card alone.
@@ -178,6 +191,9 @@ pub fn read_card(dir: &Path) -> Result<ModelCard, ModelError> {
     }
     card.config.validate().map_err(|e| bad(e.to_string()))?;
     card.normaliser.validate_for(&card.config).map_err(bad)?;
+    if let Some(calibration) = &card.calibration {
+        calibration.validate(card.config.state_dim).map_err(|e| bad(e.to_string()))?;
+    }
     if card.weights_file.contains('/') || card.weights_file.contains('\\') || card.weights_file.starts_with('.') {
         return Err(bad(format!("weights file name '{}' must be a plain file name", card.weights_file)));
     }
@@ -297,6 +313,7 @@ mod tests {
             notes: vec![],
             weights_file: String::new(),
             weights_sha256: String::new(),
+            calibration: None,
         };
         let dir = temp(name);
         let card = save_model(&dir, card, &g, &d).unwrap();
@@ -309,6 +326,52 @@ mod tests {
         let m = load_model(&dir, Some("lotka-volterra")).unwrap();
         assert_eq!(m.card, card);
         assert_eq!(m.card.weights_sha256.len(), 64);
+    }
+
+    #[test]
+    fn calibration_round_trips_old_cards_load_and_bad_factors_are_refused() {
+        use calibration::{
+            BeyondHorizon, CalibrationProvenance, ComponentRule, METHOD, ModelCalibration, ScaleSpace,
+            SpreadCalibration,
+        };
+        let (dir, card) = saved("calibrated");
+        // A card written before the field existed has no "calibration" key and loads with none.
+        let text = std::fs::read_to_string(dir.join(CARD_FILE)).unwrap();
+        assert!(!text.contains("calibration"), "{text}");
+        assert_eq!(read_card(&dir).unwrap().calibration, None);
+        let spread = SpreadCalibration {
+            method: METHOD.into(),
+            level: 0.9,
+            components: vec![ComponentRule::new(ScaleSpace::Log); 2],
+            factors: vec![vec![1.5, 2.0], vec![2.5, 3.0]],
+            beyond_horizon: BeyondHorizon::HoldLast,
+            scores_per_factor: 100,
+            provenance: CalibrationProvenance {
+                data: "test".into(),
+                data_seed: Some(3),
+                sampling_seed: 4,
+                examples: 100,
+                samples_per_example: 10,
+                command: "test".into(),
+                crate_version: "0".into(),
+            },
+        };
+        let calibrated = ModelCard {
+            calibration: Some(ModelCalibration { predict: spread.clone(), tracked: Some(spread.clone()) }),
+            ..card.clone()
+        };
+        write_card(&dir, &calibrated).unwrap();
+        let loaded = load_model(&dir, None).unwrap();
+        assert_eq!(loaded.card, calibrated, "the calibration must survive the card's round trip");
+        // Writing the card leaves the weights (and their checksum) alone.
+        assert_eq!(loaded.card.weights_sha256, card.weights_sha256);
+        // A factor row that does not fit the state is a bad card.
+        let mut wrong = spread;
+        wrong.factors[1].pop();
+        let bad = ModelCard { calibration: Some(ModelCalibration { predict: wrong, tracked: None }), ..card };
+        write_card(&dir, &bad).unwrap();
+        let err = read_card(&dir).unwrap_err().to_string();
+        assert!(err.contains("step 2 has 1 factors"), "{err}");
     }
 
     #[test]

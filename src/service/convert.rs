@@ -37,6 +37,7 @@ pub fn prediction_spec(p: pb::PredictionOptions) -> PredictionSpec {
         quantiles: p.quantiles,
         omit_samples: p.omit_samples,
         seed: p.seed,
+        uncalibrated: p.uncalibrated,
     }
 }
 
@@ -135,6 +136,7 @@ pub fn prediction(out: &PredictionOutput, layout: &AgentLayout) -> pb::Predictio
         agent_modes,
         num_samples: out.num_samples as u32,
         seed: out.seed,
+        calibrated: out.calibrated,
     }
 }
 

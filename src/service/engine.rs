@@ -26,6 +26,7 @@ use super::pool::WorkerPool;
 use super::prediction::{PredictionOutput, predict_from_history, summarise};
 use super::request::{MeasurementInput, OneOffRequest, PredictionSpec, ScenePlan, SceneSpec, check_scene_id};
 use super::scene::{SceneEstimate, SceneState};
+use crate::model::calibration::PredictionSource;
 
 /// A scene in the table.
 pub struct SceneSlot {
@@ -361,7 +362,7 @@ impl Engine {
                         let out = match state.sample_futures(plan)? {
                             Some(samples) => {
                                 let start = state.last_timestamp().unwrap_or(0.0);
-                                Some(summarise(state.model(), samples, None, plan, start)?)
+                                Some(summarise(state.model(), samples, PredictionSource::Posterior, plan, start)?)
                             }
                             None => None,
                         };

@@ -222,6 +222,7 @@ pub(crate) mod tests {
             notes: vec!["random weights for tests".into()],
             weights_file: String::new(),
             weights_sha256: String::new(),
+            calibration: None,
         };
         save_model(dir, card, &g, &d).unwrap();
     }

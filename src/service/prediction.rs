@@ -1,6 +1,8 @@
 //! Sampled futures and their planner-ready summary, protocol-free: the one-off
 //! prediction from a given history and the prediction from a scene's posterior
-//! both end here.
+//! both end here. Unless the request asks for raw samples, the model card's
+//! calibration ([`crate::model::calibration`]) scales the samples first, so
+//! `samples`, `summary` and `representatives` all carry the calibrated spread.
 
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -8,6 +10,7 @@ use rand::rngs::StdRng;
 use super::error::ServiceError;
 use super::models::ServedModel;
 use super::request::PredictionPlan;
+use crate::model::calibration::PredictionSource;
 use crate::rollout::ActionSampler;
 use crate::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
 
@@ -35,6 +38,8 @@ pub struct PredictionOutput {
     pub num_samples: usize,
     /// Seed used.
     pub seed: u64,
+    /// Whether the card's calibration was applied.
+    pub calibrated: bool,
     /// `[K, horizon, S]`, empty when the request omitted samples.
     pub samples: Vec<f32>,
     /// Normalised weight of each sample (empty when samples are omitted).
@@ -47,17 +52,25 @@ pub struct PredictionOutput {
     pub agent_modes: Vec<Vec<WeightedPath>>,
 }
 
-/// Summarises `samples [K, horizon, S]` (with optional linear weights) for the plan.
+/// Calibrates (unless the plan says not to) and summarises the equally weighted
+/// `samples [K, horizon, S]` from `source` for the plan.
 pub fn summarise(
     model: &ServedModel,
-    samples: Vec<f32>,
-    weights: Option<&[f64]>,
+    mut samples: Vec<f32>,
+    source: PredictionSource,
     plan: &PredictionPlan,
     start_time: f64,
 ) -> Result<PredictionOutput, ServiceError> {
     let s = model.state_dim();
+    let calibration = model.model.card.calibration.as_ref().filter(|_| plan.calibrate);
+    if let Some(calibration) = calibration {
+        calibration
+            .for_source(source)
+            .apply(&mut samples, plan.num_samples, plan.horizon, s)
+            .map_err(|e| ServiceError::internal(format!("calibrating the samples: {e}")))?;
+    }
     let internal = |e: crate::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
-    let set = TrajectorySet::new(&samples, plan.num_samples, plan.horizon, s, weights).map_err(internal)?;
+    let set = TrajectorySet::new(&samples, plan.num_samples, plan.horizon, s, None).map_err(internal)?;
     let mut summary = Vec::with_capacity(model.layout.agents().len());
     let mut agent_modes = Vec::with_capacity(model.layout.agents().len());
     // Distinct seeds per clustering so they do not share random draws, all derived from the plan's seed.
@@ -90,6 +103,7 @@ pub fn summarise(
         state_dim: s,
         num_samples: plan.num_samples,
         seed: plan.seed,
+        calibrated: calibration.is_some(),
         samples,
         sample_weights,
         summary,
@@ -124,7 +138,7 @@ pub fn predict_from_history(
             ),
         ));
     }
-    summarise(model, samples, None, plan, start_time)
+    summarise(model, samples, PredictionSource::History, plan, start_time)
 }
 
 #[cfg(test)]
@@ -146,6 +160,7 @@ mod tests {
             quantiles: vec![0.1, 0.9],
             omit_samples: false,
             seed: 5,
+            calibrate: true,
         };
         let out = predict_from_history(&model, &window, &plan, 10.0).unwrap();
         assert_eq!(out.samples.len(), 20 * 7 * 2);

@@ -47,6 +47,8 @@ pub struct PredictionSpec {
     pub omit_samples: bool,
     /// Sampling seed.
     pub seed: Option<u64>,
+    /// Return the raw samples, without the card's calibration.
+    pub uncalibrated: bool,
 }
 
 /// Options of a new scene (zeros and empties mean "server default").
@@ -100,6 +102,8 @@ pub struct PredictionPlan {
     pub omit_samples: bool,
     /// Seed.
     pub seed: u64,
+    /// Apply the model card's calibration (if it has one).
+    pub calibrate: bool,
 }
 
 /// The default quantile levels: a 90 % band and the median.
@@ -170,6 +174,7 @@ impl PredictionSpec {
             quantiles,
             omit_samples: self.omit_samples,
             seed,
+            calibrate: !self.uncalibrated,
         })
     }
 }

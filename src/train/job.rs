@@ -172,6 +172,7 @@ pub fn export(
         notes,
         weights_file: String::new(),
         weights_sha256: String::new(),
+        calibration: None,
     };
     Ok(save_model(out_dir, card, &generator, &discriminator)?)
 }
