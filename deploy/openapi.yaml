@@ -226,6 +226,7 @@ components:
         quantiles: { type: array, items: { type: number, exclusiveMinimum: true, minimum: 0, exclusiveMaximum: true, maximum: 1 } }
         omit_samples: { type: boolean }
         seed: { type: integer, format: uint64 }
+        uncalibrated: { type: boolean, description: "return the generator's raw samples instead of the calibrated ones (default false)" }
     HistoryStep:
       type: object
       properties:
@@ -345,6 +346,7 @@ components:
         agent_modes: { type: array, items: { $ref: "#/components/schemas/AgentModes" } }
         num_samples: { type: integer }
         seed: { type: integer, format: uint64 }
+        calibrated: { type: boolean, description: "the model card's calibration was applied to samples, summary and representatives" }
     SceneInfo:
       type: object
       properties:
@@ -379,3 +381,14 @@ components:
         notes: { type: array, items: { type: string } }
         crate_version: { type: string }
         loaded_at_unix_ms: { type: integer }
+        calibration: { $ref: "#/components/schemas/CalibrationInfo" }
+    CalibrationInfo:
+      type: object
+      description: how the predictive bands are calibrated (docs/results/calibration.md)
+      properties:
+        method: { type: string }
+        level: { type: number }
+        horizon: { type: integer, description: "steps fitted for one-off predictions; later steps use the last step's factors" }
+        data: { type: string }
+        tracked_horizon: { type: integer, description: "steps fitted for predictions from a tracked scene (0 = they use the one-off factors)" }
+        tracked_data: { type: string }

@@ -39,8 +39,8 @@ use serde::{Deserialize, Serialize};
 use crate::eval::stats::weighted_quantiles;
 use crate::model::LoadedModel;
 use crate::model::calibration::{
-    CalibrationError, CalibrationProvenance, ComponentRule, ConformalScores, PredictionSource, ScaleSpace,
-    SpreadCalibration, band_probabilities,
+    CalibrationError, CalibrationProvenance, ComponentRule, ConformalScores, LevelCoverage, PredictionSource,
+    ScaleSpace, SpreadCalibration, band_probabilities,
 };
 use crate::plot::{self, Figure, LinePlotOptions, PlotError, Rgb, Series};
 use crate::rollout::{ActionSampler, RolloutError};
@@ -596,8 +596,6 @@ pub struct Evaluation {
     pub set: String,
     /// Where it comes from.
     pub description: String,
-    /// A validation set (the calibration, if any, was fitted on it), not a test set.
-    pub validation: bool,
     /// One-off predictions or predictions from a tracking posterior.
     pub tracked: bool,
     /// Examples.
@@ -617,7 +615,6 @@ pub fn evaluate(
     set: &HeldOutSet,
     calibration: Option<&SpreadCalibration>,
     sampling: &SamplingSettings,
-    validation: bool,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Evaluation, CalibrationEvalError> {
     let rules = component_rules(model);
@@ -636,7 +633,6 @@ pub fn evaluate(
     Ok(Evaluation {
         set: set.name.clone(),
         description: set.description.clone(),
-        validation,
         tracked: set.data.source() == PredictionSource::Posterior,
         examples: set.data.len(),
         sampling: *sampling,
@@ -745,7 +741,7 @@ pub struct ModelReport {
     pub predict: Option<SpreadCalibration>,
     /// The card's calibration of tracked predictions, if any.
     pub tracked: Option<SpreadCalibration>,
-    /// Evaluations (validation first, then test sets).
+    /// Evaluations on the test sets (the validation coverage is in the calibrations).
     pub evaluations: Vec<Evaluation>,
 }
 
@@ -778,7 +774,7 @@ fn table_steps(horizon: usize) -> Vec<usize> {
     steps
 }
 
-fn summary_line(e: &Evaluation, coverage: &Coverage) -> String {
+fn summary_line(coverage: &Coverage) -> String {
     let mut cells = Vec::new();
     for level in LEVELS {
         cells.push(pct(coverage.overall(level)));
@@ -789,7 +785,6 @@ fn summary_line(e: &Evaluation, coverage: &Coverage) -> String {
         .worst_step(0.9)
         .map(|(t, v)| format!("{:.1} (step {})", 100.0 * v, t + 1))
         .unwrap_or_else(|| "-".into());
-    let _ = e;
     format!("{} | {} | {} | {:.1}-{:.1} | {worst} | {verdict}", cells[0], cells[1], cells[2], 100.0 * lo, 100.0 * hi)
 }
 
@@ -823,7 +818,7 @@ pub fn render_markdown(report: &CalibrationReport, figures_dir_name: &str) -> St
     );
     let _ = writeln!(md, "|---|---|---:|---|---|---|---|");
     for m in &report.models {
-        for e in m.evaluations.iter().filter(|e| !e.validation) {
+        for e in &m.evaluations {
             let raw: Vec<String> = LEVELS.iter().map(|&l| pct(e.before.overall(l))).collect();
             let (cal, range, ok) = match &e.after {
                 Some(a) => {
@@ -905,20 +900,35 @@ fn render_model(md: &mut String, m: &ModelReport, figures: &str) {
         "| set | examples | version | 50 % | 80 % | 90 % | 90 % per step (min-max) | worst step | within 85-95 % |"
     );
     let _ = writeln!(md, "|---|---:|---|---:|---:|---:|---|---|---|");
-    for e in &m.evaluations {
-        let set = format!(
-            "{}{}{}",
-            e.set,
-            if e.tracked { " (tracked)" } else { "" },
-            if e.validation { " (validation)" } else { "" }
+    for (label, cal) in [("", &m.predict), (" (tracked)", &m.tracked)] {
+        let Some(cal) = cal else { continue };
+        let level = |l: f64| cal.validation.iter().find(|v| (v.level - l).abs() < 1e-12);
+        let cells = |f: &dyn Fn(&LevelCoverage) -> f64| -> Vec<String> {
+            LEVELS.iter().map(|&l| pct(level(l).map(f))).collect()
+        };
+        let set = format!("validation{label}: {}", cal.provenance.data.split(':').next().unwrap_or_default());
+        let n = cal.provenance.examples;
+        let raw = cells(&|v| v.raw);
+        let calibrated = cells(&|v| v.calibrated);
+        let range = level(0.9)
+            .map(|v| format!("{:.1}-{:.1}", 100.0 * v.calibrated_step_min, 100.0 * v.calibrated_step_max))
+            .unwrap_or_default();
+        let _ = writeln!(md, "| {set} | {n} | raw | {} | {} | {} | - | - | - |", raw[0], raw[1], raw[2]);
+        let _ = writeln!(
+            md,
+            "| {set} | {n} | calibrated | {} | {} | {} | {range} | - | (fitted here) |",
+            calibrated[0], calibrated[1], calibrated[2]
         );
-        let _ = writeln!(md, "| {set} | {} | raw | {} |", e.examples, summary_line(e, &e.before));
+    }
+    for e in &m.evaluations {
+        let set = format!("{}{}", e.set, if e.tracked { " (tracked)" } else { "" });
+        let _ = writeln!(md, "| {set} | {} | raw | {} |", e.examples, summary_line(&e.before));
         if let Some(a) = &e.after {
-            let _ = writeln!(md, "| {set} | {} | calibrated | {} |", e.examples, summary_line(e, a));
+            let _ = writeln!(md, "| {set} | {} | calibrated | {} |", e.examples, summary_line(a));
         }
     }
     let _ = writeln!(md);
-    for e in m.evaluations.iter().filter(|e| !e.validation) {
+    for e in &m.evaluations {
         let steps = table_steps(e.sampling.horizon);
         let _ = writeln!(
             md,
@@ -990,7 +1000,7 @@ pub fn write_figures(report: &CalibrationReport, dir: &Path) -> Result<(), Calib
     let grey = Rgb(127, 127, 127);
     let (raw_colour, cal_colour) = (plot::palette_color(3), plot::palette_color(0));
     for m in &report.models {
-        for e in m.evaluations.iter().filter(|e| !e.validation) {
+        for e in &m.evaluations {
             let slug = figure_slug(&m.name, &e.set, e.tracked);
             let reliability = |c: &Coverage| -> Vec<(f64, f64)> {
                 RELIABILITY_LEVELS.iter().filter_map(|&l| c.overall(l).map(|v| (l, v))).collect()
@@ -1221,25 +1231,19 @@ pub fn report_model(
     let calibration = model.card.calibration.as_ref();
     let predict = calibration.map(|c| c.for_source(PredictionSource::History).clone());
     let tracked = calibration.and_then(|c| c.tracked.clone());
-    let fit_sampling =
-        SamplingSettings { samples: inputs.samples, horizon: sets.horizon, seed: inputs.fit_sampling_seed };
-    let test_sampling = SamplingSettings { seed: inputs.test_sampling_seed, ..fit_sampling };
+    let sampling = SamplingSettings { samples: inputs.samples, horizon: sets.horizon, seed: inputs.test_sampling_seed };
     let mut evaluations = Vec::new();
-    let mut run = |set: &HeldOutSet, cal: Option<&SpreadCalibration>, sampling: &SamplingSettings, validation: bool| {
+    let mut run = |set: &HeldOutSet, cal: Option<&SpreadCalibration>| {
         let name = set.name.clone();
-        evaluate(model, set, cal, sampling, validation, &mut |d, t| progress(&name, d, t))
+        evaluate(model, set, cal, &sampling, &mut |d, t| progress(&name, d, t))
     };
-    evaluations.push(run(&sets.predict_fit, predict.as_ref(), &fit_sampling, true)?);
     for set in &sets.predict_tests {
-        evaluations.push(run(set, predict.as_ref(), &test_sampling, false)?);
+        evaluations.push(run(set, predict.as_ref())?);
     }
     // Tracked predictions take the tracked calibration, or the one-off one when the card has none.
     let tracked_cal = calibration.map(|c| c.for_source(PredictionSource::Posterior).clone());
-    if let Some(set) = &sets.tracked_fit {
-        evaluations.push(run(set, tracked_cal.as_ref(), &fit_sampling, true)?);
-    }
     for set in &sets.tracked_tests {
-        evaluations.push(run(set, tracked_cal.as_ref(), &test_sampling, false)?);
+        evaluations.push(run(set, tracked_cal.as_ref())?);
     }
     Ok(ModelReport { name: id.to_string(), dir: dir.to_path_buf(), predict, tracked, evaluations })
 }

@@ -155,8 +155,30 @@ pub struct SpreadCalibration {
     /// Scores behind each factor (the smallest over the components; absent
     /// neighbours give fewer), for readers.
     pub scores_per_factor: usize,
+    /// Coverage of the [`REPORTED_LEVELS`] bands on the validation data itself,
+    /// before and after the factors (pooled over steps and components).
+    #[serde(default)]
+    pub validation: Vec<LevelCoverage>,
     /// Where the data came from.
     pub provenance: CalibrationProvenance,
+}
+
+/// Band levels whose validation coverage a fit records.
+pub const REPORTED_LEVELS: [f64; 3] = [0.5, 0.8, 0.9];
+
+/// Coverage of one band level on the validation data.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LevelCoverage {
+    /// Central band level.
+    pub level: f64,
+    /// Share of truths inside the raw band.
+    pub raw: f64,
+    /// Share inside the calibrated band.
+    pub calibrated: f64,
+    /// Lowest calibrated coverage of a step (pooled over components).
+    pub calibrated_step_min: f64,
+    /// Highest calibrated coverage of a step.
+    pub calibrated_step_max: f64,
 }
 
 /// Method name stored in [`SpreadCalibration::method`].
@@ -320,8 +342,10 @@ pub struct ConformalScores {
     level: f64,
     components: Vec<ComponentRule>,
     horizon: usize,
-    /// `scores[t * s + c]`.
+    /// `scores[t * s + c]`: the factor the `level` band needed, one per example.
     scores: Vec<Vec<f64>>,
+    /// `reported[t * s + c][example * L + l]`: the factor the [`REPORTED_LEVELS`]`[l]` band needed.
+    reported: Vec<Vec<f64>>,
 }
 
 impl ConformalScores {
@@ -334,7 +358,7 @@ impl ConformalScores {
             return Err(CalibrationError::Shape("horizon and components must be positive".into()));
         }
         let cells = horizon * components.len();
-        Ok(Self { level, components, horizon, scores: vec![Vec::new(); cells] })
+        Ok(Self { level, components, horizon, scores: vec![Vec::new(); cells], reported: vec![Vec::new(); cells] })
     }
 
     /// Adds one example: `samples [k, horizon, s]` and the truth `[horizon, s]`.
@@ -361,6 +385,11 @@ impl ConformalScores {
             return Err(CalibrationError::NonFinite { what: "truth", index });
         }
         let (lo_p, hi_p) = band_probabilities(self.level);
+        let mut probabilities = vec![lo_p, 0.5, hi_p];
+        for level in REPORTED_LEVELS {
+            let (lo, hi) = band_probabilities(level);
+            probabilities.extend([lo, hi]);
+        }
         for t in 0..self.horizon {
             for (c, rule) in self.components.iter().enumerate() {
                 if rule.space == ScaleSpace::Unscaled || !scored[c] {
@@ -370,9 +399,12 @@ impl ConformalScores {
                 if used.is_empty() {
                     continue;
                 }
-                let q = quantiles(&values, &[lo_p, 0.5, hi_p])?;
+                let q = quantiles(&values, &probabilities)?;
                 let y = rule.space.forward(f64::from(truth[t * s + c]));
                 self.scores[t * s + c].push(needed_factor(y, q[0], q[1], q[2]));
+                for l in 0..REPORTED_LEVELS.len() {
+                    self.reported[t * s + c].push(needed_factor(y, q[3 + 2 * l], q[1], q[4 + 2 * l]));
+                }
             }
         }
         Ok(())
@@ -419,6 +451,7 @@ impl ConformalScores {
                 row[c] = (f * 1e4).ceil() / 1e4;
             }
         }
+        let validation = self.validation_coverage(&factors);
         Ok(SpreadCalibration {
             method: METHOD.to_string(),
             level: self.level,
@@ -426,8 +459,50 @@ impl ConformalScores {
             factors,
             beyond_horizon: BeyondHorizon::HoldLast,
             scores_per_factor: self.min_count(),
+            validation,
             provenance,
         })
+    }
+
+    /// Coverage of the reported bands on the collected examples, raw and scaled
+    /// by `factors` (a band scaled by `f` holds a truth exactly when the factor it
+    /// needed is at most `f`).
+    fn validation_coverage(&self, factors: &[Vec<f64>]) -> Vec<LevelCoverage> {
+        let s = self.components.len();
+        let levels = REPORTED_LEVELS.len();
+        REPORTED_LEVELS
+            .iter()
+            .enumerate()
+            .map(|(l, &level)| {
+                let (mut raw, mut calibrated, mut total) = (0usize, 0usize, 0usize);
+                let (mut step_min, mut step_max) = (f64::INFINITY, f64::NEG_INFINITY);
+                for (t, row) in factors.iter().enumerate() {
+                    let (mut step_covered, mut step_total) = (0usize, 0usize);
+                    for (c, f) in row.iter().enumerate() {
+                        for needed in self.reported[t * s + c].iter().skip(l).step_by(levels) {
+                            raw += usize::from(*needed <= 1.0);
+                            step_covered += usize::from(needed <= f);
+                            step_total += 1;
+                        }
+                    }
+                    if step_total > 0 {
+                        let v = step_covered as f64 / step_total as f64;
+                        step_min = step_min.min(v);
+                        step_max = step_max.max(v);
+                    }
+                    calibrated += step_covered;
+                    total += step_total;
+                }
+                let share = |n: usize| if total > 0 { n as f64 / total as f64 } else { f64::NAN };
+                LevelCoverage {
+                    level,
+                    raw: share(raw),
+                    calibrated: share(calibrated),
+                    calibrated_step_min: step_min,
+                    calibrated_step_max: step_max,
+                }
+            })
+            .collect()
     }
 }
 
@@ -496,6 +571,12 @@ mod tests {
         // Known answer: 3x too narrow at step 1, 2x too wide at step 2 would need
         // separate spreads; here both steps share the ratio 3 (model 0.5, truth 1.5).
         let cal = gaussian_scores(0.9, 0.5, 1.5, 2000, 1).fit(provenance()).unwrap();
+        // On its own validation data the 90 % band holds 90 % after the fit (the
+        // conformal rank: at least 90 %, at most 90 % + 1 / (n + 1) per step).
+        let v90 = cal.validation.iter().find(|v| v.level == 0.9).unwrap();
+        assert!(v90.calibrated_step_min >= 0.9 && v90.calibrated_step_max <= 0.9 + 1.0 / 2001.0 + 1e-3, "{v90:?}");
+        // The raw 90 % band of samples 3x too narrow holds about P(|z| < 1.645 / 3) = 42 %.
+        assert!((v90.raw - 0.42).abs() < 0.03, "{v90:?}");
         for t in 0..2 {
             let f = cal.factor(t, 0);
             assert!((f - 3.0).abs() < 0.25, "step {t}: factor {f}, expected about 3");
@@ -541,6 +622,7 @@ mod tests {
             factors,
             beyond_horizon: BeyondHorizon::HoldLast,
             scores_per_factor: 10,
+            validation: Vec::new(),
             provenance: provenance(),
         }
     }

@@ -346,6 +346,7 @@ mod tests {
             factors: vec![vec![1.5, 2.0], vec![2.5, 3.0]],
             beyond_horizon: BeyondHorizon::HoldLast,
             scores_per_factor: 100,
+            validation: Vec::new(),
             provenance: CalibrationProvenance {
                 data: "test".into(),
                 data_seed: Some(3),

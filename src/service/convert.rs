@@ -254,6 +254,14 @@ pub fn model_info(m: &ServedModel) -> pb::ModelInfo {
         notes: card.notes.clone(),
         crate_version: card.crate_version.clone(),
         loaded_at_unix_ms: m.loaded_at_unix_ms,
+        calibration: card.calibration.as_ref().map(|c| pb::CalibrationInfo {
+            method: c.predict.method.clone(),
+            level: c.predict.level,
+            horizon: c.predict.horizon() as u32,
+            data: c.predict.provenance.data.clone(),
+            tracked_horizon: c.tracked.as_ref().map_or(0, |t| t.horizon() as u32),
+            tracked_data: c.tracked.as_ref().map(|t| t.provenance.data.clone()).unwrap_or_default(),
+        }),
     }
 }
 
