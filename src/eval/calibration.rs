@@ -1045,9 +1045,10 @@ pub fn write_figures(report: &CalibrationReport, dir: &Path) -> Result<(), Calib
                 series.push(Series::new("90 % band, calibrated", per_step(a, 0.9)).with_color(cal_colour));
                 series.push(Series::new("50 % band, calibrated", per_step(a, 0.5)).with_color(plot::palette_color(2)));
             }
+            // Head room above 1 keeps the legend off the lines.
             let options = LinePlotOptions {
-                y_range: Some((0.0, 1.0)),
-                legend: plot::LegendPosition::LowerLeft,
+                y_range: Some((0.0, 1.35)),
+                legend: plot::LegendPosition::UpperRight,
                 ..LinePlotOptions::default()
             };
             plot::line_plot(
