@@ -9,11 +9,11 @@ mod common;
 use std::path::Path;
 
 use common::{Server, http, shipped_models};
-use gantrack::model::calibration::{PredictionSource, SpreadCalibration};
-use gantrack::model::read_card;
+use gantrack_core::model::calibration::{PredictionSource, SpreadCalibration};
+use gantrack_core::model::read_card;
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack::systems::lotka_volterra::{LvSettings, LvTrajectory};
+use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

@@ -36,7 +36,7 @@ use super::prediction::{PredictionOutput, predict_from_history, summarise};
 use super::request::{MeasurementInput, OneOffRequest, PredictionSpec, ScenePlan, SceneSpec, check_scene_id};
 use super::scene::{SceneEstimate, SceneState};
 use super::time::check_timestamp;
-use crate::model::calibration::PredictionSource;
+use gantrack_core::model::calibration::PredictionSource;
 
 /// How a scene came to exist (decides whether it can be evicted, see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,7 +1,7 @@
 //! Sampled futures and their planner-ready summary, protocol-free: the one-off
 //! prediction from a given history and the prediction from a scene's posterior
 //! both end here. Unless the request asks for raw samples, the model card's
-//! calibration ([`crate::model::calibration`]) scales the samples first, so
+//! calibration ([`gantrack_core::model::calibration`]) scales the samples first, so
 //! `samples`, `summary` and `representatives` all carry the calibrated spread.
 
 use rand::SeedableRng;
@@ -11,9 +11,9 @@ use super::error::ServiceError;
 use super::models::ServedModel;
 use super::request::PredictionPlan;
 use super::time::grid_times;
-use crate::model::calibration::PredictionSource;
-use crate::rollout::ActionSampler;
-use crate::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
+use gantrack_core::model::calibration::PredictionSource;
+use gantrack_infer::rollout::ActionSampler;
+use gantrack_infer::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
 
 /// A representative trajectory with its probability.
 #[derive(Debug, Clone, PartialEq)]
@@ -70,7 +70,8 @@ pub fn summarise(
             .apply(&mut samples, plan.num_samples, plan.horizon, s)
             .map_err(|e| ServiceError::internal(format!("calibrating the samples: {e}")))?;
     }
-    let internal = |e: crate::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
+    let internal =
+        |e: gantrack_infer::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
     let set = TrajectorySet::new(&samples, plan.num_samples, plan.horizon, s, None).map_err(internal)?;
     let mut summary = Vec::with_capacity(model.layout.agents().len());
     let mut agent_modes = Vec::with_capacity(model.layout.agents().len());

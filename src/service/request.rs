@@ -607,9 +607,12 @@ pub fn check_scene_id(id: &str) -> Result<(), ServiceError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::DynamicSystem;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     fn lv() -> AgentLayout {
-        AgentLayout::for_system("lotka-volterra", 2)
+        // The agents alone: every value allowed (the tests add domains where they test them).
+        AgentLayout::new(LotkaVolterra { settings: LvSettings::default() }.agents(), 2)
     }
 
     fn obs(id: &str, values: &[f64]) -> Observation {
@@ -660,7 +663,7 @@ mod tests {
 
     #[test]
     fn full_covariances_must_be_symmetric_positive_definite() {
-        let layout = AgentLayout::for_system("x", 2);
+        let layout = AgentLayout::new(gantrack_core::systems::single_agent(2), 2);
         let with = |cov: Vec<f64>| Observation { agent_id: "agent".into(), values: vec![0.0, 0.0], covariance: cov };
         let run = |o: Observation| {
             MeasurementInput { timestamp: Some(0.0), agents: vec![o], exterior: vec![] }
@@ -755,7 +758,7 @@ mod tests {
 
     #[test]
     fn impossible_values_are_refused_and_measurements_get_their_noise() {
-        let layout = lv().with_domains(vec![crate::systems::ValueDomain::Positive; 2]);
+        let layout = lv().with_domains(vec![gantrack_core::systems::ValueDomain::Positive; 2]);
         let std = [0.05, 0.05];
         let m = |agents: Vec<Observation>, exterior: Vec<Observation>| MeasurementInput {
             timestamp: Some(1.0),
