@@ -112,6 +112,7 @@ def main():
     parser.add_argument("--systems", type=int, default=40, help="histories per model")
     parser.add_argument("--horizon", type=int, default=50, help="steps ahead (the only option sent)")
     parser.add_argument("--seed", type=int, default=20261218, help="seed of the drawn systems")
+    parser.add_argument("--model", action="append", default=None, help="only this model id (repeatable; default all)")
     parser.add_argument("--json", default=None, help="write the result here")
     args = parser.parse_args()
     base = args.http.rstrip("/")
@@ -119,7 +120,7 @@ def main():
     models = call(base, "GET", "/v1/models", token=args.token)["models"]
     results = []
     for info in models:
-        if info.get("system") != "lotka-volterra":
+        if info.get("system") != "lotka-volterra" or (args.model and info["id"] not in args.model):
             continue
         # The system's ranges are in the model's card (the API does not list them).
         with open(os.path.join(args.models_dir, info["id"], "card.json")) as f:
