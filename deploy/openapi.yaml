@@ -273,6 +273,17 @@ components:
         notes: { type: array, items: { type: string } }
         crate_version: { type: string }
         loaded_at_unix_ms: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        calibration: { $ref: "#/components/schemas/CalibrationInfo" }
+    CalibrationInfo:
+      type: object
+      description: how the predictive bands are calibrated (docs/results/calibration.md)
+      properties:
+        method: { type: string }
+        level: { type: number, format: double }
+        horizon: { type: integer, format: uint32, minimum: 0, description: "steps fitted for one-off predictions; later steps use the last step's factors" }
+        data: { type: string }
+        tracked_horizon: { type: integer, format: uint32, minimum: 0, description: "steps fitted for predictions from a tracked scene (0 = they use the one-off factors)" }
+        tracked_data: { type: string }
     ReloadModelsResponse:
       type: object
       properties:
@@ -291,6 +302,7 @@ components:
         quantiles: { type: array, items: { type: number, format: double } }
         omit_samples: { type: boolean }
         seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        uncalibrated: { type: boolean, description: "return the generator's raw samples instead of the calibrated ones (default false)" }
     Prediction:
       type: object
       properties:
@@ -302,6 +314,7 @@ components:
         agent_modes: { type: array, items: { $ref: "#/components/schemas/AgentModes" } }
         num_samples: { type: integer, format: uint32, minimum: 0 }
         seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        calibrated: { type: boolean, description: "the model card's calibration was applied to samples, summary and representatives" }
     SceneOptions:
       type: object
       properties:

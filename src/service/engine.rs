@@ -43,6 +43,7 @@ use super::prediction::{PredictionOutput, predict_from_history, summarise};
 use super::request::{MeasurementInput, OneOffRequest, PredictionSpec, ScenePlan, SceneSpec, check_scene_id};
 use super::scene::{SceneEstimate, SceneState};
 use super::time::check_timestamp;
+use gantrack_core::model::calibration::PredictionSource;
 
 /// How a scene came to exist (decides whether it can be evicted, see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -494,7 +495,7 @@ impl Engine {
                         let out = match state.sample_futures(plan)? {
                             Some(samples) => {
                                 let start = state.last_timestamp().unwrap_or(0.0);
-                                Some(summarise(state.model(), samples, None, plan, start)?)
+                                Some(summarise(state.model(), samples, PredictionSource::Posterior, plan, start)?)
                             }
                             None => None,
                         };

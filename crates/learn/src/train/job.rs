@@ -179,6 +179,7 @@ pub fn export(
         weights_sha256: String::new(),
         fold: data.fold,
         tracking: None,
+        calibration: None,
     };
     Ok(save_model(out_dir, card, &generator, &discriminator)?)
 }
