@@ -2,9 +2,18 @@
 //! layout, the neighbour slots, and the [`DynamicSystem`] that integrates an
 //! action into the next state.
 //!
-//! This is what a model of the scene and the service need to know about it;
-//! cutting cases out of recordings (who the neighbours of a recorded car are,
-//! labels, windows, splits) is the highway crate's business (`gantrack_highway::scenes`).
+//! This is what a model of the scene and the service need to know about it:
+//! - [`lanes`]: a road's lane geometry along its reference line and the causal
+//!   lane debouncer;
+//! - [`neighbours`]: **the one definition of who a car's neighbours are**, from
+//!   the present positions and the causally debounced lanes only, used by the
+//!   studies' case cutting (`gantrack_highway::scenes`) and by the service's
+//!   detection scenes alike;
+//! - [`positions`]: absolute road positions of the six cars along a state
+//!   trajectory.
+//!
+//! Cutting cases out of recordings (labels, windows, splits) is the highway
+//! crate's business (`gantrack_highway::scenes`).
 //!
 //! # State and action layout
 //! See the `STATE_*` and `ACTION_*` constants. Relative positions are
@@ -16,6 +25,10 @@
 use serde::{Deserialize, Serialize};
 
 use super::{Agent, DynamicSystem, ValueDomain};
+
+pub mod lanes;
+pub mod neighbours;
+pub mod positions;
 
 /// System kind of the six-car scene in model cards.
 pub const KIND: &str = "highway";
