@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 
+use gantrack_core::systems::highway::lanes::{LaneDebouncer, causal_lanes};
 use gantrack_core::systems::highway::neighbours::{NeighbourCandidate, NeighbourRule, select_neighbours};
 use gantrack_core::systems::highway::*;
 
@@ -11,31 +12,12 @@ use super::{
 };
 use crate::track::{MAINLINE_LANES, Recording, TrackPoint, VehicleTrack};
 
-/// Debounced lane of every sample of a track: runs shorter than `min_run`
-/// samples take the lane of the previous long run, or of the next long run when
-/// none precedes. A track without any long run keeps its raw lanes.
-pub fn debounced_lanes(points: &[TrackPoint], min_run: usize) -> Vec<Option<u8>> {
-    // (lane, first index, length) of every run.
-    let mut runs: Vec<(Option<u8>, usize, usize)> = Vec::new();
-    for (i, p) in points.iter().enumerate() {
-        match runs.last_mut() {
-            Some(run) if run.0 == p.lane => run.2 += 1,
-            _ => runs.push((p.lane, i, 1)),
-        }
-    }
-    let first_long = runs.iter().find(|r| r.2 >= min_run).map(|r| r.0);
-    let Some(first_long) = first_long else {
-        return points.iter().map(|p| p.lane).collect();
-    };
-    let mut out = Vec::with_capacity(points.len());
-    let mut current = first_long;
-    for &(lane, _, len) in &runs {
-        if len >= min_run {
-            current = lane;
-        }
-        out.extend(std::iter::repeat_n(current, len));
-    }
-    out
+/// Causally debounced lane of every sample of a track: the one lane rule of
+/// `gantrack_core::systems::highway::lanes` (a new lane is confirmed once it
+/// held for `min_run` consecutive samples, past and present samples only).
+pub fn causal_track_lanes(points: &[TrackPoint], min_run: usize, period_s: f64) -> Vec<Option<u8>> {
+    let hold = LaneDebouncer::hold_for_samples(min_run, period_s);
+    causal_lanes(points.iter().map(|p| (p.frame as f64 * period_s, p.lane)), hold)
 }
 
 /// Per-recording lookups shared by all cases of that recording.
@@ -44,29 +26,40 @@ struct RecordingIndex<'a> {
     debounced: Vec<Vec<Option<u8>>>,
     /// Recording frame -> (track index, point index) of every vehicle present.
     by_frame: BTreeMap<i64, Vec<(usize, usize)>>,
-    /// Median `d` per raw lane number.
-    lane_centres: BTreeMap<u8, f64>,
+    /// `d` of every sample per raw lane number, sorted by frame.
+    lane_samples: BTreeMap<u8, Vec<(i64, f64)>>,
 }
 
 impl<'a> RecordingIndex<'a> {
     fn new(recording: &'a Recording, min_run: usize) -> Self {
-        let debounced = recording.tracks.iter().map(|t| debounced_lanes(&t.points, min_run)).collect();
-        let mut per_lane: BTreeMap<u8, Vec<f64>> = BTreeMap::new();
+        let period = recording.sample_period_s;
+        let debounced = recording.tracks.iter().map(|t| causal_track_lanes(&t.points, min_run, period)).collect();
+        let mut lane_samples: BTreeMap<u8, Vec<(i64, f64)>> = BTreeMap::new();
         for track in &recording.tracks {
             for p in &track.points {
                 if let Some(lane) = p.lane {
-                    per_lane.entry(lane).or_default().push(p.d_m);
+                    lane_samples.entry(lane).or_default().push((p.frame, p.d_m));
                 }
             }
         }
-        let lane_centres = per_lane
-            .into_iter()
-            .map(|(lane, mut ds)| {
-                ds.sort_by(f64::total_cmp);
-                (lane, ds[ds.len() / 2])
-            })
-            .collect();
-        Self { recording, debounced, by_frame: recording.frame_index(), lane_centres }
+        for samples in lane_samples.values_mut() {
+            samples.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        }
+        Self { recording, debounced, by_frame: recording.frame_index(), lane_samples }
+    }
+
+    /// Centre line of `lane`, causally: the median `d` of the recording's
+    /// samples in that lane up to and including `frame` (`None` if there are none).
+    fn lane_centre(&self, lane: u8, frame: i64) -> Option<f64> {
+        let samples = self.lane_samples.get(&lane)?;
+        let n = samples.partition_point(|s| s.0 <= frame);
+        let mut ds: Vec<f64> = samples[..n].iter().map(|s| s.1).collect();
+        if ds.is_empty() {
+            return None;
+        }
+        let mid = ds.len() / 2;
+        ds.select_nth_unstable_by(mid, f64::total_cmp);
+        Some(ds[mid])
     }
 
     fn track(&self, ti: usize) -> &VehicleTrack {
@@ -289,22 +282,29 @@ fn build_case(
     let centre_now = centre_points[CURRENT_STEP];
     let chosen = index.neighbours(centre_ti, centre_now, start_lane, config.max_neighbour_distance_m);
 
-    // Samples of each chosen neighbour at every step, when it has all of them.
+    // A chosen neighbour is present when it is recorded at every history step
+    // (known at `t`); a present one must also be recorded at every future step,
+    // or the case has no truth for it.
     let mut neighbour_points: [Option<Vec<&TrackPoint>>; NUM_SURROUNDING] = Default::default();
     let mut partial = 0;
     for (slot, ti) in chosen.iter().enumerate() {
         let Some(ti) = *ti else { continue };
         let track = index.track(ti);
-        let points: Vec<&TrackPoint> = step_frames.iter().filter_map(|&f| track.point_at(f)).collect();
-        if points.len() == CASE_STEPS {
-            neighbour_points[slot] = Some(points);
-        } else {
+        let history = step_frames[..=CURRENT_STEP].iter().all(|&f| track.point_at(f).is_some());
+        if !history {
             partial += 1;
             if slot == Neighbour::Leader.index() {
                 stats.rejected_no_leader += 1;
                 return None;
             }
+            continue;
         }
+        let points: Vec<&TrackPoint> = step_frames.iter().filter_map(|&f| track.point_at(f)).collect();
+        if points.len() != CASE_STEPS {
+            stats.rejected_neighbour_leaves += 1;
+            return None;
+        }
+        neighbour_points[slot] = Some(points);
     }
     if neighbour_points[Neighbour::Leader.index()].is_none() {
         stats.rejected_no_leader += 1;
@@ -339,7 +339,7 @@ fn build_case(
         return None;
     }
 
-    let lane_centre_d_m = index.lane_centres.get(&start_lane).copied().unwrap_or(centre_points[0].d_m);
+    let lane_centre_d_m = index.lane_centre(start_lane, current_frame).unwrap_or(centre_now.d_m);
     let mut states = Vec::with_capacity(CASE_STEPS * STATE_DIM);
     let mut positions = Vec::with_capacity(CASE_STEPS);
     for k in 0..CASE_STEPS {

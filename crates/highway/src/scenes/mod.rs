@@ -10,12 +10,15 @@
 //! `gantrack_core::systems::highway::neighbours` (leader, left/right alongside,
 //! left/right ahead within [`SceneConfig::max_neighbour_distance_m`]; side
 //! slots from mainline lanes 1..=5 only) on the cars' positions at `t` and
-//! their debounced lanes at `t` (see below), and kept for the whole case.
+//! their **causally debounced** lanes at `t` (see below), and kept for the
+//! whole case. The service's detection scenes use the same rule.
 //!
-//! A neighbour counts as **present** for the case only if its track has a
-//! sample at every one of the [`CASE_STEPS`] case frames; otherwise the slot is
-//! absent for the whole case (or the case is dropped, see
-//! [`PartialNeighbourPolicy`]), so presence never changes inside a case.
+//! A chosen neighbour is **present** when it is recorded at every history step
+//! (steps 0..=9); otherwise its slot is absent for the whole case (or the case
+//! is dropped, see [`PartialNeighbourPolicy`]). Both are known at `t`. A present
+//! neighbour must also be recorded at every future step, or the case has no
+//! truth to score it against and is dropped
+//! ([`ExtractionStats::rejected_neighbour_leaves`]).
 //!
 //! # Cases and labels
 //! A case is [`CASE_STEPS`] = 35 states at 5 Hz ([`STEP_PERIOD_S`]), i.e. 7 s:
@@ -24,18 +27,20 @@
 //! frames are downsampled (every second 10 Hz frame). The centre track must have a
 //! sample at **every** recording frame of the case span (69 frames at 10 Hz).
 //!
-//! Lanes are debounced per track (all of the track's samples, before cutting
-//! cases): runs of the same lane shorter than [`SceneConfig::min_lane_run_frames`]
-//! samples take the lane of the previous long run (or the next one at the start of
-//! a track). On the centre's debounced lanes over the case span:
+//! Lanes are debounced causally, sample by sample
+//! (`gantrack_core::systems::highway::lanes::LaneDebouncer`, [`causal_track_lanes`]):
+//! a car's lane changes once it has been recorded in the new lane for
+//! [`SceneConfig::min_lane_run_frames`] consecutive samples (0.4 s at 10 Hz), so
+//! the lane at `t` never depends on later samples. The label is the outcome (it
+//! looks at the future by definition); on the centre's debounced lanes over the
+//! case span:
 //! - every lane must be known and in 1..=5 (lane 6 is auxiliary), else rejected;
 //! - all history frames (steps 0..=9) must be in one lane `L0`, else rejected;
 //! - future frames all in `L0` → [`Manoeuvre::LaneKeeping`]; exactly one change
 //!   to `L0 - 1` → [`Manoeuvre::LaneChangeLeft`] (lane 1 is leftmost); exactly one
 //!   change to `L0 + 1` → [`Manoeuvre::LaneChangeRight`]; anything else (two
 //!   changes, a jump of two lanes) is rejected;
-//! - the raw (not debounced: a crossing in the last frames of a track is too short
-//!   a run to survive debouncing) lane must also be `L0` for
+//! - the raw (not debounced) lane must also be `L0` for
 //!   [`SceneConfig::lane_change_margin_s`] (2 s) before step 0 and, for lane
 //!   keeping, after the last step, as far as the track reaches; else rejected.
 //!   Lane index switches mark the crossing, while the lateral motion of a lane
@@ -45,12 +50,13 @@
 //! debounced lane is not constant over the case span marks the case
 //! [`SceneCase::surrounding_lane_change`]; such cases are dropped unless
 //! [`SceneConfig::drop_surrounding_lane_changes`] is off. The leader must be
-//! present (every case frame), otherwise the case is rejected.
+//! present, otherwise the case is rejected.
 //!
 //! # State and action layout
 //! `gantrack_core::systems::highway`. The centre's lateral offset is `d_c`
-//! minus the centre line of lane `L0`, the lane centre being the median `d` of
-//! every sample of that lane in the recording.
+//! minus the centre line of lane `L0` at `t`, estimated causally: the median `d`
+//! of the recording's samples recorded in that lane up to `t` (the recordings
+//! carry no lane geometry in the road frame; the service takes the client's).
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -66,7 +72,7 @@ pub mod splits;
 mod tests;
 pub mod windows;
 
-pub use extract::{debounced_lanes, extract_cases, extract_recording_cases};
+pub use extract::{causal_track_lanes, extract_cases, extract_recording_cases};
 pub use splits::{SceneSplit, fold_recordings, split_by_recording, split_fold};
 pub use windows::{lane_change_weights, to_windowed};
 
@@ -133,7 +139,8 @@ pub enum SceneError {
 pub struct SceneConfig {
     /// Time between the start frames of consecutive cases of one centre car (s).
     pub stride_s: f64,
-    /// Lane runs shorter than this many samples are debounced away (5 = 0.5 s at 10 Hz).
+    /// A car's debounced lane changes once it has been recorded in the new lane
+    /// for this many consecutive samples (5 = 0.4 s at 10 Hz; causal, see the module docs).
     pub min_lane_run_frames: usize,
     /// Lane-change-free margin (s): the centre's raw lane must also be `L0`
     /// this long before the case and, for lane keeping, this long after it (as
@@ -142,7 +149,7 @@ pub struct SceneConfig {
     pub lane_change_margin_s: f64,
     /// Largest `|s_j - s_c|` at `t` for a car to be selected as a neighbour (m).
     pub max_neighbour_distance_m: f64,
-    /// Neighbours present at `t` but not at every case step.
+    /// Neighbours chosen at `t` but not recorded at every history step.
     pub partial_neighbour: PartialNeighbourPolicy,
     /// Drop cases where a present surrounding car changes lane (else keep and flag them).
     pub drop_surrounding_lane_changes: bool,
@@ -203,10 +210,11 @@ pub struct SceneCase {
     pub lane_change_step: Option<usize>,
     /// Lane of the centre car during the history (`L0`).
     pub start_lane: u8,
-    /// Median `d` of lane `L0` in the recording (m from the left road edge).
+    /// Centre line of `L0` at `t` (m from the left road edge), estimated causally
+    /// (see the module docs).
     pub lane_centre_d_m: f64,
     /// Vehicles chosen at `t` for each slot (also those marked absent because
-    /// they were not observed at every step).
+    /// they were not recorded at every history step).
     pub neighbour_ids: [Option<u64>; NUM_SURROUNDING],
     /// Whether each slot is present (flag 1) in the states.
     pub present: [bool; NUM_SURROUNDING],
@@ -290,9 +298,13 @@ pub struct ExtractionStats {
     pub rejected_near_lane_change: usize,
     /// More than one lane change, or a jump of two lanes, in the prediction part.
     pub rejected_multiple_lane_changes: usize,
-    /// No leader at `t`, or the leader is not observed at every case step.
+    /// No leader at `t`, or the leader is not recorded at every history step.
     pub rejected_no_leader: usize,
-    /// A neighbour only partly observed (with [`PartialNeighbourPolicy::DropCase`]).
+    /// A present neighbour (the leader included) is not recorded at every
+    /// future step, so the case has no truth for it.
+    #[serde(default)]
+    pub rejected_neighbour_leaves: usize,
+    /// A neighbour not recorded at every history step (with [`PartialNeighbourPolicy::DropCase`]).
     pub rejected_partial_neighbour: usize,
     /// A present surrounding car changes lane (when such cases are dropped).
     pub rejected_surrounding_lane_change: usize,
@@ -303,7 +315,7 @@ pub struct ExtractionStats {
     /// In kept cases: slots with no selectable car (edge lane, empty lane, out of range).
     pub absent_slots_no_car: usize,
     /// In kept cases: slots whose car exists at `t` but was marked absent because
-    /// it is not observed at every step.
+    /// it is not recorded at every history step.
     pub absent_slots_partial: usize,
     /// Kept cases with all five neighbours present.
     pub full_scenes: usize,
@@ -318,6 +330,7 @@ impl ExtractionStats {
         self.rejected_near_lane_change += other.rejected_near_lane_change;
         self.rejected_multiple_lane_changes += other.rejected_multiple_lane_changes;
         self.rejected_no_leader += other.rejected_no_leader;
+        self.rejected_neighbour_leaves += other.rejected_neighbour_leaves;
         self.rejected_partial_neighbour += other.rejected_partial_neighbour;
         self.rejected_surrounding_lane_change += other.rejected_surrounding_lane_change;
         self.rejected_incomplete_scene += other.rejected_incomplete_scene;

@@ -24,6 +24,8 @@ struct Car {
     v0: f64,
     a: f64,
     frames: (i64, i64),
+    /// Frames without a sample (tracking drop-outs).
+    missing: &'static [i64],
     lane_change: Option<(u8, i64, i64)>,
 }
 
@@ -54,6 +56,7 @@ impl Car {
             length_m: 4.5,
             width_m: 1.8,
             points: (self.frames.0..=self.frames.1)
+                .filter(|f| !self.missing.contains(f))
                 .map(|f| TrackPoint {
                     frame: f,
                     s_m: self.s(f),
@@ -68,11 +71,12 @@ impl Car {
 }
 
 fn car(id: u64, lane: u8, s0: f64, v0: f64) -> Car {
-    Car { id, lane, s0, v0, a: 0.0, frames: (0, 100), lane_change: None }
+    Car { id, lane, s0, v0, a: 0.0, frames: (0, 100), missing: &[], lane_change: None }
 }
 
 /// Centre car 1 in lane 2 changes to lane 1 over frames 60..80 (lane index
-/// switches at frame 71). Car 7 (right ahead) is only seen until frame 50.
+/// switches at frame 71). Car 7 (right ahead) drops out at frames 14 and 34, so
+/// no case's history covers it: its slot is absent.
 fn synthetic_cars() -> Vec<Car> {
     vec![
         Car { a: 0.5, lane_change: Some((1, 60, 81)), ..car(1, 2, 0.0, 20.0) },
@@ -81,7 +85,7 @@ fn synthetic_cars() -> Vec<Car> {
         Car { a: 0.2, ..car(4, 1, 25.0, 20.5) },
         car(5, 3, 3.0, 18.0),
         car(6, 3, -20.0, 18.0),
-        Car { frames: (0, 50), ..car(7, 3, 40.0, 22.0) },
+        Car { missing: &[14, 34], ..car(7, 3, 40.0, 22.0) },
         car(8, 2, -15.0, 20.0),
     ]
 }
@@ -99,7 +103,7 @@ fn centre_cases(cases: &[SceneCase]) -> Vec<&SceneCase> {
 }
 
 #[test]
-fn debouncing_absorbs_short_runs() {
+fn track_lanes_are_debounced_causally() {
     let lanes: Vec<Option<u8>> =
         [vec![Some(2); 3], vec![Some(1); 10], vec![Some(2); 3], vec![Some(1); 6], vec![None; 2], vec![Some(2); 5]]
             .concat();
@@ -108,10 +112,14 @@ fn debouncing_absorbs_short_runs() {
         .enumerate()
         .map(|(i, &lane)| TrackPoint { frame: i as i64, s_m: 0.0, d_m: 0.0, lane, speed_mps: 0.0, accel_mps2: 0.0 })
         .collect();
-    let expected: Vec<Option<u8>> = [vec![Some(1); 24], vec![Some(2); 5]].concat();
-    assert_eq!(debounced_lanes(&points, 5), expected);
-    assert_eq!(debounced_lanes(&points, 1), lanes);
-    assert_eq!(debounced_lanes(&points[..3], 5), lanes[..3].to_vec());
+    // Lane 1 is confirmed at its 5th sample, the short runs never, lane 2 at its 5th sample.
+    let expected: Vec<Option<u8>> = [vec![Some(2); 7], vec![Some(1); 21], vec![Some(2); 1]].concat();
+    assert_eq!(causal_track_lanes(&points, 5, 0.1), expected);
+    assert_eq!(causal_track_lanes(&points, 1, 0.1), lanes);
+    // A prefix gets the prefix of the answer: later samples never change an earlier lane.
+    for n in 1..points.len() {
+        assert_eq!(causal_track_lanes(&points[..n], 5, 0.1), expected[..n].to_vec());
+    }
 }
 
 #[test]
@@ -131,9 +139,11 @@ fn synthetic_scene_has_the_right_cars_flags_and_labels() {
         starts,
         vec![
             (0, Manoeuvre::LaneKeeping, None),
-            (10, Manoeuvre::LaneChangeLeft, Some(31)),
-            (20, Manoeuvre::LaneChangeLeft, Some(26)),
-            (30, Manoeuvre::LaneChangeLeft, Some(21)),
+            // The causal debouncer confirms the new lane at its 5th sample
+            // (frame 75, the index switches at 71): first step at or after it.
+            (10, Manoeuvre::LaneChangeLeft, Some(33)),
+            (20, Manoeuvre::LaneChangeLeft, Some(28)),
+            (30, Manoeuvre::LaneChangeLeft, Some(23)),
         ]
     );
     for case in &centre {
@@ -559,6 +569,25 @@ fn real_us101_cases_counts_and_update_consistency() {
         .collect();
     let (smoothed_cases, _) = extract_cases(&smoothed_recordings, &config).unwrap();
     eprintln!("EKF-smoothed tracks: {:?}", LabelCounts::of(&smoothed_cases));
+    // The case list the studies cut, for comparing extraction rules (one line per case).
+    if let Some(path) = std::env::var_os("GANTRACK_DUMP_CASES") {
+        let lines: Vec<String> = smoothed_cases
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {} {} {:?} {:?} {:?} {:.2}",
+                    c.recording,
+                    c.centre_vehicle_id,
+                    c.start_frame,
+                    c.label,
+                    c.neighbour_ids,
+                    c.present,
+                    c.lane_centre_d_m
+                )
+            })
+            .collect();
+        std::fs::write(path, lines.join("\n") + "\n").unwrap();
+    }
     Consistency::measure(&smoothed_cases).report("EKF-smoothed tracks");
 
     let non_overlapping = SceneConfig { stride_s: 7.0, ..config };
