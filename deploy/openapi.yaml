@@ -116,6 +116,56 @@ paths:
         "413": { $ref: "#/components/responses/Error" }
         "415": { $ref: "#/components/responses/Error" }
         "429": { $ref: "#/components/responses/Error" }
+  /v1/detection-scenes:
+    post:
+      summary: Open a detection scene (raw detections in, every vehicle's six-car neighbourhood built by the service)
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/OpenDetectionSceneRequest" }
+      responses:
+        "201":
+          description: The scene
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/DetectionSceneInfo" }
+        "400": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
+        "409": { $ref: "#/components/responses/Error" }
+        "429": { $ref: "#/components/responses/Error" }
+  /v1/detection-scenes/{id}:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
+    delete:
+      summary: Close a detection scene
+      responses:
+        "200":
+          description: Closed
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/CloseDetectionSceneResponse" }
+        "404": { $ref: "#/components/responses/Error" }
+  /v1/detection-scenes/{id}/detections:
+    parameters:
+      - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
+    post:
+      summary: Send one frame of detections; answered per tracked vehicle (estimate, neighbours, optional forecast)
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/PushDetectionsRequest" }
+      responses:
+        "200":
+          description: Every tracked vehicle's answer
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/PushDetectionsResponse" }
+        "400": { $ref: "#/components/responses/Error" }
+        "404": { $ref: "#/components/responses/Error" }
+        "413": { $ref: "#/components/responses/Error" }
+        "429": { $ref: "#/components/responses/Error" }
   /v1/models:
     get:
       summary: Loaded models and the default
@@ -242,6 +292,110 @@ components:
         estimate: { $ref: "#/components/schemas/SceneEstimate" }
         prediction: { $ref: "#/components/schemas/Prediction" }
         error: { $ref: "#/components/schemas/ErrorDetail" }
+    OpenDetectionSceneRequest:
+      type: object
+      properties:
+        scene_id: { type: string }
+        options: { $ref: "#/components/schemas/DetectionSceneOptions" }
+    DetectionSceneOptions:
+      type: object
+      properties:
+        model: { type: string, description: "empty = highway" }
+        lanes: { $ref: "#/components/schemas/LaneGeometry" }
+        of_interest: { type: array, items: { type: string }, description: "vehicles that get a filter and an answer; empty = all" }
+        leave_after_s: { type: number, format: double, description: "0 = 1 s" }
+        position_std_m: { type: number, format: double, description: "0 = 0.3 m" }
+        speed_std_mps: { type: number, format: double, description: "0 = 0.5 m/s" }
+        max_agents: { type: integer, format: uint32, description: "0 = 64, at most 256" }
+        num_particles: { type: integer, format: uint32 }
+        max_components: { type: integer, format: uint32 }
+        seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    LaneGeometry:
+      type: object
+      properties:
+        widths_m: { type: array, items: { type: number, format: double }, description: "lane widths, leftmost first" }
+        left_edge_d_m: { type: number, format: double }
+    DetectionSceneInfo:
+      type: object
+      properties:
+        scene_id: { type: string }
+        model: { type: string }
+        frames: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        particles: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    PushDetectionsRequest:
+      type: object
+      properties:
+        scene_id: { type: string, description: "optional here (the path names the scene); must match if given" }
+        timestamp: { type: number, format: double }
+        detections: { type: array, items: { $ref: "#/components/schemas/Detection" } }
+        forecast: { $ref: "#/components/schemas/DetectionForecastOptions" }
+    Detection:
+      type: object
+      properties:
+        id: { type: string }
+        s_m: { type: number, format: double }
+        d_m: { type: number, format: double }
+        speed_mps: { type: number, format: double, description: "optional" }
+    DetectionForecastOptions:
+      type: object
+      properties:
+        horizon: { type: integer, format: uint32, description: "steps of 0.2 s; 0 = no forecast" }
+        num_samples: { type: integer, format: uint32 }
+        include_samples: { type: boolean }
+        seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+    PushDetectionsResponse:
+      type: object
+      properties:
+        scene_id: { type: string }
+        grid_time: { type: number, format: double, description: "absent before the first grid step" }
+        steps_processed: { type: integer, format: uint32 }
+        vehicles: { type: integer, format: uint32 }
+        left: { type: array, items: { type: string } }
+        answers: { type: array, items: { $ref: "#/components/schemas/VehicleAnswer" } }
+    VehicleAnswer:
+      type: object
+      properties:
+        id: { type: string }
+        lane: { type: integer, format: uint32, description: "0 = off every lane" }
+        tracking: { type: boolean }
+        state: { $ref: "#/components/schemas/RoadState" }
+        neighbours: { type: array, items: { $ref: "#/components/schemas/NeighbourState" } }
+        remaps: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        forecast: { $ref: "#/components/schemas/VehicleForecast" }
+    RoadState:
+      type: object
+      properties:
+        s_m: { type: number, format: double }
+        d_m: { type: number, format: double }
+        speed_mps: { type: number, format: double }
+    NeighbourState:
+      type: object
+      properties:
+        slot: { type: string }
+        id: { type: string }
+        present: { type: boolean }
+        state: { $ref: "#/components/schemas/RoadState" }
+    VehicleForecast:
+      type: object
+      properties:
+        times: { type: array, items: { type: number, format: double } }
+        num_samples: { type: integer, format: uint32 }
+        cars: { type: array, items: { $ref: "#/components/schemas/CarForecast" } }
+    CarForecast:
+      type: object
+      properties:
+        id: { type: string }
+        mean_s_m: { type: array, items: { type: number, format: double } }
+        mean_d_m: { type: array, items: { type: number, format: double } }
+        s_p05_m: { type: array, items: { type: number, format: double } }
+        s_p95_m: { type: array, items: { type: number, format: double } }
+        d_p05_m: { type: array, items: { type: number, format: double } }
+        d_p95_m: { type: array, items: { type: number, format: double } }
+        samples: { type: array, items: { type: number, format: double }, description: "[num_samples, horizon, 2] (s, d)" }
+    CloseDetectionSceneResponse:
+      type: object
+      properties:
+        closed: { type: boolean }
     ListScenesResponse:
       type: object
       properties:

@@ -144,6 +144,11 @@ fn the_openapi_schemas_mirror_the_proto_messages() {
         "ListModelsResponse",
         "ModelInfo",
         "ReloadModelsResponse",
+        "OpenDetectionSceneRequest",
+        "DetectionSceneInfo",
+        "PushDetectionsRequest",
+        "PushDetectionsResponse",
+        "CloseDetectionSceneResponse",
     ]
     .map(String::from)
     .to_vec();

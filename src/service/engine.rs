@@ -29,6 +29,7 @@ use tokio::sync::watch;
 use tracing::{Instrument, info, info_span, warn};
 
 use super::config::{Defaults, Limits, ServeConfig};
+use super::detections::table::DetectionTable;
 use super::error::{ErrorKind, ServiceError};
 use super::models::{ModelRegistry, ModelSet, ServedModel};
 use super::pool::WorkerPool;
@@ -139,6 +140,7 @@ pub struct Engine {
     epoch: Instant,
     shutting_down: AtomicBool,
     shutdown: watch::Sender<bool>,
+    detections: DetectionTable,
 }
 
 impl Engine {
@@ -156,6 +158,7 @@ impl Engine {
             epoch: Instant::now(),
             shutting_down: AtomicBool::new(false),
             shutdown: watch::channel(false).0,
+            detections: DetectionTable::default(),
         }
     }
 
@@ -195,12 +198,42 @@ impl Engine {
         self.shutdown.subscribe()
     }
 
-    fn draw_seed(&self) -> u64 {
+    pub(crate) fn draw_seed(&self) -> u64 {
         self.seeds.lock().unwrap_or_else(|p| p.into_inner()).random()
     }
 
-    fn now_ms(&self) -> u64 {
+    pub(crate) fn now_ms(&self) -> u64 {
         self.epoch.elapsed().as_millis() as u64
+    }
+
+    /// The defaults filled into requests.
+    pub fn defaults(&self) -> &Defaults {
+        &self.defaults
+    }
+
+    /// The detection scenes (`super::detections`).
+    pub fn detections(&self) -> &DetectionTable {
+        &self.detections
+    }
+
+    /// Takes `particles` from the server-wide budget, or RESOURCE_EXHAUSTED.
+    pub(crate) fn reserve_particles(&self, particles: u64) -> Result<(), ServiceError> {
+        let limit = self.limits.max_total_particles as u64;
+        self.particles_in_use
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |used| {
+                (used + particles <= limit).then_some(used + particles)
+            })
+            .map(|_| ())
+            .map_err(|used| {
+                ServiceError::exhausted(format!(
+                    "{used} particles are in use and this scene needs {particles} (server limit {limit})"
+                ))
+            })
+    }
+
+    /// Returns `particles` to the budget.
+    pub(crate) fn release_particles(&self, particles: u64) {
+        self.particles_in_use.fetch_sub(particles, Ordering::SeqCst);
     }
 
     /// (Re)loads the models off the reactor; a failure keeps the old set.
@@ -553,7 +586,8 @@ impl Engine {
             .filter(|s| now.saturating_sub(s.last_used_ms.load(Ordering::SeqCst)) > limit && s.state.try_lock().is_ok())
             .map(|s| s.id.clone())
             .collect();
-        let removed = stale.iter().filter(|id| self.remove(id, "idle timeout")).count();
+        let removed = stale.iter().filter(|id| self.remove(id, "idle timeout")).count()
+            + self.detections.expire_idle(self, now, limit);
         if removed > 0 {
             metrics::counter!("gantrack_scenes_expired_total").increment(removed as u64);
         }

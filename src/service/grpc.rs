@@ -1,4 +1,4 @@
-//! The gRPC adapter: `gantrack.v1.PredictionService` and `AdminService` on tonic,
+//! The gRPC adapter: `gantrack.v1.PredictionService`, `DetectionService` and `AdminService` on tonic,
 //! plus the standard health service and server reflection (v1 and v1alpha, so
 //! grpcurl 1.8, which speaks only v1alpha, works without proto files).
 //!
@@ -30,10 +30,12 @@ use tracing::{Instrument, debug, info_span, warn};
 
 use super::auth::BearerAuth;
 use super::convert;
+use super::detections::convert as detection_convert;
 use super::engine::{Engine, SceneOrigin};
 use super::error::{ErrorKind, ServiceError};
 use super::pb;
 use super::pb::admin_service_server::{AdminService, AdminServiceServer};
+use super::pb::detection_service_server::{DetectionService, DetectionServiceServer};
 use super::pb::prediction_service_server::{PredictionService, PredictionServiceServer};
 use super::request::check_scene_id;
 use super::telemetry::record_request;
@@ -335,6 +337,50 @@ impl AdminService for GrpcAdmin {
     }
 }
 
+/// The detection-scene service implementation (see [`super::detections`]).
+#[derive(Clone)]
+pub struct GrpcDetections {
+    engine: Arc<Engine>,
+}
+
+#[tonic::async_trait]
+impl DetectionService for GrpcDetections {
+    async fn open_detection_scene(
+        &self,
+        request: Request<pb::OpenDetectionSceneRequest>,
+    ) -> Result<Response<pb::DetectionSceneInfo>, Status> {
+        unary("OpenDetectionScene", request, |request| async move {
+            let spec = detection_convert::spec(request.options.unwrap_or_default());
+            let view = self.engine.detections().open(&self.engine, &request.scene_id, &spec).await?;
+            Ok(detection_convert::info(view))
+        })
+        .await
+    }
+
+    async fn push_detections(
+        &self,
+        request: Request<pb::PushDetectionsRequest>,
+    ) -> Result<Response<pb::PushDetectionsResponse>, Status> {
+        unary("PushDetections", request, |request| async move {
+            let (id, frame, predict) = detection_convert::frame(request);
+            let answer = self.engine.detections().push(&self.engine, &id, frame, predict).await?;
+            Ok(detection_convert::answer(id, answer))
+        })
+        .await
+    }
+
+    async fn close_detection_scene(
+        &self,
+        request: Request<pb::CloseDetectionSceneRequest>,
+    ) -> Result<Response<pb::CloseDetectionSceneResponse>, Status> {
+        unary("CloseDetectionScene", request, |request| async move {
+            self.engine.detections().close(&self.engine, &request.scene_id)?;
+            Ok(pb::CloseDetectionSceneResponse { closed: true })
+        })
+        .await
+    }
+}
+
 /// The tonic interceptor that checks the bearer token.
 #[derive(Clone)]
 pub struct AuthInterceptor(pub BearerAuth);
@@ -370,6 +416,9 @@ where
     let prediction = PredictionServiceServer::new(GrpcService::new(engine.clone()))
         .max_decoding_message_size(limits.max_request_bytes)
         .max_encoding_message_size(limits.max_response_bytes);
+    let detections = DetectionServiceServer::new(GrpcDetections { engine: engine.clone() })
+        .max_decoding_message_size(limits.max_request_bytes)
+        .max_encoding_message_size(limits.max_response_bytes);
     let admin = AdminServiceServer::new(GrpcAdmin { engine })
         .max_decoding_message_size(limits.max_request_bytes)
         .max_encoding_message_size(limits.max_response_bytes);
@@ -381,6 +430,7 @@ where
     let reflection_v1 = reflection().build_v1().map_err(|e| format!("reflection: {e}"))?;
     let reflection_v1alpha = reflection().build_v1alpha().map_err(|e| format!("reflection: {e}"))?;
     let routes = tonic::service::Routes::new(InterceptedService::new(prediction, AuthInterceptor(auth.clone())))
+        .add_service(InterceptedService::new(detections, AuthInterceptor(auth.clone())))
         .add_service(InterceptedService::new(admin, AuthInterceptor(auth)))
         .add_service(health)
         .add_service(reflection_v1)
@@ -390,7 +440,7 @@ where
 
 /// The methods of `gantrack.v1`, for the metrics' `method` label (a fixed set,
 /// whatever paths clients send).
-const METHODS: [&str; 10] = [
+const METHODS: [&str; 13] = [
     "Track",
     "UpdateScene",
     "Predict",
@@ -401,6 +451,9 @@ const METHODS: [&str; 10] = [
     "ListModels",
     "GetModel",
     "ReloadModels",
+    "OpenDetectionScene",
+    "PushDetections",
+    "CloseDetectionScene",
 ];
 
 /// The gRPC status code of a `grpc-status` header value.

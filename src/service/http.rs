@@ -13,7 +13,9 @@
 //! Routes (see `deploy/openapi.yaml`):
 //! `POST /v1/predict`, `POST /v1/scenes`, `GET /v1/scenes`, `GET /v1/scenes/{id}`,
 //! `DELETE /v1/scenes/{id}`, `POST /v1/scenes/{id}/measurements`, `GET /v1/models`,
-//! `GET /v1/models/{id}`, `POST /v1/admin/reload`, and the open `GET /healthz`,
+//! `GET /v1/models/{id}`, `POST /v1/admin/reload`, `POST /v1/detection-scenes`,
+//! `DELETE /v1/detection-scenes/{id}`, `POST /v1/detection-scenes/{id}/detections`,
+//! and the open `GET /healthz`,
 //! `GET /readyz`, `GET /metrics`.
 
 use std::sync::Arc;
@@ -33,6 +35,7 @@ use tracing::info_span;
 
 use super::auth::BearerAuth;
 use super::convert;
+use super::detections::convert as detection_convert;
 use super::engine::{Engine, SceneOrigin};
 use super::error::{ErrorKind, ServiceError};
 use super::pb;
@@ -232,6 +235,41 @@ async fn measurement(
     }
 }
 
+async fn open_detection_scene(
+    State(s): State<HttpState>,
+    PbJson(request): PbJson<pb::OpenDetectionSceneRequest>,
+) -> Response {
+    let spec = detection_convert::spec(request.options.unwrap_or_default());
+    match s.engine.detections().open(&s.engine, &request.scene_id, &spec).await {
+        Ok(view) => (StatusCode::CREATED, Json(detection_convert::info(view))).into_response(),
+        Err(e) => HttpError::from(e).into_response(),
+    }
+}
+
+async fn push_detections(
+    State(s): State<HttpState>,
+    Path(id): Path<String>,
+    PbJson(request): PbJson<pb::PushDetectionsRequest>,
+) -> Response {
+    if !request.scene_id.is_empty() && request.scene_id != id {
+        let e = ServiceError::invalid(
+            "scene_id",
+            format!("'{}' differs from the scene '{id}' in the path", request.scene_id),
+        );
+        return HttpError::from(e).into_response();
+    }
+    let (_, frame, predict) = detection_convert::frame(request);
+    match s.engine.detections().push(&s.engine, &id, frame, predict).await {
+        Ok(answer) => json(detection_convert::answer(id, answer)),
+        Err(e) => HttpError::from(e).into_response(),
+    }
+}
+
+async fn close_detection_scene(State(s): State<HttpState>, Path(id): Path<String>) -> Result<Response, HttpError> {
+    s.engine.detections().close(&s.engine, &id)?;
+    Ok(json(pb::CloseDetectionSceneResponse { closed: true }))
+}
+
 async fn list_models(State(s): State<HttpState>) -> Result<Response, HttpError> {
     let set = s.engine.models()?;
     Ok(json(convert::model_list(&set)))
@@ -377,6 +415,9 @@ pub fn router(engine: Arc<Engine>, metrics: Option<PrometheusHandle>, auth: Bear
         .route("/v1/scenes", post(open_scene).get(list_scenes))
         .route("/v1/scenes/{id}", get(get_scene).delete(close_scene))
         .route("/v1/scenes/{id}/measurements", post(measurement))
+        .route("/v1/detection-scenes", post(open_detection_scene))
+        .route("/v1/detection-scenes/{id}", axum::routing::delete(close_detection_scene))
+        .route("/v1/detection-scenes/{id}/detections", post(push_detections))
         .route("/v1/models", get(list_models))
         .route("/v1/models/{id}", get(get_model))
         .route("/v1/admin/reload", post(reload))

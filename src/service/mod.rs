@@ -8,7 +8,8 @@
 //!   [`scene`] (one scene's filter and time grid), [`prediction`] (rollouts and
 //!   summaries), [`request`] (request types and validation), [`models`] (the
 //!   served set and hot reload), [`agents`] (named agents over the flat state),
-//!   [`pool`], [`error`], [`config`], [`auth`], [`telemetry`].
+//!   [`pool`], [`error`], [`config`], [`auth`], [`telemetry`]; [`detections`]
+//!   (scenes of raw detections: the service builds each vehicle's neighbourhood).
 //! - Adapters: [`grpc`] (tonic services, health, reflection) and [`http`]
 //!   (axum routes), both via [`convert`] to and from the generated [`pb`] types.
 //! - [`server`]: binds both listeners, handles signals (SIGTERM/SIGINT: graceful
@@ -19,6 +20,7 @@ pub mod auth;
 pub mod codec;
 pub mod config;
 pub mod convert;
+pub mod detections;
 pub mod engine;
 pub mod error;
 pub mod grpc;
