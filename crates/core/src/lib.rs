@@ -3,8 +3,9 @@
 //! Model configuration ([`config`]), dynamic systems and their registry
 //! ([`systems`]: Lotka-Volterra, the six-car highway scene), windowed data sets
 //! ([`dataset`]), normalisation and model directories ([`model`]), and the
-//! statistics the filter, the service and the studies use ([`stats`]), and
-//! where the shared data sets are found ([`data_dir`]).
+//! statistics the filter, the service and the studies use ([`stats`]), seed
+//! derivation ([`seeds`]), and where the shared data sets are found
+//! ([`data_dir`]).
 //!
 //! Invariant: this crate knows no network layer (candle), no inference kernel,
 //! no wire protocol and no recorded data format; it is plain data and
@@ -14,5 +15,6 @@ pub mod config;
 pub mod data_dir;
 pub mod dataset;
 pub mod model;
+pub mod seeds;
 pub mod stats;
 pub mod systems;

@@ -11,4 +11,5 @@
 pub mod baselines;
 pub mod model;
 pub mod nn;
+pub mod run_dir;
 pub mod train;

@@ -12,8 +12,7 @@
 //! Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
 mod common;
-use common::AddToFirst;
-use std::time::Instant;
+use common::{AddToFirst, BenchArgs, Spread, elapsed_ms, quantile, round_robin, set_env_first, write_json};
 
 use gantrack_core::config::ModelConfig;
 use gantrack_core::dataset::WindowedDataset;
@@ -105,58 +104,28 @@ fn thread_cpu_ms() -> f64 {
     ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
 }
 
-fn quantile(sorted: &[f64], p: f64) -> f64 {
-    let pos = p * (sorted.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
-}
-
 fn main() {
     // Consensus steps need exact double backprop; one gemm thread is faster here.
     // SAFETY: first thing in main, before any thread exists.
-    unsafe {
-        std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
-    let args: Vec<String> = std::env::args().collect();
-    let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
-    let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(30);
-    let warmup: usize = arg("--warmup").and_then(|v| v.parse().ok()).unwrap_or(3);
-    let only = arg("--only");
-    let json = arg("--json");
+    unsafe { set_env_first(&[("CANDLE_GRAD_DO_NOT_DETACH", "1"), ("RAYON_NUM_THREADS", "1")]) };
+    let args = BenchArgs::parse(30, 3);
     let mut cases: Vec<Case> = SIZES.iter().flat_map(cases_for).collect();
-    if let Some(filter) = &only {
-        cases.retain(|(name, _)| name.contains(filter.as_str()));
-    }
-    let mut times: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    let mut cpu: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    for round in 0..warmup + reps {
-        for (i, (_, run)) in cases.iter_mut().enumerate() {
-            let (t0, c0) = (Instant::now(), thread_cpu_ms());
-            run();
-            if round >= warmup {
-                times[i].push(t0.elapsed().as_secs_f64() * 1e3);
-                cpu[i].push(thread_cpu_ms() - c0);
-            }
-        }
-    }
+    cases.retain(|(name, _)| args.selects(name));
+    let measured = round_robin(&mut cases, &args, |(_, run), t0| {
+        let c0 = thread_cpu_ms();
+        run();
+        (elapsed_ms(t0), thread_cpu_ms() - c0)
+    });
     println!("{:<32} {:>10} {:>10} {:>10} {:>10} {:>10}", "case", "median ms", "p25", "p75", "min", "cpu med");
     let mut out = serde_json::Map::new();
-    for (((name, _), t), c) in cases.iter().zip(&mut times).zip(&mut cpu) {
-        t.sort_by(f64::total_cmp);
+    for ((name, _), m) in cases.iter().zip(measured) {
+        let (mut t, mut c): (Vec<f64>, Vec<f64>) = m.into_iter().unzip();
+        let spread = Spread::of(&mut t);
         c.sort_by(f64::total_cmp);
-        let (med, p25, p75, min) = (quantile(t, 0.5), quantile(t, 0.25), quantile(t, 0.75), t[0]);
-        let cpu_med = quantile(c, 0.5);
+        let cpu_med = quantile(&c, 0.5);
+        let Spread { median: med, p25, p75, min, .. } = spread;
         println!("{name:<32} {med:>10.2} {p25:>10.2} {p75:>10.2} {min:>10.2} {cpu_med:>10.2}");
-        out.insert(
-            name.clone(),
-            serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "cpu_median_ms": cpu_med, "reps": t.len()}),
-        );
+        out.insert(name.clone(), spread.json(&[("cpu_median_ms", serde_json::json!(cpu_med))]));
     }
-    if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&out).unwrap_or_default();
-        if let Err(e) = std::fs::write(&path, text) {
-            eprintln!("cannot write {path}: {e}");
-        }
-    }
+    write_json(&args, out);
 }

@@ -14,8 +14,9 @@
 //! `--json FILE`, writes the medians. Options: `--reps N` (default 10),
 //! `--warmup N` (1), `--only SUBSTRING`, `--csv PATH`, `--model DIR`.
 
+mod common;
+use common::{BenchArgs, Spread, elapsed_ms, round_robin, set_env_first, write_json};
 use std::path::Path;
-use std::time::Instant;
 
 use gantrack_core::model::normaliser::Normaliser;
 use gantrack_core::systems::highway::{ACTION_DIM, CURRENT_STEP, FUTURE_STEPS, HighwayScene, STATE_DIM};
@@ -32,12 +33,6 @@ use rand::rngs::StdRng;
 
 type Case = (String, Box<dyn FnMut()>);
 
-fn quantile(sorted: &[f64], p: f64) -> f64 {
-    let pos = p * (sorted.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
-}
-
 fn predictor(model_dir: &str) -> Predictor {
     if Path::new(model_dir).join("card.json").exists() {
         match load_model(Path::new(model_dir), Some(gantrack_core::systems::highway::KIND)) {
@@ -52,16 +47,12 @@ fn predictor(model_dir: &str) -> Predictor {
 
 fn main() {
     // SAFETY: first thing in main, before any thread exists.
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
-    let args: Vec<String> = std::env::args().collect();
-    let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
-    let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(10);
-    let warmup: usize = arg("--warmup").and_then(|v| v.parse().ok()).unwrap_or(1);
-    let csv = arg("--csv").unwrap_or_else(|| default_real_csv().display().to_string());
-    let model_dir =
-        arg("--model").unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/highway").to_string());
+    unsafe { set_env_first(&[("RAYON_NUM_THREADS", "1")]) };
+    let args = BenchArgs::parse(10, 1);
+    let csv = args.value("--csv").unwrap_or_else(|| default_real_csv().display().to_string());
+    let model_dir = args
+        .value("--model")
+        .unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/highway").to_string());
     if !Path::new(&csv).exists() {
         eprintln!("{csv} not found: nothing to benchmark");
         return;
@@ -116,35 +107,18 @@ fn main() {
             std::hint::black_box(out);
         }),
     ));
-    if let Some(filter) = arg("--only") {
-        cases.retain(|(name, _)| name.contains(filter.as_str()));
-    }
-
-    let mut times: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    for round in 0..warmup + reps {
-        for (i, (_, run)) in cases.iter_mut().enumerate() {
-            let t0 = Instant::now();
-            run();
-            if round >= warmup {
-                times[i].push(t0.elapsed().as_secs_f64() * 1e3);
-            }
-        }
-    }
+    cases.retain(|(name, _)| args.selects(name));
+    let measured = round_robin(&mut cases, &args, |(_, run), t0| {
+        run();
+        elapsed_ms(t0)
+    });
     println!("{:<20} {:>10} {:>10} {:>10} {:>10}", "case", "median ms", "p25", "p75", "min");
     let mut out = serde_json::Map::new();
-    for ((name, _), t) in cases.iter().zip(&mut times) {
-        t.sort_by(f64::total_cmp);
-        let (med, p25, p75, min) = (quantile(t, 0.5), quantile(t, 0.25), quantile(t, 0.75), t[0]);
+    for ((name, _), mut t) in cases.iter().zip(measured) {
+        let spread = Spread::of(&mut t);
+        let Spread { median: med, p25, p75, min, .. } = spread;
         println!("{name:<20} {med:>10.2} {p25:>10.2} {p75:>10.2} {min:>10.2}");
-        out.insert(
-            name.clone(),
-            serde_json::json!({"median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "reps": t.len()}),
-        );
+        out.insert(name.clone(), spread.json(&[]));
     }
-    if let Some(path) = arg("--json") {
-        let text = serde_json::to_string_pretty(&out).unwrap_or_default();
-        if let Err(e) = std::fs::write(&path, text) {
-            eprintln!("cannot write {path}: {e}");
-        }
-    }
+    write_json(&args, out);
 }

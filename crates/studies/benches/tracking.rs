@@ -15,7 +15,7 @@
 //! medians. Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
 mod common;
-use common::AddToFirst;
+use common::{AddToFirst, BenchArgs, Spread, quantile, round_robin, set_env_first, write_json};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -146,64 +146,34 @@ fn cases_for(size: &Size) -> Vec<Case> {
     cases
 }
 
-fn quantile(sorted: &[f64], p: f64) -> f64 {
-    let pos = p * (sorted.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
-}
-
 fn main() {
     // SAFETY: first thing in main, before any thread exists.
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
-    let args: Vec<String> = std::env::args().collect();
-    let arg = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
-    let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(30);
-    let warmup: usize = arg("--warmup").and_then(|v| v.parse().ok()).unwrap_or(3);
-    let only = arg("--only");
-    let json = arg("--json");
+    unsafe { set_env_first(&[("RAYON_NUM_THREADS", "1")]) };
+    let args = BenchArgs::parse(30, 3);
     let mut cases: Vec<Case> = SIZES.iter().flat_map(cases_for).collect();
-    if let Some(filter) = &only {
-        cases.retain(|c| c.name.contains(filter.as_str()));
-    }
-    let mut times: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    let mut shares: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
-    for round in 0..warmup + reps {
-        for (i, case) in cases.iter_mut().enumerate() {
-            let before = case.proposal_nanos.as_ref().map(|n| n.load(Ordering::Relaxed));
-            let t0 = Instant::now();
-            (case.run)();
-            let elapsed = t0.elapsed().as_secs_f64();
-            if round >= warmup {
-                times[i].push(elapsed * 1e3);
-                if let (Some(n), Some(b)) = (&case.proposal_nanos, before) {
-                    shares[i].push((n.load(Ordering::Relaxed) - b) as f64 * 1e-9 / elapsed);
-                }
-            }
-        }
-    }
+    cases.retain(|c| args.selects(&c.name));
+    let measured = round_robin(&mut cases, &args, |case, t0| {
+        let before = case.proposal_nanos.as_ref().map(|n| n.load(Ordering::Relaxed));
+        (case.run)();
+        let elapsed = t0.elapsed().as_secs_f64();
+        let share = match (&case.proposal_nanos, before) {
+            (Some(n), Some(b)) => Some((n.load(Ordering::Relaxed) - b) as f64 * 1e-9 / elapsed),
+            _ => None,
+        };
+        (elapsed * 1e3, share)
+    });
     println!("{:<34} {:>10} {:>10} {:>10} {:>10} {:>16}", "case", "median ms", "p25", "p75", "min", "generator share");
     let mut out = serde_json::Map::new();
-    for ((case, t), s) in cases.iter().zip(&mut times).zip(&mut shares) {
-        t.sort_by(f64::total_cmp);
+    for (case, m) in cases.iter().zip(measured) {
+        let (mut t, shares): (Vec<f64>, Vec<Option<f64>>) = m.into_iter().unzip();
+        let mut s: Vec<f64> = shares.into_iter().flatten().collect();
+        let spread = Spread::of(&mut t);
         s.sort_by(f64::total_cmp);
-        let (med, p25, p75, min) = (quantile(t, 0.5), quantile(t, 0.25), quantile(t, 0.75), t[0]);
-        let share = (!s.is_empty()).then(|| quantile(s, 0.5));
+        let share = (!s.is_empty()).then(|| quantile(&s, 0.5));
         let share_text = share.map_or("-".to_string(), |v| format!("{:.1} %", 100.0 * v));
+        let Spread { median: med, p25, p75, min, .. } = spread;
         println!("{:<34} {med:>10.3} {p25:>10.3} {p75:>10.3} {min:>10.3} {share_text:>16}", case.name);
-        out.insert(
-            case.name.clone(),
-            serde_json::json!({
-                "median_ms": med, "p25_ms": p25, "p75_ms": p75, "min_ms": min, "reps": t.len(),
-                "generator_share_median": share,
-            }),
-        );
+        out.insert(case.name.clone(), spread.json(&[("generator_share_median", serde_json::json!(share))]));
     }
-    if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&out).unwrap_or_default();
-        if let Err(e) = std::fs::write(&path, text) {
-            eprintln!("cannot write {path}: {e}");
-        }
-    }
+    write_json(&args, out);
 }

@@ -15,7 +15,7 @@ use gantrack_infer::tracking::{
     FilterOptions, GaussianMeasurement, GeneratorProposal, InitialBelief, Measurement, MeasurementOutcome,
     MixtureFilter, TrackingError,
 };
-use gantrack_studies::eval::tracking::{StudyModel, TrackingStudyOptions, run_tracking_study};
+use gantrack_studies::eval::tracking::{TrackedModel, TrackingStudyOptions, run_tracking_study};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -75,7 +75,7 @@ fn server_like_session_with_a_real_generator() -> Result<(), TrackingError> {
 fn shipped_model_tracks_lotka_volterra() {
     let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")).join("models/lotka-volterra");
     // The model is part of the repository: a missing one fails the test.
-    let model = StudyModel::from_loaded(load_model(&dir, Some(lotka_volterra::KIND)).unwrap()).unwrap();
+    let model = TrackedModel::from_loaded(load_model(&dir, Some(lotka_volterra::KIND)).unwrap()).unwrap();
     let options = TrackingStudyOptions { systems: 10, horizon: 30, ambiguous_runs: 0, ..Default::default() };
     let study = run_tracking_study(&model, &options, &mut |_| {}).unwrap();
     let calibrated = study.proposals.iter().find(|p| p.proposal.starts_with("generator +")).unwrap();

@@ -72,11 +72,9 @@ impl TryFrom<StoredFold> for CrossValidationFold {
     type Error = String;
 
     fn try_from(stored: StoredFold) -> Result<Self, Self::Error> {
-        stored
-            .number
-            .checked_sub(1)
-            .and_then(|index| Self::new(index, stored.count))
-            .ok_or_else(|| format!("fold {} of {}: expected 1 <= number <= count and count >= 2", stored.number, stored.count))
+        stored.number.checked_sub(1).and_then(|index| Self::new(index, stored.count)).ok_or_else(|| {
+            format!("fold {} of {}: expected 1 <= number <= count and count >= 2", stored.number, stored.count)
+        })
     }
 }
 
@@ -93,9 +91,8 @@ impl std::str::FromStr for CrossValidationFold {
     fn from_str(text: &str) -> Result<Self, Self::Err> {
         let parse = |part: &str| part.trim().parse::<usize>().ok();
         match text.split_once('/').map(|(k, n)| (parse(k), parse(n))) {
-            Some((Some(k), Some(n))) if k >= 1 => {
-                Self::new(k - 1, n).ok_or_else(|| format!("expected fold K/N with 1 <= K <= N and N >= 2, got '{text}'"))
-            }
+            Some((Some(k), Some(n))) if k >= 1 => Self::new(k - 1, n)
+                .ok_or_else(|| format!("expected fold K/N with 1 <= K <= N and N >= 2, got '{text}'")),
             _ => Err(format!("expected fold K/N with 1 <= K <= N and N >= 2, got '{text}'")),
         }
     }
@@ -145,7 +142,12 @@ mod tests {
         let json = serde_json::to_string(&fold).unwrap();
         assert_eq!(json, r#"{"number":1,"count":5}"#);
         assert_eq!(serde_json::from_str::<CrossValidationFold>(&json).unwrap(), fold);
-        for bad in [r#"{"number":0,"count":5}"#, r#"{"number":6,"count":5}"#, r#"{"number":1,"count":1}"#, r#"{"index":0,"folds":5}"#] {
+        for bad in [
+            r#"{"number":0,"count":5}"#,
+            r#"{"number":6,"count":5}"#,
+            r#"{"number":1,"count":1}"#,
+            r#"{"index":0,"folds":5}"#,
+        ] {
             assert!(serde_json::from_str::<CrossValidationFold>(bad).is_err(), "{bad}");
         }
     }

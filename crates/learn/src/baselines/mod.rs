@@ -160,6 +160,15 @@ pub enum BaselineError {
     Rollout(#[from] RolloutError),
 }
 
+impl From<crate::run_dir::RunFileError> for BaselineError {
+    fn from(error: crate::run_dir::RunFileError) -> Self {
+        match error {
+            crate::run_dir::RunFileError::Encode(e) => BaselineError::InvalidData(e.to_string()),
+            crate::run_dir::RunFileError::File(e) => BaselineError::TensorFile(e),
+        }
+    }
+}
+
 /// What is on disk next to a baseline: its kind, sizes, the model's own
 /// configuration and how it was trained.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

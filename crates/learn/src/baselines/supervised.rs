@@ -13,7 +13,7 @@
 //! keeps its normalisation (the weights only make sense with it) and starts a
 //! fresh optimiser; it is otherwise an ordinary run with its own checkpoints.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -29,13 +29,11 @@ use crate::train::rmsprop::{RmsProp, RmsPropConfig, RmsPropKind};
 use crate::train::trainer::mix_seed;
 use gantrack_core::dataset::WindowedDataset;
 use gantrack_core::model::normaliser::Normaliser;
-use gantrack_core::model::tensor_file::{self, NamedTensor};
+use gantrack_core::model::tensor_file;
 use gantrack_infer::rollout::ActionSampler;
 
-/// File name of the checkpoint inside a run directory.
-pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
-/// File name of the evaluation log (JSON lines) inside a run directory.
-pub const EVAL_LOG_FILE: &str = "eval.jsonl";
+pub use crate::run_dir::{CHECKPOINT_FILE, EVAL_LOG_FILE};
+use crate::run_dir::{Due, Schedule, drive, insert_params, write_checkpoint, write_eval_log};
 const CHECKPOINT_META_KEY: &str = "gantrack.baseline-checkpoint";
 
 /// Settings of one supervised run.
@@ -427,18 +425,10 @@ impl SupervisedTrainer {
     /// Writes the checkpoint atomically.
     pub fn save_checkpoint(&self, run_dir: &Path, elapsed_s: f64) -> Result<PathBuf, BaselineError> {
         let mut tensors = BTreeMap::new();
-        for ((spec, v), slot) in self.params.specs.iter().zip(&self.values).zip(&self.optimizer.slots) {
-            tensors.insert(spec.name.clone(), NamedTensor { shape: spec.shape.clone(), values: v.clone() });
-            tensors
-                .insert(format!("opt.{}", spec.name), NamedTensor { shape: spec.shape.clone(), values: slot.clone() });
-        }
+        insert_params(&mut tensors, "", &self.params.specs, &self.values);
+        insert_params(&mut tensors, "opt.", &self.params.specs, &self.optimizer.slots);
         if let Some((_, _, best)) = &self.best {
-            for (spec, v) in self.params.specs.iter().zip(best) {
-                tensors.insert(
-                    format!("best.{}", spec.name),
-                    NamedTensor { shape: spec.shape.clone(), values: v.clone() },
-                );
-            }
+            insert_params(&mut tensors, "best.", &self.params.specs, best);
         }
         let meta = CheckpointMeta {
             config: self.config.clone(),
@@ -451,20 +441,7 @@ impl SupervisedTrainer {
             origin: self.origin.clone(),
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
         };
-        let text = serde_json::to_string(&meta).map_err(|e| BaselineError::InvalidData(e.to_string()))?;
-        let path = run_dir.join(CHECKPOINT_FILE);
-        tensor_file::write(&path, &tensors, HashMap::from([(CHECKPOINT_META_KEY.to_string(), text)]))?;
-        Ok(path)
-    }
-
-    fn write_log(&self, run_dir: &Path) -> Result<(), BaselineError> {
-        let mut text = String::new();
-        for r in &self.history {
-            text.push_str(&serde_json::to_string(r).map_err(|e| BaselineError::InvalidData(e.to_string()))?);
-            text.push('\n');
-        }
-        tensor_file::write_atomically(&run_dir.join(EVAL_LOG_FILE), text.as_bytes())?;
-        Ok(())
+        Ok(write_checkpoint(run_dir, &tensors, CHECKPOINT_META_KEY, &meta)?)
     }
 
     /// Runs to `settings.iterations`, validating and checkpointing on schedule.
@@ -480,26 +457,26 @@ impl SupervisedTrainer {
         std::fs::create_dir_all(run_dir)
             .map_err(|source| BaselineError::Io { path: run_dir.display().to_string(), source })?;
         let started = Instant::now();
-        if self.history.is_empty() {
-            let r = self.record(validation, &started)?;
-            observer.on_eval(&r);
-            self.write_log(run_dir)?;
-        }
-        while self.iteration < self.settings.iterations {
-            let loss = self.step(train)?;
-            observer.on_step(self.iteration, loss);
-            let k = self.iteration;
-            let last = k == self.settings.iterations;
-            if k.is_multiple_of(self.settings.eval_every) || last {
-                let r = self.record(validation, &started)?;
-                observer.on_eval(&r);
-                self.write_log(run_dir)?;
+        let s = &self.settings;
+        let schedule =
+            Schedule { iterations: s.iterations, eval_every: s.eval_every, checkpoint_every: s.checkpoint_every };
+        drive(&schedule, self.iteration, self.history.is_empty(), |due| {
+            match due {
+                Due::Step => {
+                    let loss = self.step(train)?;
+                    observer.on_step(self.iteration, loss);
+                }
+                Due::Evaluation => {
+                    let r = self.record(validation, &started)?;
+                    observer.on_eval(&r);
+                    write_eval_log(run_dir, &self.history)?;
+                }
+                Due::Checkpoint => {
+                    self.save_checkpoint(run_dir, self.elapsed_before + started.elapsed().as_secs_f64())?;
+                }
             }
-            if k.is_multiple_of(self.settings.checkpoint_every) || last {
-                self.save_checkpoint(run_dir, self.elapsed_before + started.elapsed().as_secs_f64())?;
-            }
-        }
-        Ok(())
+            Ok(self.iteration)
+        })
     }
 }
 

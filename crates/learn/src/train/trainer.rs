@@ -7,7 +7,7 @@
 //! thread, same binary) reaches bit-identical weights. A checkpoint holds the
 //! weights, both optimisers' slots, the evaluation history and the settings.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -24,17 +24,24 @@ use gantrack_core::config::ModelConfig;
 use gantrack_core::dataset::WindowedDataset;
 use gantrack_core::model::normaliser::Normaliser;
 use gantrack_core::model::params::{Network, param_specs};
-use gantrack_core::model::tensor_file::{self, NamedTensor, TensorFileError};
+use gantrack_core::model::tensor_file::{self, TensorFileError};
 use gantrack_core::systems::SystemSpec;
 use gantrack_infer::rollout::{ActionSampler, Predictor, RolloutError, fill_noise};
 
-/// File name of the checkpoint inside a run directory.
-pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
-/// File name of the evaluation log (JSON lines) inside a run directory.
-pub const EVAL_LOG_FILE: &str = "eval.jsonl";
+pub use crate::run_dir::{CHECKPOINT_FILE, EVAL_LOG_FILE};
+use crate::run_dir::{Due, RunFileError, Schedule, drive, insert_params, write_checkpoint, write_eval_log};
 const CHECKPOINT_META_KEY: &str = "gantrack.checkpoint";
 /// Name prefix of the averaged generator's tensors in a checkpoint.
 const AVERAGE_PREFIX: &str = "avg.";
+
+impl From<RunFileError> for TrainError {
+    fn from(error: RunFileError) -> Self {
+        match error {
+            RunFileError::Encode(e) => TrainError::InvalidData(e.to_string()),
+            RunFileError::File(e) => TrainError::File(e),
+        }
+    }
+}
 
 /// Settings of one training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -308,13 +315,9 @@ fn param_set_from(set: &ParamSet, values: &[Vec<f32>]) -> Result<ParamSet, Train
     Ok(ParamSet::from_tensors(set.specs.clone(), &ts)?)
 }
 
-/// Mixes a seed and a counter into an independent RNG seed (SplitMix64).
-pub fn mix_seed(seed: u64, counter: u64) -> u64 {
-    let mut z = seed ^ counter.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x632B_E59B_D9B4_E019);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// Mixes a seed and a counter into an independent RNG seed (SplitMix64; one
+/// definition, in core).
+pub use gantrack_core::seeds::mix_seed;
 
 fn check_data(config: &ModelConfig, data: &WindowedDataset, what: &str) -> Result<(), TrainError> {
     let bad = |m: String| Err(TrainError::InvalidData(format!("{what}: {m}")));
@@ -800,30 +803,15 @@ impl Trainer {
             (&self.generator, &self.gen_values, &self.opt_gen),
             (&self.discriminator, &self.disc_values, &self.opt_disc),
         ] {
-            for ((spec, v), slot) in set.specs.iter().zip(values).zip(&opt.slots) {
-                tensors.insert(spec.name.clone(), NamedTensor { shape: spec.shape.clone(), values: v.clone() });
-                tensors.insert(
-                    format!("opt.{}", spec.name),
-                    NamedTensor { shape: spec.shape.clone(), values: slot.clone() },
-                );
-            }
+            insert_params(&mut tensors, "", &set.specs, values);
+            insert_params(&mut tensors, "opt.", &set.specs, &opt.slots);
         }
         if let Some(average) = &self.gen_average {
-            for (spec, v) in self.generator.specs.iter().zip(average) {
-                tensors.insert(
-                    format!("{AVERAGE_PREFIX}{}", spec.name),
-                    NamedTensor { shape: spec.shape.clone(), values: v.clone() },
-                );
-            }
+            insert_params(&mut tensors, AVERAGE_PREFIX, &self.generator.specs, average);
         }
         if let Some(best) = &self.best {
             for (set, values) in [(&self.generator, &best.generator), (&self.discriminator, &best.discriminator)] {
-                for (spec, v) in set.specs.iter().zip(values) {
-                    tensors.insert(
-                        format!("best.{}", spec.name),
-                        NamedTensor { shape: spec.shape.clone(), values: v.clone() },
-                    );
-                }
+                insert_params(&mut tensors, "best.", &set.specs, values);
             }
         }
         let meta = CheckpointMeta {
@@ -838,21 +826,9 @@ impl Trainer {
             best: self.best.as_ref().map(|b| (b.iteration, b.heldout_mae)),
             best_score: self.best.as_ref().filter(|_| self.selection.is_some()).map(|b| b.score),
         };
-        let text = serde_json::to_string(&meta).map_err(|e| TrainError::InvalidData(e.to_string()))?;
-        let path = run_dir.join(CHECKPOINT_FILE);
-        tensor_file::write(&path, &tensors, HashMap::from([(CHECKPOINT_META_KEY.to_string(), text)]))?;
+        let path = write_checkpoint(run_dir, &tensors, CHECKPOINT_META_KEY, &meta)?;
         self.last_checkpoint = self.iteration;
         Ok(path)
-    }
-
-    fn write_log(&self, run_dir: &Path) -> Result<(), TrainError> {
-        let mut text = String::new();
-        for r in &self.history {
-            text.push_str(&serde_json::to_string(r).map_err(|e| TrainError::InvalidData(e.to_string()))?);
-            text.push('\n');
-        }
-        tensor_file::write_atomically(&run_dir.join(EVAL_LOG_FILE), text.as_bytes())?;
-        Ok(())
     }
 
     /// Runs until `settings.iterations`, evaluating and checkpointing on schedule.
@@ -877,26 +853,24 @@ impl Trainer {
         std::fs::create_dir_all(run_dir)
             .map_err(|source| TrainError::Io { path: run_dir.display().to_string(), source })?;
         let started = Instant::now();
-        if self.history.is_empty() {
-            let r = self.record(held_out, &started)?;
-            observer.on_eval(&r);
-            self.write_log(run_dir)?;
-        }
-        while self.iteration < self.settings.iterations {
-            let stats = self.step(train)?;
-            observer.on_step(&stats);
-            let k = self.iteration;
-            if k.is_multiple_of(self.settings.eval_every) || k == self.settings.iterations {
-                let r = self.record(held_out, &started)?;
-                observer.on_eval(&r);
-                self.write_log(run_dir)?;
+        let s = &self.settings;
+        let schedule =
+            Schedule { iterations: s.iterations, eval_every: s.eval_every, checkpoint_every: s.checkpoint_every };
+        drive(&schedule, self.iteration, self.history.is_empty(), |due| {
+            match due {
+                Due::Step => observer.on_step(&self.step(train)?),
+                Due::Evaluation => {
+                    let r = self.record(held_out, &started)?;
+                    observer.on_eval(&r);
+                    write_eval_log(run_dir, &self.history)?;
+                }
+                Due::Checkpoint => {
+                    let elapsed = self.elapsed_before + started.elapsed().as_secs_f64();
+                    self.save_checkpoint(run_dir, elapsed)?;
+                }
             }
-            if k.is_multiple_of(self.settings.checkpoint_every) || k == self.settings.iterations {
-                let elapsed = self.elapsed_before + started.elapsed().as_secs_f64();
-                self.save_checkpoint(run_dir, elapsed)?;
-            }
-        }
-        Ok(())
+            Ok(self.iteration)
+        })
     }
 
     /// Total wall-clock seconds of training (across resumes) at the last evaluation.

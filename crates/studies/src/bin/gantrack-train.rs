@@ -14,7 +14,7 @@ use gantrack_learn::train::job::{JobData, LvAugmentation, LvDataSizes, Snapshot,
 use gantrack_learn::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack_learn::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
 use gantrack_learn::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
-use gantrack_studies::eval::tracking::{StudyModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
+use gantrack_studies::eval::tracking::{TrackedModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
 
 #[derive(Parser)]
 #[command(
@@ -685,7 +685,7 @@ fn train(args: TrainArgs) -> Result<()> {
     };
     if trainer.settings().select_by.is_some() {
         let lv = lv_settings(&args.data);
-        trainer.set_selection(Box::new(gantrack_studies::eval::lotka_volterra::RolloutSelection::new(lv)))?;
+        trainer.set_selection(Box::new(gantrack_studies::eval::lotka_volterra::LvRolloutSelection::new(lv)))?;
     }
     tracing::info!(iteration = trainer.iteration(), run_dir = %args.run_dir.display(), "training");
     let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
@@ -795,7 +795,7 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         }
     };
     if trainer.settings().select_by.is_some() {
-        let selection = gantrack_studies::eval::highway::RolloutSelection::new(
+        let selection = gantrack_studies::eval::highway::HighwayRolloutSelection::new(
             &source.cases.validation,
             args.selection_lane_keeping as usize,
             args.selection_samples as usize,
@@ -881,7 +881,7 @@ fn lv_report(args: LvReportArgs) -> Result<()> {
 fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
     let model = load_model(&args.model, Some(lotka_volterra::KIND))
         .with_context(|| format!("cannot load the model in {}", args.model.display()))?;
-    let model = StudyModel::from_loaded(model)?;
+    let model = TrackedModel::from_loaded(model)?;
     let options = TrackingStudyOptions {
         systems: args.systems,
         particles: args.particles,
@@ -1182,14 +1182,14 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     use gantrack_highway::dataset::{RealDataConfig, SimulatedDataConfig};
     use gantrack_infer::rollout::ActionSampler;
     use gantrack_learn::baselines::BaselineKind;
-    use gantrack_studies::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack_studies::eval::highway_report::{ModelColumn, StudyInputs, TrainingCurve, write_highway_report};
     use gantrack_studies::jobs::highway::HIGHWAY_KIND;
     let scoring = args.scoring.settings()?;
     let load = |dir: &Path| {
         gantrack_infer::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
     let proposed = load(&args.model)?;
-    let mut models = vec![StudyModel {
+    let mut models = vec![ModelColumn {
         name: "Proposed".into(),
         description: describe_model(&proposed.card, &args.model),
         samplers: vec![Box::new(proposed.predictor) as Box<dyn ActionSampler>],
@@ -1210,11 +1210,11 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
             notes.push(format!("{} ({})", dir.display(), loaded.card.notes.join("; ")));
             samplers.push(Box::new(loaded.model));
         }
-        models.push(StudyModel { name: kind.display_name().into(), description: notes.join(", "), samplers });
+        models.push(ModelColumn { name: kind.display_name().into(), description: notes.join(", "), samplers });
     }
     if let Some(dir) = &args.pretrained_model {
         let pre = load(dir)?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: "Proposed (sim only)".into(),
             description: describe_model(&pre.card, dir),
             samplers: vec![Box::new(pre.predictor)],
@@ -1222,7 +1222,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_baselines {
         let loaded = gantrack_learn::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: label.clone(),
             description: format!("{} ({})", dir.display(), loaded.card.notes.join("; ")),
             samplers: vec![Box::new(loaded.model)],
@@ -1230,7 +1230,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_models {
         let extra = load(dir)?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: label.clone(),
             description: describe_model(&extra.card, dir),
             samplers: vec![Box::new(extra.predictor)],

@@ -823,10 +823,10 @@ pub fn subsample_lane_keeping(cases: &[SceneCase], keep: usize) -> Vec<SceneCase
         .collect()
 }
 
-/// Name of [`RolloutSelection`] in `TrainSettings::select_by`.
+/// Name of [`HighwayRolloutSelection`] in `TrainSettings::select_by`.
 pub const ROLLOUT_SELECTION: &str = "highway-rollout-mae";
 
-/// Seed of the sample draws of [`RolloutSelection`] (fixed, so that evaluations
+/// Seed of the sample draws of [`HighwayRolloutSelection`] (fixed, so that evaluations
 /// compare and a resumed run picks the same snapshot).
 pub const SELECTION_SEED: u64 = 1001;
 
@@ -837,13 +837,13 @@ pub const SELECTION_SEED: u64 = 1001;
 /// changes there are) of the mean over horizons 1-5 s of the centre and the
 /// surrounding MAE. One-step accuracy, the trainer's default, need not predict
 /// how a scene model drifts over 25 steps.
-pub struct RolloutSelection {
+pub struct HighwayRolloutSelection {
     system: HighwayScene,
     cases: Vec<SceneCase>,
     settings: ScoringSettings,
 }
 
-impl RolloutSelection {
+impl HighwayRolloutSelection {
     /// The score on `validation` (all lane changes and at most `lane_keeping`
     /// lane-keeping cases), with `samples` futures per case for the point prediction.
     pub fn new(validation: &[SceneCase], lane_keeping: usize, samples: usize) -> Result<Self, HighwayEvalError> {
@@ -877,7 +877,7 @@ impl RolloutSelection {
     }
 }
 
-impl gantrack_learn::train::trainer::SelectionScore for RolloutSelection {
+impl gantrack_learn::train::trainer::SelectionScore for HighwayRolloutSelection {
     fn name(&self) -> &str {
         ROLLOUT_SELECTION
     }
@@ -1060,18 +1060,18 @@ mod tests {
         }
         let sampler = ConstantVelocity { jitter: 0.0 };
         let cases = [exact(18.0), lagging, exact(20.0), exact(24.0)];
-        let all = RolloutSelection::new(&cases, 10, 2).unwrap();
+        let all = HighwayRolloutSelection::new(&cases, 10, 2).unwrap();
         assert_eq!(all.cases(), 4);
         // Lane keeping 0; lane change mean over h of (h + 0) / 2 = 1.5; half each.
         let score = all.score_sampler(&sampler).unwrap();
         assert!((score - 0.75).abs() < 1e-3, "{score}");
-        let one_lane_keeping = RolloutSelection::new(&cases, 1, 2).unwrap();
+        let one_lane_keeping = HighwayRolloutSelection::new(&cases, 1, 2).unwrap();
         assert_eq!(one_lane_keeping.cases(), 2);
         assert!((one_lane_keeping.score_sampler(&sampler).unwrap() - score).abs() < 1e-9);
-        let only_lane_keeping = RolloutSelection::new(&[exact(18.0), exact(20.0)], 10, 2).unwrap();
+        let only_lane_keeping = HighwayRolloutSelection::new(&[exact(18.0), exact(20.0)], 10, 2).unwrap();
         assert!(only_lane_keeping.score_sampler(&sampler).unwrap() < 1e-3);
-        assert!(RolloutSelection::new(&[], 10, 2).is_err());
-        assert!(RolloutSelection::new(&cases, 10, 0).is_err());
+        assert!(HighwayRolloutSelection::new(&[], 10, 2).is_err());
+        assert!(HighwayRolloutSelection::new(&cases, 10, 0).is_err());
     }
 
     #[test]

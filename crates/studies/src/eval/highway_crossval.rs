@@ -26,7 +26,7 @@ use super::highway::{
     ScoringSettings, case_clusters, horizon_table, paired_case_differences, score_cases, summarize_differences,
     table_one,
 };
-use super::highway_report::HighwayStudyError;
+use super::highway_report::{HighwayStudyError, io};
 use crate::plot::{self, BandOptions, BandPanel, Figure, LinePlotOptions, Series};
 use gantrack_core::systems::highway::HighwayScene;
 use gantrack_highway::dataset::{CrossValidationFold, RealDataConfig, real_data_from_recordings};
@@ -139,10 +139,6 @@ pub struct CrossValidationSummary {
 
 const GROUPS: [CaseGroup; 4] =
     [CaseGroup::LaneKeeping, CaseGroup::LaneChange, CaseGroup::LaneChangeLeft, CaseGroup::LaneChangeRight];
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
-    move |source| HighwayStudyError::Io { path: path.display().to_string(), source }
-}
 
 /// Scores every column on every fold, pools the folds, writes the markdown
 /// report and its figures, and returns what it found. `recordings` are the real

@@ -56,7 +56,7 @@ pub enum HighwayStudyError {
     Smoothing(#[from] SmoothingError),
     /// Reading a run log failed.
     #[error(transparent)]
-    Log(#[from] super::lotka_volterra::StudyError),
+    Log(#[from] super::lotka_volterra::LvStudyError),
     /// Writing the report failed.
     #[error("{path}: {source}")]
     Io {
@@ -67,13 +67,14 @@ pub enum HighwayStudyError {
     },
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
+/// Maps an I/O error on `path` to [`HighwayStudyError::Io`] (the highway pages share it).
+pub(super) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> HighwayStudyError + '_ {
     move |source| HighwayStudyError::Io { path: path.display().to_string(), source }
 }
 
 /// A model column of the tables: a name, one sampler for all seeds or one per
 /// seed, and a line describing where it came from.
-pub struct StudyModel {
+pub struct ModelColumn {
     /// Column name.
     pub name: String,
     /// Samplers (1, or one per evaluation seed).
@@ -95,7 +96,7 @@ pub struct TrainingCurve {
 pub struct StudyInputs {
     /// Models in column order; the first is the proposed model, compared with
     /// the one named [`StudyInputs::reference`] in the verdict lines.
-    pub models: Vec<StudyModel>,
+    pub models: Vec<ModelColumn>,
     /// Name of the CAM column (the "must beat" reference).
     pub reference: String,
     /// Real data configuration.
@@ -717,12 +718,12 @@ mod tests {
         }
         let inputs = StudyInputs {
             models: vec![
-                StudyModel {
+                ModelColumn {
                     name: "Tiny".into(),
                     samplers: vec![Box::new(predictor)],
                     description: "untrained".into(),
                 },
-                StudyModel {
+                ModelColumn {
                     name: "CAM".into(),
                     samplers: vec![Box::new(
                         gantrack_learn::baselines::cam::Cam::new(gantrack_learn::baselines::cam::CamConfig::highway(

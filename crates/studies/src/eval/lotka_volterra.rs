@@ -27,7 +27,7 @@ use gantrack_learn::train::trainer::{EvalRecord, mix_seed};
 
 /// Errors of the study.
 #[derive(Debug, thiserror::Error)]
-pub enum StudyError {
+pub enum LvStudyError {
     /// The model is not a Lotka-Volterra model, or settings are unusable.
     #[error("{0}")]
     Invalid(String),
@@ -50,8 +50,8 @@ pub enum StudyError {
     },
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StudyError + '_ {
-    move |source| StudyError::Io { path: path.display().to_string(), source }
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LvStudyError + '_ {
+    move |source| LvStudyError::Io { path: path.display().to_string(), source }
 }
 
 /// Settings of Algorithm 1.
@@ -125,13 +125,13 @@ pub fn distribution_eval(
     system: &dyn DynamicSystem,
     lv: &LvSettings,
     settings: &DistributionEvalSettings,
-) -> Result<DistributionEval, StudyError> {
+) -> Result<DistributionEval, LvStudyError> {
     let (m, n, horizon) = (settings.systems, settings.rollouts, settings.horizon);
     if m == 0 || n == 0 || horizon == 0 {
-        return Err(StudyError::Invalid("systems, rollouts and horizon must be positive".into()));
+        return Err(LvStudyError::Invalid("systems, rollouts and horizon must be positive".into()));
     }
     if predictor.config().history_len != lv.history_len || predictor.config().state_dim != 2 {
-        return Err(StudyError::Invalid("the model does not fit the Lotka-Volterra settings".into()));
+        return Err(LvStudyError::Invalid("the model does not fit the Lotka-Volterra settings".into()));
     }
     let stochastic = lv.process_noise > 0.0;
     let mut rng = StdRng::seed_from_u64(mix_seed(settings.seed, 1));
@@ -208,22 +208,22 @@ pub fn distribution_eval(
     Ok(DistributionEval { settings: *settings, steps, mean_abs_error, predicted, truth })
 }
 
-/// Name of [`RolloutSelection`] in `TrainSettings::select_by`.
+/// Name of [`LvRolloutSelection`] in `TrainSettings::select_by`.
 pub const ROLLOUT_SELECTION: &str = "lotka-volterra-rollout-w1";
 
-/// Seed of the validation systems [`RolloutSelection`] draws; the report uses
+/// Seed of the validation systems [`LvRolloutSelection`] draws; the report uses
 /// `DistributionEvalSettings::default().seed`, so the two never share systems.
 pub const SELECTION_SEED: u64 = 1001;
 
 /// Model selection by Algorithm 1 on validation systems: the largest
 /// `W1 / true std` over 50 steps and both components, the distribution
 /// target, on 100 systems x 20 rollouts (about 0.5 s per evaluation).
-pub struct RolloutSelection {
+pub struct LvRolloutSelection {
     system: gantrack_core::systems::lotka_volterra::LotkaVolterra,
     settings: DistributionEvalSettings,
 }
 
-impl RolloutSelection {
+impl LvRolloutSelection {
     /// The score for models of the Lotka-Volterra system with these constants.
     pub fn new(lv: LvSettings) -> Self {
         Self {
@@ -238,7 +238,7 @@ impl RolloutSelection {
     }
 }
 
-impl gantrack_learn::train::trainer::SelectionScore for RolloutSelection {
+impl gantrack_learn::train::trainer::SelectionScore for LvRolloutSelection {
     fn name(&self) -> &str {
         ROLLOUT_SELECTION
     }
@@ -262,14 +262,14 @@ pub struct GammaRun {
 }
 
 /// Reads a run directory's evaluation log.
-pub fn read_eval_log(run_dir: &Path) -> Result<Vec<EvalRecord>, StudyError> {
+pub fn read_eval_log(run_dir: &Path) -> Result<Vec<EvalRecord>, LvStudyError> {
     let path = run_dir.join(gantrack_learn::train::trainer::EVAL_LOG_FILE);
     let text = std::fs::read_to_string(&path).map_err(io(&path))?;
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| StudyError::Invalid(format!("{}:{}: {e}", path.display(), i + 1)))
+            serde_json::from_str(l).map_err(|e| LvStudyError::Invalid(format!("{}:{}: {e}", path.display(), i + 1)))
         })
         .collect()
 }
@@ -331,7 +331,7 @@ pub struct ReportInputs {
     pub out: PathBuf,
 }
 
-fn violin_figures(eval: &DistributionEval, dir: &Path, prefix: &str, title: &str) -> Result<Vec<String>, StudyError> {
+fn violin_figures(eval: &DistributionEval, dir: &Path, prefix: &str, title: &str) -> Result<Vec<String>, LvStudyError> {
     let every = (eval.steps.len() / 10).max(1);
     let mut files = Vec::new();
     for (k, name) in ["x (prey)", "y (predator)"].iter().enumerate() {
@@ -372,7 +372,7 @@ fn step_table(eval: &DistributionEval, out: &mut String) {
 }
 
 /// Regenerates the Lotka-Volterra report with its figures; returns the markdown.
-pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
+pub fn write_report(inputs: &ReportInputs) -> Result<String, LvStudyError> {
     let out_dir = inputs.out.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
     let fig_dir = out_dir.join("lotka-volterra");
     std::fs::create_dir_all(&fig_dir).map_err(io(&fig_dir))?;
@@ -385,11 +385,11 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
 
     // Shipped model.
     let model = gantrack_infer::model::load_model(&inputs.model_dir, Some(lotka_volterra::KIND))
-        .map_err(|e| StudyError::Invalid(e.to_string()))?;
+        .map_err(|e| LvStudyError::Invalid(e.to_string()))?;
     model_section(&model, inputs, &fig_dir, &mut md, "Shipped model", "shipped")?;
     if let Some(dir) = &inputs.paper_model_dir {
         let model = gantrack_infer::model::load_model(dir, Some(lotka_volterra::KIND))
-            .map_err(|e| StudyError::Invalid(e.to_string()))?;
+            .map_err(|e| LvStudyError::Invalid(e.to_string()))?;
         let title = "Shipped model with the paper's settings only";
         model_section(&model, inputs, &fig_dir, &mut md, title, "paper-settings")?;
     }
@@ -442,7 +442,7 @@ pub fn write_report(inputs: &ReportInputs) -> Result<String, StudyError> {
 
     if let Some(dir) = &inputs.stochastic_model_dir {
         let model = gantrack_infer::model::load_model(dir, Some(lotka_volterra::KIND))
-            .map_err(|e| StudyError::Invalid(e.to_string()))?;
+            .map_err(|e| LvStudyError::Invalid(e.to_string()))?;
         model_section(&model, inputs, &fig_dir, &mut md, "Stochastic variant", "stochastic")?;
     }
     std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
@@ -456,9 +456,9 @@ fn model_section(
     md: &mut String,
     title: &str,
     prefix: &str,
-) -> Result<(), StudyError> {
+) -> Result<(), LvStudyError> {
     let lv: LvSettings = serde_json::from_value(model.card.system.settings.clone())
-        .map_err(|e| StudyError::Invalid(format!("model card system settings: {e}")))?;
+        .map_err(|e| LvStudyError::Invalid(format!("model card system settings: {e}")))?;
     let _ = writeln!(md, "## {title}: `{}`\n", model.dir.display());
     let _ = writeln!(md, "Card metrics:\n");
     for (k, v) in &model.card.metrics {
@@ -539,7 +539,7 @@ fn other_draws_table(
     main_worst: f64,
     main: &DistributionEvalSettings,
     md: &mut String,
-) -> Result<(), StudyError> {
+) -> Result<(), LvStudyError> {
     let _ = writeln!(md, "### Algorithm 1 on other draws of systems (sliding window)\n");
     let _ = writeln!(
         md,
@@ -588,7 +588,7 @@ mod tests {
     fn rollout_selection_scores_on_its_own_systems_repeatably() {
         use gantrack_learn::train::trainer::SelectionScore;
         let lv = LvSettings::default();
-        let selection = RolloutSelection::new(lv.clone());
+        let selection = LvRolloutSelection::new(lv.clone());
         let predictor = untrained_predictor();
         let score = selection.score(&predictor).unwrap();
         assert!(score.is_finite() && score > 0.0, "{score}");

@@ -42,6 +42,7 @@ use crate::plot::{
     BandOptions, BandPanel, Figure, LegendPosition, LinePlotOptions, PlotError, Rgb, ScatterOptions, Series, band_plot,
     line_plot, palette_color, scatter_plot,
 };
+use gantrack_core::seeds::sub_seed;
 use gantrack_core::systems::DynamicSystem;
 use gantrack_core::systems::lotka_volterra::{self, LvParams, LvSettings, LvTrajectory};
 use gantrack_infer::model::LoadedModel;
@@ -53,7 +54,7 @@ use gantrack_infer::tracking::{
 
 /// Errors of the study.
 #[derive(Debug, thiserror::Error)]
-pub enum StudyError {
+pub enum TrackingStudyError {
     /// Options that cannot run.
     #[error("invalid study options: {0}")]
     InvalidOptions(String),
@@ -78,7 +79,7 @@ pub enum StudyError {
 
 /// The generator and its system, as the study uses them.
 #[derive(Clone)]
-pub struct StudyModel {
+pub struct TrackedModel {
     /// The generator (or any action sampler for the Lotka-Volterra system).
     pub sampler: Arc<dyn ActionSampler>,
     /// The system it acts on.
@@ -89,15 +90,15 @@ pub struct StudyModel {
     pub description: String,
 }
 
-impl StudyModel {
+impl TrackedModel {
     /// From a loaded model directory; it must be a Lotka-Volterra model.
-    pub fn from_loaded(model: LoadedModel) -> Result<Self, StudyError> {
+    pub fn from_loaded(model: LoadedModel) -> Result<Self, TrackingStudyError> {
         let card = &model.card;
         if card.system.kind != lotka_volterra::KIND {
-            return Err(StudyError::Model(format!("'{}' is not a Lotka-Volterra model", card.system.kind)));
+            return Err(TrackingStudyError::Model(format!("'{}' is not a Lotka-Volterra model", card.system.kind)));
         }
         let settings: LvSettings = serde_json::from_value(card.system.settings.clone())
-            .map_err(|e| StudyError::Model(format!("Lotka-Volterra settings: {e}")))?;
+            .map_err(|e| TrackingStudyError::Model(format!("Lotka-Volterra settings: {e}")))?;
         let training = &card.training;
         let iterations = training.get("iterations_run").and_then(|v| v.as_u64());
         let gamma = training.get("settings").and_then(|s| s.get("gamma")).and_then(|v| v.as_f64());
@@ -172,8 +173,8 @@ impl Default for TrackingStudyOptions {
 
 impl TrackingStudyOptions {
     /// Checks every value.
-    pub fn validate(&self) -> Result<(), StudyError> {
-        let bad = |m: &str| Err(StudyError::InvalidOptions(m.into()));
+    pub fn validate(&self) -> Result<(), TrackingStudyError> {
+        let bad = |m: &str| Err(TrackingStudyError::InvalidOptions(m.into()));
         if self.systems == 0 || self.particles == 0 || self.horizon == 0 {
             return bad("systems, particles and horizon must be positive");
         }
@@ -346,14 +347,6 @@ pub struct TrackingStudy {
     pub elapsed_s: f64,
 }
 
-/// Independent seed for stream `stream`, item `index` (SplitMix64 finaliser).
-fn sub_seed(seed: u64, stream: u64, index: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index.wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// RMS of the true second differences `x_{t+1} - 2 x_t + x_{t-1}` over simulated trajectories:
 /// the one-step prediction error of a constant-velocity model.
 fn fit_constant_velocity_noise(settings: &LvSettings, horizon: usize, seed: u64) -> f64 {
@@ -379,10 +372,10 @@ fn fit_constant_velocity_noise(settings: &LvSettings, horizon: usize, seed: u64)
 /// that samples the true conditional distribution gets `q = 0`.) Windows where a draw is not
 /// positive are skipped (the log is undefined there).
 pub fn calibrate_generator_noise(
-    model: &StudyModel,
+    model: &TrackedModel,
     settings: &LvSettings,
     seed: u64,
-) -> Result<GeneratorCalibration, StudyError> {
+) -> Result<GeneratorCalibration, TrackingStudyError> {
     let n = 2000;
     let h = settings.history_len;
     let mut rng = StdRng::seed_from_u64(seed);
@@ -396,7 +389,7 @@ pub fn calibrate_generator_noise(
         windows.extend(window_f32(&states[end + 1 - h..=end]));
         truth_next.push(states[end + 1]);
     }
-    let draw = |rng: &mut StdRng| -> Result<Vec<f32>, StudyError> {
+    let draw = |rng: &mut StdRng| -> Result<Vec<f32>, TrackingStudyError> {
         let mut actions = vec![0.0f32; n * 2];
         model.sampler.sample_actions(&windows, n, rng, &mut actions).map_err(TrackingError::from)?;
         let mut next = vec![0.0f32; n * 2];
@@ -419,7 +412,7 @@ pub fn calibrate_generator_noise(
             }
         }
         if used == 0 {
-            return Err(StudyError::Model("the generator drew no positive states to calibrate on".into()));
+            return Err(TrackingStudyError::Model("the generator drew no positive states to calibrate on".into()));
         }
         let used = used as f64;
         c.noise[k] = ((sq - 2.0 * var) / used).max(0.0).sqrt();
@@ -484,7 +477,7 @@ fn run_track(
 
 fn build_proposal(
     kind: Kind,
-    model: &StudyModel,
+    model: &TrackedModel,
     params: LvParams,
     oracle_settings: &LvSettings,
     cv_noise: f64,
@@ -574,16 +567,16 @@ impl Accumulator {
 
 /// Runs the whole study; `progress` receives one line per finished block of work.
 pub fn run_tracking_study(
-    model: &StudyModel,
+    model: &TrackedModel,
     options: &TrackingStudyOptions,
     progress: &mut dyn FnMut(&str),
-) -> Result<TrackingStudy, StudyError> {
+) -> Result<TrackingStudy, TrackingStudyError> {
     options.validate()?;
     let started = Instant::now();
     let base = &model.settings;
-    base.validate().map_err(StudyError::Model)?;
+    base.validate().map_err(TrackingStudyError::Model)?;
     if model.sampler.history_len() != base.history_len || model.sampler.state_dim() != 2 {
-        return Err(StudyError::Model(format!(
+        return Err(TrackingStudyError::Model(format!(
             "the sampler has history {} and state {}, the Lotka-Volterra settings history {} and state 2",
             model.sampler.history_len(),
             model.sampler.state_dim(),
@@ -875,12 +868,12 @@ const DRAWS_PER_STEP: usize = 25;
 const LOST_MASS: f64 = 0.01;
 
 fn run_ambiguous(
-    model: &StudyModel,
+    model: &TrackedModel,
     options: &TrackingStudyOptions,
     truth_settings: &LvSettings,
     generator_noise: [f64; 2],
     progress: &mut dyn FnMut(&str),
-) -> Result<AmbiguousOutput, StudyError> {
+) -> Result<AmbiguousOutput, TrackingStudyError> {
     if options.ambiguous_runs == 0 {
         return Ok((Vec::new(), Vec::new(), 0));
     }
@@ -1033,8 +1026,8 @@ fn run_ambiguous(
     Ok((metrics, examples, run))
 }
 
-fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StudyError + '_ {
-    move |source| StudyError::Io { path: path.display().to_string(), source }
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> TrackingStudyError + '_ {
+    move |source| TrackingStudyError::Io { path: path.display().to_string(), source }
 }
 
 /// The link to a figure from the report: relative to the report's directory if possible.
@@ -1058,7 +1051,7 @@ fn band_panels(example: &TrackExample) -> Vec<BandPanel> {
 }
 
 /// Writes the figures into `figures` and the report to `markdown`.
-pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &Path) -> Result<(), StudyError> {
+pub fn write_tracking_report(study: &TrackingStudy, markdown: &Path, figures: &Path) -> Result<(), TrackingStudyError> {
     std::fs::create_dir_all(figures).map_err(io_error(figures))?;
     let o = &study.options;
     let mut fig_links = Vec::new();
@@ -1480,9 +1473,9 @@ mod tests {
         }
     }
 
-    fn tiny_model() -> StudyModel {
+    fn tiny_model() -> TrackedModel {
         let settings = LvSettings::default();
-        StudyModel {
+        TrackedModel {
             sampler: Arc::new(TrueIncrement {
                 params: LvParams { a: 4.0, b: 4.0, c: 4.0, d: 4.0 },
                 settings: LvSettings::stochastic(0.1),
@@ -1615,7 +1608,7 @@ mod tests {
     #[test]
     fn generator_noise_calibration_matches_the_missing_spread() {
         let settings = LvSettings::stochastic(0.1);
-        let model = |spread: f32| StudyModel { sampler: Arc::new(Standstill(spread)), ..tiny_model() };
+        let model = |spread: f32| TrackedModel { sampler: Arc::new(Standstill(spread)), ..tiny_model() };
         // A noiseless "no change" model needs all of the log increment's spread.
         let q = calibrate_generator_noise(&model(0.0), &settings, 7).unwrap().noise;
         let mut rng = StdRng::seed_from_u64(8);

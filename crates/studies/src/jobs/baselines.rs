@@ -231,7 +231,11 @@ pub fn train_baseline(
     let training = serde_json::json!({ "options": options, "stages": training });
     // A fold of the real stage (the simulated stage has none) names the held-out windows.
     let fold = real.as_ref().and_then(|r| r.fold).or(simulated.fold);
-    save(out, &model, TrainingRecord { system: crate::jobs::highway::HIGHWAY_KIND.into(), training, metrics, notes, fold })
+    save(
+        out,
+        &model,
+        TrainingRecord { system: crate::jobs::highway::HIGHWAY_KIND.into(), training, metrics, notes, fold },
+    )
 }
 
 fn train_gmr(

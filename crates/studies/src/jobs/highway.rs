@@ -59,7 +59,7 @@ pub struct HighwayTrainOptions {
     #[serde(default)]
     pub input_deltas: bool,
     /// Pick the best snapshot by the rollout errors on validation cases
-    /// (`eval::highway::RolloutSelection`, attached by the caller with
+    /// (`eval::highway::HighwayRolloutSelection`, attached by the caller with
     /// `Trainer::set_selection`) instead of the one-step MAE.
     #[serde(default)]
     pub select_by_rollout: bool,
