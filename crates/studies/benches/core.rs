@@ -12,7 +12,9 @@
 //! Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
 mod common;
-use common::{AddToFirst, BenchArgs, Spread, elapsed_ms, quantile, round_robin, set_env_first, write_json};
+use common::{
+    AddToFirst, BenchArgs, SIZES, Size, Spread, elapsed_ms, quantile, round_robin, set_env_first, write_json,
+};
 
 use gantrack_core::config::ModelConfig;
 use gantrack_core::dataset::WindowedDataset;
@@ -22,16 +24,6 @@ use gantrack_learn::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack_learn::train::trainer::{TrainSettings, Trainer};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-
-struct Size {
-    name: &'static str,
-    state: usize,
-    action: usize,
-    noise: usize,
-}
-
-const SIZES: [Size; 2] =
-    [Size { name: "toy", state: 2, action: 2, noise: 16 }, Size { name: "vehicle", state: 12, action: 7, noise: 128 }];
 
 type Case = (String, Box<dyn FnMut()>);
 

@@ -15,7 +15,7 @@
 //! medians. Options: `--reps N` (default 30), `--warmup N` (3), `--only SUBSTRING`.
 
 mod common;
-use common::{AddToFirst, BenchArgs, Spread, quantile, round_robin, set_env_first, write_json};
+use common::{AddToFirst, BenchArgs, SIZES, Size, Spread, quantile, round_robin, set_env_first, write_json};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -70,16 +70,6 @@ impl Proposal for Timed {
         self.inner.rollout(windows, rows, horizon, rng)
     }
 }
-
-struct Size {
-    name: &'static str,
-    state: usize,
-    action: usize,
-    noise: usize,
-}
-
-const SIZES: [Size; 2] =
-    [Size { name: "toy", state: 2, action: 2, noise: 16 }, Size { name: "vehicle", state: 12, action: 7, noise: 128 }];
 
 /// A case: its name, the closure run per repetition, and (for updates) the proposal timer.
 struct Case {

@@ -142,6 +142,22 @@ pub fn write_json(args: &BenchArgs, records: serde_json::Map<String, serde_json:
     }
 }
 
+/// The network sizes the benches time, as the PyTorch reference does: toy and vehicle.
+pub struct Size {
+    /// Case name prefix.
+    pub name: &'static str,
+    /// State components.
+    pub state: usize,
+    /// Action components.
+    pub action: usize,
+    /// Noise dimension.
+    pub noise: usize,
+}
+
+/// Toy (state 2, action 2, noise 16) and vehicle (state 12, action 7, noise 128).
+pub const SIZES: [Size; 2] =
+    [Size { name: "toy", state: 2, action: 2, noise: 16 }, Size { name: "vehicle", state: 12, action: 7, noise: 128 }];
+
 /// Adds the action to the first `action_dim` state components: a system for
 /// timing only, as the PyTorch reference does for the vehicle sizes.
 pub struct AddToFirst {
