@@ -9,10 +9,10 @@ mod common;
 use std::path::Path;
 
 use common::{Server, http, shipped_models};
-use gantrack_core::model::calibration::{PredictionSource, SpreadCalibration};
-use gantrack_core::model::read_card;
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
+use gantrack_core::model::calibration::{PredictionSource, SpreadCalibration};
+use gantrack_core::model::read_card;
 use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::SeedableRng;
 use rand::rngs::StdRng;

@@ -11,8 +11,8 @@
 //! against the card, and every tensor's name, shape and dtype against the
 //! configuration; any mismatch is a [`ModelError`] naming what is wrong.
 
-pub mod fold;
 pub mod calibration;
+pub mod fold;
 pub mod normaliser;
 pub mod params;
 pub mod tensor_file;
@@ -26,8 +26,8 @@ use sha2::{Digest, Sha256};
 
 use crate::config::ModelConfig;
 use crate::systems::{DynamicSystem, SystemSpec, build_system};
-pub use fold::{CrossValidationFold, FoldMismatch};
 use calibration::ModelCalibration;
+pub use fold::{CrossValidationFold, FoldMismatch};
 use normaliser::Normaliser;
 use params::{Network, param_specs};
 use tensor_file::{NamedTensor, TensorFileError};

@@ -14,7 +14,7 @@ use gantrack_learn::train::job::{JobData, LvAugmentation, LvDataSizes, Snapshot,
 use gantrack_learn::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack_learn::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
 use gantrack_learn::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
-use gantrack_studies::eval::tracking::{StudyModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
+use gantrack_studies::eval::tracking::{TrackedModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
 
 #[derive(Parser)]
 #[command(
@@ -823,7 +823,7 @@ fn train(args: TrainArgs) -> Result<()> {
     };
     if trainer.settings().select_by.is_some() {
         let lv = lv_settings(&args.data);
-        trainer.set_selection(Box::new(gantrack_studies::eval::lotka_volterra::RolloutSelection::new(lv)))?;
+        trainer.set_selection(Box::new(gantrack_studies::eval::lotka_volterra::LvRolloutSelection::new(lv)))?;
     }
     tracing::info!(iteration = trainer.iteration(), run_dir = %args.run_dir.display(), "training");
     let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
@@ -933,7 +933,7 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         }
     };
     if trainer.settings().select_by.is_some() {
-        let selection = gantrack_studies::eval::highway::RolloutSelection::new(
+        let selection = gantrack_studies::eval::highway::HighwayRolloutSelection::new(
             &source.cases.validation,
             args.selection_lane_keeping as usize,
             args.selection_samples as usize,
@@ -1019,7 +1019,7 @@ fn lv_report(args: LvReportArgs) -> Result<()> {
 fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
     let model = load_model(&args.model, Some(lotka_volterra::KIND))
         .with_context(|| format!("cannot load the model in {}", args.model.display()))?;
-    let model = StudyModel::from_loaded(model)?;
+    let model = TrackedModel::from_loaded(model)?;
     let options = TrackingStudyOptions {
         systems: args.systems,
         particles: args.particles,
@@ -1040,7 +1040,7 @@ fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
         let dir = PathBuf::from(&args.claim_model);
         let loaded =
             load_model(&dir, Some(lotka_volterra::KIND)).with_context(|| format!("cannot load {}", dir.display()))?;
-        let claim_model = StudyModel::from_loaded(loaded)?;
+        let claim_model = TrackedModel::from_loaded(loaded)?;
         let claim_options =
             TrackingStudyOptions { process_noise: args.claim_process_noise, ambiguous_runs: 0, ..options.clone() };
         Some(run_tracking_study(&claim_model, &claim_options, &mut |line| eprintln!("claim: {line}"))?)
@@ -1399,14 +1399,14 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     use gantrack_highway::dataset::{RealDataConfig, SimulatedDataConfig};
     use gantrack_infer::rollout::ActionSampler;
     use gantrack_learn::baselines::BaselineKind;
-    use gantrack_studies::eval::highway_report::{StudyInputs, StudyModel, TrainingCurve, write_highway_report};
+    use gantrack_studies::eval::highway_report::{ModelColumn, StudyInputs, TrainingCurve, write_highway_report};
     use gantrack_studies::jobs::highway::HIGHWAY_KIND;
     let scoring = args.scoring.settings()?;
     let load = |dir: &Path| {
         gantrack_infer::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
     let proposed = load(&args.model)?;
-    let mut models = vec![StudyModel {
+    let mut models = vec![ModelColumn {
         name: "Proposed".into(),
         description: describe_model(&proposed.card, &args.model),
         samplers: vec![Box::new(proposed.predictor) as Box<dyn ActionSampler>],
@@ -1427,11 +1427,11 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
             notes.push(format!("{} ({})", dir.display(), loaded.card.notes.join("; ")));
             samplers.push(Box::new(loaded.model));
         }
-        models.push(StudyModel { name: kind.display_name().into(), description: notes.join(", "), samplers });
+        models.push(ModelColumn { name: kind.display_name().into(), description: notes.join(", "), samplers });
     }
     if let Some(dir) = &args.pretrained_model {
         let pre = load(dir)?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: "Proposed (sim only)".into(),
             description: describe_model(&pre.card, dir),
             samplers: vec![Box::new(pre.predictor)],
@@ -1439,7 +1439,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_baselines {
         let loaded = gantrack_learn::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: label.clone(),
             description: format!("{} ({})", dir.display(), loaded.card.notes.join("; ")),
             samplers: vec![Box::new(loaded.model)],
@@ -1447,7 +1447,7 @@ fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_models {
         let extra = load(dir)?;
-        models.push(StudyModel {
+        models.push(ModelColumn {
             name: label.clone(),
             description: describe_model(&extra.card, dir),
             samplers: vec![Box::new(extra.predictor)],
@@ -1486,8 +1486,8 @@ struct CalibrationSetup {
 }
 
 fn calibration_setup(args: &CalibrationDataArgs, level: f64) -> Result<CalibrationSetup> {
-    use gantrack_studies::eval::calibration::{CalibrationInputs, HighwayFitData, TrackedSettings, highway_sets};
     use gantrack_highway::dataset::{RealDataConfig, SimulatedDataConfig};
+    use gantrack_studies::eval::calibration::{CalibrationInputs, HighwayFitData, TrackedSettings, highway_sets};
     let highway_fit = match args.highway_fit.as_str() {
         "real" => HighwayFitData::Real,
         "simulated" => HighwayFitData::Simulated,

@@ -43,7 +43,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::Serialize;
 
-use super::tracking::StudyError;
+use super::tracking::TrackingStudyError;
 use gantrack_core::model::tracking::{ComponentNoiseSpec, FitCandidate, NoiseKind, TrackingDefaults, TrackingFit};
 use gantrack_core::systems::DynamicSystem;
 use gantrack_core::systems::lotka_volterra::{LvParams, LvSettings};
@@ -83,12 +83,15 @@ pub struct LvModel {
 
 impl LvModel {
     /// From a loaded Lotka-Volterra model directory.
-    pub fn from_loaded(name: &str, model: LoadedModel) -> Result<Self, StudyError> {
+    pub fn from_loaded(name: &str, model: LoadedModel) -> Result<Self, TrackingStudyError> {
         if model.card.system.kind != gantrack_core::systems::lotka_volterra::KIND {
-            return Err(StudyError::Model(format!("'{}' is not a Lotka-Volterra model", model.card.system.kind)));
+            return Err(TrackingStudyError::Model(format!(
+                "'{}' is not a Lotka-Volterra model",
+                model.card.system.kind
+            )));
         }
         let settings: LvSettings = serde_json::from_value(model.card.system.settings.clone())
-            .map_err(|e| StudyError::Model(format!("Lotka-Volterra settings: {e}")))?;
+            .map_err(|e| TrackingStudyError::Model(format!("Lotka-Volterra settings: {e}")))?;
         Ok(Self {
             name: name.to_string(),
             sampler: Arc::new(model.predictor),
@@ -130,7 +133,7 @@ pub fn draw_scene(
     steps: usize,
     measurement_std: f64,
     rng: &mut StdRng,
-) -> Result<LvScene, StudyError> {
+) -> Result<LvScene, TrackingStudyError> {
     for _ in 0..100_000 {
         let params = LvParams::sample(settings, rng);
         let hi = 2.0 * settings.init_high;
@@ -160,7 +163,7 @@ pub fn draw_scene(
             .collect();
         return Ok(LvScene { params, orbit_size: size, truth, measurements });
     }
-    Err(StudyError::InvalidOptions(format!("no start with orbit size in [{}, {})", range.0, range.1)))
+    Err(TrackingStudyError::InvalidOptions(format!("no start with orbit size in [{}, {})", range.0, range.1)))
 }
 
 /// Draws a scene from the model's own training distribution (start in `[init_low, init_high]²`).
@@ -276,9 +279,9 @@ pub fn run_default_path(
 }
 
 /// The per-component one-step noise shape (log scale) of the generator on its own system.
-pub fn noise_shape(model: &LvModel, seed: u64) -> Result<[f64; 2], StudyError> {
+pub fn noise_shape(model: &LvModel, seed: u64) -> Result<[f64; 2], TrackingStudyError> {
     let calibration = super::tracking::calibrate_generator_noise(
-        &super::tracking::StudyModel {
+        &super::tracking::TrackedModel {
             sampler: model.sampler.clone(),
             system: model.system.clone(),
             settings: model.settings.clone(),
@@ -336,7 +339,7 @@ pub fn fit_lv_defaults(
     model: &LvModel,
     options: &FitOptions,
     progress: &mut dyn FnMut(&str),
-) -> Result<TrackingDefaults, StudyError> {
+) -> Result<TrackingDefaults, TrackingStudyError> {
     let shape = noise_shape(model, FIT_SEED)?;
     let mut rng = StdRng::seed_from_u64(FIT_SEED + 1);
     let scenes: Vec<LvScene> = (0..options.scenes)
@@ -390,7 +393,7 @@ pub fn fit_lv_defaults(
         .filter(|c| c.log_evidence.is_finite() && c.failed_scenes == 0)
         .max_by(|a, b| a.log_evidence.total_cmp(&b.log_evidence))
         .ok_or_else(|| {
-            StudyError::Model(format!(
+            TrackingStudyError::Model(format!(
                 "{}: the default path failed on a validation scene at every noise level of {SCALE_GRID:?}; no defaults",
                 model.name
             ))
@@ -405,7 +408,7 @@ pub fn fit_lv_defaults(
     });
     let raw_rmse = (raw_sq / raw_n.max(1) as f64).sqrt();
     if best.rmse >= raw_rmse {
-        return Err(StudyError::Model(format!(
+        return Err(TrackingStudyError::Model(format!(
             "{}: the best candidate (scale {}) has validation RMSE {:.4}, not below the raw measurements' {raw_rmse:.4}: the default path does not track this model; no defaults",
             model.name, best.scale, best.rmse
         )));
@@ -535,7 +538,7 @@ fn oracle_filter(
 
 /// The oracle's relative process noise: the truth's when it is stochastic, else the level of
 /// [`ORACLE_NOISE_GRID`] with the lowest RMSE on validation scenes (seed `FIT_SEED + 2`).
-pub fn choose_oracle_noise(model: &LvModel, options: &StudyOptions) -> Result<f64, StudyError> {
+pub fn choose_oracle_noise(model: &LvModel, options: &StudyOptions) -> Result<f64, TrackingStudyError> {
     if model.settings.process_noise > 0.0 {
         return Ok(model.settings.process_noise);
     }
@@ -564,7 +567,7 @@ pub fn study_model(
     model: &LvModel,
     options: &StudyOptions,
     progress: &mut dyn FnMut(&str),
-) -> Result<ModelStudy, StudyError> {
+) -> Result<ModelStudy, TrackingStudyError> {
     let oracle_noise = choose_oracle_noise(model, options)?;
     let measurement: Arc<dyn MeasurementModel> =
         Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], options.measurement_std)?);
@@ -893,7 +896,7 @@ pub fn write_defaults_report(
     elapsed_s: f64,
     markdown: &std::path::Path,
     figures: &std::path::Path,
-) -> Result<(), StudyError> {
+) -> Result<(), TrackingStudyError> {
     use crate::plot::{BandOptions, BandPanel, Figure, LegendPosition, LinePlotOptions, Series, band_plot, line_plot};
     std::fs::create_dir_all(figures).map_err(super::tracking::io_error(figures))?;
     for s in studies {
