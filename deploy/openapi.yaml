@@ -314,7 +314,7 @@ components:
         initial_timestamp: { type: number, format: double }
         initial_spread: { type: array, items: { type: number, format: double } }
         process_noise: { type: array, items: { type: number, format: double }, description: "empty = the model card's fitted default; each component keeps the card's kind (relative, absolute or none)" }
-        gate_level: { type: number, format: double, description: "chi-square outlier gate level per agent and jointly; unset = the model's default (0.999), 0 = no gate" }
+        gate_level: { type: number, format: double, description: "chi-square outlier gate level per agent and jointly; unset = the model's default (0.999999), 0 = no gate" }
         student_t_dof: { type: number, format: double, description: "heavy-tailed Student-t likelihood with this many degrees of freedom; unset = Gaussian" }
         reacquire_after: { type: integer, format: uint32, minimum: 0, description: "consecutive rejected measurements before the filter re-seeds around the next one; unset = 5" }
     SceneEstimate:

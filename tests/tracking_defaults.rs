@@ -189,3 +189,28 @@ async fn outliers_are_rejected_without_touching_the_filter() {
         }
     }
 }
+
+/// A scene that collects its first window from the measurements starts even when noise pushed
+/// a small population's measurement below zero (within the measurement tolerance): the value
+/// enters the window at the nearest possible one. Large orbits with the default noise hit
+/// this (a long-stream check of 20 scenes of orbit size 3-6 failed on it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_first_window_with_a_slightly_negative_measurement_starts() {
+    let server = Server::start(&shipped_models(), &[]);
+    let mut c = PredictionServiceClient::connect(server.grpc_url()).await.unwrap();
+    let m = c.get_model(pb::GetModelRequest::default()).await.unwrap().into_inner();
+    let (dt, h) = (m.time_step, m.history_len as usize);
+    let s = scene((1.0, 3.0), h + 20, 3);
+    let mut stream = Stream::open(&mut c, "negative-start").await;
+    for k in 0..h + 20 {
+        let mut z = s.measurements[k];
+        if k == 1 {
+            z[0] = -2.0 * SIGMA;
+        }
+        let e = stream.send(measurement(k as f64 * dt, Some(z))).await;
+        assert_eq!(e.tracking, k + 1 >= h, "step {k}");
+        if e.tracking {
+            assert!(e.mean.iter().all(|v| v.is_finite() && *v > 0.0), "step {k}: {:?}", e.mean);
+        }
+    }
+}

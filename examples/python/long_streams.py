@@ -318,6 +318,8 @@ def render(report, args, command, figure_dir):
     if cases:
         lines += ["", f"Reason given for the 20-sigma measurement: \"{cases[0]['reason_20_sigma']}\".", ""]
     lines += ["## Verdict", ""] + [f"- {v}" for v in report["verdict"]] + [""]
+    if args.note:
+        lines += ["## Notes", ""] + [f"- {n}" for n in args.note] + [""]
     return "\n".join(lines)
 
 
@@ -335,15 +337,15 @@ def verdict(report):
                "inside the 85-95 % target.")
     worse = sum(r["all"]["scenes_not_below_raw"] for r in report["ranges"])
     out.append(f"Scenes whose whole-stream RMSE is not below their raw measurements': {worse} of "
-               f"{sum(1 for r in report['ranges'] for _ in r['scenes'])}.")
+               f"{report['scenes_per_range'] * len(report['ranges'])}.")
     cases = report["outliers"]
     if cases:
         rejected = sum(c["rejected_20_sigma"] and c["rejected_1e6"] for c in cases)
         identical = sum(c["twin_difference_after"] == 0 for c in cases)
         out.append(f"Outliers rejected in {rejected} of {len(cases)} twin pairs (both); the filter identical to its "
                    f"twin after them in {identical} of {len(cases)}.")
-    out.append("Not measured here: the oracle filter (1.5x target) and prediction-band coverage; see "
-               "tracking-defaults.md and calibration.md.")
+    out.append("Not measured here: the oracle filter (the issue's 1.5x target; `gantrack-train "
+               "tracking-defaults-study` runs it in process) and the coverage of prediction bands.")
     return below and all(c["rejected_20_sigma"] and c["rejected_1e6"] for c in cases), out
 
 
@@ -440,10 +442,18 @@ def main():
     parser.add_argument("--seed", type=int, default=15, help="client seed (scenes and measurement noise)")
     parser.add_argument("--json", default=None, help="write the figures as JSON here")
     parser.add_argument("--markdown", default=None, help="write the page here (figures beside it)")
+    parser.add_argument("--note", action="append", default=[], help="a line for the page's notes (repeatable)")
+    parser.add_argument("--from-json", default=None,
+                        help="render --markdown from a --json file of an earlier run instead of streaming")
     args = parser.parse_args()
     if args.steps <= max(OUTLIER_STEPS) + AFTER + 1 and args.outlier_scenes > 0:
         parser.error(f"--steps must exceed {max(OUTLIER_STEPS) + AFTER + 1} for the outlier case")
 
+    if args.from_json:
+        with open(args.from_json) as f:
+            report = json.load(f)
+        write_outputs(report, args)
+        return
     generate_stubs(tempfile.mkdtemp(prefix="gantrack-stubs-"))
     import grpc
     from gantrack.v1 import gantrack_pb2 as pb
@@ -474,7 +484,12 @@ def main():
         del r["scenes"]
     report = {"model": model.id, "server": model.crate_version,
               "history_len": model.history_len, "time_step": model.time_step,
-              "seconds": time.time() - t0, "ranges": ranges, "outliers": cases}
+              "seconds": time.time() - t0, "ranges": ranges, "outliers": cases, "scenes_per_range": args.scenes}
+    write_outputs(report, args)
+
+
+def write_outputs(report, args):
+    """Verdict, JSON and page; exits 1 when a block is not below raw or an outlier was accepted."""
     ok, report["verdict"] = verdict(report)
     for line in report["verdict"]:
         print(line)

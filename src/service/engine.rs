@@ -784,10 +784,11 @@ mod tests {
         assert_eq!(err.field, "measurement.timestamp");
         let err = e.update_scene("s", None, Some(lv(0.0, -1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
         assert_eq!(err.field, "measurement.agents[0].values[0]", "{err}");
-        // While collecting, measurements become the history: they must be possible states.
-        let err = e.update_scene("s", None, Some(lv(0.0, -0.05, 1.0)), None, SceneOrigin::Unary).await.unwrap_err();
-        assert_eq!(err.field, "measurement.agents", "{err}");
-        for k in 0..h {
+        // While collecting, measurements become the history: one within the noise of zero
+        // enters it at the nearest possible state (a tiny positive population).
+        let out = e.update_scene("s", None, Some(lv(0.0, -0.05, 1.0)), None, SceneOrigin::Unary).await.unwrap();
+        assert!(!out.estimate.tracking);
+        for k in 1..h {
             let t = k as f64 * 0.05;
             e.update_scene("s", None, Some(lv(t, 1.0, 1.0)), None, SceneOrigin::Unary).await.unwrap();
         }

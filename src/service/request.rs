@@ -833,7 +833,7 @@ mod tests {
         assert_eq!(bad(SceneSpec { reacquire_after: Some(5000), ..Default::default() }), "options.reacquire_after");
         // Without a card: the server's particle default, no process noise, the standard gate.
         let p = SceneSpec::default().plan(&l, &d, &lv(), 3, || 0).unwrap();
-        assert_eq!((p.num_particles, p.tracking.gate_level), (100, 0.999));
+        assert_eq!((p.num_particles, p.tracking.gate_level), (100, 0.999_999));
     }
 
     #[test]

@@ -273,7 +273,15 @@ impl SceneState {
                 if let Some(i) = state.iter().position(|v| !v.is_finite()) {
                     return Err(ServiceError::invalid("measurement.agents", format!("component {i} overflows f32")));
                 }
-                if let Err((_, message)) = self.model.layout.check_state(&state) {
+                // The window becomes the filter's history, which must hold possible states: a
+                // measured value that noise pushed just outside its domain (within the request's
+                // tolerance, e.g. a small population measured below zero) enters it at the
+                // nearest possible value instead of refusing the scene's start.
+                let layout = &self.model.layout;
+                for (i, v) in state.iter_mut().enumerate() {
+                    *v = layout.domain(i).nearest(f64::from(*v)) as f32;
+                }
+                if let Err((_, message)) = layout.check_state(&state) {
                     return Err(ServiceError::invalid(
                         "measurement.agents",
                         format!(

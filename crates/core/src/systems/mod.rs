@@ -108,6 +108,27 @@ impl ValueDomain {
         }
     }
 
+    /// The possible value nearest to `v` (`v` itself inside the domain): a
+    /// non-positive value of a positive component becomes the smallest positive
+    /// `f32`, an interval clamps, a flag rounds to 0 or 1; a non-finite `v` stays.
+    pub fn nearest(self, v: f64) -> f64 {
+        if self.contains(v) || !v.is_finite() {
+            return v;
+        }
+        match self {
+            ValueDomain::Real => v,
+            ValueDomain::Positive => f64::from(f32::MIN_POSITIVE),
+            ValueDomain::Interval { min, max } => v.clamp(min, max),
+            ValueDomain::Flag => {
+                if v < 0.5 {
+                    0.0
+                } else {
+                    1.0
+                }
+            }
+        }
+    }
+
     /// The domain in words, for error messages ("must be positive").
     pub fn describe(self) -> String {
         match self {
@@ -184,6 +205,19 @@ pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemE
 mod tests {
     use super::*;
     use highway::{ACTION_DIM, HighwaySceneSettings, STATE_DIM, STEP_PERIOD_S};
+
+    #[test]
+    fn nearest_moves_a_value_into_its_domain_and_keeps_one_inside() {
+        let positive = ValueDomain::Positive;
+        assert_eq!(positive.nearest(0.3), 0.3);
+        let p = positive.nearest(-0.03);
+        assert!(positive.contains(p) && (p as f32) > 0.0 && p < 1e-30, "{p}");
+        let interval = ValueDomain::Interval { min: -1.0, max: 100.0 };
+        assert_eq!((interval.nearest(-1.5), interval.nearest(101.0), interval.nearest(5.0)), (-1.0, 100.0, 5.0));
+        assert_eq!((ValueDomain::Flag.nearest(0.2), ValueDomain::Flag.nearest(0.9)), (0.0, 1.0));
+        assert_eq!(ValueDomain::Real.nearest(-7.0), -7.0);
+        assert!(positive.nearest(f64::NAN).is_nan());
+    }
 
     #[test]
     fn highway_spec_round_trips_through_json_and_builds_the_scene() {

@@ -28,8 +28,17 @@ use super::TrackingError;
 
 /// Components lighter than this are not asked whether they explain a measurement.
 pub const MIN_GATE_WEIGHT: f64 = 1e-3;
-/// Default level of the gate: a correct filter rejects one measurement group in 1,000.
-pub const DEFAULT_GATE_LEVEL: f64 = 0.999;
+/// Default level of the gate: a correct filter rejects one measurement group in a million.
+///
+/// Rejecting a good measurement costs more than accepting a moderate outlier: a filter
+/// that is briefly overconfident (a generator's bias near a population trough) rejects the
+/// measurements that would correct it and drifts off, and a run of rejections can lock
+/// it out. At 0.999 a calibrated filter already rejects about one good measurement group
+/// in 1,000 tests, several per 1,800-step scene; at this level one in a million, while a
+/// 20-sigma measurement (chi-square about 800) is still far beyond the threshold (27.6
+/// with two degrees of freedom). Chosen with the process noise of the cards on
+/// validation streams through the service (see `models/lotka-volterra/card.json`).
+pub const DEFAULT_GATE_LEVEL: f64 = 0.999_999;
 /// Default number of consecutive rejections after which the filter re-acquires.
 pub const DEFAULT_REACQUIRE_AFTER: usize = 5;
 
@@ -395,6 +404,8 @@ mod tests {
             (0.999, 2, 13.815_510_557_964_274),
             (0.9, 2, 4.605_170_185_988_091),
             (0.999, 22, 48.267_901_659_559_97),
+            // Two degrees of freedom: -2 ln(1 - p) exactly.
+            (0.999_999, 2, 27.631_021_115_928_547),
             (0.5, 10, 9.341_817_765_591_964),
         ] {
             let q = chi_square_quantile(p, k).unwrap();
@@ -415,7 +426,8 @@ mod tests {
 
     #[test]
     fn groups_and_the_joint_test_reject_what_is_far() {
-        let options = GatingOptions { groups: vec![vec![0], vec![1]], ..Default::default() };
+        // At level 0.999 (thresholds 10.8 per channel, 13.8 jointly), not the default.
+        let options = GatingOptions { level: 0.999, groups: vec![vec![0], vec![1]], ..Default::default() };
         let noise = [1.0, 0.0, 0.0, 1.0];
         let comps = [moments(vec![0.0, 0.0], 0.0)];
         // Both within the gate.

@@ -141,7 +141,7 @@ mod tests {
         assert_eq!(fallback.process_noise(), ProcessNoise::PerComponent(vec![ComponentNoise::Relative(0.0); 2]));
         assert_eq!(
             fallback.filter_options(0, ClusteringOptions::default(), vec![]).unwrap().gating.unwrap().level,
-            0.999
+            DEFAULT_GATE_LEVEL
         );
         let off = TrackingSetup { gate_level: 0.0, roughening: 0.0, ..fallback };
         let o = off.filter_options(0, ClusteringOptions::default(), vec![]).unwrap();

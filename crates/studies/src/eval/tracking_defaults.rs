@@ -709,7 +709,7 @@ pub fn verdicts(study: &ModelStudy) -> Vec<RangeVerdict> {
 
 fn describe_defaults(d: Option<&TrackingDefaults>) -> String {
     match d {
-        None => "none in the card (the service's fallback: no process noise, gate 0.999, roughening 0.2)".into(),
+        None => "none in the card (the service's fallback: no process noise, gate 0.999999, roughening 0.2)".into(),
         Some(d) => {
             let noise: Vec<String> = d
                 .process_noise
