@@ -16,6 +16,9 @@ use gantrack::train::rmsprop::{RmsPropConfig, RmsPropKind};
 use gantrack::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
 use gantrack::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
 
+#[path = "train_cli/eth_ucy.rs"]
+mod eth_ucy;
+
 #[derive(Parser)]
 #[command(
     name = "gantrack-train",
@@ -50,6 +53,10 @@ enum Command {
     /// Regenerate docs/results/highway-crossval.md: the per-fold fine-tuned models
     /// (highway-train --fold K/N) against CAM, pooled over all real windows.
     HighwayCrossval(HighwayCrossvalArgs),
+    /// Train a pedestrian model on one ETH/UCY split's training scenes (or on all scenes).
+    EthUcyTrain(eth_ucy::EthUcyTrainArgs),
+    /// Write every test prediction of a split's shipped benchmark model as JSON Lines.
+    EthUcyExport(eth_ucy::EthUcyExportArgs),
 }
 
 #[derive(Args)]
@@ -1271,6 +1278,8 @@ fn main() -> Result<()> {
         Command::TrackingStudy(args) => tracking_study(args),
         Command::TrainBaseline(args) => train_baseline(args),
         Command::HighwayStudy(args) => highway_study(args),
+        Command::EthUcyTrain(args) => eth_ucy::eth_ucy_train(args),
+        Command::EthUcyExport(args) => eth_ucy::eth_ucy_export(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

@@ -1,5 +1,6 @@
 //! Evaluation: distribution statistics and the paper's studies.
 
+pub mod eth_ucy;
 pub mod highway;
 pub mod highway_crossval;
 pub mod highway_report;

@@ -5,6 +5,7 @@
 
 pub mod highway;
 pub mod lotka_volterra;
+pub mod pedestrian;
 
 /// A discrete-time multi-agent system whose next state follows from the current
 /// state and an action: `s_{t+1} = update(s_t, a_t)`.
@@ -48,7 +49,7 @@ pub struct SystemSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum SystemError {
     /// No such kind.
-    #[error("unknown system kind '{0}' (known: lotka-volterra, highway)")]
+    #[error("unknown system kind '{0}' (known: lotka-volterra, highway, pedestrian)")]
     UnknownKind(String),
     /// The settings do not parse or are invalid.
     #[error("invalid settings for system '{kind}': {reason}")]
@@ -70,6 +71,11 @@ impl SystemSpec {
     pub fn highway(settings: &highway::scenes::HighwaySceneSettings) -> Self {
         Self { kind: "highway".into(), settings: serde_json::to_value(settings).unwrap_or_default() }
     }
+
+    /// The spec of the pedestrian scene system (an ego and its nearest neighbours).
+    pub fn pedestrian(settings: &pedestrian::scene::PedestrianSceneSettings) -> Self {
+        Self { kind: "pedestrian".into(), settings: serde_json::to_value(settings).unwrap_or_default() }
+    }
 }
 
 /// Builds the system a spec describes.
@@ -86,6 +92,11 @@ pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemE
             let settings: highway::scenes::HighwaySceneSettings =
                 serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
             Ok(Box::new(highway::scenes::HighwayScene::from_settings(&settings).map_err(invalid)?))
+        }
+        "pedestrian" => {
+            let settings: pedestrian::scene::PedestrianSceneSettings =
+                serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
+            Ok(Box::new(pedestrian::scene::PedestrianScene::from_settings(&settings).map_err(invalid)?))
         }
         other => Err(SystemError::UnknownKind(other.to_string())),
     }
@@ -105,6 +116,15 @@ mod tests {
         let system = build_system(&back).unwrap();
         assert_eq!((system.state_dim(), system.action_dim()), (STATE_DIM, ACTION_DIM));
         assert_eq!(system.sample_period(), STEP_PERIOD_S);
+    }
+
+    #[test]
+    fn pedestrian_spec_builds_the_scene_and_refuses_bad_settings() {
+        use pedestrian::scene::PedestrianSceneSettings;
+        let system = build_system(&SystemSpec::pedestrian(&PedestrianSceneSettings::default())).unwrap();
+        assert_eq!((system.state_dim(), system.action_dim(), system.sample_period()), (22, 10, 0.4));
+        let bad = SystemSpec::pedestrian(&PedestrianSceneSettings { neighbours: 0, ..Default::default() });
+        assert!(matches!(build_system(&bad), Err(SystemError::InvalidSettings { .. })));
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod gan_step;
 pub mod highway;
 pub mod job;
+pub mod pedestrian;
 pub mod rmsprop;
 pub mod selftest;
 pub mod trainer;
