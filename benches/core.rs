@@ -59,6 +59,7 @@ fn cases_for(size: &Size) -> Vec<Case> {
         final_learning_rate: None,
         select_by: None,
         generator_average: None,
+        variety: None,
     };
     let spec = SystemSpec { kind: "bench".into(), settings: serde_json::Value::Null };
     let mut cases: Vec<Case> = Vec::new();

@@ -57,6 +57,10 @@ enum Command {
     EthUcyTrain(eth_ucy::EthUcyTrainArgs),
     /// Write every test prediction of a split's shipped benchmark model as JSON Lines.
     EthUcyExport(eth_ucy::EthUcyExportArgs),
+    /// Regenerate docs/results/eth-ucy.md: the five scenes against the published table.
+    EthUcyStudy(eth_ucy::EthUcyStudyArgs),
+    /// Score models and the constant-velocity baselines on a split's validation windows.
+    EthUcyValidate(eth_ucy::EthUcyValidateArgs),
 }
 
 #[derive(Args)]
@@ -666,6 +670,7 @@ fn train(args: TrainArgs) -> Result<()> {
         final_learning_rate: args.final_lr,
         select_by: args.select_by_rollout.then(|| gantrack::eval::lotka_volterra::ROLLOUT_SELECTION.to_string()),
         generator_average: args.generator_average,
+        variety: None,
     };
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)
@@ -1280,6 +1285,8 @@ fn main() -> Result<()> {
         Command::HighwayStudy(args) => highway_study(args),
         Command::EthUcyTrain(args) => eth_ucy::eth_ucy_train(args),
         Command::EthUcyExport(args) => eth_ucy::eth_ucy_export(args),
+        Command::EthUcyStudy(args) => eth_ucy::eth_ucy_study(args),
+        Command::EthUcyValidate(args) => eth_ucy::eth_ucy_validate(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

@@ -15,10 +15,11 @@
 //!   exactly what one wants to look at.
 //!
 //! Figures: [`violin_plot`] (Fig. 2a/b), [`line_plot`] (Fig. 2c and benchmark curves),
-//! [`band_plot`] (Fig. 2d tracking), [`trajectory_fan`] (Fig. 4), [`scatter_plot`] and
-//! [`histogram_plot`].
+//! [`band_plot`] (Fig. 2d tracking), [`trajectory_fan`] (Fig. 4), [`crowd_futures`] (pedestrian
+//! scenes), [`scatter_plot`] and [`histogram_plot`].
 
 mod band;
+mod crowd;
 mod fan;
 mod histogram;
 mod line;
@@ -26,6 +27,7 @@ mod scatter;
 mod violin;
 
 pub use band::{BandOptions, BandPanel, band_plot, band_plot_svg};
+pub use crowd::{CrowdAgent, CrowdPanel, crowd_futures, crowd_futures_svg};
 pub use fan::{CarMarker, FanOptions, FanPanel, trajectory_fan, trajectory_fan_svg};
 pub use histogram::{HistogramOptions, Normalization, Sample, histogram_plot, histogram_plot_svg};
 pub use line::{LinePlotOptions, line_plot, line_plot_svg};

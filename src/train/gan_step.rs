@@ -247,6 +247,44 @@ pub fn directions(
     })
 }
 
+/// The variety loss of `batch` and its gradient w.r.t. the generator (see
+/// `trainer::VarietyLoss`): `noise` is `[T, K B, Z]`, row `k B + i` the `k`-th
+/// draw of example `i`; `L_V = (1 / (B A)) Σ_i min_k ‖G(h_i, z_ik) − a_i‖²`
+/// in normalised units. The minimising draw is found on the values and held
+/// fixed (a constant mask), so the gradient is that of the chosen draws'
+/// squared errors.
+pub fn variety_gradient(
+    generator: &ParamSet,
+    batch: &GanBatch,
+    hidden: usize,
+    noise: &Tensor,
+) -> candle_core::Result<(f64, Vec<Tensor>)> {
+    let (t, b, width) = batch.gen_inputs.dims3()?;
+    let (_, kb, z) = noise.dims3()?;
+    let a = batch.real_actions.dim(1)?;
+    if b == 0 || kb % b != 0 || width < z + 1 {
+        return Err(candle_core::Error::Msg(format!("variety noise {kb} x {z} does not fit a batch of {b}")));
+    }
+    let k = kb / b;
+    let states = batch.gen_inputs.narrow(2, 0, width - z - 1)?;
+    let states = Tensor::cat(&vec![&states; k], 1)?;
+    let ones = Tensor::ones((t, kb, 1), batch.gen_inputs.dtype(), batch.gen_inputs.device())?;
+    let inputs = Tensor::cat(&[&states, &noise.to_dtype(batch.gen_inputs.dtype())?, &ones], 2)?;
+    let fake = gan::generator(&generator.tensors(), &inputs, hidden)?;
+    let real = Tensor::cat(&vec![&batch.real_actions; k], 0)?;
+    let errors = (fake - real)?.sqr()?.sum_keepdim(1)?;
+    let values = errors.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+    let mut mask = vec![0.0f32; kb];
+    for i in 0..b {
+        let best = (0..k).min_by(|&x, &y| values[x * b + i].total_cmp(&values[y * b + i])).unwrap_or(0);
+        mask[best * b + i] = 1.0;
+    }
+    let mask = Tensor::from_vec(mask, (kb, 1), errors.device())?.to_dtype(errors.dtype())?;
+    let loss = ((errors * mask)?.sum_all()? / (b * a) as f64)?;
+    let grads = detach_all(&grads_of(&loss.backward()?, &generator.vars)?);
+    Ok((scalar(&loss)?, grads))
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -396,4 +434,31 @@ pub(crate) mod tests {
         assert!((y[2] - std::f32::consts::LN_2).abs() < 1e-6);
         assert!((y[4] - 1e4).abs() < 1e-2);
     }
+
+    /// The variety gradient is the gradient of the chosen draws' squared
+    /// error: compared with a finite difference of that loss along a random
+    /// direction (the minimising draws do not change for a tiny step).
+    #[test]
+    fn variety_gradient_matches_a_finite_difference() {
+        let (config, generator, _, batch) = tiny_problem(DType::F64, 11);
+        let (t, b, _) = batch.gen_inputs.dims3().unwrap();
+        let k = 3;
+        let mut rng = StdRng::seed_from_u64(4);
+        let noise: Vec<f64> = (0..t * k * b * config.noise_dim).map(|_| rng.random::<f64>() - 0.5).collect();
+        let noise = Tensor::from_vec(noise, (t, k * b, config.noise_dim), &Device::Cpu).unwrap();
+        let (loss, grads) = variety_gradient(&generator, &batch, config.lstm_hidden, &noise).unwrap();
+        assert!(loss > 0.0);
+        let dirs: Vec<Tensor> = generator.vars.iter().map(|v| v.as_tensor().randn_like(0.0, 1.0).unwrap()).collect();
+        let eps = 1e-6;
+        let shifted = |sign: f64| {
+            let moved: Vec<Tensor> =
+                generator.vars.iter().zip(&dirs).map(|(v, d)| (v.as_tensor() + (d * (sign * eps)).unwrap()).unwrap()).collect();
+            let g = ParamSet::from_tensors(generator.specs.clone(), &moved).unwrap();
+            variety_gradient(&g, &batch, config.lstm_hidden, &noise).unwrap().0
+        };
+        let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * eps);
+        let analytic: f64 = grads.iter().zip(&dirs).map(|(g, d)| scalar(&(g * d).unwrap().sum_all().unwrap()).unwrap()).sum();
+        assert!((numeric - analytic).abs() < 1e-6 * (1.0 + analytic.abs()), "{numeric} vs {analytic}");
+    }
+
 }

@@ -108,6 +108,7 @@ impl HighwayTrainOptions {
             final_learning_rate: None,
             select_by: self.select_by_rollout.then(|| crate::eval::highway::ROLLOUT_SELECTION.to_string()),
             generator_average: self.generator_average,
+            variety: None,
         }
     }
 }

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::dataset::WindowedDataset;
 use super::job::JobData;
 use super::rmsprop::{RmsPropConfig, RmsPropKind};
-use super::trainer::TrainSettings;
+use super::trainer::{TrainSettings, VarietyLoss};
 use crate::config::ModelConfig;
 use crate::systems::pedestrian::dataset::scene_dataset;
 use crate::systems::pedestrian::eth_ucy::{SplitData, TrainingScenes};
@@ -49,6 +49,8 @@ pub struct PedestrianTrainOptions {
     pub checkpoint_every: u64,
     /// Decay of the generator's moving average (none: no average).
     pub generator_average: Option<f64>,
+    /// Social GAN's variety loss besides the adversarial one (none: the paper's losses only).
+    pub variety: Option<VarietyLoss>,
 }
 
 impl Default for PedestrianTrainOptions {
@@ -62,6 +64,7 @@ impl Default for PedestrianTrainOptions {
             eval_every: 1_000,
             checkpoint_every: 500,
             generator_average: Some(0.999),
+            variety: None,
         }
     }
 }
@@ -82,6 +85,7 @@ impl PedestrianTrainOptions {
             final_learning_rate: None,
             select_by: Some(crate::eval::eth_ucy::JOINT_SELECTION.to_string()),
             generator_average: self.generator_average,
+            variety: self.variety,
         }
     }
 }

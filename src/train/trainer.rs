@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::dataset::WindowedDataset;
-use super::gan_step::{GanBatch, directions};
+use super::gan_step::{GanBatch, directions, variety_gradient};
 use super::rmsprop::{RmsProp, RmsPropConfig};
 use super::selftest;
 use crate::config::ModelConfig;
@@ -35,6 +35,8 @@ pub const EVAL_LOG_FILE: &str = "eval.jsonl";
 const CHECKPOINT_META_KEY: &str = "gantrack.checkpoint";
 /// Name prefix of the averaged generator's tensors in a checkpoint.
 const AVERAGE_PREFIX: &str = "avg.";
+/// Mixed into the seed of the variety loss's noise (its own stream).
+const VARIETY_SEED: u64 = 0x5641_5249_4554_5921;
 
 /// Settings of one training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,6 +78,26 @@ pub struct TrainSettings {
     /// so the average forgets the initialisation quickly.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generator_average: Option<f64>,
+    /// A variety loss on the generator besides the adversarial one (none, as
+    /// in the paper); see [`VarietyLoss`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variety: Option<VarietyLoss>,
+}
+
+/// Social GAN's variety loss (Gupta et al. 2018, the "V" of SGAN-20V-20), not
+/// in the paper: of `samples` noise draws per training example, the generated
+/// action closest to the true one is pulled towards it, adding `weight` times
+/// `∇_θ (1 / (B A)) Σ_i min_k ‖G(h_i, z_ik) − a_i‖²` (normalised units) to the
+/// generator's direction after consensus optimisation. The adversarial game and
+/// its consensus term are unchanged; the loss rewards covering the truth with
+/// one of several samples rather than any single sample's accuracy, so it does
+/// not collapse the spread.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VarietyLoss {
+    /// Weight of the loss relative to the generator's adversarial loss.
+    pub weight: f64,
+    /// Noise draws per example.
+    pub samples: usize,
 }
 
 impl TrainSettings {
@@ -106,6 +128,11 @@ impl TrainSettings {
             && !(beta > 0.0 && beta < 1.0)
         {
             return bad("the generator average's decay must be in (0, 1)");
+        }
+        if let Some(v) = self.variety
+            && !(v.weight > 0.0 && v.weight.is_finite() && (1..=64).contains(&v.samples))
+        {
+            return bad("the variety loss needs a positive finite weight and 1 to 64 samples");
         }
         Ok(())
     }
@@ -694,8 +721,20 @@ impl Trainer {
     /// One simultaneous update of both players.
     pub fn step(&mut self, train: &WindowedDataset) -> Result<StepStats, TrainError> {
         let batch = self.batch(train, self.iteration)?;
-        let dirs =
+        let mut dirs =
             directions(&self.generator, &self.discriminator, &batch, self.config.lstm_hidden, self.settings.gamma)?;
+        if let Some(variety) = self.settings.variety {
+            let c = &self.config;
+            let (t, b) = (c.history_len, self.settings.batch_size);
+            let mut noise = vec![0.0f32; t * variety.samples * b * c.noise_dim];
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(mix_seed(self.settings.seed ^ VARIETY_SEED, self.iteration));
+            fill_noise(c.noise, &mut rng, &mut noise);
+            let noise = Tensor::from_vec(noise, (t, variety.samples * b, c.noise_dim), &Device::Cpu)?;
+            let (_, grads) = variety_gradient(&self.generator, &batch, c.lstm_hidden, &noise)?;
+            for (d, g) in dirs.generator.iter_mut().zip(&grads) {
+                *d = (&*d + (g * variety.weight)?)?;
+            }
+        }
         let non_finite =
             |what| TrainError::NonFinite { what, iteration: self.iteration, last_checkpoint: self.last_checkpoint };
         if !(dirs.loss_d.is_finite() && dirs.loss_g.is_finite()) {
@@ -966,6 +1005,7 @@ mod tests {
             final_learning_rate: None,
             select_by: None,
             generator_average: None,
+            variety: None,
         }
     }
 

@@ -243,7 +243,7 @@ pub fn ensure_tool(program: &str, pip_package: &str) -> Option<PathBuf> {
 
 /// With `GANTRACK_REQUIRE_TOOLS` set (as CI does), a missing tool fails the
 /// test instead of skipping it, so CI cannot pass by skipping.
-fn require(available: bool, what: &str) {
+pub fn require(available: bool, what: &str) {
     if !available && std::env::var_os("GANTRACK_REQUIRE_TOOLS").is_some() {
         panic!("{what} is required (GANTRACK_REQUIRE_TOOLS is set) but unavailable");
     }

@@ -7,8 +7,10 @@
 # an interruption and it resumes where it stopped (finished runs are skipped).
 # Run from the repository root; extra arguments go to every eth-ucy-train call.
 set -euo pipefail
-cargo build --release --bin gantrack-train
-bin=target/release/gantrack-train
+# GANTRACK_TRAIN_BIN: a frozen copy of the binary, so that rebuilding the
+# working tree while the runs go on does not change the later runs.
+bin=${GANTRACK_TRAIN_BIN:-target/release/gantrack-train}
+if [ -z "${GANTRACK_TRAIN_BIN:-}" ]; then cargo build --release --bin gantrack-train; fi
 for split in ${SPLITS:-eth hotel univ zara1 zara2 all}; do
   if [ "$split" = all ]; then out=models/pedestrian; else out=study-models/eth-ucy/$split; fi
   run=runs/eth-ucy/$split

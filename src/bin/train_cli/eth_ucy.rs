@@ -74,6 +74,12 @@ pub struct EthUcyTrainArgs {
     /// evaluated and exported (0: none).
     #[arg(long, default_value_t = PedestrianTrainOptions::default().generator_average.unwrap_or(0.0))]
     generator_average: f64,
+    /// Weight of Social GAN's variety loss on the generator (0: none, the paper's losses only).
+    #[arg(long, default_value_t = 0.0)]
+    variety_weight: f64,
+    /// Noise draws per example of the variety loss.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=64))]
+    variety_samples: u64,
     /// Pedestrian-windows of the validation files the selection score rolls out.
     #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     selection_ped_windows: u64,
@@ -128,6 +134,10 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         eval_every: args.eval_every,
         checkpoint_every: args.checkpoint_every,
         generator_average: average,
+        variety: (args.variety_weight != 0.0).then_some(gantrack::train::trainer::VarietyLoss {
+            weight: args.variety_weight,
+            samples: args.variety_samples as usize,
+        }),
     };
     let config = pedestrian_config(&scene);
     let spec = system_spec(&scene);
@@ -169,6 +179,10 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
             args.iterations,
             average.map_or("none".to_string(), |b| b.to_string())
         );
+        let recipe = match options.variety {
+            Some(v) => format!("{recipe}, variety loss weight {} over {} draws (Social GAN's; not in the paper)", v.weight, v.samples),
+            None => recipe,
+        };
         let notes = [what, recipe].into_iter().chain(args.card_notes.iter().cloned()).collect();
         let name = gantrack::eval::eth_ucy::card_name(args.split);
         let card = export(&trainer, snapshot(&args.snapshot), &data, &name, notes, out)?;
@@ -222,5 +236,136 @@ pub fn eth_ucy_export(args: EthUcyExportArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     println!("wrote {} ({lines} pedestrian-windows of {} windows)", args.out.display(), windows.len());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EthUcyStudyArgs {
+    /// The ETH/UCY folder (default: $GANTRACK_ETH_UCY_DIR or ../shared/data/eth-ucy).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Folder of the per-split benchmark models (<dir>/<split>; a split without one gets no proposed row).
+    #[arg(long, default_value = STUDY_MODELS_DIR)]
+    models_dir: PathBuf,
+    /// Folder of the training logs (<dir>/<split>/eval.jsonl) for the curves figure.
+    #[arg(long, default_value = "docs/results/eth-ucy/runs")]
+    runs_dir: PathBuf,
+    /// Validation pedestrian-windows of the training selection score (eth-ucy-train's --selection-ped-windows).
+    #[arg(long, default_value_t = 400)]
+    selection_ped_windows: usize,
+    /// Samples per pedestrian of the KDE NLL.
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(2..=100_000))]
+    nll_samples: u64,
+    /// At most this many test pedestrian-windows per split for the NLL.
+    #[arg(long, default_value_t = 2_000)]
+    nll_max_ped_windows: usize,
+    /// Seed of every sample.
+    #[arg(long, default_value_t = gantrack::eval::eth_ucy::STUDY_SEED)]
+    seed: u64,
+    /// A line for the page's notes (repeatable).
+    #[arg(long = "note")]
+    notes: Vec<String>,
+    /// Output markdown file (figures go to a sibling directory named after it).
+    #[arg(long, default_value = "docs/results/eth-ucy.md")]
+    out: PathBuf,
+}
+
+pub fn eth_ucy_study(args: EthUcyStudyArgs) -> Result<()> {
+    use gantrack::eval::eth_ucy_report::{StudyInputs, write_study};
+    let models = Split::ALL
+        .into_iter()
+        .map(|s| (s, args.models_dir.join(s.name())))
+        .filter(|(_, d)| d.join("card.json").is_file())
+        .collect();
+    let command = std::iter::once("gantrack-train".to_string())
+        .chain(std::env::args().skip(1).map(|a| super::shell_quoted(&a)))
+        .collect::<Vec<_>>()
+        .join(" ");
+    let inputs = StudyInputs {
+        data_dir: data_dir(&args.data_dir)?,
+        models,
+        runs_dir: Some(args.runs_dir.clone()).filter(|d| d.is_dir()),
+        selection_ped_windows: args.selection_ped_windows,
+        nll_samples: args.nll_samples as usize,
+        nll_max_ped_windows: args.nll_max_ped_windows,
+        seed: args.seed,
+        figure_windows: 3,
+        command,
+        notes: args.notes,
+        out: args.out,
+    };
+    let bar = indicatif::ProgressBar::new(1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:30} {bar:30} {pos}/{len} [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let result = write_study(&inputs, &mut |stage, done, total| {
+        bar.set_message(stage.to_string());
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!("wrote {} in {:.0} s", inputs.out.display(), result.elapsed_s);
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EthUcyValidateArgs {
+    /// The split whose validation files to score on (the other scenes' val/*_val.txt).
+    #[arg(long, value_parser = parse_split)]
+    split: Split,
+    /// A model directory to score (repeatable; its card must name the split).
+    #[arg(long = "model")]
+    models: Vec<PathBuf>,
+    /// The ETH/UCY folder (default: $GANTRACK_ETH_UCY_DIR or ../shared/data/eth-ucy).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Pedestrian-windows scored (evenly spread; eth-ucy-train's selection uses 400).
+    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    ped_windows: u64,
+    /// Seed of the samples (default: the training selection's).
+    #[arg(long, default_value_t = gantrack::eval::eth_ucy::SELECTION_SEED)]
+    seed: u64,
+}
+
+/// Scores models and both constant-velocity baselines on a split's
+/// validation windows (never its test scene): the check that a trained model
+/// beats the references before its test numbers are looked at.
+pub fn eth_ucy_validate(args: EthUcyValidateArgs) -> Result<()> {
+    use gantrack::eval::eth_ucy::{ConstantVelocity, CvNoise, Metrics, choose_cv_noise, score_windows};
+    use gantrack::systems::pedestrian::eth_ucy::BEST_OF;
+    let dir = data_dir(&args.data_dir)?;
+    let split_data = SplitData::read(&dir, TrainingScenes::Split(args.split))?;
+    let validation = benchmark_windows(&split_data.validation);
+    let windows = thin_windows(&validation, args.ped_windows as usize);
+    let mut rows: Vec<(String, Metrics)> = Vec::new();
+    for model_dir in &args.models {
+        let model = gantrack::model::load_model(model_dir, Some(PEDESTRIAN_KIND))
+            .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
+        gantrack::eval::eth_ucy::check_card_split(&model.card, args.split)?;
+        let scene = gantrack::eval::eth_ucy::scene_of(&model.card)?;
+        let m = score_windows(&SceneModel { scene, sampler: &model.predictor }, &windows, BEST_OF, args.seed, &mut |_| {})?;
+        rows.push((model_dir.display().to_string(), m));
+    }
+    let (noise, _) = choose_cv_noise(&validation, BEST_OF, args.seed)?;
+    let m = score_windows(&ConstantVelocity { noise }, &windows, BEST_OF, args.seed, &mut |_| {})?;
+    rows.push((format!("constant velocity + noise {noise:?} (chosen on all validation windows)"), m));
+    let m = score_windows(&ConstantVelocity { noise: CvNoise::NONE }, &windows, 1, args.seed, &mut |_| {})?;
+    rows.push(("constant velocity".to_string(), m));
+    let (w, p) = (windows.len(), windows.iter().map(|w| w.scored_count()).sum::<usize>());
+    println!("split {}: {w} of {} validation windows ({p} pedestrian-windows), {BEST_OF} samples", args.split.name(), validation.len());
+    println!("score = (joint ADE + joint FDE) / 2 | joint ADE/FDE | per-ped ADE/FDE | mean-of-20 ADE/FDE");
+    for (name, m) in rows {
+        println!(
+            "{:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {name}",
+            0.5 * (m.joint_ade + m.joint_fde),
+            m.joint_ade,
+            m.joint_fde,
+            m.ped_ade,
+            m.ped_fde,
+            m.mean_ade,
+            m.mean_fde
+        );
+    }
     Ok(())
 }
