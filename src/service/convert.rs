@@ -221,6 +221,7 @@ pub fn scene_info(v: &SceneView, with_estimate: bool) -> pb::SceneInfo {
         idle_seconds: v.idle_seconds,
         expires_in_seconds: v.expires_in_seconds,
         estimate: with_estimate.then(|| estimate(&v.estimate, layout)),
+        evictable: v.evictable,
     }
 }
 
@@ -266,6 +267,7 @@ pub fn model_list(set: &ModelSet) -> pb::ListModelsResponse {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gantrack_core::systems::lotka_volterra::{LotkaVolterra, LvSettings};
 
     #[test]
     fn gathers_agent_blocks_and_sub_covariances() {
@@ -278,7 +280,7 @@ mod tests {
 
     #[test]
     fn estimates_split_into_agents() {
-        let layout = AgentLayout::for_system("lotka-volterra", 2);
+        let layout = AgentLayout::for_system(&LotkaVolterra { settings: LvSettings::default() });
         let e = SceneEstimate {
             timestamp: f64::NAN,
             step: 3,

@@ -8,8 +8,9 @@ use rand::rngs::StdRng;
 use super::error::ServiceError;
 use super::models::ServedModel;
 use super::request::PredictionPlan;
-use crate::rollout::ActionSampler;
-use crate::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
+use super::time::grid_times;
+use gantrack_infer::rollout::ActionSampler;
+use gantrack_infer::summary::{AgentStepSummary, TrajectorySet, representatives, summarise_agent};
 
 /// A representative trajectory with its probability.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,7 +57,8 @@ pub fn summarise(
     start_time: f64,
 ) -> Result<PredictionOutput, ServiceError> {
     let s = model.state_dim();
-    let internal = |e: crate::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
+    let internal =
+        |e: gantrack_infer::summary::SummaryError| ServiceError::internal(format!("summarising the samples: {e}"));
     let set = TrajectorySet::new(&samples, plan.num_samples, plan.horizon, s, weights).map_err(internal)?;
     let mut summary = Vec::with_capacity(model.layout.agents().len());
     let mut agent_modes = Vec::with_capacity(model.layout.agents().len());
@@ -81,7 +83,7 @@ pub fn summarise(
         .map(|r| WeightedPath { probability: r.probability, values: set.agent_block(r.sample, &all) })
         .collect();
     let sample_weights = if plan.omit_samples { Vec::new() } else { set.weights().to_vec() };
-    let times = (1..=plan.horizon).map(|k| start_time + k as f64 * model.time_step).collect();
+    let times = grid_times(start_time, model.time_step, plan.horizon);
     let samples = if plan.omit_samples { Vec::new() } else { samples };
     Ok(PredictionOutput {
         model: model.id.clone(),

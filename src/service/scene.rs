@@ -1,4 +1,4 @@
-//! One tracked scene: its mixture particle filter (from [`crate::tracking`]),
+//! One tracked scene: its mixture particle filter (from [`gantrack_infer::tracking`]),
 //! the time grid its measurements must follow, and the warm-up that collects the
 //! first history window.
 //!
@@ -27,8 +27,8 @@ use rand::rngs::StdRng;
 use super::error::{ErrorKind, ServiceError};
 use super::models::ServedModel;
 use super::request::{ExteriorState, ObservedState, PredictionPlan, ScenePlan};
-use crate::eval::stats::effective_sample_size;
-use crate::tracking::{
+use gantrack_core::stats::effective_sample_size;
+use gantrack_infer::tracking::{
     ClusteringOptions, ComponentEstimate, Exterior, FilterOptions, GaussianMeasurement, InitialBelief, Measurement,
     MeasurementOutcome, MixtureFilter, ProcessNoise, TrackingError,
 };
@@ -242,6 +242,14 @@ impl SceneState {
                 }
                 if let Some(i) = state.iter().position(|v| !v.is_finite()) {
                     return Err(ServiceError::invalid("measurement.agents", format!("component {i} overflows f32")));
+                }
+                if let Err((_, message)) = self.model.layout.check_state(&state) {
+                    return Err(ServiceError::invalid(
+                        "measurement.agents",
+                        format!(
+                            "{message} (until the scene tracks, its measurements become the history window and must be possible states)"
+                        ),
+                    ));
                 }
                 if let Some(p) = &previous {
                     // Fill skipped steps linearly between the previous and this state.

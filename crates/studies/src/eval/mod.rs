@@ -1,0 +1,9 @@
+//! Evaluation: the paper's studies (the statistics they use are `gantrack_core::stats`).
+
+pub mod eth_ucy;
+pub mod eth_ucy_report;
+pub mod highway;
+pub mod highway_crossval;
+pub mod highway_report;
+pub mod lotka_volterra;
+pub mod tracking;
