@@ -24,7 +24,7 @@ fn normal_tree(package: &str) -> BTreeSet<String> {
 }
 
 /// What the service binary links never includes the training stack, the
-/// studies' rendering and progress bars, or the highway data readers.
+/// studies' rendering and progress bars, or the highway and pedestrian data readers.
 #[test]
 fn the_service_links_no_training_study_or_data_pipeline_crate() {
     let tree = normal_tree("gantrack");
@@ -37,6 +37,7 @@ fn the_service_links_no_training_study_or_data_pipeline_crate() {
         "roxmltree",
         "gantrack-learn",
         "gantrack-highway",
+        "gantrack-pedestrian",
         "gantrack-studies",
     ] {
         assert!(!tree.contains(forbidden), "gantrack-serve's dependency tree contains {forbidden}");
@@ -45,7 +46,7 @@ fn the_service_links_no_training_study_or_data_pipeline_crate() {
 }
 
 /// Each workspace crate depends (normally) on the workspace crates below it
-/// only: core and dnnl-bf16 on none; infer and highway on core (infer also on dnnl-bf16); learn on core and infer;
+/// only: core and dnnl-bf16 on none; infer, highway and pedestrian on core (infer also on dnnl-bf16); learn on core and infer;
 /// studies on everything but the service; the service on core and infer.
 #[test]
 fn no_crate_depends_on_a_layer_above_it() {
@@ -58,8 +59,12 @@ fn no_crate_depends_on_a_layer_above_it() {
         ("dnnl-bf16", &[][..]),
         ("gantrack-infer", &["gantrack-core"][..]),
         ("gantrack-highway", &["gantrack-core"][..]),
+        ("gantrack-pedestrian", &["gantrack-core"][..]),
         ("gantrack-learn", &["gantrack-core", "gantrack-infer"][..]),
-        ("gantrack-studies", &["gantrack-core", "gantrack-infer", "gantrack-learn", "gantrack-highway"][..]),
+        (
+            "gantrack-studies",
+            &["gantrack-core", "gantrack-infer", "gantrack-learn", "gantrack-highway", "gantrack-pedestrian"][..],
+        ),
         ("gantrack", &["gantrack-core", "gantrack-infer"][..]),
     ]);
     let packages = metadata["packages"].as_array().expect("packages");

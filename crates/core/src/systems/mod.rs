@@ -5,6 +5,7 @@
 
 pub mod highway;
 pub mod lotka_volterra;
+pub mod pedestrian;
 
 /// A discrete-time multi-agent system whose next state follows from the current
 /// state and an action: `s_{t+1} = update(s_t, a_t)`.
@@ -176,10 +177,15 @@ impl SystemSpec {
     pub fn highway(settings: &highway::HighwaySceneSettings) -> Self {
         Self { kind: highway::KIND.into(), settings: serde_json::to_value(settings).unwrap_or_default() }
     }
+
+    /// The spec of the pedestrian scene system (an ego and its nearest neighbours).
+    pub fn pedestrian(settings: &pedestrian::PedestrianSceneSettings) -> Self {
+        Self { kind: pedestrian::KIND.into(), settings: serde_json::to_value(settings).unwrap_or_default() }
+    }
 }
 
 /// Every system kind the registry builds.
-pub const KINDS: [&str; 2] = [lotka_volterra::KIND, highway::KIND];
+pub const KINDS: [&str; 3] = [lotka_volterra::KIND, highway::KIND, pedestrian::KIND];
 
 /// Builds the system a spec describes: the registry, the one place that maps a
 /// kind to its system.
@@ -196,6 +202,11 @@ pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemE
             let settings: highway::HighwaySceneSettings =
                 serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
             Ok(Box::new(highway::HighwayScene::from_settings(&settings).map_err(invalid)?))
+        }
+        pedestrian::KIND => {
+            let settings: pedestrian::PedestrianSceneSettings =
+                serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
+            Ok(Box::new(pedestrian::PedestrianScene::from_settings(&settings).map_err(invalid)?))
         }
         other => Err(SystemError::UnknownKind(other.to_string())),
     }
@@ -251,6 +262,15 @@ mod tests {
     }
 
     #[test]
+    fn pedestrian_spec_builds_the_scene_and_refuses_bad_settings() {
+        use pedestrian::PedestrianSceneSettings;
+        let system = build_system(&SystemSpec::pedestrian(&PedestrianSceneSettings::default())).unwrap();
+        assert_eq!((system.state_dim(), system.action_dim(), system.sample_period()), (22, 10, 0.4));
+        let bad = SystemSpec::pedestrian(&PedestrianSceneSettings { neighbours: 0, ..Default::default() });
+        assert!(matches!(build_system(&bad), Err(SystemError::InvalidSettings { .. })));
+    }
+
+    #[test]
     fn highway_spec_with_bad_settings_is_rejected() {
         let spec = SystemSpec::highway(&HighwaySceneSettings { step_period_s: 0.1 });
         assert!(matches!(build_system(&spec), Err(SystemError::InvalidSettings { .. })));
@@ -258,7 +278,7 @@ mod tests {
         assert!(matches!(build_system(&spec), Err(SystemError::InvalidSettings { .. })));
         let spec = SystemSpec { kind: "boat".into(), settings: serde_json::Value::Null };
         assert!(matches!(build_system(&spec), Err(SystemError::UnknownKind(_))));
-        assert!(build_system(&spec).err().unwrap().to_string().contains("lotka-volterra, highway"));
+        assert!(build_system(&spec).err().unwrap().to_string().contains("lotka-volterra, highway, pedestrian"));
     }
 
     /// Every registered system's agents partition its state components.
@@ -267,6 +287,7 @@ mod tests {
         let specs = [
             SystemSpec::lotka_volterra(&lotka_volterra::LvSettings::default()),
             SystemSpec::highway(&HighwaySceneSettings::default()),
+            SystemSpec::pedestrian(&pedestrian::PedestrianSceneSettings::default()),
         ];
         for spec in specs {
             let system = build_system(&spec).unwrap();

@@ -16,6 +16,9 @@ use gantrack_learn::train::selftest::{self, DOUBLE_BACKPROP_FLAG};
 use gantrack_learn::train::trainer::{EvalRecord, StepStats, TrainObserver, TrainSettings, Trainer};
 use gantrack_studies::eval::tracking::{TrackedModel, TrackingStudyOptions, run_tracking_study, write_tracking_report};
 
+#[path = "train_cli/eth_ucy.rs"]
+mod eth_ucy;
+
 #[derive(Parser)]
 #[command(
     name = "gantrack-train",
@@ -61,6 +64,14 @@ enum Command {
     /// Regenerate docs/results/calibration.md: band coverage before and after the
     /// cards' calibration, per step, on validation and test data.
     CalibrationReport(CalibrationReportArgs),
+    /// Train a pedestrian model on one ETH/UCY split's training scenes (or on all scenes).
+    EthUcyTrain(eth_ucy::EthUcyTrainArgs),
+    /// Write every test prediction of a split's shipped benchmark model as JSON Lines.
+    EthUcyExport(eth_ucy::EthUcyExportArgs),
+    /// Regenerate docs/results/eth-ucy.md: the five scenes against the published table.
+    EthUcyStudy(eth_ucy::EthUcyStudyArgs),
+    /// Score models and the constant-velocity baselines on a split's validation windows.
+    EthUcyValidate(eth_ucy::EthUcyValidateArgs),
 }
 
 #[derive(Args)]
@@ -799,6 +810,7 @@ fn train(args: TrainArgs) -> Result<()> {
             .select_by_rollout
             .then(|| gantrack_studies::eval::lotka_volterra::ROLLOUT_SELECTION.to_string()),
         generator_average: args.generator_average,
+        variety: None,
     };
     let mut trainer = if args.resume {
         Trainer::resume(&args.run_dir, &config, &settings, &system)
@@ -1636,6 +1648,10 @@ fn main() -> Result<()> {
         Command::HighwayStudy(args) => highway_study(args),
         Command::Calibrate(args) => calibrate(args),
         Command::CalibrationReport(args) => calibration_report(args),
+        Command::EthUcyTrain(args) => eth_ucy::eth_ucy_train(args),
+        Command::EthUcyExport(args) => eth_ucy::eth_ucy_export(args),
+        Command::EthUcyStudy(args) => eth_ucy::eth_ucy_study(args),
+        Command::EthUcyValidate(args) => eth_ucy::eth_ucy_validate(args),
         Command::Selftest => {
             selftest::check_double_backprop()?;
             println!("second derivatives are exact ({DOUBLE_BACKPROP_FLAG} is effective)");

@@ -1,6 +1,8 @@
 //! Evaluation: the paper's studies (the statistics they use are `gantrack_core::stats`).
 
 pub mod calibration;
+pub mod eth_ucy;
+pub mod eth_ucy_report;
 pub mod highway;
 pub mod highway_crossval;
 pub mod highway_report;
