@@ -137,6 +137,8 @@ pub fn job_data(scene: &PedestrianScene, data: &SplitData) -> JobData {
         train,
         validation,
         test,
+        // Leave-one-out splits are not cross-validation folds of the highway data.
+        fold: None,
     }
 }
 
