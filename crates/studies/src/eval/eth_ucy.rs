@@ -262,12 +262,12 @@ impl ScoreSums {
         for (i, truth) in futures.iter().enumerate().take(n) {
             let (mut best_ade, mut best_fde, mut sum_ade, mut sum_fde) = (f64::INFINITY, f64::INFINITY, 0.0, 0.0);
             for k in 0..k_n {
-                let errors = (0..PRED_STEPS).map(|t| {
+                let mut errors = (0..PRED_STEPS).map(|t| {
                     let p = samples.at(k, i, t);
                     (p[0] - truth[t][0]).hypot(p[1] - truth[t][1])
                 });
                 let ade = errors.clone().sum::<f64>() / PRED_STEPS as f64;
-                let fde = errors.last().unwrap_or(0.0);
+                let fde = errors.next_back().unwrap_or(0.0);
                 joint_ade[k] += ade;
                 joint_fde[k] += fde;
                 best_ade = best_ade.min(ade);
