@@ -687,6 +687,34 @@ struct HighwayTrainArgs {
 }
 
 /// A progress bar with iteration, losses, validation MAE and ETA.
+/// With `dry_run`, times five training steps and prints the mean (returns
+/// false: nothing was trained); otherwise trains to `iterations` with a
+/// progress bar, checkpointing into `run_dir` (returns true).
+fn time_or_train(
+    trainer: &mut Trainer,
+    train: &gantrack_core::dataset::WindowedDataset,
+    validation: &gantrack_core::dataset::WindowedDataset,
+    run_dir: &std::path::Path,
+    iterations: u64,
+    quiet: bool,
+    dry_run: bool,
+) -> Result<bool> {
+    if dry_run {
+        let steps = 5;
+        let t = std::time::Instant::now();
+        for _ in 0..steps {
+            trainer.step(train)?;
+        }
+        println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
+        return Ok(false);
+    }
+    let mut progress = Progress::new(iterations, trainer.iteration(), quiet);
+    let result = trainer.run(train, validation, run_dir, &mut progress);
+    progress.bar.finish();
+    result?;
+    Ok(true)
+}
+
 struct Progress {
     bar: ProgressBar,
     last_mae: Option<f64>,
@@ -953,19 +981,17 @@ fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         println!("snapshots chosen by the rollout errors on {} validation cases", selection.cases());
         trainer.set_selection(Box::new(selection))?;
     }
-    if args.dry_run {
-        let steps = 5;
-        let t = std::time::Instant::now();
-        for _ in 0..steps {
-            trainer.step(&data.train)?;
-        }
-        println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
+    if !time_or_train(
+        &mut trainer,
+        &data.train,
+        &data.validation,
+        &args.run_dir,
+        args.iterations,
+        args.quiet,
+        args.dry_run,
+    )? {
         return Ok(());
     }
-    let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
-    let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);
-    progress.bar.finish();
-    result?;
     if let Some(out) = &args.export {
         let from = args.init_model.as_deref().map(|p| format!(" from {}", p.display())).unwrap_or_default();
         let phase = match args.phase {

@@ -14,7 +14,7 @@ use gantrack_studies::jobs::pedestrian::{
     PEDESTRIAN_KIND, PedestrianTrainOptions, default_scene, job_data, pedestrian_config, system_spec,
 };
 
-use super::{Progress, check_training_numbers, ensure_writable_dir, snapshot};
+use super::{check_training_numbers, ensure_writable_dir, snapshot, time_or_train};
 
 /// Where the per-split benchmark models live (outside the served `models/`).
 pub const STUDY_MODELS_DIR: &str = "study-models/eth-ucy";
@@ -148,19 +148,17 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         Trainer::new(config, options.settings(), spec, &data.train)?
     };
     trainer.set_selection(Box::new(selection))?;
-    if args.dry_run {
-        let steps = 5;
-        let t = std::time::Instant::now();
-        for _ in 0..steps {
-            trainer.step(&data.train)?;
-        }
-        println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
+    if !time_or_train(
+        &mut trainer,
+        &data.train,
+        &data.validation,
+        &args.run_dir,
+        args.iterations,
+        args.quiet,
+        args.dry_run,
+    )? {
         return Ok(());
     }
-    let mut progress = Progress::new(args.iterations, trainer.iteration(), args.quiet);
-    let result = trainer.run(&data.train, &data.validation, &args.run_dir, &mut progress);
-    progress.bar.finish();
-    result?;
     if let Some(out) = &args.export {
         let what = match args.split {
             TrainingScenes::Split(s) => format!(
