@@ -98,6 +98,9 @@ fn bad_options_get_clear_messages() {
         (vec!["train", "--run-dir", "/proc/gantrack/nope"], "cannot create directory"),
         (vec!["train", "--run-dir", d, "--resume"], "cannot resume"),
         (vec!["export", "--run-dir", d, "--out", "/proc/gantrack/out"], "cannot create directory"),
+        (vec!["lv-train", "--run-dir", d, "--noise", "cauchy"], "cauchy"),
+        (vec!["lv-train", "--run-dir", d, "--snapshot", "middle"], "middle"),
+        (vec!["lv-export", "--run-dir", d, "--out", d, "--snapshot", "first"], "first"),
     ];
     for (args, needle) in cases {
         let o = run(&args);
@@ -312,4 +315,23 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "3/2"]);
     assert!(!o.status.success() && stderr(&o).contains("expected fold K/N"), "{}", stderr(&o));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Commands renamed to the `<domain>-<verb>` pattern answer to both names.
+#[test]
+fn renamed_commands_keep_their_old_names() {
+    for (new, old) in [
+        ("lv-train", "train"),
+        ("lv-export", "export"),
+        ("highway-train-baseline", "train-baseline"),
+        ("calibration-fit", "calibrate"),
+        ("tracking-fit", "tracking-defaults"),
+    ] {
+        let a = run(&[new, "--help"]);
+        let b = run(&[old, "--help"]);
+        assert!(a.status.success() && b.status.success(), "{new} / {old}: {}{}", stderr(&a), stderr(&b));
+        assert_eq!(a.stdout, b.stdout, "{new} and {old} are not the same command");
+    }
+    let unknown = run(&["lv-trian"]);
+    assert!(!unknown.status.success());
 }

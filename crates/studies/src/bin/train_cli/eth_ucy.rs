@@ -14,7 +14,9 @@ use gantrack_studies::jobs::pedestrian::{
     PEDESTRIAN_KIND, PedestrianTrainOptions, default_scene, job_data, pedestrian_config, system_spec,
 };
 
-use super::{check_training_numbers, ensure_writable_dir, snapshot, time_or_train};
+use super::common::{
+    ExportFlags, RunArgs, check_training_numbers, ensure_writable_dir, recorded_command, time_or_train,
+};
 
 /// Where the per-split benchmark models live (outside the served `models/`).
 pub const STUDY_MODELS_DIR: &str = "study-models/eth-ucy";
@@ -43,12 +45,6 @@ pub struct EthUcyTrainArgs {
     /// The ETH/UCY folder (default: $GANTRACK_ETH_UCY_DIR or ../shared/data/eth-ucy).
     #[arg(long)]
     data_dir: Option<PathBuf>,
-    /// Run directory (checkpoint and evaluation log).
-    #[arg(long)]
-    run_dir: PathBuf,
-    /// Continue the run in --run-dir from its checkpoint.
-    #[arg(long)]
-    resume: bool,
     /// Total iterations.
     #[arg(long, default_value_t = PedestrianTrainOptions::default().iterations, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
     iterations: u64,
@@ -83,21 +79,16 @@ pub struct EthUcyTrainArgs {
     /// Pedestrian-windows of the validation files the selection score rolls out.
     #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     selection_ped_windows: u64,
-    /// After training, export the model directory here.
-    #[arg(long)]
-    export: Option<PathBuf>,
-    /// Which weights to export.
-    #[arg(long, default_value = "best", value_parser = ["best", "last"])]
-    snapshot: String,
     /// An extra note for the exported model card (repeatable).
     #[arg(long = "card-note")]
     card_notes: Vec<String>,
     /// Only build the data, print its size and the time per training step, then stop.
     #[arg(long)]
     dry_run: bool,
-    /// No progress bar (for logs).
-    #[arg(long)]
-    quiet: bool,
+    #[command(flatten)]
+    run: RunArgs,
+    #[command(flatten)]
+    output: ExportFlags,
 }
 
 pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
@@ -107,8 +98,8 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         b if b > 0.0 && b < 1.0 => Some(b),
         b => bail!("--generator-average must be 0 (none) or a decay in (0, 1), got {b}"),
     };
-    ensure_writable_dir(&args.run_dir)?;
-    if let Some(out) = &args.export {
+    ensure_writable_dir(&args.run.run_dir)?;
+    if let Some(out) = &args.output.export {
         ensure_writable_dir(out)?;
     }
     let dir = data_dir(&args.data_dir)?;
@@ -141,9 +132,9 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
     };
     let config = pedestrian_config(&scene);
     let spec = system_spec(&scene);
-    let mut trainer = if args.resume {
-        Trainer::resume(&args.run_dir, &config, &options.settings(), &spec)
-            .with_context(|| format!("cannot resume from {}", args.run_dir.display()))?
+    let mut trainer = if args.run.resume {
+        Trainer::resume(&args.run.run_dir, &config, &options.settings(), &spec)
+            .with_context(|| format!("cannot resume from {}", args.run.run_dir.display()))?
     } else {
         Trainer::new(config, options.settings(), spec, &data.train)?
     };
@@ -152,14 +143,14 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         &mut trainer,
         &data.train,
         &data.validation,
-        &args.run_dir,
+        &args.run.run_dir,
         args.iterations,
-        args.quiet,
+        args.run.quiet,
         args.dry_run,
     )? {
         return Ok(());
     }
-    if let Some(out) = &args.export {
+    if let Some(out) = &args.output.export {
         let what = match args.split {
             TrainingScenes::Split(s) => format!(
                 "split {}: ETH/UCY benchmark model for test scene {} (trained on the other scenes' training files, snapshot chosen on their validation files)",
@@ -186,7 +177,7 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         };
         let notes = [what, recipe].into_iter().chain(args.card_notes.iter().cloned()).collect();
         let name = gantrack_studies::eval::eth_ucy::card_name(args.split);
-        let card = export(&trainer, snapshot(&args.snapshot), &data, &name, notes, out)?;
+        let card = export(&trainer, args.output.snapshot.into(), &data, &name, notes, out)?;
         println!(
             "exported {} (validation selection score {:.4})",
             out.display(),
@@ -278,10 +269,7 @@ pub fn eth_ucy_study(args: EthUcyStudyArgs) -> Result<()> {
         .map(|s| (s, args.models_dir.join(s.name())))
         .filter(|(_, d)| d.join("card.json").is_file())
         .collect();
-    let command = std::iter::once("gantrack-train".to_string())
-        .chain(std::env::args().skip(1).map(|a| super::shell_quoted(&a)))
-        .collect::<Vec<_>>()
-        .join(" ");
+    let command = recorded_command();
     let inputs = StudyInputs {
         data_dir: data_dir(&args.data_dir)?,
         models,
