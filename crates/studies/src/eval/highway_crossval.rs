@@ -140,6 +140,63 @@ pub struct CrossValidationSummary {
 const GROUPS: [CaseGroup; 4] =
     [CaseGroup::LaneKeeping, CaseGroup::LaneChange, CaseGroup::LaneChangeLeft, CaseGroup::LaneChangeRight];
 
+/// One fold's split of the real windows, as its fine-tuning made it.
+#[derive(Debug, Clone)]
+pub struct FoldSplit {
+    /// Training cases.
+    pub train: LabelCounts,
+    /// Validation cases.
+    pub validation: LabelCounts,
+    /// Test cases.
+    pub test: LabelCounts,
+    /// The fold's test windows.
+    pub test_recordings: Vec<String>,
+}
+
+/// The nested selection of the fine-tuning recipe, as measured.
+#[derive(Debug, Clone)]
+pub struct NestedSelection {
+    /// Index of the nested column.
+    pub column: usize,
+    /// Pooled scores of every candidate recipe over all test folds.
+    pub recipes: Vec<ModelScores>,
+    /// The candidate taken in each fold.
+    pub choices: Vec<usize>,
+    /// Per candidate, the paired lane-change centre difference to the
+    /// reference at each horizon.
+    pub lane_change_difference: Vec<[Option<PairedDifference>; 5]>,
+}
+
+/// Everything the cross-validation measured; [`render_markdown`] turns it into
+/// the page without computing anything.
+#[derive(Debug, Clone)]
+pub struct CrossValidation {
+    /// Each fold's split.
+    pub folds: Vec<FoldSplit>,
+    /// Index of the reference column.
+    pub reference: usize,
+    /// Pooled scores per column (column order).
+    pub pooled: Vec<ModelScores>,
+    /// `per_fold[column][fold]`: lane-change centre MAE per horizon (seed mean).
+    pub per_fold: Vec<Vec<Option<[f64; 5]>>>,
+    /// `differences[column]`: paired differences to the reference per group
+    /// (empty for the reference itself).
+    pub differences: Vec<Vec<GroupDifferences>>,
+    /// `first_vs_other[column - 1][group][h]`: the first column's paired
+    /// centre difference to each other column, for lane keeping (0) and lane
+    /// changes (1).
+    pub first_vs_other: Vec<[[Option<PairedDifference>; 5]; 2]>,
+    /// The nested selection, when a column is one.
+    pub nested: Option<NestedSelection>,
+}
+
+impl CrossValidation {
+    /// Test cases per fold.
+    pub fn cases_per_fold(&self) -> Vec<LabelCounts> {
+        self.folds.iter().map(|f| f.test).collect()
+    }
+}
+
 /// Scores every column on every fold, pools the folds, writes the markdown
 /// report and its figures, and returns what it found. `recordings` are the real
 /// windows as loaded (before smoothing); `progress(done, total)` is called after
@@ -149,6 +206,37 @@ pub fn write_crossval_report(
     recordings: &[Recording],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<CrossValidationSummary, HighwayStudyError> {
+    let cv = cross_validate(inputs, recordings, progress)?;
+    let fig_dir = figure_dir(&inputs.out);
+    std::fs::create_dir_all(&fig_dir).map_err(io(&fig_dir))?;
+    let fig_name = fig_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    draw_difference_figure(
+        &fig_dir.join("centre-difference.svg"),
+        &inputs.columns[0].name,
+        &inputs.reference,
+        &cv.differences[0],
+    )?;
+    draw_mae_figure(&fig_dir.join("centre-mae-lane-change.svg"), &cv.pooled, CaseGroup::LaneChange)?;
+    draw_mae_figure(&fig_dir.join("centre-mae-lane-keeping.svg"), &cv.pooled, CaseGroup::LaneKeeping)?;
+    let md = render_markdown(inputs, &cv, &fig_name);
+    std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
+    Ok(CrossValidationSummary {
+        markdown: md,
+        cases_per_fold: cv.cases_per_fold(),
+        centre_difference: cv.differences[0].iter().map(|d| (d.group, d.centre)).collect(),
+        recipes: cv.nested.as_ref().map(|n| n.recipes.clone()).unwrap_or_default(),
+        nested_choices: cv.nested.as_ref().map(|n| n.choices.clone()).unwrap_or_default(),
+        pooled: cv.pooled,
+    })
+}
+
+/// Scores every column on every fold and pools the folds: every number of the
+/// report, no prose.
+pub fn cross_validate(
+    inputs: &CrossValidationInputs,
+    recordings: &[Recording],
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<CrossValidation, HighwayStudyError> {
     let Some(reference) = inputs.columns.iter().position(|c| c.name == inputs.reference) else {
         return Err(HighwayStudyError::Invalid(format!("no column named {}", inputs.reference)));
     };
@@ -175,29 +263,15 @@ pub fn write_crossval_report(
     }
     // The test cases of every fold, exactly as the fold's fine-tuning split them.
     let mut fold_cases: Vec<Vec<SceneCase>> = Vec::with_capacity(inputs.folds);
-    let mut fold_rows = Vec::with_capacity(inputs.folds);
+    let mut folds = Vec::with_capacity(inputs.folds);
     for index in 0..inputs.folds {
         let fold = CrossValidationFold { index, folds: inputs.folds };
         let config = RealDataConfig { fold: Some(fold), ..inputs.real.clone() };
         let data = real_data_from_recordings(recordings, &config)?;
         let (train, validation, test) = data.cases.counts();
-        fold_rows.push(format!(
-            "| {fold} | {} | {} / {} / {} | {} / {} / {} | {} / {} / {} | {} |",
-            data.cases.test_recordings.len(),
-            train.lane_keeping,
-            train.lane_change_left,
-            train.lane_change_right,
-            validation.lane_keeping,
-            validation.lane_change_left,
-            validation.lane_change_right,
-            test.lane_keeping,
-            test.lane_change_left,
-            test.lane_change_right,
-            data.cases.test_recordings.join(", "),
-        ));
+        folds.push(FoldSplit { train, validation, test, test_recordings: data.cases.test_recordings.clone() });
         fold_cases.push(data.cases.test);
     }
-    let cases_per_fold: Vec<LabelCounts> = fold_cases.iter().map(|c| LabelCounts::of(c)).collect();
     // The pooled case order is fold order; the bootstrap resamples whole windows.
     let clusters = case_clusters(&fold_cases.concat());
     let system = HighwayScene::new();
@@ -303,18 +377,74 @@ pub fn write_crossval_report(
         differences.push(rows);
     }
 
-    let fig_dir = figure_dir(&inputs.out);
-    std::fs::create_dir_all(&fig_dir).map_err(io(&fig_dir))?;
-    let fig_name = fig_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    draw_difference_figure(
-        &fig_dir.join("centre-difference.svg"),
-        &inputs.columns[0].name,
-        &inputs.reference,
-        &differences[0],
-    )?;
-    draw_mae_figure(&fig_dir.join("centre-mae-lane-change.svg"), &pooled, CaseGroup::LaneChange)?;
-    draw_mae_figure(&fig_dir.join("centre-mae-lane-keeping.svg"), &pooled, CaseGroup::LaneKeeping)?;
+    // The first column against every other one, paired per case; against the
+    // reference, the same draw as the differences above.
+    let mut first_vs_other = Vec::with_capacity(scores.len().saturating_sub(1));
+    for (oi, other) in scores.iter().enumerate().skip(1) {
+        let mut by_group = [[None; 5]; 2];
+        for (gi, group) in [CaseGroup::LaneKeeping, CaseGroup::LaneChange].into_iter().enumerate() {
+            for (h, cell) in by_group[gi].iter_mut().enumerate() {
+                let known = differences[0].iter().find(|d| d.group == group).map(|d| d.centre[h]);
+                *cell = match known {
+                    Some(known) if oi == reference => known,
+                    _ => {
+                        let d = paired_case_differences(scores[0], other, &clusters, group, |c| c.centre_m[h])?;
+                        let seed = 0xF1_u64 ^ ((oi as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
+                        summarize_differences(&d, inputs.bootstrap_resamples, seed)?
+                    }
+                };
+            }
+        }
+        first_vs_other.push(by_group);
+    }
+    let nested = match nested.first() {
+        Some(&(column, _)) => {
+            let recipe_scores: Vec<ModelScores> =
+                recipes.iter().map(|(label, by_seed, _)| pool(label, by_seed.clone())).collect();
+            let choices: Vec<usize> =
+                (0..inputs.folds).filter_map(|k| recipes.iter().position(|(_, _, chosen)| chosen[k])).collect();
+            let lane_change_difference = recipe_scores
+                .iter()
+                .map(|r| lane_change_difference(column, r, &pooled[reference], &clusters, inputs.bootstrap_resamples))
+                .collect::<Result<Vec<_>, _>>()?;
+            Some(NestedSelection { column, recipes: recipe_scores, choices, lane_change_difference })
+        }
+        None => None,
+    };
+    Ok(CrossValidation { folds, reference, pooled, per_fold, differences, first_vs_other, nested })
+}
 
+/// A candidate recipe's paired lane-change centre difference to the reference
+/// per horizon, drawn with the nested column's seeds (a candidate chosen in
+/// every fold gets the column's interval).
+fn lane_change_difference(
+    column: usize,
+    recipe: &ModelScores,
+    reference: &ModelScores,
+    clusters: &[usize],
+    resamples: usize,
+) -> Result<[Option<PairedDifference>; 5], HighwayStudyError> {
+    let lane_change = GROUPS.iter().position(|&g| g == CaseGroup::LaneChange).unwrap_or(0);
+    let mut out = [None; 5];
+    for (h, cell) in out.iter_mut().enumerate() {
+        let d = paired_case_differences(
+            &recipe.per_seed_cases,
+            &reference.per_seed_cases,
+            clusters,
+            CaseGroup::LaneChange,
+            |c| c.centre_m[h],
+        )?;
+        *cell = summarize_differences(&d, resamples, reference_interval_seed(column, lane_change, h))?;
+    }
+    Ok(out)
+}
+
+/// The page: prose and tables around the measured `cv`; `fig_name` is the
+/// figure directory's name beside the page.
+pub fn render_markdown(inputs: &CrossValidationInputs, cv: &CrossValidation, fig_name: &str) -> String {
+    let CrossValidation { folds, reference, pooled, per_fold, differences, first_vs_other, nested } = cv;
+    let reference = *reference;
+    let cases_per_fold = cv.cases_per_fold();
     let mut md = String::new();
     let total = cases_per_fold.iter().fold(LabelCounts::default(), |mut acc, c| {
         acc.lane_keeping += c.lane_keeping;
@@ -344,28 +474,33 @@ pub fn write_crossval_report(
         inputs.seeds,
     );
     md.push_str("## Folds\n\n| fold | windows | train LK / LCL / LCR | validation LK / LCL / LCR | test LK / LCL / LCR | test windows |\n|---|---|---|---|---|---|\n");
-    for row in &fold_rows {
-        md.push_str(row);
-        md.push('\n');
+    for (k, f) in folds.iter().enumerate() {
+        let (train, validation, test) = (&f.train, &f.validation, &f.test);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} / {} / {} | {} / {} / {} | {} / {} / {} | {} |",
+            CrossValidationFold { index: k, folds: inputs.folds },
+            f.test_recordings.len(),
+            train.lane_keeping,
+            train.lane_change_left,
+            train.lane_change_right,
+            validation.lane_keeping,
+            validation.lane_change_left,
+            validation.lane_change_right,
+            test.lane_keeping,
+            test.lane_change_left,
+            test.lane_change_right,
+            f.test_recordings.join(", "),
+        );
     }
     md.push_str("\n## Models\n\n");
     for column in &inputs.columns {
         let _ = writeln!(md, "- **{}**: {}", column.name, column.description);
     }
-    let recipe_scores: Vec<ModelScores> =
-        recipes.iter().map(|(label, by_seed, _)| pool(label, by_seed.clone())).collect();
-    let nested_choices: Vec<usize> =
-        (0..inputs.folds).filter_map(|k| recipes.iter().position(|(_, _, chosen)| chosen[k])).collect();
-    if let Some(&(column, candidates)) = nested.first() {
-        md.push_str(&recipe_section(
-            column,
-            candidates,
-            &recipe_scores,
-            &nested_choices,
-            &pooled[reference],
-            &clusters,
-            inputs.bootstrap_resamples,
-        )?);
+    if let (Some(n), Some(FoldModels::Nested(candidates))) =
+        (nested, nested.as_ref().and_then(|n| inputs.columns.get(n.column)).map(|c| &c.models))
+    {
+        md.push_str(&recipe_section(candidates, n, &pooled[reference]));
     }
     let first = &pooled[0];
     let reference_scores = &pooled[reference];
@@ -457,18 +592,8 @@ pub fn write_crossval_report(
         for (h, horizon) in HORIZONS_S.iter().enumerate() {
             let label = if h == 0 { group.name() } else { "" };
             let _ = write!(md, "| {label} | {horizon}.0 |");
-            for (oi, other) in scores.iter().enumerate().skip(1) {
-                // Against the reference, the same draw as the verdict lines above.
-                let known = differences[0].iter().find(|d| d.group == group).map(|d| d.centre[h]);
-                let summary = match known {
-                    Some(known) if oi == reference => known,
-                    _ => {
-                        let d = paired_case_differences(scores[0], other, &clusters, group, |c| c.centre_m[h])?;
-                        let seed = 0xF1_u64 ^ ((oi as u64) << 16) ^ ((gi as u64) << 8) ^ h as u64;
-                        summarize_differences(&d, inputs.bootstrap_resamples, seed)?
-                    }
-                };
-                match summary {
+            for other in first_vs_other {
+                match other[gi][h] {
                     Some(d) => {
                         let _ = write!(md, " {:+.2} [{:+.2}, {:+.2}] |", d.mean, d.lower, d.upper);
                     }
@@ -480,17 +605,17 @@ pub fn write_crossval_report(
     }
     let _ = writeln!(md, "\n![paired centre difference]({fig_name}/centre-difference.svg)\n");
     md.push_str("## Pooled Table I (MAE, centre / surrounding)\n\n");
-    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
+    md.push_str(&table_one(pooled, &GROUPS, |g| g.centre_mae_m, |g| g.surrounding_mae_m));
     let _ = writeln!(
         md,
         "\n![pooled lane-change centre MAE]({fig_name}/centre-mae-lane-change.svg)\n\n![pooled lane-keeping centre MAE]({fig_name}/centre-mae-lane-keeping.svg)\n"
     );
     md.push_str("## Pooled centre MAE split into longitudinal / lateral\n\n");
-    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_longitudinal_mae_m, |g| g.centre_lateral_mae_m));
+    md.push_str(&table_one(pooled, &GROUPS, |g| g.centre_longitudinal_mae_m, |g| g.centre_lateral_mae_m));
     md.push_str("\n## Pooled RMSE (centre / surrounding)\n\n");
-    md.push_str(&table_one(&pooled, &GROUPS, |g| g.centre_rmse_m, |g| g.surrounding_rmse_m));
+    md.push_str(&table_one(pooled, &GROUPS, |g| g.centre_rmse_m, |g| g.surrounding_rmse_m));
     md.push_str("\n## Pooled KDE negative log-likelihood of the centre car's true position\n\n");
-    md.push_str(&horizon_table(&pooled, &GROUPS, |g| g.centre_kde_nll, "nats"));
+    md.push_str(&horizon_table(pooled, &GROUPS, |g| g.centre_kde_nll, "nats"));
     md.push_str("\n## Paired differences to the reference, every column\n\n");
     let _ = writeln!(
         md,
@@ -499,7 +624,7 @@ pub fn write_crossval_report(
         100.0 * INTERVAL_LEVEL
     );
     md.push_str("| Column | Cases | Horizon (s) | centre difference | centre wins | surrounding difference | surrounding wins |\n|---|---|---|---|---|---|---|\n");
-    for (column, rows) in inputs.columns.iter().zip(&differences) {
+    for (column, rows) in inputs.columns.iter().zip(differences.iter()) {
         for GroupDifferences { group, centre, surrounding } in rows {
             if !matches!(group, CaseGroup::LaneKeeping | CaseGroup::LaneChange) {
                 continue;
@@ -526,7 +651,7 @@ pub fn write_crossval_report(
     md.push('\n');
     for (k, counts) in cases_per_fold.iter().enumerate() {
         let _ = write!(md, "| {}/{} | {} |", k + 1, inputs.folds, counts.lane_changes());
-        for column in &per_fold {
+        for column in per_fold {
             match column[k] {
                 Some(m) => {
                     let cells: Vec<String> = m.iter().map(|v| format!("{v:.2}")).collect();
@@ -541,15 +666,7 @@ pub fn write_crossval_report(
     for line in &inputs.provenance {
         let _ = writeln!(md, "- {line}");
     }
-    std::fs::write(&inputs.out, &md).map_err(io(&inputs.out))?;
-    Ok(CrossValidationSummary {
-        markdown: md,
-        pooled,
-        recipes: recipe_scores,
-        nested_choices,
-        cases_per_fold,
-        centre_difference: differences[0].iter().map(|d| (d.group, d.centre)).collect(),
-    })
+    md
 }
 
 /// Seed of the bootstrap of column `column`'s difference to the reference for
@@ -560,15 +677,8 @@ fn reference_interval_seed(column: usize, group: usize, h: usize) -> u64 {
 
 /// The nested selection's section: each fold's validation scores and choice,
 /// then each candidate recipe scored on every test fold (not used for the choice).
-fn recipe_section(
-    column: usize,
-    candidates: &[RecipeCandidate],
-    recipe_scores: &[ModelScores],
-    choices: &[usize],
-    reference: &ModelScores,
-    clusters: &[usize],
-    resamples: usize,
-) -> Result<String, HighwayStudyError> {
+fn recipe_section(candidates: &[RecipeCandidate], nested: &NestedSelection, reference: &ModelScores) -> String {
+    let choices = &nested.choices;
     let mut md = String::from("\n## Nested selection of the fine-tuning recipe\n\n");
     md.push_str(
         "In each fold the proposed column takes the candidate recipe with the lowest selection score on that fold's \
@@ -603,9 +713,7 @@ fn recipe_section(
     let _ =
         write!(md, "| recipe | chosen in folds | LK centre MAE | LC centre MAE | LC centre − {} 1 s |", reference.name);
     md.push_str(" 2 s | 3 s | 4 s | 5 s |\n|---|---|---|---|---|---|---|---|---|\n");
-    let reference_cases = &reference.per_seed_cases;
-    let lane_change = GROUPS.iter().position(|&g| g == CaseGroup::LaneChange).unwrap_or(0);
-    for (i, (candidate, scores)) in candidates.iter().zip(recipe_scores).enumerate() {
+    for (i, (candidate, scores)) in candidates.iter().zip(&nested.recipes).enumerate() {
         let chosen: Vec<String> =
             choices.iter().enumerate().filter(|&(_, &c)| c == i).map(|(k, _)| (k + 1).to_string()).collect();
         let maes = |group: CaseGroup| {
@@ -624,17 +732,8 @@ fn recipe_section(
             maes(CaseGroup::LaneKeeping),
             maes(CaseGroup::LaneChange)
         );
-        for h in 0..5 {
-            let d = paired_case_differences(
-                &scores.per_seed_cases,
-                reference_cases,
-                clusters,
-                CaseGroup::LaneChange,
-                |c| c.centre_m[h],
-            )?;
-            // The nested column's seed: a candidate that is chosen in every fold gets the column's interval.
-            let seed = reference_interval_seed(column, lane_change, h);
-            match summarize_differences(&d, resamples, seed)? {
+        for d in nested.lane_change_difference.get(i).into_iter().flatten() {
+            match d {
                 Some(d) => {
                     let _ = write!(md, " {:+.2} [{:+.2}, {:+.2}] |", d.mean, d.lower, d.upper);
                 }
@@ -643,7 +742,7 @@ fn recipe_section(
         }
         md.push('\n');
     }
-    Ok(md)
+    md
 }
 
 /// Per-seed case scores as a table column.
@@ -833,6 +932,18 @@ mod tests {
         }
         assert!(dir.join("cv").join("centre-mae-lane-keeping.svg").exists());
         assert_eq!(std::fs::read_to_string(dir.join("cv.md")).unwrap(), summary.markdown);
+        // The numbers are there without the prose: identical samplers give
+        // identical per-fold errors and a zero difference to each other, and
+        // the page is a pure rendering of them.
+        let cv = cross_validate(&inputs, &recordings, &mut |_, _| {}).unwrap();
+        assert_eq!(cv.per_fold[0], cv.per_fold[1]);
+        assert!(cv.per_fold[0].iter().any(Option::is_some));
+        for group in &cv.first_vs_other[0] {
+            for d in group.iter().flatten() {
+                assert_eq!((d.mean, d.wins), (0.0, 0));
+            }
+        }
+        assert_eq!(render_markdown(&inputs, &cv, "cv"), summary.markdown);
         // A column with a sampler count that is neither 1 nor the fold count is refused.
         let bad = with_columns(vec![
             FoldColumn::given("three", vec![cam(), cam(), cam()], ""),
