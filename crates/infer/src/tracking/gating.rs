@@ -255,37 +255,17 @@ pub(crate) fn gate(
     Ok(GateDecision { groups, joint, accepted, channels: channels.to_vec() })
 }
 
-/// `νᵀ S⁻¹ ν` by Cholesky; `+inf` when `S` is not positive definite (or not finite).
+/// `νᵀ S⁻¹ ν` by Cholesky (the lower triangle of `S` is read); `+inf` when `S` is not
+/// positive definite (or not finite).
 fn mahalanobis(s: &[f64], nu: &[f64]) -> f64 {
-    let k = nu.len();
-    let mut l = vec![0.0; k * k];
-    for r in 0..k {
-        for c in 0..=r {
-            let mut sum = s[r * k + c];
-            for j in 0..c {
-                sum -= l[r * k + j] * l[c * k + j];
-            }
-            if r == c {
-                if !(sum > 0.0 && sum.is_finite()) {
-                    return f64::INFINITY;
-                }
-                l[r * k + r] = sum.sqrt();
-            } else {
-                l[r * k + c] = sum / l[c * k + c];
-            }
-        }
+    let Some(l) = super::measurement::lower_cholesky(s, nu.len()) else {
+        return f64::INFINITY;
+    };
+    // L y = ν; the distance is |y|².
+    match l.solve_lower_triangular(&nalgebra::DVector::from_column_slice(nu)) {
+        Some(y) if y.iter().all(|v| v.is_finite()) => y.norm_squared(),
+        _ => f64::INFINITY,
     }
-    let mut y = vec![0.0; k];
-    let mut d = 0.0;
-    for r in 0..k {
-        let mut v = nu[r];
-        for j in 0..r {
-            v -= l[r * k + j] * y[j];
-        }
-        y[r] = v / l[r * k + r];
-        d += y[r] * y[r];
-    }
-    if d.is_nan() { f64::INFINITY } else { d }
 }
 
 /// `ln Γ(x)` for `x > 0` (Lanczos, g = 7, 9 terms; relative error below 1e-13).

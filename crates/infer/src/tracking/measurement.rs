@@ -125,9 +125,13 @@ pub trait MeasurementModel: Send + Sync {
     }
 }
 
-/// Lower Cholesky factor of a symmetric positive definite `[m, m]` matrix, or `None` if it is
-/// not positive definite (or not symmetric within a relative tolerance).
+/// Lower Cholesky factor (row-major) of a symmetric positive definite `[m, m]` matrix, or
+/// `None` if it is not positive definite, not finite, or not symmetric within a relative
+/// tolerance.
 fn cholesky(a: &[f64], m: usize) -> Option<Vec<f64>> {
+    if a.len() != m * m {
+        return None;
+    }
     for r in 0..m {
         for c in 0..r {
             let (x, y) = (a[r * m + c], a[c * m + r]);
@@ -136,24 +140,18 @@ fn cholesky(a: &[f64], m: usize) -> Option<Vec<f64>> {
             }
         }
     }
-    let mut l = vec![0.0; m * m];
-    for r in 0..m {
-        for c in 0..=r {
-            let mut sum = a[r * m + c];
-            for k in 0..c {
-                sum -= l[r * m + k] * l[c * m + k];
-            }
-            if r == c {
-                if !(sum > 0.0 && sum.is_finite()) {
-                    return None;
-                }
-                l[r * m + r] = sum.sqrt();
-            } else {
-                l[r * m + c] = sum / l[c * m + c];
-            }
-        }
+    let l = lower_cholesky(a, m)?;
+    Some((0..m).flat_map(|r| (0..m).map(move |c| (r, c))).map(|(r, c)| l[(r, c)]).collect())
+}
+
+/// Lower Cholesky factor of the `[m, m]` row-major matrix whose lower triangle is `a`'s (the
+/// upper triangle is not read), or `None` if that is not positive definite or not finite.
+pub(crate) fn lower_cholesky(a: &[f64], m: usize) -> Option<nalgebra::DMatrix<f64>> {
+    if a.len() != m * m || !a.iter().all(|v| v.is_finite()) {
+        return None;
     }
-    Some(l)
+    let l = nalgebra::DMatrix::from_row_slice(m, m, a).cholesky()?.unpack();
+    l.iter().all(|v| v.is_finite()).then_some(l)
 }
 
 /// Gaussian measurement of a subset of the state components:
