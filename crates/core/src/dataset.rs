@@ -56,6 +56,29 @@ impl WindowedDataset {
         &self.histories[i * n..(i + 1) * n]
     }
 
+    /// Why this data set cannot train a model of sizes `(state_dim,
+    /// action_dim, history_len)`, if it cannot: other sizes, no examples, a
+    /// history buffer of the wrong length, non-finite values or unusable
+    /// sampling weights. `None`: it can.
+    pub fn problem_for(&self, state_dim: usize, action_dim: usize, history_len: usize) -> Option<String> {
+        if (self.state_dim, self.action_dim, self.history_len) != (state_dim, action_dim, history_len) {
+            return Some(format!(
+                "sizes state/action/history {}/{}/{} do not match the model's {state_dim}/{action_dim}/{history_len}",
+                self.state_dim, self.action_dim, self.history_len
+            ));
+        }
+        if self.is_empty() {
+            return Some("no examples".into());
+        }
+        if self.histories.len() != self.len() * self.history_len * self.state_dim {
+            return Some("history buffer length does not match the action count".into());
+        }
+        if self.histories.iter().chain(&self.actions).any(|v| !v.is_finite()) {
+            return Some("contains non-finite values".into());
+        }
+        self.weights_problem()
+    }
+
     /// Why the sampling weights cannot be used, if they cannot (`None` when
     /// they are empty or valid: one finite non-negative weight per example,
     /// not all zero).
@@ -97,5 +120,22 @@ mod tests {
             data.weights = bad;
             assert!(data.weights_problem().is_some(), "{:?}", data.weights);
         }
+    }
+
+    #[test]
+    fn a_data_set_that_cannot_train_the_model_says_why() {
+        let mut data = WindowedDataset::new(1, 1, 1);
+        assert_eq!(data.problem_for(1, 1, 1).as_deref(), Some("no examples"));
+        data.push(&[1.0], &[2.0]);
+        assert_eq!(data.problem_for(1, 1, 1), None);
+        assert!(data.problem_for(2, 1, 1).is_some_and(|m| m.contains("2/1/1")));
+        data.actions[0] = f32::INFINITY;
+        assert_eq!(data.problem_for(1, 1, 1).as_deref(), Some("contains non-finite values"));
+        data.actions[0] = 2.0;
+        data.histories.push(0.0);
+        assert!(data.problem_for(1, 1, 1).is_some_and(|m| m.contains("history buffer")));
+        data.histories.pop();
+        data.weights = vec![0.0];
+        assert!(data.problem_for(1, 1, 1).is_some_and(|m| m.contains("all zero")));
     }
 }

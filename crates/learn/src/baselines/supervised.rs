@@ -124,24 +124,10 @@ struct CheckpointMeta {
 
 /// Checks that `data` fits `config`.
 fn check_data(config: &PNetConfig, data: &WindowedDataset, what: &str) -> Result<(), BaselineError> {
-    let bad = |m: String| Err(BaselineError::InvalidData(format!("{what}: {m}")));
-    if (data.state_dim, data.action_dim, data.history_len) != (config.state_dim, config.action_dim, config.history_len)
-    {
-        return bad(format!(
-            "sizes state/action/history {}/{}/{} differ from the model's {}/{}/{}",
-            data.state_dim, data.action_dim, data.history_len, config.state_dim, config.action_dim, config.history_len
-        ));
+    match data.problem_for(config.state_dim, config.action_dim, config.history_len) {
+        Some(m) => Err(BaselineError::InvalidData(format!("{what}: {m}"))),
+        None => Ok(()),
     }
-    if data.is_empty() {
-        return bad("no examples".into());
-    }
-    if data.histories.len() != data.len() * data.history_len * data.state_dim {
-        return bad("history buffer length does not match the action count".into());
-    }
-    if data.histories.iter().chain(&data.actions).any(|v| !v.is_finite()) {
-        return bad("contains non-finite values".into());
-    }
-    Ok(())
 }
 
 /// A supervised run in memory.

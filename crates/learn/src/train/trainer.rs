@@ -347,29 +347,10 @@ fn param_set_from(set: &ParamSet, values: &[Vec<f32>]) -> Result<ParamSet, Train
 pub use gantrack_core::seeds::mix_seed;
 
 fn check_data(config: &ModelConfig, data: &WindowedDataset, what: &str) -> Result<(), TrainError> {
-    let bad = |m: String| Err(TrainError::InvalidData(format!("{what}: {m}")));
-    if data.state_dim != config.state_dim
-        || data.action_dim != config.action_dim
-        || data.history_len != config.history_len
-    {
-        return bad(format!(
-            "sizes state/action/history {}/{}/{} do not match the model's {}/{}/{}",
-            data.state_dim, data.action_dim, data.history_len, config.state_dim, config.action_dim, config.history_len
-        ));
+    match data.problem_for(config.state_dim, config.action_dim, config.history_len) {
+        Some(m) => Err(TrainError::InvalidData(format!("{what}: {m}"))),
+        None => Ok(()),
     }
-    if data.is_empty() {
-        return bad("no examples".into());
-    }
-    if data.histories.len() != data.len() * data.history_len * data.state_dim {
-        return bad("history buffer length does not match the action count".into());
-    }
-    if data.histories.iter().chain(&data.actions).any(|v| !v.is_finite()) {
-        return bad("contains non-finite values".into());
-    }
-    if let Some(problem) = data.weights_problem() {
-        return bad(problem);
-    }
-    Ok(())
 }
 
 /// Held-out error of a predictor: `(MAE of one draw, MAE of the mean of
