@@ -6,8 +6,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LEGEND_STRIP_HEIGHT, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite, draw_legend_strip, drawing_error,
-    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, padded_range, palette_color,
+    render_svg, style_mesh, titled_panels, write_svg,
 };
 
 /// One panel: the time series of one state component.
@@ -115,21 +115,14 @@ pub fn band_plot_svg(figure: &Figure, panels: &[BandPanel], options: &BandOption
     for (i, panel) in panels.iter().enumerate() {
         panel.validate(i)?;
     }
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let body = root.titled(&figure.title, (super::FONT, TITLE_SIZE)).map_err(drawing_error)?;
-        let (strip, grid) = body.split_vertically(LEGEND_STRIP_HEIGHT);
-        draw_legend_strip(&strip, &legend_entries(panels, options))?;
-        let areas = grid.split_evenly((panels.len(), 1));
+    render_svg(figure, |root| {
+        let areas = titled_panels(root, figure, &legend_entries(panels, options), (panels.len(), 1))?;
         for (i, (panel, area)) in panels.iter().zip(&areas).enumerate() {
             let is_bottom = i + 1 == panels.len();
             draw_panel(area, figure, panel, options, is_bottom)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 /// Line widths and dash pattern shared by the panels and the legend.

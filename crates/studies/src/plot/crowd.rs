@@ -8,8 +8,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LEGEND_STRIP_HEIGHT, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite, draw_legend_strip,
-    drawing_error, format_tick, min_max, palette_color, write_svg,
+    Figure, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, palette_color,
+    render_svg, titled_panels, write_svg,
 };
 
 /// One agent of a panel.
@@ -91,12 +91,7 @@ pub fn crowd_futures_svg(figure: &Figure, panels: &[CrowdPanel], columns: usize)
     }
     let columns = columns.min(panels.len());
     let rows = panels.len().div_ceil(columns);
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let body = root.titled(&figure.title, (super::FONT, TITLE_SIZE)).map_err(drawing_error)?;
-        let (strip, grid) = body.split_vertically(LEGEND_STRIP_HEIGHT);
+    render_svg(figure, |root| {
         let grey = ShapeStyle::from(Rgb(150, 150, 150).plotters()).stroke_width(LINE_WIDTH);
         let entries = vec![
             (
@@ -113,14 +108,12 @@ pub fn crowd_futures_svg(figure: &Figure, panels: &[CrowdPanel], columns: usize)
             ),
             ("others (observed)".to_string(), Swatch::Line { style: grey, dashed: false }),
         ];
-        draw_legend_strip(&strip, &entries)?;
-        let areas = grid.split_evenly((rows, columns));
+        let areas = titled_panels(root, figure, &entries, (rows, columns))?;
         for (i, (panel, area)) in panels.iter().zip(&areas).enumerate() {
             draw_panel(area, figure, panel, i + columns >= panels.len(), i % columns == 0)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 fn draw_panel(

@@ -9,8 +9,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LEGEND_STRIP_HEIGHT, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, TITLE_SIZE, check_finite, draw_legend_strip,
-    drawing_error, format_tick, min_max, padded_range, palette_color, write_svg,
+    Figure, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, padded_range,
+    palette_color, render_svg, titled_panels, write_svg,
 };
 
 /// A surrounding car drawn as a rectangle centred at `(s, d)`.
@@ -162,14 +162,8 @@ pub fn trajectory_fan_svg(figure: &Figure, panels: &[FanPanel], options: &FanOpt
     let columns = options.columns.min(panels.len());
     let rows = panels.len().div_ceil(columns);
 
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let body = root.titled(&figure.title, (super::FONT, TITLE_SIZE)).map_err(drawing_error)?;
-        let (strip, grid) = body.split_vertically(LEGEND_STRIP_HEIGHT);
-        draw_legend_strip(&strip, &legend_entries(panels, options))?;
-        let areas = grid.split_evenly((rows, columns));
+    render_svg(figure, |root| {
+        let areas = titled_panels(root, figure, &legend_entries(panels, options), (rows, columns))?;
         for (i, (panel, area)) in panels.iter().zip(&areas).enumerate() {
             let placement = Placement {
                 // Bottom of its column: no panel below it.
@@ -178,9 +172,8 @@ pub fn trajectory_fan_svg(figure: &Figure, panels: &[FanPanel], options: &FanOpt
             };
             draw_panel(area, figure, panel, options, placement)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 /// Where a panel sits in the grid: decides which axis descriptions it gets.

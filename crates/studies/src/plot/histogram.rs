@@ -5,8 +5,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, check_range, draw_legend, drawing_error,
-    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Rgb, check_finite, check_range, draw_legend, drawing_error, format_tick,
+    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
 };
 
 /// A named sample to histogram.
@@ -139,18 +139,9 @@ pub fn histogram_plot_svg(
         return Err(PlotError::InvalidData("histogram bins too narrow: bar heights overflow".into()));
     }
 
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
+    render_svg(figure, |root| {
         let (x_lo, x_hi) = padded_range(lo, hi, 0.02)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(&figure.title, (super::FONT, TITLE_SIZE))
-            .margin(15)
-            .x_label_area_size(45)
-            .y_label_area_size(65)
-            .build_cartesian_2d(x_lo..x_hi, 0.0..top)
-            .map_err(drawing_error)?;
+        let mut chart = single_chart(root, figure, x_lo..x_hi, 0.0..top)?;
         style_mesh!(chart.configure_mesh())
             .disable_x_mesh()
             .x_desc(figure.x_label.as_str())
@@ -202,9 +193,8 @@ pub fn histogram_plot_svg(
         if let Some(position) = options.legend.plotters().filter(|_| any_labelled) {
             draw_legend!(chart, position)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 #[cfg(test)]

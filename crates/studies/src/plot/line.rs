@@ -6,8 +6,8 @@ use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_range, draw_legend, drawing_error, format_tick,
-    min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Series, check_range, draw_legend, drawing_error, format_tick, min_max,
+    padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
 };
 
 /// Options of [`line_plot`].
@@ -72,10 +72,7 @@ pub fn line_plot_svg(figure: &Figure, series: &[Series], options: &LinePlotOptio
         None => padded_range(x_lo, x_hi, 0.02)?,
     };
 
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
+    render_svg(figure, |root| {
         if options.log_y {
             // A decade of margin is too much on a log axis; pad by ~5% of the log span.
             let (lo, hi) = match options.y_range {
@@ -88,17 +85,16 @@ pub fn line_plot_svg(figure: &Figure, series: &[Series], options: &LinePlotOptio
             check_range(Some((lo, hi)), "log y")?;
             let (bold, light) = log_ticks(lo, hi);
             let y_spec = (lo..hi).log_scale().with_key_points(bold).with_light_points(light);
-            draw_lines(&root, figure, series, options, x_range, y_spec, &drawable)?;
+            draw_lines(root, figure, series, options, x_range, y_spec, &drawable)?;
         } else {
             let (lo, hi) = match options.y_range {
                 Some(range) => range,
                 None => padded_range(y_lo, y_hi, 0.05)?,
             };
-            draw_lines(&root, figure, series, options, x_range, lo..hi, &drawable)?;
+            draw_lines(root, figure, series, options, x_range, lo..hi, &drawable)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 /// Tick values of a log axis over `[lo, hi]` (0 < lo < hi): labelled ticks at 1-2-5 x 10^k when
@@ -138,13 +134,7 @@ where
     YS: AsRangedCoord<Value = f64>,
     YS::CoordDescType: ValueFormatter<f64>,
 {
-    let mut chart = ChartBuilder::on(root)
-        .caption(&figure.title, (super::FONT, TITLE_SIZE))
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(65)
-        .build_cartesian_2d(x_range.0..x_range.1, y_spec)
-        .map_err(drawing_error)?;
+    let mut chart = single_chart(root, figure, x_range.0..x_range.1, y_spec)?;
     style_mesh!(chart.configure_mesh())
         .x_desc(figure.x_label.as_str())
         .y_desc(figure.y_label.as_str())

@@ -181,6 +181,54 @@ const AXIS_DESC_SIZE: u32 = 17;
 const TICK_LABEL_SIZE: u32 = 15;
 const LEGEND_SIZE: u32 = 15;
 
+/// The drawing area of an SVG figure being rendered.
+type Area<'a> = DrawingArea<SVGBackend<'a>, plotters::coord::Shift>;
+
+/// The skeleton every `*_svg` function shares: gives `draw` a white
+/// `width x height` SVG area, presents it and returns the SVG text.
+fn render_svg(figure: &Figure, draw: impl FnOnce(&Area<'_>) -> Result<(), PlotError>) -> Result<String, PlotError> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
+        root.fill(&WHITE).map_err(drawing_error)?;
+        draw(&root)?;
+        root.present().map_err(drawing_error)?;
+    }
+    Ok(svg)
+}
+
+/// The layout of a multi-panel figure: the title on top, a legend strip with
+/// `entries` under it, and the rest split into `(rows, columns)` panel areas.
+fn titled_panels<'a>(
+    root: &Area<'a>,
+    figure: &Figure,
+    entries: &[(String, Swatch)],
+    grid: (usize, usize),
+) -> Result<Vec<Area<'a>>, PlotError> {
+    let body = root.titled(&figure.title, (FONT, TITLE_SIZE)).map_err(drawing_error)?;
+    let (strip, panels) = body.split_vertically(LEGEND_STRIP_HEIGHT);
+    draw_legend_strip(&strip, entries)?;
+    Ok(panels.split_evenly(grid))
+}
+
+/// The chart of a single-chart figure: the figure's title as caption, the
+/// same margin and label areas in every such figure, axes `x` and `y`.
+#[allow(clippy::type_complexity)]
+fn single_chart<'a, 'b, X: plotters::coord::ranged1d::AsRangedCoord, Y: plotters::coord::ranged1d::AsRangedCoord>(
+    root: &'a Area<'b>,
+    figure: &Figure,
+    x: X,
+    y: Y,
+) -> Result<ChartContext<'a, SVGBackend<'b>, Cartesian2d<X::CoordDescType, Y::CoordDescType>>, PlotError> {
+    ChartBuilder::on(root)
+        .caption(&figure.title, (FONT, TITLE_SIZE))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(65)
+        .build_cartesian_2d(x, y)
+        .map_err(drawing_error)
+}
+
 /// Writes `svg` to `path`, creating missing parent directories.
 fn write_svg(path: &Path, svg: &str) -> Result<(), PlotError> {
     let io_error = |source| PlotError::Io { path: path.to_path_buf(), source };

@@ -5,8 +5,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Series, TITLE_SIZE, check_finite, check_range, draw_legend, drawing_error,
-    format_tick, min_max, padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Series, check_finite, check_range, draw_legend, drawing_error, format_tick,
+    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
 };
 
 /// Options of [`scatter_plot`].
@@ -69,17 +69,8 @@ pub fn scatter_plot_svg(figure: &Figure, series: &[Series], options: &ScatterOpt
         None => padded_range(y_lo, y_hi, 0.06)?,
     };
 
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(&figure.title, (super::FONT, TITLE_SIZE))
-            .margin(15)
-            .x_label_area_size(45)
-            .y_label_area_size(65)
-            .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
-            .map_err(drawing_error)?;
+    render_svg(figure, |root| {
+        let mut chart = single_chart(root, figure, x_lo..x_hi, y_lo..y_hi)?;
         style_mesh!(chart.configure_mesh())
             .x_desc(figure.x_label.as_str())
             .y_desc(figure.y_label.as_str())
@@ -106,9 +97,8 @@ pub fn scatter_plot_svg(figure: &Figure, series: &[Series], options: &ScatterOpt
         if let Some(position) = options.legend.plotters().filter(|_| any_labelled) {
             draw_legend!(chart, position)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 #[cfg(test)]

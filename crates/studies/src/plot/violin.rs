@@ -12,8 +12,8 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use super::{
-    Figure, LegendPosition, PlotError, Rgb, TITLE_SIZE, check_finite, draw_legend, drawing_error, format_tick, min_max,
-    padded_range, palette_color, style_mesh, write_svg,
+    Figure, LegendPosition, PlotError, Rgb, check_finite, draw_legend, drawing_error, format_tick, min_max,
+    padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
 };
 use gantrack_core::stats::{BandwidthRule, GaussianKde, quantile};
 
@@ -180,17 +180,8 @@ pub fn violin_plot_svg(figure: &Figure, steps: &[ViolinStep], options: &ViolinOp
     let (y_lo, y_hi) = padded_range(y_lo, y_hi, 0.03)?;
     let n = steps.len();
 
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (figure.width, figure.height)).into_drawing_area();
-        root.fill(&WHITE).map_err(drawing_error)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(&figure.title, (super::FONT, TITLE_SIZE))
-            .margin(15)
-            .x_label_area_size(45)
-            .y_label_area_size(65)
-            .build_cartesian_2d(-0.5..(n as f64 - 0.5), y_lo..y_hi)
-            .map_err(drawing_error)?;
+    render_svg(figure, |root| {
+        let mut chart = single_chart(root, figure, -0.5..(n as f64 - 0.5), y_lo..y_hi)?;
         // Ticks land on integers when at most n are requested (plotters picks step 1), and the
         // formatter maps integer positions to step labels.
         let label_step = n.div_ceil(MAX_X_LABELS).max(1);
@@ -251,9 +242,8 @@ pub fn violin_plot_svg(figure: &Figure, steps: &[ViolinStep], options: &ViolinOp
         if let Some(position) = options.legend.plotters().filter(|_| legend_done.contains(&true)) {
             draw_legend!(chart, position)?;
         }
-        root.present().map_err(drawing_error)?;
-    }
-    Ok(svg)
+        Ok(())
+    })
 }
 
 /// Fill and outline styles of one side.
