@@ -7,7 +7,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, padded_range, palette_color,
-    render_svg, style_mesh, titled_panels, write_svg,
+    render_svg, style_mesh, svg_file_fn, titled_panels,
 };
 
 /// One panel: the time series of one state component.
@@ -91,19 +91,13 @@ impl BandPanel {
     }
 }
 
-/// Draws the panels stacked vertically into an SVG file at `path`; the figure's x label goes
-/// under the bottom panel, the legend into the top panel.
-///
-/// Errors if there are no panels, a panel is empty or inconsistent (lengths, non-finite values,
-/// lower > upper), or on I/O failure.
-pub fn band_plot(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    panels: &[BandPanel],
-    options: &BandOptions,
-) -> Result<(), PlotError> {
-    let svg = band_plot_svg(figure, panels, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws the panels stacked vertically into an SVG file at `path`; the figure's x label goes
+    /// under the bottom panel, the legend into the top panel.
+    ///
+    /// Errors if there are no panels, a panel is empty or inconsistent (lengths, non-finite values,
+    /// lower > upper), or on I/O failure.
+    band_plot => band_plot_svg(&[BandPanel], &BandOptions)
 }
 
 /// [`band_plot`] returning the SVG text instead of writing a file.

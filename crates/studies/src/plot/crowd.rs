@@ -9,7 +9,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, palette_color,
-    render_svg, titled_panels, write_svg,
+    render_svg, svg_file_fn, titled_panels,
 };
 
 /// One agent of a panel.
@@ -66,15 +66,9 @@ impl CrowdPanel {
     }
 }
 
-/// Draws the panels in a grid of `columns` into an SVG file at `path`.
-pub fn crowd_futures(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    panels: &[CrowdPanel],
-    columns: usize,
-) -> Result<(), PlotError> {
-    let svg = crowd_futures_svg(figure, panels, columns)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws the panels in a grid of `columns` into an SVG file at `path`.
+    crowd_futures => crowd_futures_svg(&[CrowdPanel], usize)
 }
 
 /// [`crowd_futures`] returning the SVG text.

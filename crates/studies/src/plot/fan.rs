@@ -10,7 +10,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, PANEL_TITLE_SIZE, PlotError, Rgb, Swatch, check_finite, drawing_error, format_tick, min_max, padded_range,
-    palette_color, render_svg, titled_panels, write_svg,
+    palette_color, render_svg, svg_file_fn, titled_panels,
 };
 
 /// A surrounding car drawn as a rectangle centred at `(s, d)`.
@@ -128,20 +128,14 @@ impl FanPanel {
     }
 }
 
-/// Draws the cases in a grid into an SVG file at `path` (use a larger figure for grids, e.g.
-/// 1300 x 750 for 2 x 3). The figure's axis labels go on the bottom row and left column; the
-/// legend goes into the first panel.
-///
-/// Errors if there are no panels, a panel has no trajectory, a value is non-finite, a car has
-/// a non-positive size, the options are invalid, or on I/O failure.
-pub fn trajectory_fan(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    panels: &[FanPanel],
-    options: &FanOptions,
-) -> Result<(), PlotError> {
-    let svg = trajectory_fan_svg(figure, panels, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws the cases in a grid into an SVG file at `path` (use a larger figure for grids, e.g.
+    /// 1300 x 750 for 2 x 3). The figure's axis labels go on the bottom row and left column; the
+    /// legend goes into the first panel.
+    ///
+    /// Errors if there are no panels, a panel has no trajectory, a value is non-finite, a car has
+    /// a non-positive size, the options are invalid, or on I/O failure.
+    trajectory_fan => trajectory_fan_svg(&[FanPanel], &FanOptions)
 }
 
 /// [`trajectory_fan`] returning the SVG text instead of writing a file.

@@ -6,7 +6,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, LegendPosition, PlotError, Rgb, check_finite, check_range, draw_legend, drawing_error, format_tick,
-    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
+    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, svg_file_fn,
 };
 
 /// A named sample to histogram.
@@ -86,19 +86,13 @@ fn bin_heights(values: &[f64], lo: f64, hi: f64, bins: usize, normalization: Nor
         .collect()
 }
 
-/// Draws the samples as overlaid translucent histograms with outlines into an SVG file at
-/// `path`.
-///
-/// Errors if there are no values at all, a value is non-finite, the options are invalid, or on
-/// I/O failure. Empty samples are skipped.
-pub fn histogram_plot(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    samples: &[Sample],
-    options: &HistogramOptions,
-) -> Result<(), PlotError> {
-    let svg = histogram_plot_svg(figure, samples, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws the samples as overlaid translucent histograms with outlines into an SVG file at
+    /// `path`.
+    ///
+    /// Errors if there are no values at all, a value is non-finite, the options are invalid, or on
+    /// I/O failure. Empty samples are skipped.
+    histogram_plot => histogram_plot_svg(&[Sample], &HistogramOptions)
 }
 
 /// [`histogram_plot`] returning the SVG text instead of writing a file.

@@ -7,7 +7,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, LegendPosition, PlotError, Series, check_range, draw_legend, drawing_error, format_tick, min_max,
-    padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
+    padded_range, palette_color, render_svg, single_chart, style_mesh, svg_file_fn,
 };
 
 /// Options of [`line_plot`].
@@ -40,18 +40,12 @@ impl Default for LinePlotOptions {
     }
 }
 
-/// Draws the named series as lines into an SVG file at `path`.
-///
-/// Non-finite points (and `y <= 0` with `log_y`) are skipped and break the line. Errors if no
-/// series has a drawable point, on an invalid axis range, or on I/O failure.
-pub fn line_plot(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    series: &[Series],
-    options: &LinePlotOptions,
-) -> Result<(), PlotError> {
-    let svg = line_plot_svg(figure, series, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws the named series as lines into an SVG file at `path`.
+    ///
+    /// Non-finite points (and `y <= 0` with `log_y`) are skipped and break the line. Errors if no
+    /// series has a drawable point, on an invalid axis range, or on I/O failure.
+    line_plot => line_plot_svg(&[Series], &LinePlotOptions)
 }
 
 /// [`line_plot`] returning the SVG text instead of writing a file.

@@ -181,6 +181,18 @@ const AXIS_DESC_SIZE: u32 = 17;
 const TICK_LABEL_SIZE: u32 = 15;
 const LEGEND_SIZE: u32 = 15;
 
+/// Defines a figure function that writes the SVG text of its `*_svg` twin to a
+/// file: `name(path, figure, data, extra)`, with the doc comments given.
+macro_rules! svg_file_fn {
+    ($(#[$doc:meta])* $name:ident => $svg:ident($data:ty, $extra:ty)) => {
+        $(#[$doc])*
+        pub fn $name(path: impl AsRef<Path>, figure: &Figure, data: $data, extra: $extra) -> Result<(), PlotError> {
+            super::write_svg(path.as_ref(), &$svg(figure, data, extra)?)
+        }
+    };
+}
+use svg_file_fn;
+
 /// The drawing area of an SVG figure being rendered.
 type Area<'a> = DrawingArea<SVGBackend<'a>, plotters::coord::Shift>;
 

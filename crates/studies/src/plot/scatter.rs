@@ -6,7 +6,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, LegendPosition, PlotError, Series, check_finite, check_range, draw_legend, drawing_error, format_tick,
-    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
+    min_max, padded_range, palette_color, render_svg, single_chart, style_mesh, svg_file_fn,
 };
 
 /// Options of [`scatter_plot`].
@@ -30,19 +30,13 @@ impl Default for ScatterOptions {
     }
 }
 
-/// Draws each series as filled circles (its own colour, or the palette colour by index) into
-/// an SVG file at `path`.
-///
-/// Errors if there are no points at all, a value is non-finite, the options are invalid, or on
-/// I/O failure. Empty series are allowed (they are skipped, also in the legend).
-pub fn scatter_plot(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    series: &[Series],
-    options: &ScatterOptions,
-) -> Result<(), PlotError> {
-    let svg = scatter_plot_svg(figure, series, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws each series as filled circles (its own colour, or the palette colour by index) into
+    /// an SVG file at `path`.
+    ///
+    /// Errors if there are no points at all, a value is non-finite, the options are invalid, or on
+    /// I/O failure. Empty series are allowed (they are skipped, also in the legend).
+    scatter_plot => scatter_plot_svg(&[Series], &ScatterOptions)
 }
 
 /// [`scatter_plot`] returning the SVG text instead of writing a file.

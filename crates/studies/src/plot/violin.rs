@@ -13,7 +13,7 @@ use plotters::prelude::*;
 
 use super::{
     Figure, LegendPosition, PlotError, Rgb, check_finite, draw_legend, drawing_error, format_tick, min_max,
-    padded_range, palette_color, render_svg, single_chart, style_mesh, write_svg,
+    padded_range, palette_color, render_svg, single_chart, style_mesh, svg_file_fn,
 };
 use gantrack_core::stats::{BandwidthRule, GaussianKde, quantile};
 
@@ -139,18 +139,12 @@ impl Outline {
     }
 }
 
-/// Draws split or side-by-side violins per step into an SVG file at `path`.
-///
-/// Steps may have an empty side (only the other half is drawn). Errors if there are no steps,
-/// all samples are empty, a value is non-finite, or on I/O failure.
-pub fn violin_plot(
-    path: impl AsRef<Path>,
-    figure: &Figure,
-    steps: &[ViolinStep],
-    options: &ViolinOptions,
-) -> Result<(), PlotError> {
-    let svg = violin_plot_svg(figure, steps, options)?;
-    write_svg(path.as_ref(), &svg)
+svg_file_fn! {
+    /// Draws split or side-by-side violins per step into an SVG file at `path`.
+    ///
+    /// Steps may have an empty side (only the other half is drawn). Errors if there are no steps,
+    /// all samples are empty, a value is non-finite, or on I/O failure.
+    violin_plot => violin_plot_svg(&[ViolinStep], &ViolinOptions)
 }
 
 /// [`violin_plot`] returning the SVG text instead of writing a file.
