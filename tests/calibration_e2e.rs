@@ -11,7 +11,7 @@ use std::path::Path;
 use common::{Server, http, shipped_models};
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack_core::model::calibration::{PredictionSource, SpreadCalibration};
+use gantrack_core::model::calibration::{PredictionSource, ScaleSpace, SpreadCalibration};
 use gantrack_core::model::read_card;
 use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::SeedableRng;
@@ -39,28 +39,36 @@ fn options(uncalibrated: bool) -> pb::PredictionOptions {
 
 /// Checks that `calibrated` is `raw` with the factors of `cal` applied: same
 /// medians, 5 % and 95 % quantiles moved away from the median by the step's
-/// factor in log space, every sample and representative positive.
+/// factor in the calibration's space (log, with raw values at or below
+/// `LOG_FLOOR` taken as the floor: the generator's raw samples can be
+/// negative), every sample and representative positive.
 fn check_bands(raw: &pb::Prediction, calibrated: &pb::Prediction, cal: &SpreadCalibration) {
     assert!(!raw.calibrated, "uncalibrated was asked for");
     assert!(calibrated.calibrated, "the default prediction must be calibrated");
     assert_eq!(calibrated.samples.len(), SAMPLES);
     let mut widened = 0;
     for (c, (r, k)) in raw.summary.iter().zip(&calibrated.summary).enumerate() {
-        let q =
+        // Raw values through the calibration's map; calibrated ones are positive (checked
+        // below) and may lie under the floor, so plain logs.
+        let value =
             |s: &pb::AgentSummary, level_index: usize, t: usize| f64::from(s.quantiles[level_index].values[t] as f32);
+        let q_raw = |level_index: usize, t: usize| ScaleSpace::Log.forward(value(r, level_index, t));
+        let q_cal = |level_index: usize, t: usize| value(k, level_index, t).ln();
         for t in 0..HORIZON {
-            let (m_raw, m_cal) = (q(r, 1, t).ln(), q(k, 1, t).ln());
+            let (m_raw, m_cal) = (q_raw(1, t), q_cal(1, t));
             assert!((m_raw - m_cal).abs() < 1e-5, "agent {c} step {t}: median moved {m_raw} -> {m_cal}");
             let f = cal.factor(t, c);
             for band in [0, 2] {
-                let expected = m_raw + f * (q(r, band, t).ln() - m_raw);
-                let got = q(k, band, t).ln();
+                let expected = m_raw + f * (q_raw(band, t) - m_raw);
+                let got = q_cal(band, t);
                 assert!(
                     (got - expected).abs() < 1e-4 + 1e-3 * (expected - m_raw).abs(),
                     "agent {c} step {t} quantile {band}: {got} against {expected} (factor {f})"
                 );
             }
-            if f > 1.0 && q(k, 2, t) - q(k, 0, t) > q(r, 2, t) - q(r, 0, t) {
+            // Wider in the calibration's space (in linear units a raw band reaching below 0
+            // can lose its impossible part).
+            if f > 1.0 && q_cal(2, t) - q_cal(0, t) > q_raw(2, t) - q_raw(0, t) {
                 widened += 1;
             }
         }
@@ -76,7 +84,6 @@ fn check_bands(raw: &pb::Prediction, calibrated: &pb::Prediction, cal: &SpreadCa
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails since the merge of the filter and calibration work: the served calibrated bands are not the raw bands scaled by the card's factors (3 of 56 bands with a factor above 1 come out narrower); open in issue 15"]
 async fn served_bands_carry_the_cards_calibration() {
     let models = shipped_models();
     let card = read_card(&models.join("lotka-volterra")).unwrap();

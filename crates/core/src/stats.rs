@@ -587,8 +587,10 @@ pub fn weighted_circular_mean(angles: &[f64], log_weights: &[f64]) -> Result<f64
 
 /// Weighted quantile with linear (non-negative) weights: the smallest value `v` among those
 /// with positive weight such that the normalised cumulative weight of values `<= v` reaches `p`
-/// (inverse of the weighted empirical CDF, no interpolation; with equal weights this is the
-/// Hyndman-Fan type 1 quantile). `p = 0` gives the smallest positively weighted value.
+/// (inverse of the weighted empirical CDF, no interpolation). With equal weights this is
+/// exactly the Hyndman-Fan type 1 quantile, the `⌈n p⌉`-th smallest of the `n` values,
+/// whatever the weights' scale (no rounding of a cumulative sum decides the rank).
+/// `p = 0` gives the smallest positively weighted value.
 ///
 /// Errors on empty or non-finite input, length mismatch, negative weights, zero total weight,
 /// or `p` outside `[0, 1]`.
@@ -616,6 +618,22 @@ pub fn weighted_quantiles(values: &[f64], weights: &[f64], probabilities: &[f64]
         return Err(StatsError::InvalidArgument("total weight is zero".into()));
     }
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = pairs.len();
+    if pairs.iter().all(|(_, w)| *w == pairs[0].1) {
+        // Equal weights: the exact rank, the `⌈n p⌉`-th smallest. A running sum of
+        // `w / total` would put the rank a hair off at `p = i / n`, and differently for
+        // weights 1 and 1 / n, so two callers (the calibration's centre and the
+        // summary's median) would pick different samples.
+        // `n p` within 1e-9 of a whole number is that number: `p = 0.07` means the 7th of 100,
+        // not the 8th that the rounding of 0.07 * 100 = 7.000000000000001 would give.
+        let rank = |p: f64| {
+            let np = p * n as f64;
+            let whole = np.round();
+            let rank = if (np - whole).abs() <= 1e-9 * whole.max(1.0) { whole } else { np.ceil() };
+            (rank as usize).clamp(1, n)
+        };
+        return Ok(probabilities.iter().map(|&p| pairs[rank(p) - 1].0).collect());
+    }
     let total: f64 = pairs.iter().map(|(_, w)| w).sum();
     let mut cumulative = Vec::with_capacity(pairs.len());
     let mut running = 0.0;
@@ -1058,6 +1076,23 @@ mod tests {
         assert!(weighted_quantile(&v, &[0.0; 4], 0.5).is_err());
         assert!(weighted_quantile(&v, &w[..3], 0.5).is_err());
         assert!(weighted_quantile(&v, &w, -0.1).is_err());
+    }
+
+    #[test]
+    fn equal_weights_give_the_exact_type_1_rank_whatever_their_scale() {
+        // Weights 1 and 1 / n once gave different samples at p = i / n (a running sum of
+        // 0.01 reaches 0.5 a hair late); the calibration and the summary use different scales.
+        let n = 100;
+        let values: Vec<f64> = (0..n).map(|i| ((i * 37) % n) as f64).collect();
+        let p: Vec<f64> = (0..=n).map(|i| i as f64 / n as f64).chain([0.05, 0.07, 0.5, 0.95, 0.999]).collect();
+        let ones = weighted_quantiles(&values, &vec![1.0; n], &p).unwrap();
+        let unit = weighted_quantiles(&values, &vec![1.0 / n as f64; n], &p).unwrap();
+        assert_eq!(ones, unit);
+        // The ceil(n p)-th smallest (0-based value i is the (i + 1)-th smallest).
+        for (i, q) in ones.iter().take(n + 1).enumerate() {
+            assert_eq!(*q, i.max(1) as f64 - 1.0, "p = {i} / {n}");
+        }
+        assert_eq!(&ones[n + 1..], &[4.0, 6.0, 49.0, 94.0, 99.0]);
     }
 
     #[test]

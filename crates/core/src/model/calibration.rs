@@ -75,14 +75,16 @@ pub enum ScaleSpace {
 pub const LOG_FLOOR: f64 = 1e-9;
 
 impl ScaleSpace {
-    fn forward(self, v: f64) -> f64 {
+    /// A value in this space (`Log`: `ln(max(v, LOG_FLOOR))`).
+    pub fn forward(self, v: f64) -> f64 {
         match self {
             Self::Log => v.max(LOG_FLOOR).ln(),
             Self::Linear | Self::Unscaled => v,
         }
     }
 
-    fn inverse(self, u: f64) -> f64 {
+    /// Back from this space.
+    pub fn inverse(self, u: f64) -> f64 {
         match self {
             Self::Log => u.exp(),
             Self::Linear | Self::Unscaled => u,
