@@ -91,13 +91,11 @@ struct CalibrationDataArgs {
     /// Lotka-Volterra test systems (seed 3002).
     #[arg(long, default_value_t = 1000)]
     lv_test_systems: usize,
-    /// Tracked predictions for a Lotka-Volterra model: ID=STD[,NOISE_X,NOISE_Y]
-    /// (measurement noise, then the proposal's relative process noise), repeatable.
+    /// Tracked predictions for a Lotka-Volterra model: ID[=STD] (measurement noise,
+    /// default 0.05), repeatable. The filter is a default scene's: the card's tracking
+    /// defaults, as gantrack-serve applies them.
     #[arg(long = "tracked", value_parser = parse_tracked)]
-    tracked: Vec<(String, f64, [f64; 2])>,
-    /// Particles of the tracked scenes.
-    #[arg(long, default_value_t = 100)]
-    tracked_particles: usize,
+    tracked: Vec<(String, f64)>,
     /// Filter steps before a tracked prediction.
     #[arg(long, default_value_t = 50)]
     tracked_steps: usize,
@@ -136,17 +134,18 @@ struct CalibrationReportArgs {
     out: PathBuf,
 }
 
-fn parse_tracked(s: &str) -> Result<(String, f64, [f64; 2]), String> {
-    let (id, rest) = s.split_once('=').ok_or_else(|| format!("expected ID=STD[,NOISE_X,NOISE_Y], got '{s}'"))?;
-    let values: Vec<f64> = rest
-        .split(',')
-        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("'{v}': {e}")))
-        .collect::<Result<_, _>>()?;
-    match values.as_slice() {
-        [std] => Ok((id.to_string(), *std, [0.0, 0.0])),
-        [std, x, y] => Ok((id.to_string(), *std, [*x, *y])),
-        _ => Err(format!("expected ID=STD[,NOISE_X,NOISE_Y], got '{s}'")),
+fn parse_tracked(s: &str) -> Result<(String, f64), String> {
+    let Some((id, std)) = s.split_once('=') else {
+        return Ok((s.to_string(), 0.05));
+    };
+    let std: f64 = std
+        .trim()
+        .parse()
+        .map_err(|e| format!("expected ID[=STD] (the process noise comes from the model card), got '{s}': {e}"))?;
+    if !(std.is_finite() && std > 0.0) {
+        return Err(format!("measurement noise {std} must be positive"));
     }
+    Ok((id.to_string(), std))
 }
 
 #[derive(Args)]
@@ -1534,15 +1533,7 @@ fn calibration_setup(args: &CalibrationDataArgs, level: f64) -> Result<Calibrati
     let tracked = args
         .tracked
         .iter()
-        .map(|(id, std, noise)| {
-            let settings = TrackedSettings {
-                measurement_std: *std,
-                track_steps: args.tracked_steps,
-                particles: args.tracked_particles,
-                process_noise: *noise,
-            };
-            (id.clone(), settings)
-        })
+        .map(|(id, std)| (id.clone(), TrackedSettings { measurement_std: *std, track_steps: args.tracked_steps }))
         .collect();
     let inputs = CalibrationInputs {
         samples: args.samples,

@@ -52,8 +52,8 @@ use gantrack_highway::scenes::{Manoeuvre, SceneCase};
 use gantrack_infer::model::LoadedModel;
 use gantrack_infer::rollout::{ActionSampler, RolloutError};
 use gantrack_infer::tracking::{
-    FilterOptions, GaussianMeasurement, GeneratorProposal, InitialBelief, Measurement, MixtureFilter, ProcessNoise,
-    TrackingError,
+    ClusteringOptions, GaussianMeasurement, GeneratorProposal, InitialBelief, Measurement, MixtureFilter,
+    TrackingError, TrackingSetup,
 };
 use gantrack_learn::train::trainer::mix_seed;
 
@@ -71,6 +71,8 @@ pub const LV_TRACKED_VALIDATION_SEED: u64 = 3003;
 pub const LV_TRACKED_TEST_SEED: u64 = 3004;
 /// The acceptable range of a 90 % band's coverage (issue 15's goal).
 pub const GOAL_RANGE: (f64, f64) = (0.85, 0.95);
+/// Mixture components of a scene that asks for none (`gantrack-serve --default-components`).
+pub const SERVICE_COMPONENTS: usize = 4;
 /// Histories rolled out together (bounds the memory of rows x horizon).
 const EXAMPLES_PER_CHUNK: usize = 16;
 
@@ -154,16 +156,41 @@ pub fn component_names(model: &LoadedModel) -> Vec<String> {
 /// true path (from the drawn state's backward-integrated history onwards) is
 /// measured with Gaussian noise; the filter starts from the first `history_len`
 /// measurements, tracks `track_steps` more, then samples futures from its posterior.
+///
+/// The filter is the one `gantrack-serve` builds for a scene that gives only its
+/// `measurement_std`: the card's tracking defaults through [`TrackingSetup`]
+/// ([`scene_setup`]: particles, process noise, roughening, the gate per agent and
+/// jointly, re-acquisition), the service's default 4 mixture components, the
+/// first window moved into the system's value domains, initial spread = the
+/// measurement noise. Nothing of the filter is passed by hand.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrackedSettings {
     /// Measurement noise standard deviation (every component).
     pub measurement_std: f64,
     /// Filter steps with a measurement before the prediction.
     pub track_steps: usize,
-    /// Particles.
-    pub particles: usize,
-    /// Relative process noise of the proposal, per component (empty = none).
-    pub process_noise: [f64; 2],
+}
+
+/// Particles of a scene whose model card has no tracking defaults (the service's default).
+pub const FALLBACK_PARTICLES: usize = 100;
+
+/// The filter setup of a default scene of `model` (see [`TrackedSettings`]).
+pub fn scene_setup(model: &LoadedModel) -> TrackingSetup {
+    TrackingSetup::for_card(model.card.tracking.as_ref(), model.card.config.state_dim, FALLBACK_PARTICLES)
+}
+
+/// One line on a setup, for reports and provenance.
+pub fn describe_setup(model: &LoadedModel) -> String {
+    let setup = scene_setup(model);
+    let origin = if model.card.tracking.is_some() {
+        "the card's tracking defaults"
+    } else {
+        "no tracking defaults in the card: the service's fallback"
+    };
+    format!(
+        "{origin}: {} particles, process noise {:?}, roughening {}, gate level {}, re-acquire after {}",
+        setup.particles, setup.noise, setup.roughening, setup.gate_level, setup.reacquire_after
+    )
 }
 
 /// Where held-out examples come from.
@@ -324,8 +351,11 @@ fn for_each_example(
                         .map_err(|e| CalibrationEvalError::Invalid(e.to_string()))?,
                 ),
             )?;
-            let noise: Vec<f32> = settings.process_noise.iter().map(|v| *v as f32).collect();
-            let proposal = Arc::new(proposal.with_process_noise(ProcessNoise::Relative(noise))?);
+            let setup = scene_setup(model);
+            let proposal = Arc::new(proposal.with_process_noise(setup.process_noise())?);
+            // As the service: the gate tests each agent's components, then the accepted agents jointly.
+            let groups: Vec<Vec<usize>> = model.system.agents().into_iter().map(|a| a.state_indices).collect();
+            let domains = model.system.state_domains();
             let measurement =
                 Arc::new(GaussianMeasurement::diagonal(s, (0..s).collect(), &vec![settings.measurement_std; s])?);
             let scored = vec![true; s];
@@ -340,9 +370,19 @@ fn for_each_example(
                 let measure = |p: [f64; 2], rng: &mut StdRng| -> Vec<f64> {
                     p.iter().map(|v| v + noise_dist.sample(rng)).collect()
                 };
-                let window: Vec<f32> = path[..h].iter().flat_map(|p| measure(*p, &mut rng)).map(|v| v as f32).collect();
+                // The first window enters at the nearest possible state, as in the service.
+                let window: Vec<f32> = path[..h]
+                    .iter()
+                    .flat_map(|p| measure(*p, &mut rng))
+                    .enumerate()
+                    .map(|(i, v)| domains.get(i % s).map_or(v, |d| d.nearest(v)) as f32)
+                    .collect();
                 let spread = vec![settings.measurement_std as f32; s];
-                let options = FilterOptions::new(settings.particles, mix_seed(*seed, 1_000_000 + scene as u64));
+                let options = setup.filter_options(
+                    mix_seed(*seed, 1_000_000 + scene as u64),
+                    ClusteringOptions { max_components: SERVICE_COMPONENTS, ..ClusteringOptions::default() },
+                    groups.clone(),
+                )?;
                 let mut filter = MixtureFilter::new(
                     proposal.clone(),
                     measurement.clone(),
@@ -654,13 +694,19 @@ pub fn lv_sets(validation_systems: usize, test_systems: usize) -> (HeldOutSet, H
     (set("validation systems", validation_systems, LV_VALIDATION_SEED), set("test systems", test_systems, LV_TEST_SEED))
 }
 
-/// Tracked Lotka-Volterra sets (validation, test) with the given settings.
-pub fn lv_tracked_sets(validation: usize, test: usize, settings: TrackedSettings) -> (HeldOutSet, HeldOutSet) {
+/// Tracked Lotka-Volterra sets (validation, test) with the given settings;
+/// `setup` describes the filter (see [`describe_setup`]).
+pub fn lv_tracked_sets(
+    validation: usize,
+    test: usize,
+    settings: TrackedSettings,
+    setup: &str,
+) -> (HeldOutSet, HeldOutSet) {
     let set = |name: &str, scenes: usize, seed: u64| HeldOutSet {
         name: name.to_string(),
         description: format!(
-            "{scenes} Lotka-Volterra scenes from seed {seed}, measured with noise {} and tracked {} steps by {} particles (process noise {:?}), then predicted from the posterior",
-            settings.measurement_std, settings.track_steps, settings.particles, settings.process_noise
+            "{scenes} Lotka-Volterra scenes from seed {seed}, measured with noise {} and tracked {} steps by the filter of a default scene ({setup}), then predicted from the posterior",
+            settings.measurement_std, settings.track_steps
         ),
         data: HeldOut::LvTracked { scenes, seed, settings },
     };
@@ -1162,8 +1208,12 @@ pub fn model_sets(
             let (fit, test) = lv_sets(inputs.lv_validation_systems, inputs.lv_test_systems);
             let (tracked_fit, tracked_tests) = match inputs.tracked.iter().find(|(m, _)| m == id) {
                 Some((_, settings)) => {
-                    let (f, t) =
-                        lv_tracked_sets(inputs.tracked_validation_scenes, inputs.tracked_test_scenes, *settings);
+                    let (f, t) = lv_tracked_sets(
+                        inputs.tracked_validation_scenes,
+                        inputs.tracked_test_scenes,
+                        *settings,
+                        &describe_setup(model),
+                    );
                     (Some(f), vec![t])
                 }
                 None => (None, Vec::new()),
