@@ -42,14 +42,16 @@ use crate::plot::{
     BandOptions, BandPanel, Figure, LegendPosition, LinePlotOptions, PlotError, Rgb, ScatterOptions, Series, band_plot,
     line_plot, palette_color, scatter_plot,
 };
+use gantrack_core::model::tracking::TrackingDefaults;
 use gantrack_core::seeds::sub_seed;
 use gantrack_core::systems::DynamicSystem;
 use gantrack_core::systems::lotka_volterra::{self, LvParams, LvSettings, LvTrajectory};
 use gantrack_infer::model::LoadedModel;
 use gantrack_infer::rollout::ActionSampler;
 use gantrack_infer::tracking::{
-    ConstantVelocityProposal, FilterOptions, GaussianMeasurement, GeneratorProposal, Hypothesis, InitialBelief,
-    LvOracleProposal, Measurement, MeasurementModel, MixtureFilter, ProcessNoise, Proposal, TrackingError,
+    ClusteringOptions, ConstantVelocityProposal, FilterOptions, GaussianMeasurement, GeneratorProposal, Hypothesis,
+    InitialBelief, LvOracleProposal, Measurement, MeasurementModel, MixtureFilter, ProcessNoise, Proposal,
+    TrackingError, TrackingSetup,
 };
 
 /// Errors of the study.
@@ -88,6 +90,8 @@ pub struct TrackedModel {
     pub settings: LvSettings,
     /// One line describing the model, for the report.
     pub description: String,
+    /// The card's tracking defaults (what a scene that gives only `measurement_std` gets).
+    pub tracking: Option<TrackingDefaults>,
 }
 
 impl TrackedModel {
@@ -110,7 +114,14 @@ impl TrackedModel {
             gamma.map_or("?".into(), |g| format!("{g}")),
             card.metrics.get("test_mae").map_or("?".into(), |m| format!("{m:.4}"))
         );
-        Ok(Self { sampler: Arc::new(model.predictor), system: Arc::from(model.system), settings, description })
+        let tracking = card.tracking.clone();
+        Ok(Self {
+            sampler: Arc::new(model.predictor),
+            system: Arc::from(model.system),
+            settings,
+            description,
+            tracking,
+        })
     }
 }
 
@@ -204,6 +215,8 @@ impl TrackingStudyOptions {
 enum Kind {
     Generator,
     GeneratorWithNoise,
+    /// The generator with the card's tracking defaults, as `gantrack-serve` runs a default scene.
+    CardDefaults,
     Oracle,
     ConstantVelocity,
 }
@@ -213,6 +226,7 @@ impl Kind {
         match self {
             Kind::Generator => "generator",
             Kind::GeneratorWithNoise => "generator + relative process noise",
+            Kind::CardDefaults => "generator with the card's tracking defaults (as served)",
             Kind::Oracle => "oracle (true dynamics + process noise)",
             Kind::ConstantVelocity => "constant velocity",
         }
@@ -321,6 +335,8 @@ pub struct TrackingStudy {
     pub options: TrackingStudyOptions,
     /// Model description.
     pub model: String,
+    /// The card's tracking defaults (the "as served" row's setup).
+    pub card_tracking: Option<TrackingDefaults>,
     /// Sample period of the system.
     pub sample_period: f64,
     /// Fitted process noise of the constant-velocity proposal.
@@ -485,6 +501,10 @@ fn build_proposal(
 ) -> Result<Arc<dyn Proposal>, TrackingError> {
     Ok(match kind {
         Kind::Generator => Arc::new(GeneratorProposal::new(model.sampler.clone(), model.system.clone())?),
+        Kind::CardDefaults => Arc::new(
+            GeneratorProposal::new(model.sampler.clone(), model.system.clone())?
+                .with_process_noise(card_setup(model).process_noise())?,
+        ),
         Kind::GeneratorWithNoise => Arc::new(
             GeneratorProposal::new(model.sampler.clone(), model.system.clone())?
                 .with_process_noise(ProcessNoise::Relative(generator_noise.iter().map(|q| *q as f32).collect()))?,
@@ -494,6 +514,42 @@ fn build_proposal(
             Arc::new(ConstantVelocityProposal::new(oracle_settings.history_len, vec![cv_noise as f32; 2])?)
         }
     })
+}
+
+/// The card-defaults row's setup in words.
+fn describe_card_setup(study: &TrackingStudy) -> String {
+    let setup = TrackingSetup::for_card(study.card_tracking.as_ref(), 2, FALLBACK_PARTICLES);
+    let origin =
+        if study.card_tracking.is_some() { "the card's defaults" } else { "no defaults in the card: the fallback" };
+    format!(
+        "{origin}: {} particles, process noise {:?}, roughening {}, gate level {} per agent and jointly, re-acquisition after {} rejections",
+        setup.particles, setup.noise, setup.roughening, setup.gate_level, setup.reacquire_after
+    )
+}
+
+/// Particles of a default scene whose card has no tracking defaults (the service's default).
+const FALLBACK_PARTICLES: usize = 100;
+
+/// The filter setup of a default scene of `model` (the card's defaults, else the fallback).
+fn card_setup(model: &TrackedModel) -> TrackingSetup {
+    TrackingSetup::for_card(model.tracking.as_ref(), 2, FALLBACK_PARTICLES)
+}
+
+/// Filter options of `kind`: the card's setup (gate per agent and jointly, roughening, its
+/// particle count) for [`Kind::CardDefaults`], the plain filter with the study's particles
+/// otherwise.
+fn filter_options_for(
+    kind: Kind,
+    model: &TrackedModel,
+    particles: usize,
+    seed: u64,
+) -> Result<FilterOptions, TrackingError> {
+    match kind {
+        Kind::CardDefaults => {
+            card_setup(model).filter_options(seed, ClusteringOptions::default(), vec![vec![0], vec![1]])
+        }
+        _ => Ok(FilterOptions::new(particles, seed)),
+    }
 }
 
 #[derive(Default)]
@@ -589,7 +645,7 @@ pub fn run_tracking_study(
     let cv_noise = fit_constant_velocity_noise(&truth_settings, options.horizon, sub_seed(options.seed, 1, 0));
     let measurement_model: Arc<dyn MeasurementModel> =
         Arc::new(GaussianMeasurement::isotropic(2, vec![0, 1], options.measurement_std)?);
-    let mut kinds = vec![Kind::Generator, Kind::Oracle, Kind::ConstantVelocity];
+    let mut kinds = vec![Kind::Generator, Kind::CardDefaults, Kind::Oracle, Kind::ConstantVelocity];
     let calibration = calibrate_generator_noise(model, &truth_settings, sub_seed(options.seed, 6, 0))?;
     let generator_noise = options.generator_process_noise.map_or(calibration.noise, |q| [q, q]);
     if generator_noise.iter().any(|q| *q > 0.0) {
@@ -618,7 +674,8 @@ pub fn run_tracking_study(
         let belief = InitialBelief::history(traj.history_f32(), spread);
         for (k, &kind) in kinds.iter().enumerate() {
             let proposal = build_proposal(kind, model, traj.params, &oracle_settings, cv_noise, generator_noise)?;
-            let filter_options = FilterOptions::new(options.particles, sub_seed(options.seed, 3, i as u64));
+            let filter_options =
+                filter_options_for(kind, model, options.particles, sub_seed(options.seed, 3, i as u64))?;
             match run_track(proposal, measurement_model.clone(), &belief, filter_options, &zs) {
                 Ok(track) => {
                     acc[k].add(&track, &traj.future);
@@ -650,6 +707,7 @@ pub fn run_tracking_study(
     Ok(TrackingStudy {
         options: options.clone(),
         model: model.description.clone(),
+        card_tracking: model.tracking.clone(),
         sample_period,
         cv_noise_std: cv_noise,
         generator_noise_std: generator_noise,
@@ -1304,7 +1362,10 @@ fn render_markdown(
     let _ = writeln!(
         s,
         "- Filter: the mixture filter with default options (systematic resampling when a component's ESS < 0.5 n, \
-         re-clustering every 5 steps, at most 4 components).\n"
+         re-clustering every 5 steps, at most 4 components), except for the row \"{}\": the filter `gantrack-serve` \
+         builds for a scene that gives only its `measurement_std`, from the card through `TrackingSetup` ({}).\n",
+        Kind::CardDefaults.label(),
+        describe_card_setup(study)
     );
     let _ = writeln!(s, "## Results over {} systems\n", o.systems);
     let _ = writeln!(
@@ -1555,6 +1616,7 @@ mod tests {
             system: Arc::new(LotkaVolterra { settings: settings.clone() }),
             settings,
             description: "test sampler".into(),
+            tracking: None,
         }
     }
 

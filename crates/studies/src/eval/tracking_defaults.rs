@@ -286,6 +286,7 @@ pub fn noise_shape(model: &LvModel, seed: u64) -> Result<[f64; 2], TrackingStudy
             system: model.system.clone(),
             settings: model.settings.clone(),
             description: model.name.clone(),
+            tracking: None,
         },
         &model.settings,
         seed,
