@@ -57,6 +57,8 @@ use gantrack_infer::tracking::{
 };
 use gantrack_learn::train::trainer::mix_seed;
 
+use super::tracking_defaults::DEFAULT_PARTICLES;
+
 /// Band levels reported in the tables.
 pub const LEVELS: [f64; 4] = [0.5, 0.8, 0.9, 0.95];
 /// Levels of the reliability diagrams.
@@ -171,12 +173,9 @@ pub struct TrackedSettings {
     pub track_steps: usize,
 }
 
-/// Particles of a scene whose model card has no tracking defaults (the service's default).
-pub const FALLBACK_PARTICLES: usize = 100;
-
 /// The filter setup of a default scene of `model` (see [`TrackedSettings`]).
 pub fn scene_setup(model: &LoadedModel) -> TrackingSetup {
-    TrackingSetup::for_card(model.card.tracking.as_ref(), model.card.config.state_dim, FALLBACK_PARTICLES)
+    TrackingSetup::for_card(model.card.tracking.as_ref(), model.card.config.state_dim, DEFAULT_PARTICLES)
 }
 
 /// One line on a setup, for reports and provenance.

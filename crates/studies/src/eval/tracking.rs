@@ -503,7 +503,7 @@ fn build_proposal(
         Kind::Generator => Arc::new(GeneratorProposal::new(model.sampler.clone(), model.system.clone())?),
         Kind::CardDefaults => Arc::new(
             GeneratorProposal::new(model.sampler.clone(), model.system.clone())?
-                .with_process_noise(card_setup(model).process_noise())?,
+                .with_process_noise(card_setup(model.tracking.as_ref()).process_noise())?,
         ),
         Kind::GeneratorWithNoise => Arc::new(
             GeneratorProposal::new(model.sampler.clone(), model.system.clone())?
@@ -518,7 +518,7 @@ fn build_proposal(
 
 /// The card-defaults row's setup in words.
 fn describe_card_setup(study: &TrackingStudy) -> String {
-    let setup = TrackingSetup::for_card(study.card_tracking.as_ref(), 2, FALLBACK_PARTICLES);
+    let setup = card_setup(study.card_tracking.as_ref());
     let origin =
         if study.card_tracking.is_some() { "the card's defaults" } else { "no defaults in the card: the fallback" };
     format!(
@@ -527,12 +527,9 @@ fn describe_card_setup(study: &TrackingStudy) -> String {
     )
 }
 
-/// Particles of a default scene whose card has no tracking defaults (the service's default).
-const FALLBACK_PARTICLES: usize = 100;
-
 /// The filter setup of a default scene of `model` (the card's defaults, else the fallback).
-fn card_setup(model: &TrackedModel) -> TrackingSetup {
-    TrackingSetup::for_card(model.tracking.as_ref(), 2, FALLBACK_PARTICLES)
+fn card_setup(tracking: Option<&TrackingDefaults>) -> TrackingSetup {
+    TrackingSetup::for_card(tracking, 2, super::tracking_defaults::DEFAULT_PARTICLES)
 }
 
 /// Filter options of `kind`: the card's setup (gate per agent and jointly, roughening, its
@@ -545,9 +542,11 @@ fn filter_options_for(
     seed: u64,
 ) -> Result<FilterOptions, TrackingError> {
     match kind {
-        Kind::CardDefaults => {
-            card_setup(model).filter_options(seed, ClusteringOptions::default(), vec![vec![0], vec![1]])
-        }
+        Kind::CardDefaults => card_setup(model.tracking.as_ref()).filter_options(
+            seed,
+            ClusteringOptions::default(),
+            vec![vec![0], vec![1]],
+        ),
         _ => Ok(FilterOptions::new(particles, seed)),
     }
 }
