@@ -75,6 +75,10 @@ pub struct TrackingDefaults {
     pub gate_level: f64,
     /// Consecutive rejected measurements after which the filter re-acquires.
     pub reacquire_after: usize,
+    /// Draw measured components with additive process noise from their posterior given the
+    /// measurement (the filter's guided proposal); off when absent.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub guided: bool,
     /// How they were fitted.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fit: Option<TrackingFit>,
@@ -120,6 +124,7 @@ mod tests {
             roughening: 0.2,
             gate_level: 0.999,
             reacquire_after: 5,
+            guided: false,
             fit: None,
         };
         let text = serde_json::to_string(&d).unwrap();

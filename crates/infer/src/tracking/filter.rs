@@ -98,6 +98,19 @@ pub struct FilterOptions {
     /// How roughening and re-acquisition move each state component (empty: all absolute).
     #[serde(default)]
     pub scales: Vec<StateScale>,
+    /// The guided proposal: a measured component with additive process noise `q` and
+    /// independent Gaussian measurement noise `r` is drawn from its posterior given the
+    /// measurement, `N(m + k (z - m), k r)` with `k = q² / (q² + r)` around the generator's
+    /// sample `m`, and the particle weighted by the predictive `N(z; m, q² + r)` (the locally
+    /// optimal proposal for that noise, Doucet, Godsill, Andrieu 2000) instead of being drawn
+    /// blindly and weighted by `N(z; x, r)`. With many precisely measured components (the
+    /// six-car scene measures 17) the blind draw leaves almost every particle far from the
+    /// measurement in some component and the weights collapse; the guided draw does not.
+    /// Components rejected by the gate, unmeasured ones and steps without a measurement are
+    /// drawn exactly as without this option (the same random numbers: a rejected measurement
+    /// still leaves the filter as a prediction step would).
+    #[serde(default)]
+    pub guided: bool,
 }
 
 impl Default for FilterOptions {
@@ -111,6 +124,7 @@ impl Default for FilterOptions {
             roughening: None,
             gating: None,
             scales: Vec::new(),
+            guided: false,
         }
     }
 }
@@ -374,6 +388,14 @@ struct Draft {
     label: u64,
     log_weight: f64,
     particles: Vec<(usize, f64)>,
+}
+
+/// Process noise the proposal left out for the guided draw (see [`FilterOptions::guided`]).
+struct Deferred {
+    /// Standard deviation per state component (0: not deferred).
+    q: Vec<f32>,
+    /// The standard normal draws `[n, S]`.
+    eps: Vec<f32>,
 }
 
 /// Everything a step changes; cloned at the start of a step and committed at the end.
@@ -719,7 +741,8 @@ impl State {
         proposal: &dyn Proposal,
         exterior: Option<&Exterior>,
         report: &mut StepReport,
-    ) -> Result<(), TrackingError> {
+        defer: Option<&[bool]>,
+    ) -> Result<Option<Deferred>, TrackingError> {
         let (h, s, n) = (self.h, self.s, self.particle_count());
         if let Some(e) = exterior {
             for i in 0..n {
@@ -730,7 +753,23 @@ impl State {
             }
         }
         let mut next = vec![0.0f32; n * s];
-        proposal.propagate(&self.windows, n, exterior, &mut self.rng, &mut next)?;
+        let mut deferred = None;
+        match defer {
+            Some(mask) => {
+                let mut eps = vec![0.0f32; n * s];
+                let q = proposal.propagate_deferring(
+                    &self.windows,
+                    n,
+                    exterior,
+                    &mut self.rng,
+                    &mut next,
+                    mask,
+                    &mut eps,
+                )?;
+                deferred = q.map(|q| Deferred { q, eps });
+            }
+            None => proposal.propagate(&self.windows, n, exterior, &mut self.rng, &mut next)?,
+        }
         let finite = |i: usize| next[i * s..(i + 1) * s].iter().all(|v| v.is_finite());
         let flags: Vec<bool> = (0..n).map(finite).collect();
         if !flags.iter().any(|f| *f) {
@@ -751,6 +790,9 @@ impl State {
                 let src = good[k % good.len()];
                 self.windows.copy_within(src * h * s..(src + 1) * h * s, i * h * s);
                 next.copy_within(src * s..(src + 1) * s, i * s);
+                if let Some(d) = &mut deferred {
+                    d.eps.copy_within(src * s..(src + 1) * s, i * s);
+                }
                 self.log_weights[i] = f64::NEG_INFINITY;
                 report.dropped_particles += 1;
             }
@@ -762,7 +804,49 @@ impl State {
         self.components.iter_mut().zip(lp).for_each(|(c, l)| c.log_weight = l);
         slide_windows(&mut self.windows, n, h, s, &next);
         report.pruned.extend(self.prune_collapsed());
-        Ok(())
+        if deferred.is_some() && self.particle_count() != n {
+            // A pruned component took particles with it: draw the deferred noise blindly.
+            if let Some(d) = deferred.take() {
+                self.add_deferred(&d, &[]);
+            }
+        }
+        Ok(deferred)
+    }
+
+    /// Adds the deferred noise `q ε` to every deferred component not in `guided` (the blind
+    /// draw, bit for bit what [`Proposal::propagate`] would have given).
+    fn add_deferred(&mut self, d: &Deferred, guided: &[usize]) {
+        let (h, s) = (self.h, self.s);
+        for i in 0..self.particle_count() {
+            let newest = &mut self.windows[(i * h + h - 1) * s..(i * h + h) * s];
+            for (c, v) in newest.iter_mut().enumerate() {
+                if d.q[c] > 0.0 && !guided.contains(&c) {
+                    *v += d.q[c] * d.eps[i * s + c];
+                }
+            }
+        }
+    }
+
+    /// The guided draw of the components `guided` (state component, measured value, noise
+    /// variance) from their posterior given the measurement; returns each particle's log
+    /// predictive likelihood of those values, `Σ ln N(z_c; m_c, q_c² + r_c)`.
+    fn draw_guided(&mut self, d: &Deferred, guided: &[(usize, f64, f64)]) -> Vec<f64> {
+        let (h, s) = (self.h, self.s);
+        let n = self.particle_count();
+        let mut ll = vec![0.0f64; n];
+        for (i, l) in ll.iter_mut().enumerate() {
+            let newest = &mut self.windows[(i * h + h - 1) * s..(i * h + h) * s];
+            for &(c, z, r) in guided {
+                let q2 = f64::from(d.q[c]).powi(2);
+                let var = q2 + r;
+                let m = f64::from(newest[c]);
+                let k = q2 / var;
+                let x = m + k * (z - m) + (k * r).sqrt() * f64::from(d.eps[i * s + c]);
+                newest[c] = x as f32;
+                *l += -0.5 * ((z - m).powi(2) / var + (2.0 * std::f64::consts::PI * var).ln());
+            }
+        }
+        ll
     }
 
     /// Step 3: the measurement update.
@@ -772,12 +856,29 @@ impl State {
         z: &Measurement,
         report: &mut StepReport,
     ) -> Result<MeasurementOutcome, TrackingError> {
-        if z.is_empty() {
+        self.measure_with(model, z, None, report)
+    }
+
+    /// The measurement update; `extra` adds a log likelihood per particle (the guided
+    /// components', which `z` then leaves out).
+    fn measure_with(
+        &mut self,
+        model: &dyn MeasurementModel,
+        z: &Measurement,
+        extra: Option<&[f64]>,
+        report: &mut StepReport,
+    ) -> Result<MeasurementOutcome, TrackingError> {
+        if z.is_empty() && extra.is_none() {
             return Ok(MeasurementOutcome::NoMeasurement);
         }
         let n = self.particle_count();
         let mut ll = vec![0.0f64; n];
-        model.log_likelihood(z, &self.newest_states(), n, &mut ll)?;
+        if !z.is_empty() {
+            model.log_likelihood(z, &self.newest_states(), n, &mut ll)?;
+        }
+        if let Some(extra) = extra {
+            ll.iter_mut().zip(extra).for_each(|(l, e)| *l += e);
+        }
         if ll.contains(&f64::INFINITY) {
             return Err(TrackingError::InvalidMeasurement("the measurement model returned +inf".into()));
         }
@@ -997,9 +1098,12 @@ impl MixtureFilter {
         let mut st = self.state.clone();
         let mut report = self.empty_report();
         st.maintain(&self.options, &mut report)?;
-        st.propagate(&*self.proposal, exterior, &mut report)?;
+        let defer = self.defer_mask(measurement)?;
+        let deferred = st.propagate(&*self.proposal, exterior, &mut report, defer.as_deref())?;
         if let Some(z) = measurement {
-            self.apply_measurement(&mut st, z, &mut report)?;
+            self.apply_measurement(&mut st, z, deferred, &mut report)?;
+        } else if let Some(d) = deferred {
+            st.add_deferred(&d, &[]);
         }
         st.step += 1;
         self.state = st;
@@ -1009,9 +1113,63 @@ impl MixtureFilter {
         Ok(report)
     }
 
+    /// Which components the proposal leaves to the guided draw: the measured ones, when the
+    /// option is on and the measurement model is Gaussian with independent channels.
+    fn defer_mask(&self, measurement: Option<&Measurement>) -> Result<Option<Vec<bool>>, TrackingError> {
+        let Some(z) = measurement.filter(|z| self.options.guided && !z.is_empty()) else { return Ok(None) };
+        if self.measurement.gaussian_variances(z)?.is_none() {
+            return Ok(None);
+        }
+        let mut mask = vec![false; self.state.s];
+        z.components.iter().for_each(|&c| mask[c] = true);
+        Ok(Some(mask))
+    }
+
+    /// The update of the channels at `accepted` (positions in `z`): with deferred noise, the
+    /// deferred ones by the guided draw, the others (and every deferred component not
+    /// accepted) as usual.
+    fn measure_accepted(
+        &self,
+        st: &mut State,
+        z: &Measurement,
+        accepted: &[usize],
+        deferred: Option<&Deferred>,
+        report: &mut StepReport,
+    ) -> Result<MeasurementOutcome, TrackingError> {
+        let Some(d) = deferred else {
+            return if accepted.len() < z.components.len() {
+                st.measure(&*self.measurement, &z.select(accepted), report)
+            } else {
+                st.measure(&*self.measurement, z, report)
+            };
+        };
+        let variances = self.measurement.gaussian_variances(z)?.unwrap_or_default();
+        let (mut guided, mut rest) = (Vec::new(), Vec::new());
+        for &p in accepted {
+            let c = z.components[p];
+            match variances.get(p) {
+                Some(&r) if d.q[c] > 0.0 => guided.push((c, z.values[p], r)),
+                _ => rest.push(p),
+            }
+        }
+        let channels: Vec<usize> = guided.iter().map(|g| g.0).collect();
+        st.add_deferred(d, &channels);
+        let ll = st.draw_guided(d, &guided);
+        st.measure_with(&*self.measurement, &z.select(&rest), Some(&ll), report)
+    }
+
     /// The measurement update with gating and re-acquisition (see [`super::gating`]).
-    fn apply_measurement(&self, st: &mut State, z: &Measurement, report: &mut StepReport) -> Result<(), TrackingError> {
+    fn apply_measurement(
+        &self,
+        st: &mut State,
+        z: &Measurement,
+        deferred: Option<Deferred>,
+        report: &mut StepReport,
+    ) -> Result<(), TrackingError> {
         if z.is_empty() {
+            if let Some(d) = &deferred {
+                st.add_deferred(d, &[]);
+            }
             return Ok(());
         }
         let gating = self.options.gating.as_ref();
@@ -1019,20 +1177,32 @@ impl MixtureFilter {
             Some(_) => self.measurement.gate_view(z)?,
             None => None,
         };
+        let all: Vec<usize> = (0..z.components.len()).collect();
         let mut outcome = match (gating, &view) {
             (Some(g), Some((channels, noise))) => {
-                let decision = gating::gate(g, channels, &z.values, noise, &st.component_moments(), st.s)?;
+                let mut moments = st.component_moments();
+                if let Some(d) = &deferred {
+                    // The prior the gate tests includes the deferred noise.
+                    let s = st.s;
+                    for m in &mut moments {
+                        for (c, q) in d.q.iter().enumerate() {
+                            m.covariance[c * s + c] += f64::from(*q).powi(2);
+                        }
+                    }
+                }
+                let decision = gating::gate(g, channels, &z.values, noise, &moments, st.s)?;
                 let outcome = if decision.rejected_all() {
+                    if let Some(d) = &deferred {
+                        st.add_deferred(d, &[]);
+                    }
                     MeasurementOutcome::Rejected { reason: Rejection::Gate }
-                } else if decision.accepted.len() < z.components.len() {
-                    st.measure(&*self.measurement, &z.select(&decision.accepted), report)?
                 } else {
-                    st.measure(&*self.measurement, z, report)?
+                    self.measure_accepted(st, z, &decision.accepted, deferred.as_ref(), report)?
                 };
                 report.gate = Some(decision);
                 outcome
             }
-            _ => st.measure(&*self.measurement, z, report)?,
+            _ => self.measure_accepted(st, z, &all, deferred.as_ref(), report)?,
         };
         if let (Some(g), Some((channels, noise)), MeasurementOutcome::Rejected { .. }) = (gating, &view, outcome)
             && st.consecutive_rejections >= g.reacquire_after
@@ -1056,7 +1226,7 @@ impl MixtureFilter {
         self.measurement.validate(measurement)?;
         let mut st = self.state.clone();
         let mut report = self.empty_report();
-        self.apply_measurement(&mut st, measurement, &mut report)?;
+        self.apply_measurement(&mut st, measurement, None, &mut report)?;
         self.state = st;
         report.consecutive_rejections = self.state.consecutive_rejections;
         report.estimate = self.estimate();
@@ -1714,6 +1884,67 @@ mod tests {
             assert_eq!(a.estimate, b.estimate);
             assert_eq!(a.consecutive_rejections, 0);
         }
+    }
+
+    #[test]
+    fn a_gated_outlier_with_the_guided_proposal_is_a_prediction_step() {
+        let guided = |seed| {
+            let belief = InitialBelief::history(line_window([1.0, 1.0], [0.05, 0.0]), vec![0.05; 2]);
+            let options = FilterOptions {
+                gating: Some(GatingOptions { groups: vec![vec![0], vec![1]], ..Default::default() }),
+                roughening: Some(Roughening::default()),
+                guided: true,
+                ..FilterOptions::new(50, seed)
+            };
+            MixtureFilter::new(cv(0.02), gaussian(0.05), &belief, options).unwrap()
+        };
+        let (mut f, mut twin) = (guided(3), guided(3));
+        for k in 1..=5 {
+            let z = Measurement::full(vec![1.0 + 0.05 * (k + 3) as f64, 1.0]);
+            f.step(Some(&z), None).unwrap();
+            twin.step(Some(&z), None).unwrap();
+        }
+        let report = f.step(Some(&Measurement::full(vec![1e6, -1e6])), None).unwrap();
+        let predicted = twin.step(None, None).unwrap();
+        assert_eq!(report.measurement, MeasurementOutcome::Rejected { reason: Rejection::Gate });
+        assert_eq!(f.particles(), twin.particles());
+        assert_eq!(report.estimate, predicted.estimate);
+        let z = Measurement::full(vec![1.55, 1.0]);
+        assert_eq!(f.step(Some(&z), None).unwrap().estimate, twin.step(Some(&z), None).unwrap().estimate);
+    }
+
+    /// Twenty components measured precisely, a proposal four times as wide as the noise: the
+    /// blind draw's weights collapse, the guided draw's do not, and its estimate beats the
+    /// measurements.
+    #[test]
+    fn the_guided_proposal_tracks_many_precisely_measured_components() {
+        const S: usize = 20;
+        let run = |guided: bool| {
+            let mut rng = StdRng::seed_from_u64(9);
+            let window: Vec<f32> = (0..H).flat_map(|t| (0..S).map(move |k| k as f32 + 0.1 * t as f32)).collect();
+            let proposal: Arc<dyn Proposal> = Arc::new(ConstantVelocityProposal::new(H, vec![0.2; S]).unwrap());
+            let model: Arc<dyn MeasurementModel> =
+                Arc::new(GaussianMeasurement::isotropic(S, (0..S).collect(), 0.05).unwrap());
+            let options = FilterOptions { guided, ..FilterOptions::single(100, 4) };
+            let belief = InitialBelief::history(window.clone(), vec![0.05; S]);
+            let mut f = MixtureFilter::new(proposal, model, &belief, options).unwrap();
+            let mut truth: Vec<f64> = window[(H - 1) * S..].iter().map(|v| f64::from(*v)).collect();
+            let (mut err, mut raw, mut ess) = (Vec::new(), Vec::new(), Vec::new());
+            for _ in 0..40 {
+                truth.iter_mut().for_each(|x| *x += 0.1 + 0.02 * rng.sample::<f64, _>(StandardNormal));
+                let z: Vec<f64> = truth.iter().map(|x| x + 0.05 * rng.sample::<f64, _>(StandardNormal)).collect();
+                raw.extend(z.iter().zip(&truth).map(|(a, b)| a - b));
+                let r = f.step(Some(&Measurement::full(z)), None).unwrap();
+                err.extend(r.estimate.mean.iter().zip(&truth).map(|(a, b)| a - b));
+                ess.push(r.estimate.components[0].ess / 100.0);
+            }
+            let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+            (rms(&err), rms(&raw), ess.iter().sum::<f64>() / ess.len() as f64)
+        };
+        let (blind, raw, blind_ess) = run(false);
+        let (guided, _, guided_ess) = run(true);
+        assert!(guided < raw && guided < 0.8 * blind, "guided {guided}, blind {blind}, raw {raw}");
+        assert!(guided_ess > 2.0 * blind_ess, "ESS fraction guided {guided_ess}, blind {blind_ess}");
     }
 
     #[test]

@@ -123,6 +123,15 @@ pub trait MeasurementModel: Send + Sync {
         let _ = measurement;
         Ok(None)
     }
+
+    /// For the guided proposal (see `FilterOptions::guided`): the noise variance of each
+    /// channel of `measurement` if the model is Gaussian with independent channels there
+    /// (`None` otherwise, e.g. heavy-tailed or correlated noise: the filter then weights
+    /// with [`MeasurementModel::log_likelihood`] alone).
+    fn gaussian_variances(&self, measurement: &Measurement) -> Result<Option<Vec<f64>>, TrackingError> {
+        let _ = measurement;
+        Ok(None)
+    }
 }
 
 /// Lower Cholesky factor of a symmetric positive definite `[m, m]` matrix, or `None` if it is
@@ -350,6 +359,13 @@ impl MeasurementModel for GaussianMeasurement {
 
     fn gate_view(&self, measurement: &Measurement) -> Result<Option<GateView>, TrackingError> {
         Ok(Some((measurement.components.clone(), self.covariance_for(measurement)?)))
+    }
+
+    fn gaussian_variances(&self, measurement: &Measurement) -> Result<Option<Vec<f64>>, TrackingError> {
+        let cov = self.covariance_for(measurement)?;
+        let m = measurement.components.len();
+        let diagonal = (0..m).all(|r| (0..m).all(|c| r == c || cov[r * m + c] == 0.0));
+        Ok(diagonal.then(|| (0..m).map(|i| cov[i * m + i]).collect()))
     }
 }
 

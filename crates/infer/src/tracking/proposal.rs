@@ -77,6 +77,29 @@ pub trait Proposal: Send + Sync {
         next: &mut [f32],
     ) -> Result<(), TrackingError>;
 
+    /// As [`Proposal::propagate`], but the additive process noise of every component `c` with
+    /// `defer[c]` is not added: its standard normal draw is written to `eps [rows, S]` instead
+    /// (drawn in the same order as `propagate` draws it, so that `next[r, c] += q_c * eps[r, c]`
+    /// afterwards gives exactly `propagate`'s output) and the per-component `q` is returned
+    /// (0 where nothing was deferred). The filter's guided proposal draws those components
+    /// from their posterior given the measurement instead. `None`: this proposal defers
+    /// nothing (the default: it propagates as [`Proposal::propagate`], `eps` untouched).
+    #[allow(clippy::too_many_arguments)]
+    fn propagate_deferring(
+        &self,
+        windows: &[f32],
+        rows: usize,
+        exterior: Option<&Exterior>,
+        rng: &mut StdRng,
+        next: &mut [f32],
+        defer: &[bool],
+        eps: &mut [f32],
+    ) -> Result<Option<Vec<f32>>, TrackingError> {
+        let _ = (defer, eps);
+        self.propagate(windows, rows, exterior, rng, next)?;
+        Ok(None)
+    }
+
     /// Samples `horizon` future states per window without measurements: `[rows, horizon, S]`.
     /// The default repeats [`Proposal::propagate`] and slides the windows.
     fn rollout(
@@ -352,6 +375,49 @@ impl Proposal for GeneratorProposal {
         Ok(())
     }
 
+    fn propagate_deferring(
+        &self,
+        windows: &[f32],
+        rows: usize,
+        exterior: Option<&Exterior>,
+        rng: &mut StdRng,
+        next: &mut [f32],
+        defer: &[bool],
+        eps: &mut [f32],
+    ) -> Result<Option<Vec<f32>>, TrackingError> {
+        let s = self.sampler.state_dim();
+        let noise = self.process_noise.components();
+        let q: Vec<f32> = (0..s)
+            .map(|c| match noise.get(c) {
+                Some(ComponentNoise::Additive(q)) if defer.get(c) == Some(&true) => *q,
+                _ => 0.0,
+            })
+            .collect();
+        if !self.process_noise.is_active() || q.iter().all(|q| *q <= 0.0) || eps.len() != next.len() {
+            self.propagate(windows, rows, exterior, rng, next)?;
+            return Ok(None);
+        }
+        let (h, a) = (self.sampler.history_len(), self.sampler.action_dim());
+        check_windows(windows, rows, h, s, next.len())?;
+        let mut actions = vec![0.0f32; rows * a];
+        self.sampler.sample_actions(windows, rows, rng, &mut actions)?;
+        for r in 0..rows {
+            let newest = &windows[(r * h + h - 1) * s..(r * h + h) * s];
+            self.system.apply_action(newest, &actions[r * a..(r + 1) * a], &mut next[r * s..(r + 1) * s]);
+        }
+        // The same draws in the same order as `ProcessNoise::apply`.
+        for (row, e) in next.chunks_exact_mut(s).zip(eps.chunks_exact_mut(s)) {
+            for (c, (v, kind)) in row.iter_mut().zip(&noise).enumerate() {
+                if q[c] > 0.0 {
+                    e[c] = rng.sample::<f32, _>(StandardNormal);
+                } else {
+                    kind.apply(v, rng);
+                }
+            }
+        }
+        Ok(Some(q))
+    }
+
     fn rollout(
         &self,
         windows: &[f32],
@@ -477,6 +543,42 @@ impl Proposal for ConstantVelocityProposal {
             }
         }
         Ok(())
+    }
+
+    fn propagate_deferring(
+        &self,
+        windows: &[f32],
+        rows: usize,
+        exterior: Option<&Exterior>,
+        rng: &mut StdRng,
+        next: &mut [f32],
+        defer: &[bool],
+        eps: &mut [f32],
+    ) -> Result<Option<Vec<f32>>, TrackingError> {
+        let s = self.noise_std.len();
+        let q: Vec<f32> =
+            (0..s).map(|k| if defer.get(k) == Some(&true) { self.noise_std[k] } else { 0.0 }).collect();
+        if q.iter().all(|q| *q <= 0.0) || eps.len() != next.len() {
+            self.propagate(windows, rows, exterior, rng, next)?;
+            return Ok(None);
+        }
+        let h = self.history_len;
+        check_windows(windows, rows, h, s, next.len())?;
+        for r in 0..rows {
+            let w = &windows[r * h * s..(r + 1) * h * s];
+            let newest = &w[(h - 1) * s..];
+            for k in 0..s {
+                let velocity = if h >= 2 { newest[k] - w[(h - 2) * s + k] } else { 0.0 };
+                let e: f32 = rng.sample(StandardNormal);
+                if q[k] > 0.0 {
+                    next[r * s + k] = newest[k] + velocity;
+                    eps[r * s + k] = e;
+                } else {
+                    next[r * s + k] = newest[k] + velocity + self.noise_std[k] * e;
+                }
+            }
+        }
+        Ok(Some(q))
     }
 }
 

@@ -26,6 +26,8 @@ pub struct TrackingSetup {
     pub gate_level: f64,
     /// Consecutive rejections before re-acquisition.
     pub reacquire_after: usize,
+    /// The guided proposal (see `FilterOptions::guided`).
+    pub guided: bool,
 }
 
 fn component_noise(kind: NoiseKind, std: f64) -> ComponentNoise {
@@ -45,6 +47,7 @@ impl TrackingSetup {
             roughening: defaults.roughening,
             gate_level: defaults.gate_level,
             reacquire_after: defaults.reacquire_after,
+            guided: defaults.guided,
         }
     }
 
@@ -57,6 +60,7 @@ impl TrackingSetup {
             roughening: FALLBACK_ROUGHENING,
             gate_level: DEFAULT_GATE_LEVEL,
             reacquire_after: DEFAULT_REACQUIRE_AFTER,
+            guided: false,
         }
     }
 
@@ -99,6 +103,7 @@ impl TrackingSetup {
                 reacquire_after: self.reacquire_after,
             }),
             scales: self.scales(),
+            guided: self.guided,
             ..FilterOptions::new(self.particles, seed)
         };
         options.validate()?;
@@ -123,6 +128,7 @@ mod tests {
             roughening: 0.1,
             gate_level: 0.99,
             reacquire_after: 4,
+            guided: false,
             fit: None,
         };
         let setup = TrackingSetup::for_card(Some(&defaults), 3, 100);

@@ -301,6 +301,7 @@ pub fn lv_defaults(q: [f64; 2], fit: Option<TrackingFit>) -> TrackingDefaults {
         roughening: DEFAULT_ROUGHENING,
         gate_level: DEFAULT_GATE_LEVEL,
         reacquire_after: DEFAULT_REACQUIRE_AFTER,
+        guided: false,
         fit,
     }
 }
