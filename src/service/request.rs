@@ -813,6 +813,7 @@ mod tests {
             roughening: 0.1,
             gate_level: 0.99,
             reacquire_after: 7,
+            guided: false,
             fit: None,
         };
         let plan = |s: SceneSpec| s.plan_for_model(&l, &d, Some(&card), &lv(), 3, || 0);

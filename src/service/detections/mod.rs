@@ -27,7 +27,10 @@ pub mod scene;
 pub mod table;
 
 use gantrack_core::systems::highway::lanes::{LaneGeometry, MAX_LANES};
+use gantrack_core::model::tracking::TrackingDefaults;
+use gantrack_core::systems::highway::STATE_DIM;
 use gantrack_core::systems::highway::neighbours::DEFAULT_MAX_NEIGHBOUR_DISTANCE_M;
+use gantrack_infer::tracking::TrackingSetup;
 
 use super::config::{Defaults, Limits};
 use super::error::ServiceError;
@@ -142,6 +145,10 @@ pub struct DetectionPlan {
     pub seed: u64,
     /// Neighbour range, m.
     pub max_neighbour_distance_m: f64,
+    /// The filter settings of every tracked vehicle: the model card's tracking defaults
+    /// (process noise per state component, roughening, the outlier gate), with this plan's
+    /// particle count; a card without defaults gives the fallback (no extra process noise).
+    pub tracking: TrackingSetup,
 }
 
 impl DetectionPlan {
@@ -179,6 +186,7 @@ impl DetectionSceneSpec {
         &self,
         limits: &Limits,
         defaults: &Defaults,
+        card: Option<&TrackingDefaults>,
         seed: impl FnOnce() -> u64,
     ) -> Result<DetectionPlan, ServiceError> {
         let lanes = self.lanes.geometry()?;
@@ -204,7 +212,9 @@ impl DetectionSceneSpec {
                 format!("{} vehicles of interest exceed max_agents {max_agents}", of_interest.len()),
             ));
         }
-        let num_particles = if self.num_particles == 0 { defaults.particles } else { self.num_particles };
+        let mut tracking = TrackingSetup::for_card(card, STATE_DIM, defaults.particles);
+        let num_particles = if self.num_particles == 0 { tracking.particles } else { self.num_particles };
+        tracking.particles = num_particles;
         if num_particles > limits.max_particles {
             return Err(ServiceError::invalid(
                 "options.num_particles",
@@ -229,6 +239,7 @@ impl DetectionSceneSpec {
             max_components,
             seed: self.seed.unwrap_or_else(seed),
             max_neighbour_distance_m: DEFAULT_MAX_NEIGHBOUR_DISTANCE_M,
+            tracking,
         })
     }
 }

@@ -57,7 +57,7 @@ use gantrack_core::systems::highway::{
     STATE_DIM, STATE_PRESENT, STATE_REL_D, STATE_REL_S, STATE_SURROUNDING_VELOCITY, write_absent,
 };
 use gantrack_infer::tracking::{
-    ClusteringOptions, FilterOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter,
+    ClusteringOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter,
 };
 
 use super::grid::Grid;
@@ -188,6 +188,37 @@ struct Tracked {
     filter: Option<MixtureFilter>,
     layout: Option<Layout>,
     remaps: u64,
+    health: Option<FilterHealth>,
+}
+
+/// How a tracked vehicle's filter did at its latest step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterHealth {
+    /// Effective sample size summed over the mixture's components, over the particles.
+    pub ess_fraction: f64,
+    /// Mixture components.
+    pub components: usize,
+    /// The latest measurement was rejected by the outlier gate.
+    pub rejected: bool,
+    /// The filter re-acquired at its latest step (after a run of rejections).
+    pub reacquired: bool,
+    /// Measured channels the gate refused at the latest step (some cars' detections).
+    pub refused_channels: usize,
+}
+
+impl FilterHealth {
+    fn of(report: &gantrack_infer::tracking::StepReport) -> Self {
+        let comps = &report.estimate.components;
+        let particles: usize = comps.iter().map(|c| c.particles).sum();
+        let ess: f64 = comps.iter().map(|c| c.ess).sum();
+        Self {
+            ess_fraction: ess / particles.max(1) as f64,
+            components: comps.len(),
+            rejected: matches!(report.measurement, gantrack_infer::tracking::MeasurementOutcome::Rejected { .. }),
+            reacquired: report.reacquired,
+            refused_channels: report.gate.as_ref().map_or(0, |g| g.channels.len() - g.accepted.len()),
+        }
+    }
 }
 
 /// The latest detection (time, detection) of each vehicle in a grid cell.
@@ -251,6 +282,11 @@ impl DetectionScene {
     /// Vehicles in the scene.
     pub fn vehicle_count(&self) -> usize {
         self.vehicles.len()
+    }
+
+    /// How the filter of a tracked vehicle did at its latest step (None: not tracked).
+    pub fn health(&self, id: &str) -> Option<FilterHealth> {
+        self.tracked.get(id).filter(|t| t.filter.is_some()).and_then(|t| t.health)
     }
 
     /// Bytes of filter state.
@@ -521,12 +557,13 @@ impl DetectionScene {
         }
         let seed = p.seed.wrapping_add(self.filters_started.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         self.filters_started += 1;
-        let options = FilterOptions {
-            clustering: ClusteringOptions { max_components: p.max_components, ..ClusteringOptions::default() },
-            ..FilterOptions::new(p.num_particles, seed)
-        };
+        // The gate tests each car's components, then the accepted cars jointly.
+        let groups: Vec<Vec<usize>> = self.model.layout.agents().iter().map(|a| a.state_indices.clone()).collect();
+        let clustering = ClusteringOptions { max_components: p.max_components, ..ClusteringOptions::default() };
+        let options = p.tracking.filter_options(seed, clustering, groups).ok()?;
+        let proposal = self.model.proposal.clone().with_process_noise(p.tracking.process_noise()).ok()?;
         MixtureFilter::new(
-            Arc::new(self.model.proposal.clone()),
+            Arc::new(proposal),
             self.measurement_model.clone(),
             &InitialBelief::history(window, spread),
             options,
@@ -621,7 +658,8 @@ impl DetectionScene {
     }
 
     fn step_centre(&mut self, id: &str, layout: Option<Layout>) {
-        let mut tracked = self.tracked.remove(id).unwrap_or(Tracked { filter: None, layout: None, remaps: 0 });
+        let mut tracked =
+            self.tracked.remove(id).unwrap_or(Tracked { filter: None, layout: None, remaps: 0, health: None });
         let (Some(layout), Some(centre)) = (layout, self.vehicles.get(id).cloned()) else {
             // Off every lane: not tracked until it is on one again.
             tracked.filter = None;
@@ -638,7 +676,9 @@ impl DetectionScene {
         match (tracked.filter.take(), tracked.layout.take()) {
             (Some(mut filter), Some(old)) => {
                 let measurement = self.measurement(&centre, &old);
-                let ok = filter.step(measurement.as_ref(), None).is_ok();
+                let report = filter.step(measurement.as_ref(), None);
+                tracked.health = report.as_ref().ok().map(FilterHealth::of);
+                let ok = report.is_ok();
                 let ok = ok && (old == layout || self.remap(&mut filter, &centre, &old, &layout));
                 if old != layout {
                     tracked.remaps += 1;

@@ -70,7 +70,8 @@ impl DetectionTable {
         }
         let model_id = if spec.model.is_empty() { DEFAULT_DETECTION_MODEL } else { spec.model.as_str() };
         let model = engine.models()?.get(model_id).map_err(|e| ServiceError { field: "options.model".into(), ..e })?;
-        let plan = spec.plan(engine.limits(), engine.defaults(), || engine.draw_seed())?;
+        let card = model.model.card.tracking.as_ref();
+        let plan = spec.plan(engine.limits(), engine.defaults(), card, || engine.draw_seed())?;
         let particles = plan.particle_budget() as u64;
         let scene = DetectionScene::new(model.clone(), plan)?;
         let mut table = self.scenes.lock().unwrap_or_else(|p| p.into_inner());
