@@ -200,7 +200,176 @@ fn run(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefaults>, win
     st
 }
 
+/// CV estimates `(s, d, speed)` of every vehicle at every frame.
+fn cv_estimates(frames: &Frames, q: (f64, f64), period: f64) -> Truth {
+    let r = NOISE_M * NOISE_M;
+    let mut filters: BTreeMap<String, ([f64; 2], [[f64; 2]; 2], [f64; 2], [[f64; 2]; 2], i64)> = BTreeMap::new();
+    let mut out = Truth::new();
+    let step = |x: &mut [f64; 2], p: &mut [[f64; 2]; 2], dt: f64, q: f64, z: f64| {
+        x[0] += x[1] * dt;
+        let p00 = p[0][0] + dt * (p[1][0] + p[0][1]) + dt * dt * p[1][1] + q * dt.powi(3) / 3.0;
+        let p01 = p[0][1] + dt * p[1][1] + q * dt * dt / 2.0;
+        let p11 = p[1][1] + q * dt;
+        *p = [[p00, p01], [p01, p11]];
+        let sv = p[0][0] + r;
+        let k = [p[0][0] / sv, p[1][0] / sv];
+        let y = z - x[0];
+        x[0] += k[0] * y;
+        x[1] += k[1] * y;
+        let q0 = *p;
+        *p = [[(1.0 - k[0]) * q0[0][0], (1.0 - k[0]) * q0[0][1]], [q0[1][0] - k[1] * q0[0][0], q0[1][1] - k[1] * q0[0][1]]];
+    };
+    for (&f, dets) in frames {
+        for (id, s, d) in dets {
+            let e = filters
+                .entry(id.clone())
+                .or_insert(([*s, 0.0], [[r, 0.0], [0.0, 100.0]], [*d, 0.0], [[r, 0.0], [0.0, 100.0]], f));
+            if e.4 != f {
+                let dt = (f - e.4) as f64 * period;
+                step(&mut e.0, &mut e.1, dt, q.0, *s);
+                step(&mut e.2, &mut e.3, dt, q.1, *d);
+                e.4 = f;
+            }
+            out.insert((id.clone(), f), (e.0[0], e.2[0], e.0[1]));
+        }
+    }
+    out
+}
+
+/// A simulated 5-lane scene (the simulator's defaults, `seed`), `duration_s` long.
+fn simulated(seed: u64, duration_s: f64) -> Recording {
+    let config = gantrack_highway::simulator::SimulatorConfig { seed, duration_s, ..Default::default() };
+    gantrack_highway::simulator::simulate(&config).expect("simulate").recording
+}
+
+/// Long streams: per vehicle of interest (in view for the whole block), its first
+/// `BLOCK` grid steps after a 2-s warm-up form one block.
+const BLOCK: usize = 300;
+
+fn long_streams(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefaults>, r: &Recording, q_cv: (f64, f64), interest: usize, seed: u64) {
+    let lanes = LaneSpec { widths_m: vec![3.7; 5], left_edge_d_m: 0.0 };
+    let (frames, truth) = noisy_frames(r, seed);
+    let cv = cv_estimates(&frames, q_cv, r.sample_period_s);
+    let first = *frames.keys().next().unwrap();
+    // Vehicles in view for warm-up + block (frames at 10 Hz, grid 0.2 s), entering after the start.
+    let need = (2 * (BLOCK + 10) + 2) as i64;
+    let mut long: Vec<String> = r
+        .tracks
+        .iter()
+        .filter(|t| t.first_frame().is_some_and(|f| f > first) && t.last_frame().zip(t.first_frame()).is_some_and(|(l, f)| l - f >= need))
+        .map(|t| t.vehicle_id.to_string())
+        .collect();
+    long.sort();
+    long.truncate(interest);
+    let spec = DetectionSceneSpec { lanes: lanes.clone(), seed: Some(11), of_interest: long.clone(), max_agents: 256, ..Default::default() };
+    let plan = spec.plan(&Limits::default(), &Defaults::default(), card, || 0).expect("plan");
+    let mut scene = DetectionScene::new(model.clone(), plan).expect("scene");
+    // per vehicle: (tracked d err, raw d err, cv d err, covered)
+    let mut blocks: BTreeMap<String, Vec<(f64, f64, f64, bool, f64, f64)>> = BTreeMap::new();
+    for (&f, dets) in &frames {
+        let t = (f - first) as f64 * r.sample_period_s;
+        let frame = DetectionFrame {
+            timestamp: t,
+            detections: dets
+                .iter()
+                .filter(|(_, _, d)| *d > -1.5 && *d < 3.7 * 5.0 + 1.5)
+                .map(|(id, s, d)| Detection { id: id.clone(), s_m: *s, d_m: *d, speed_mps: None })
+                .collect(),
+        };
+        let out = scene.push(&frame, &DetectionPrediction::default(), 20, 10).expect("push");
+        if out.steps_processed == 0 || out.grid_time.is_none_or(|g| (g - t).abs() > 1e-6) {
+            continue;
+        }
+        let raw_now: BTreeMap<&str, (f64, f64)> = dets.iter().map(|(id, s, d)| (id.as_str(), (*s, *d))).collect();
+        for a in out.answers.iter().filter(|a| a.tracking) {
+            let key = (a.id.clone(), f);
+            let (Some(&(_, d_true, v_true)), Some(&(_, d_raw)), Some(&(_, d_cv, v_cv)), Some(h)) =
+                (truth.get(&key), raw_now.get(a.id.as_str()), cv.get(&key), scene.health(&a.id))
+            else {
+                continue;
+            };
+            let b = blocks.entry(a.id.clone()).or_default();
+            let e = a.state.d_m - d_true;
+            let covered = -h.offset_band90.0 <= -e && -e <= h.offset_band90.1;
+            b.push((e, d_raw - d_true, d_cv - d_true, covered, a.state.speed_mps - v_true, v_cv - v_true));
+        }
+    }
+    let (mut below_raw, mut within, mut n, mut cov, mut cov_n) = (0, 0, 0, 0, 0);
+    let mut pooled = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (id, b) in &blocks {
+        if b.len() < BLOCK {
+            println!("  {id}: only {} tracked steps", b.len());
+            continue;
+        }
+        let b = &b[..BLOCK];
+        let col = |k: usize| -> Vec<f64> { b.iter().map(|x| [x.0, x.1, x.2, x.4, x.5][k]).collect() };
+        let (t, raw, c) = (rms(&col(0)), rms(&col(1)), rms(&col(2)));
+        n += 1;
+        below_raw += usize::from(t < raw);
+        within += usize::from(t <= 1.5 * c);
+        cov += b.iter().filter(|x| x.3).count();
+        cov_n += b.len();
+        pooled.0.extend(col(0));
+        pooled.1.extend(col(1));
+        pooled.2.extend(col(2));
+        pooled.3.extend(col(3));
+        pooled.4.extend(col(4));
+        println!("  {id}: d RMSE tracked {t:.3} raw {raw:.3} cv {c:.3}");
+    }
+    println!(
+        "blocks {n}: tracked below raw {below_raw}, within 1.5x CV {within}; pooled d RMSE tracked {:.3} raw {:.3} cv {:.3}; speed tracked {:.3} cv {:.3}; 90% coverage {:.3}",
+        rms(&pooled.0), rms(&pooled.1), rms(&pooled.2), rms(&pooled.3), rms(&pooled.4), cov as f64 / cov_n.max(1) as f64
+    );
+}
+
+fn parse_card(model: &ServedModel, arg: &str) -> Option<TrackingDefaults> {
+    match arg {
+        "none" => None,
+        "card" => model.model.card.tracking.clone(),
+        a => {
+            let v: Vec<f64> = a.split(':').map(|x| x.parse().expect("number")).collect();
+            Some(defaults(v[0] as usize, v[1], v[2], v[3], v[4], v[5], v[6] > 0.0))
+        }
+    }
+}
+
 fn main() {
+    // `WRITE_CARD=<file with the fit's description>`: writes the first candidate into
+    // models/highway/card.json as its tracking defaults.
+    if let Ok(note) = std::env::var("WRITE_CARD") {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");
+        let mut card = gantrack_core::model::read_card(&dir).expect("card");
+        let arg = std::env::args().nth(1).expect("a candidate");
+        let model = ServedModel::load("highway", &dir, InferenceBackend::F32).expect("model");
+        let mut defaults = parse_card(&model, &arg).expect("a candidate with values");
+        let method = std::fs::read_to_string(&note).expect("fit note");
+        defaults.fit = Some(gantrack_core::model::tracking::TrackingFit {
+            data: "the 5 US-101 validation windows of the highway study (USA_US101-12, -18, -27, -3, -8), streamed as raw detections (positions only, noise 0.3 m, seeds 100-104) into detection scenes; never the test windows".into(),
+            method: method.trim().to_string(),
+            candidates: Vec::new(),
+            crate_version: env!("CARGO_PKG_VERSION").into(),
+        });
+        defaults.validate(STATE_DIM).expect("valid defaults");
+        card.tracking = Some(defaults);
+        gantrack_core::model::write_card(&dir, &card).expect("write card");
+        println!("wrote {}", dir.join("card.json").display());
+        return;
+    }
+    if let Ok(seed) = std::env::var("SIM") {
+        let seed: u64 = seed.parse().expect("SIM seed");
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");
+        let model = std::sync::Arc::new(ServedModel::load("highway", &dir, InferenceBackend::F32).expect("model"));
+        let r = simulated(seed, 150.0);
+        let q_cv: (f64, f64) = (1.0, 0.03);
+        let interest: usize = std::env::var("INTEREST").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
+        for arg in std::env::args().skip(1) {
+            println!("{arg}:");
+            let t0 = std::time::Instant::now();
+            long_streams(&model, parse_card(&model, &arg).as_ref(), &r, q_cv, interest, seed + 1000);
+            println!("  ({:.0} s)", t0.elapsed().as_secs_f64());
+        }
+        return;
+    }
     let csv = find_data().expect("US-101 data (GANTRACK_NGSIM_CSV)");
     let windows: Vec<Recording> =
         load_commonroad_windows(&csv, &LoadOptions::default()).expect("load").into_iter().map(|w| w.recording).collect();
@@ -214,14 +383,7 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     println!("| candidate | d | raw d | speed | rel_s | raw rel_s | ess frac | comps | rejected | refused | d by age (s) |");
     for arg in args {
-        let card = match arg.as_str() {
-            "none" => None,
-            "card" => model.model.card.tracking.clone(),
-            a => {
-                let v: Vec<f64> = a.split(':').map(|x| x.parse().expect("number")).collect();
-                Some(defaults(v[0] as usize, v[1], v[2], v[3], v[4], v[5], v[6] > 0.0))
-            }
-        };
+        let card = parse_card(&model, &arg);
         let _ = TrackingSetup::for_card(card.as_ref(), STATE_DIM, 100);
         let t0 = std::time::Instant::now();
         let s = run(&model, card.as_ref(), &use_windows, &lanes);

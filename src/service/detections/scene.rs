@@ -204,6 +204,9 @@ pub struct FilterHealth {
     pub reacquired: bool,
     /// Measured channels the gate refused at the latest step (some cars' detections).
     pub refused_channels: usize,
+    /// The 90 % posterior interval of the centre's lateral offset, as distances below and
+    /// above the posterior mean, m.
+    pub offset_band90: (f64, f64),
 }
 
 impl FilterHealth {
@@ -217,6 +220,7 @@ impl FilterHealth {
             rejected: matches!(report.measurement, gantrack_infer::tracking::MeasurementOutcome::Rejected { .. }),
             reacquired: report.reacquired,
             refused_channels: report.gate.as_ref().map_or(0, |g| g.channels.len() - g.accepted.len()),
+            offset_band90: (f64::NAN, f64::NAN),
         }
     }
 }
@@ -677,7 +681,16 @@ impl DetectionScene {
             (Some(mut filter), Some(old)) => {
                 let measurement = self.measurement(&centre, &old);
                 let report = filter.step(measurement.as_ref(), None);
-                tracked.health = report.as_ref().ok().map(FilterHealth::of);
+                tracked.health = report.as_ref().ok().map(|r| {
+                    let mut h = FilterHealth::of(r);
+                    let mean = r.estimate.mean[STATE_CENTRE_LATERAL_OFFSET];
+                    if let Some(&(lo, hi)) =
+                        filter.credible_intervals(0.9).ok().as_ref().and_then(|ci| ci.get(STATE_CENTRE_LATERAL_OFFSET))
+                    {
+                        h.offset_band90 = (mean - lo, hi - mean);
+                    }
+                    h
+                });
                 let ok = report.is_ok();
                 let ok = ok && (old == layout || self.remap(&mut filter, &centre, &old, &layout));
                 if old != layout {
