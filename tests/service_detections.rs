@@ -7,10 +7,10 @@
 //!   Gaussian noise of 0.3 m added to `s` and `d`) streamed frame by frame as
 //!   raw detections over HTTP; the tracked estimates are compared with the
 //!   noise-free recording, the raw detections and a constant-velocity Kalman
-//!   filter (its process noise chosen on the validation windows). The target
-//!   (tracked below raw) is asserted with `GANTRACK_REQUIRE_TARGETS` set; it is
-//!   missed today and reported in docs/results/detections.md. With
-//!   `GANTRACK_RESULTS_DIR` set the figures are written there
+//!   filter (its process noise chosen on the validation windows). The target,
+//!   tracked lateral and relative longitudinal errors below the raw
+//!   detections', is asserted. With `GANTRACK_RESULTS_DIR` set the figures are
+//!   written there
 //!   (`detections.md`, `detections.svg`).
 //!
 //! The data is found through `GANTRACK_NGSIM_CSV` or as
@@ -410,19 +410,16 @@ fn a_real_us101_window_streamed_as_raw_detections_is_tracked_and_measured() {
     for (name, e) in rows {
         assert!([rms(&e.d), rms(&e.speed), rms(&e.rel_s), rms(&e.rel_d)].iter().all(|x| x.is_finite()), "{name}");
     }
-    // The target: tracked errors below the raw detections'. Missed by
-    // the shipped model with default options (docs/results/detections.md); it
-    // is checked when GANTRACK_REQUIRE_TARGETS is set and reported loudly otherwise.
+    // The target: tracked position errors below the raw detections'
+    // (docs/results/detections.md), with the card's defaults fitted on the
+    // validation windows only.
     let missed: Vec<String> =
         [("lateral d", rms(&tracked.d), rms(&raw.d)), ("neighbour s_j - s_c", rms(&tracked.rel_s), rms(&raw.rel_s))]
             .iter()
             .filter(|(_, t, r)| t >= r)
             .map(|(what, t, r)| format!("{what}: tracked {t:.3} is not below raw {r:.3}"))
             .collect();
-    if !missed.is_empty() {
-        assert!(std::env::var_os("GANTRACK_REQUIRE_TARGETS").is_none(), "TARGET MISSED: {missed:?}");
-        eprintln!("TARGET MISSED (see docs/results/detections.md): {missed:?}");
-    }
+    assert!(missed.is_empty(), "TARGET MISSED: {missed:?}");
 }
 
 fn write_results(dir: &Path, summary: &str, table: &str, per_step: &[(f64, f64, f64, f64)]) {
