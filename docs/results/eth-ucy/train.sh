@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# Trains the six pedestrian models of docs/results/eth-ucy.md one after another
+# Trains the pedestrian models of docs/results/eth-ucy.md one after another
 # (about an hour each on a shared 2-core machine): the five benchmark models,
-# one per leave-one-out split, into study-models/eth-ucy/<split>, and the served
-# model on every scene's training files into models/pedestrian. Each run is
+# one per leave-one-out split, into study-models/eth-ucy/<split>. SPLITS=all
+# trains the served model on every scene's training files into
+# models/pedestrian; it is not in the default list because no benchmark model
+# beats constant velocity with noise on validation yet (docs/results/eth-ucy.md),
+# so the service ships no pedestrian model. Each run is
 # seeded and checkpointed in runs/eth-ucy/<split>; run this script again after
 # an interruption and it resumes where it stopped (finished runs are skipped).
 # Run from the repository root; extra arguments go to every eth-ucy-train call.
@@ -11,7 +14,7 @@ set -euo pipefail
 # working tree while the runs go on does not change the later runs.
 bin=${GANTRACK_TRAIN_BIN:-target/release/gantrack-train}
 if [ -z "${GANTRACK_TRAIN_BIN:-}" ]; then cargo build --release --bin gantrack-train; fi
-for split in ${SPLITS:-eth hotel univ zara1 zara2 all}; do
+for split in ${SPLITS:-eth hotel univ zara1 zara2}; do
   if [ "$split" = all ]; then out=models/pedestrian; else out=study-models/eth-ucy/$split; fi
   run=runs/eth-ucy/$split
   if [ -f "$out/card.json" ]; then echo "$split: $out exists, skipped"; continue; fi

@@ -457,6 +457,8 @@ pub fn render_markdown(result: &StudyResult, inputs: &StudyInputs) -> String {
         "- Below constant velocity with noise in joint ADE and FDE on every scene: {}.",
         verdict(below_cv, &cv_misses)
     );
+    md.push_str("\nPer scene, joint best of 20 (ADE / FDE, m): where the proposed model wins and where it loses.\n\n");
+    md.push_str(&render_standing(result));
     let ped = table_rows(result, Rule::PerPedestrian, &[PROPOSED], &[]);
     match ped.first().and_then(|r| r.average) {
         Some((a, f)) => {
@@ -471,7 +473,7 @@ pub fn render_markdown(result: &StudyResult, inputs: &StudyInputs) -> String {
         None => md.push_str("- Moonshot: no per-pedestrian average (a split has no model).\n"),
     }
     md.push_str("\n## Data, training and selection\n\nTraining on a split uses the training files of the other recordings (`train/*_train.txt`, including `crowds_zara03` and `uni_examples`), the snapshot is chosen on their validation files (`val/*_val.txt`), never on the test scene. The selection score is the mean of the joint best-of-20 ADE and FDE of the generator on evenly spread validation windows; the constant-velocity noise is chosen on all validation windows by the same score.\n\n");
-    md.push_str("| split | test windows (README) | pedestrian-windows (README) | validation windows | training time | iterations (snapshot) | selection score: proposed / CV + noise / CV | CV noise: heading, log-speed, velocity std |\n|---|---|---|---|---|---|---|---|\n");
+    md.push_str("| split | test windows (README) | pedestrian-windows (README) | counts equal the README | validation windows | training time | iterations (snapshot) | selection score: proposed / CV + noise / CV | CV noise: heading, log-speed, velocity std |\n|---|---|---|---|---|---|---|---|---|\n");
     for s in &result.splits {
         let (ew, ep) = s.split.expected_counts();
         let (time, its, score) = match &s.training {
@@ -484,10 +486,11 @@ pub fn render_markdown(result: &StudyResult, inputs: &StudyInputs) -> String {
         };
         let _ = writeln!(
             md,
-            "| {} | {} ({ew}) | {} ({ep}) | {} | {time} | {its} | {score} / {:.3} / {:.3} | {:.2} rad, {:.2}, {:.2} m/s |",
+            "| {} | {} ({ew}) | {} ({ep}) | {} | {} | {time} | {its} | {score} / {:.3} / {:.3} | {:.2} rad, {:.2}, {:.2} m/s |",
             s.split.display_name(),
             s.windows,
             s.ped_windows,
+            if (s.windows, s.ped_windows) == (ew, ep) { "yes" } else { "**NO**" },
             s.validation_windows,
             s.cv_noise_selection_score,
             s.cv_selection_score,
@@ -517,6 +520,58 @@ pub fn render_markdown(result: &StudyResult, inputs: &StudyInputs) -> String {
         let _ = writeln!(md, "- {n}");
     }
     md
+}
+
+/// Signed difference `ours - reference` of ADE and FDE as text: "wins by"
+/// when both are lower, "loses by" when both are higher, "mixed" otherwise.
+fn versus(ours: (f64, f64), reference: (f64, f64)) -> String {
+    let (da, df) = (ours.0 - reference.0, ours.1 - reference.1);
+    let verdict = match (da < 0.0, df < 0.0) {
+        (true, true) => "wins",
+        (false, false) => "loses",
+        _ => "mixed",
+    };
+    format!("{verdict} ({da:+.2} / {df:+.2})")
+}
+
+/// The per-scene standing table: the proposed model's joint ADE / FDE against
+/// constant velocity with noise and SGAN-20V-20, and the best of the three.
+pub fn render_standing(result: &StudyResult) -> String {
+    let mut out = String::from(
+        "| scene | proposed | CV + noise | SGAN-20V-20 | lowest ADE / lowest FDE | proposed vs CV + noise | proposed vs SGAN-20V-20 |\n|---|---|---|---|---|---|---|\n",
+    );
+    for (i, s) in result.splits.iter().enumerate() {
+        let joint = |name: &str| s.columns.iter().find(|c| c.name == name).map(|c| Rule::Joint.of(&c.metrics));
+        let sgan = SGAN_20V_20.scenes[i];
+        let ours = joint(PROPOSED);
+        let cv = joint(CV_NOISE);
+        let candidates: Vec<(&str, (f64, f64))> =
+            [("proposed", ours), ("CV + noise", cv), ("SGAN-20V-20", Some(sgan))]
+                .into_iter()
+                .filter_map(|(n, v)| v.map(|v| (n, v)))
+                .collect();
+        let lowest = |f: fn(&(f64, f64)) -> f64| {
+            candidates.iter().min_by(|a, b| f(&a.1).total_cmp(&f(&b.1))).map_or("—", |c| c.0)
+        };
+        let cell = |v: Option<(f64, f64)>| v.map_or("—".to_string(), |v| format!("{:.2} / {:.2}", v.0, v.1));
+        let vs = |r: Option<(f64, f64)>| match (ours, r) {
+            (Some(o), Some(r)) => versus(o, r),
+            _ => "—".to_string(),
+        };
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {} / {} | {} | {} |",
+            s.split.display_name(),
+            cell(ours),
+            cell(cv),
+            cell(Some(sgan)),
+            lowest(|v| v.0),
+            lowest(|v| v.1),
+            vs(cv),
+            vs(Some(sgan))
+        );
+    }
+    out
 }
 
 fn figure_dir_name(out: &Path) -> String {
@@ -721,5 +776,19 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("- a note"));
+    }
+
+    #[test]
+    fn the_standing_table_says_who_is_lowest_and_by_how_much() {
+        // Proposed joint 0.60 / 1.20 on UNIV: above CV + noise (0.50 / 1.00) and SGAN (0.56 / 1.18).
+        let table = render_standing(&result([0.2, 0.3, 0.6, 0.2, 0.2]));
+        assert!(
+            table.contains(
+                "| UNIV | 0.60 / 1.20 | 0.50 / 1.00 | 0.56 / 1.18 | CV + noise / CV + noise | loses (+0.10 / +0.20) | loses (+0.04 / +0.02) |"
+            ),
+            "{table}"
+        );
+        assert!(table.contains("| ETH | 0.20 / 0.40 | 0.50 / 1.00 | 0.71 / 1.29 | proposed / proposed | wins (-0.30 / -0.60) |"));
+        assert_eq!(versus((0.3, 0.9), (0.4, 0.8)), "mixed (-0.10 / +0.10)");
     }
 }

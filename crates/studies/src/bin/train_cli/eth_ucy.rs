@@ -254,11 +254,11 @@ pub struct EthUcyStudyArgs {
     /// Validation pedestrian-windows of the training selection score (eth-ucy-train's --selection-ped-windows).
     #[arg(long, default_value_t = 400)]
     selection_ped_windows: usize,
-    /// Samples per pedestrian of the KDE NLL.
-    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(2..=100_000))]
+    /// Samples per pedestrian of the KDE NLL (Trajectron++ uses 2,000; 100 fits a shared 2-core machine).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(2..=100_000))]
     nll_samples: u64,
-    /// At most this many test pedestrian-windows per split for the NLL.
-    #[arg(long, default_value_t = 2_000)]
+    /// At most this many test pedestrian-windows per split for the NLL (evenly spread windows).
+    #[arg(long, default_value_t = 500)]
     nll_max_ped_windows: usize,
     /// Seed of every sample.
     #[arg(long, default_value_t = gantrack_studies::eval::eth_ucy::STUDY_SEED)]
