@@ -11,7 +11,7 @@ use std::path::Path;
 use common::{Server, http, shipped_models};
 use gantrack::service::pb;
 use gantrack::service::pb::prediction_service_client::PredictionServiceClient;
-use gantrack_core::model::calibration::{PredictionSource, ScaleSpace, SpreadCalibration};
+use gantrack_core::model::calibration::{LOG_FLOOR, PredictionSource, ScaleSpace, SpreadCalibration};
 use gantrack_core::model::read_card;
 use gantrack_core::systems::lotka_volterra::{LvSettings, LvTrajectory};
 use rand::SeedableRng;
@@ -41,7 +41,8 @@ fn options(uncalibrated: bool) -> pb::PredictionOptions {
 /// medians, 5 % and 95 % quantiles moved away from the median by the step's
 /// factor in the calibration's space (log, with raw values at or below
 /// `LOG_FLOOR` taken as the floor: the generator's raw samples can be
-/// negative), every sample and representative positive.
+/// negative; scaled values saturate at the floor), every sample and
+/// representative positive.
 fn check_bands(raw: &pb::Prediction, calibrated: &pb::Prediction, cal: &SpreadCalibration) {
     assert!(!raw.calibrated, "uncalibrated was asked for");
     assert!(calibrated.calibrated, "the default prediction must be calibrated");
@@ -59,7 +60,8 @@ fn check_bands(raw: &pb::Prediction, calibrated: &pb::Prediction, cal: &SpreadCa
             assert!((m_raw - m_cal).abs() < 1e-5, "agent {c} step {t}: median moved {m_raw} -> {m_cal}");
             let f = cal.factor(t, c);
             for band in [0, 2] {
-                let expected = m_raw + f * (q_raw(band, t) - m_raw);
+                // The map saturates at the floor (and at f32::MAX), as `SpreadCalibration::apply` documents.
+                let expected = (m_raw + f * (q_raw(band, t) - m_raw)).clamp(LOG_FLOOR.ln(), f64::from(f32::MAX).ln());
                 let got = q_cal(band, t);
                 assert!(
                     (got - expected).abs() < 1e-4 + 1e-3 * (expected - m_raw).abs(),

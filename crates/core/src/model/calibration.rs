@@ -90,6 +90,18 @@ impl ScaleSpace {
             Self::Linear | Self::Unscaled => u,
         }
     }
+
+    /// Back from this space into a finite `f32` (see [`SpreadCalibration::apply`]):
+    /// `Log` gives `[LOG_FLOOR, f32::MAX]`, `Linear` `[-f32::MAX, f32::MAX]`. Monotone,
+    /// so quantiles still map to quantiles.
+    pub fn inverse_saturating(self, u: f64) -> f32 {
+        let max = f64::from(f32::MAX);
+        let v = match self {
+            Self::Log => self.inverse(u.clamp(LOG_FLOOR.ln(), max.ln())).clamp(LOG_FLOOR, max),
+            Self::Linear | Self::Unscaled => u.clamp(-max, max),
+        };
+        v as f32
+    }
 }
 
 /// How one state component is calibrated.
@@ -311,7 +323,11 @@ impl SpreadCalibration {
         Ok(())
     }
 
-    /// Scales `samples [k, horizon, s]` in place (see the module docs).
+    /// Scales `samples [k, horizon, s]` in place (see the module docs). A scaled value
+    /// saturates at the ends of the `f32` range (log space: at [`LOG_FLOOR`] and
+    /// `f32::MAX`), so a large factor never yields an infinite, zero or negative
+    /// value: a filter that lost its target can carry factors near 100, and
+    /// `exp(100 * deviation)` overflows.
     pub fn apply(&self, samples: &mut [f32], k: usize, horizon: usize, s: usize) -> Result<(), CalibrationError> {
         check_samples(samples, k, horizon, s)?;
         self.validate(s)?;
@@ -327,7 +343,7 @@ impl SpreadCalibration {
                 }
                 let m = quantiles(&values, &[0.5])?[0];
                 for (&j, u) in used.iter().zip(&values) {
-                    samples[(j * horizon + t) * s + c] = rule.space.inverse(m + f * (u - m)) as f32;
+                    samples[(j * horizon + t) * s + c] = rule.space.inverse_saturating(m + f * (u - m));
                 }
             }
         }
@@ -677,6 +693,23 @@ mod tests {
         let zero = calibration(vec![vec![0.0, 1.0, 1.0]], cal.components.clone());
         assert!(zero.apply(&mut raw.clone(), k, horizon, s).is_err());
         assert!(cal.validate(2).is_err());
+    }
+
+    #[test]
+    fn huge_factors_saturate_instead_of_overflowing() {
+        // Log-space deviations of +-1 scaled by 150 would be exp(+-150): inf and 0 in f32.
+        let cal = calibration(
+            vec![vec![150.0, 1e10]],
+            vec![ComponentRule::new(ScaleSpace::Log), ComponentRule::new(ScaleSpace::Linear)],
+        );
+        let (k, horizon, s) = (3, 1, 2);
+        let mut samples = vec![1.0 / std::f32::consts::E, -1e30, 1.0, 0.0, std::f32::consts::E, 1e30];
+        cal.apply(&mut samples, k, horizon, s).unwrap();
+        assert!(samples.iter().all(|v| v.is_finite()), "{samples:?}");
+        assert_eq!(samples[0], LOG_FLOOR as f32);
+        assert_eq!(samples[2], 1.0, "the median moved");
+        assert_eq!(samples[4], f32::MAX);
+        assert_eq!((samples[1], samples[3], samples[5]), (-f32::MAX, 0.0, f32::MAX));
     }
 
     #[test]
