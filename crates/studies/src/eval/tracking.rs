@@ -1643,6 +1643,7 @@ mod tests {
             [
                 "generator",
                 "generator + relative process noise",
+                "generator with the card's tracking defaults (as served)",
                 "oracle (true dynamics + process noise)",
                 "constant velocity"
             ]
@@ -1652,7 +1653,9 @@ mod tests {
             assert_eq!(p.runs + p.failures, 3);
             assert!(p.rmse.is_finite() && p.rmse > 0.0, "{p:?}");
             assert!((0.0..=1.0).contains(&p.coverage));
-            assert!(p.mean_ess >= 1.0 && p.mean_ess <= 30.0 + 1e-9);
+            // The card row runs the card's particle count (the fallback's 100: the tiny model has no defaults).
+            let particles = if p.proposal == Kind::CardDefaults.label() { 100.0 } else { 30.0 };
+            assert!(p.mean_ess >= 1.0 && p.mean_ess <= particles + 1e-9, "{p:?}");
             assert_eq!(p.rmse_by_step.len(), 8);
         }
         assert_eq!(study.ambiguous.len(), 6);
