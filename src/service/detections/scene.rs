@@ -852,3 +852,66 @@ fn band(values: &mut [f64]) -> [f64; 2] {
     let at = |p: f64| values[((p * (n - 1) as f64).round() as usize).min(n - 1)];
     [at(0.05), at(0.95)]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::config::{Defaults, Limits};
+    use crate::service::detections::{DetectionSceneSpec, LaneSpec};
+    use gantrack_infer::inference::InferenceBackend;
+
+    fn scene() -> DetectionScene {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");
+        let model = Arc::new(ServedModel::load("highway", &dir, InferenceBackend::F32).unwrap());
+        let spec = DetectionSceneSpec {
+            lanes: LaneSpec { widths_m: vec![3.7; 3], left_edge_d_m: 0.0 },
+            of_interest: vec!["c".into()],
+            num_particles: 40,
+            seed: Some(3),
+            ..Default::default()
+        };
+        let plan = spec.plan(&Limits::default(), &Defaults::default(), model.model.card.tracking.as_ref(), || 0);
+        DetectionScene::new(model, plan.unwrap()).unwrap()
+    }
+
+    fn det(id: &str, s: f64, d: f64) -> Detection {
+        Detection { id: id.into(), s_m: s, d_m: d, speed_mps: None }
+    }
+
+    /// A car cutting in between the centre and its leader changes the layout: the filter is
+    /// re-mapped (the same filter, one step on, not restarted) and keeps its belief about
+    /// the centre; the cutting-in car, tracked before in a side slot, is the new leader.
+    #[test]
+    fn a_cut_in_re_maps_the_filter_without_resetting_it() {
+        let mut scene = scene();
+        let predict = DetectionPrediction::default();
+        let mut before = None;
+        for k in 0..40 {
+            let t = 0.2 * k as f64;
+            let mut dets = vec![det("c", 20.0 * t, 5.55), det("a", 40.0 + 20.0 * t, 5.55)];
+            // "b" drives in the left lane, then is in the centre's lane from 4 s on.
+            let b_d = if t < 4.0 { 1.85 } else { 5.55 };
+            dets.push(det("b", 20.0 + 20.0 * t, b_d));
+            let frame = DetectionFrame { timestamp: t, detections: dets };
+            let out = scene.push(&frame, &predict, 10, 10).unwrap();
+            let c = out.answers.iter().find(|a| a.id == "c").unwrap();
+            let tracked = &scene.tracked["c"];
+            if c.remaps == 0 {
+                before = tracked.filter.as_ref().map(|f| (f.step_index(), f.estimate().mean, f.particles().log_weights));
+                continue;
+            }
+            let (step, mean, _) = before.clone().expect("the filter ran before the change");
+            let filter = tracked.filter.as_ref().expect("still tracking after the change");
+            assert_eq!(filter.step_index(), step + 1, "the same filter, one step on (not a new one)");
+            let now = filter.estimate().mean;
+            let offset = STATE_CENTRE_LATERAL_OFFSET;
+            assert!((now[offset] - mean[offset]).abs() < 0.5, "the centre's belief kept: {} -> {}", mean[offset], now[offset]);
+            let leader = c.neighbours.iter().find(|n| n.slot == "leader").unwrap();
+            assert_eq!(leader.id, "b", "{c:?}");
+            assert!(leader.present);
+            assert!((leader.state.s_m - c.state.s_m - 20.0).abs() < 2.0, "b enters at its own track: {leader:?}");
+            return;
+        }
+        panic!("no re-map happened");
+    }
+}

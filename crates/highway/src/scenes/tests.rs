@@ -417,14 +417,13 @@ fn folds_partition_the_recordings_and_spread_the_lane_changes() {
 }
 
 /// The real CommonRoad US-101 windows, or `None` (with a note) when the CSV is
-/// not on this machine. `GANTRACK_NGSIM_CSV` overrides the path.
+/// not on this machine (a failure with `GANTRACK_REQUIRE_TOOLS` set).
+/// `GANTRACK_NGSIM_CSV` overrides the path, else the shared data directory
+/// beside the repository (or `GANTRACK_DATA_DIR`).
 fn real_recordings() -> Option<Vec<Recording>> {
-    let path = std::env::var("GANTRACK_NGSIM_CSV")
-        .unwrap_or_else(|_| "/work/shared/data/ngsim/us101_commonroad_tracks.csv".into());
-    if !std::path::Path::new(&path).exists() {
-        eprintln!("skipping real-data scene test: {path} not found");
-        return None;
-    }
+    let path = std::env::var_os("GANTRACK_NGSIM_CSV")
+        .map_or_else(crate::dataset::default_real_csv, std::path::PathBuf::from);
+    let path = gantrack_core::data_dir::require_or_skip(&path, "the US-101 CommonRoad CSV")?;
     Some(super::super::commonroad::load_commonroad_csv(&path).unwrap())
 }
 
