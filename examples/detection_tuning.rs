@@ -100,7 +100,6 @@ struct Stats {
     d: Vec<f64>,
     v: Vec<f64>,
     rel_s: Vec<f64>,
-    rel_d: Vec<f64>,
     raw_d: Vec<f64>,
     raw_rel_s: Vec<f64>,
     ess: Vec<f64>,
@@ -114,7 +113,15 @@ struct Stats {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn defaults(particles: usize, q_lat: f64, q_lon: f64, q_vel: f64, roughening: f64, gate: f64, guided: bool) -> TrackingDefaults {
+fn defaults(
+    particles: usize,
+    q_lat: f64,
+    q_lon: f64,
+    q_vel: f64,
+    roughening: f64,
+    gate: f64,
+    guided: bool,
+) -> TrackingDefaults {
     let mut noise = vec![ComponentNoiseSpec { kind: NoiseKind::Absolute, std: q_lat }; STATE_DIM];
     noise[STATE_CENTRE_VELOCITY].std = q_vel;
     noise[STATE_CENTRE_LATERAL_OFFSET].std = q_lat;
@@ -135,7 +142,12 @@ fn defaults(particles: usize, q_lat: f64, q_lon: f64, q_vel: f64, roughening: f6
     }
 }
 
-fn run(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefaults>, windows: &[&Recording], lanes: &LaneSpec) -> Stats {
+fn run(
+    model: &std::sync::Arc<ServedModel>,
+    card: Option<&TrackingDefaults>,
+    windows: &[&Recording],
+    lanes: &LaneSpec,
+) -> Stats {
     let mut st = Stats::default();
     for (wi, r) in windows.iter().enumerate() {
         let (frames, truth) = noisy_frames(r, 100 + wi as u64);
@@ -201,9 +213,12 @@ fn run(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefaults>, win
 }
 
 /// CV estimates `(s, d, speed)` of every vehicle at every frame.
+/// One coordinate's constant-velocity Kalman state: mean and covariance.
+type CvState = ([f64; 2], [[f64; 2]; 2]);
+
 fn cv_estimates(frames: &Frames, q: (f64, f64), period: f64) -> Truth {
     let r = NOISE_M * NOISE_M;
-    let mut filters: BTreeMap<String, ([f64; 2], [[f64; 2]; 2], [f64; 2], [[f64; 2]; 2], i64)> = BTreeMap::new();
+    let mut filters: BTreeMap<String, (CvState, CvState, i64)> = BTreeMap::new();
     let mut out = Truth::new();
     let step = |x: &mut [f64; 2], p: &mut [[f64; 2]; 2], dt: f64, q: f64, z: f64| {
         x[0] += x[1] * dt;
@@ -217,20 +232,25 @@ fn cv_estimates(frames: &Frames, q: (f64, f64), period: f64) -> Truth {
         x[0] += k[0] * y;
         x[1] += k[1] * y;
         let q0 = *p;
-        *p = [[(1.0 - k[0]) * q0[0][0], (1.0 - k[0]) * q0[0][1]], [q0[1][0] - k[1] * q0[0][0], q0[1][1] - k[1] * q0[0][1]]];
+        *p = [
+            [(1.0 - k[0]) * q0[0][0], (1.0 - k[0]) * q0[0][1]],
+            [q0[1][0] - k[1] * q0[0][0], q0[1][1] - k[1] * q0[0][1]],
+        ];
     };
     for (&f, dets) in frames {
         for (id, s, d) in dets {
-            let e = filters
-                .entry(id.clone())
-                .or_insert(([*s, 0.0], [[r, 0.0], [0.0, 100.0]], [*d, 0.0], [[r, 0.0], [0.0, 100.0]], f));
-            if e.4 != f {
-                let dt = (f - e.4) as f64 * period;
-                step(&mut e.0, &mut e.1, dt, q.0, *s);
-                step(&mut e.2, &mut e.3, dt, q.1, *d);
-                e.4 = f;
+            let e = filters.entry(id.clone()).or_insert((
+                ([*s, 0.0], [[r, 0.0], [0.0, 100.0]]),
+                ([*d, 0.0], [[r, 0.0], [0.0, 100.0]]),
+                f,
+            ));
+            if e.2 != f {
+                let dt = (f - e.2) as f64 * period;
+                step(&mut e.0.0, &mut e.0.1, dt, q.0, *s);
+                step(&mut e.1.0, &mut e.1.1, dt, q.1, *d);
+                e.2 = f;
             }
-            out.insert((id.clone(), f), (e.0[0], e.2[0], e.0[1]));
+            out.insert((id.clone(), f), (e.0.0[0], e.1.0[0], e.0.0[1]));
         }
     }
     out
@@ -246,7 +266,18 @@ fn simulated(seed: u64, duration_s: f64) -> Recording {
 /// `BLOCK` grid steps after a 2-s warm-up form one block.
 const BLOCK: usize = 300;
 
-fn long_streams(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefaults>, r: &Recording, q_cv: (f64, f64), interest: usize, seed: u64) {
+/// One step of a block: (tracked d error, raw d error, CV d error, inside the 90 % band,
+/// tracked speed error, CV speed error).
+type BlockStep = (f64, f64, f64, bool, f64, f64);
+
+fn long_streams(
+    model: &std::sync::Arc<ServedModel>,
+    card: Option<&TrackingDefaults>,
+    r: &Recording,
+    q_cv: (f64, f64),
+    interest: usize,
+    seed: u64,
+) {
     let lanes = LaneSpec { widths_m: vec![3.7; 5], left_edge_d_m: 0.0 };
     let (frames, truth) = noisy_frames(r, seed);
     let cv = cv_estimates(&frames, q_cv, r.sample_period_s);
@@ -256,16 +287,25 @@ fn long_streams(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefau
     let mut long: Vec<String> = r
         .tracks
         .iter()
-        .filter(|t| t.first_frame().is_some_and(|f| f > first) && t.last_frame().zip(t.first_frame()).is_some_and(|(l, f)| l - f >= need))
+        .filter(|t| {
+            t.first_frame().is_some_and(|f| f > first)
+                && t.last_frame().zip(t.first_frame()).is_some_and(|(l, f)| l - f >= need)
+        })
         .map(|t| t.vehicle_id.to_string())
         .collect();
     long.sort();
     long.truncate(interest);
-    let spec = DetectionSceneSpec { lanes: lanes.clone(), seed: Some(11), of_interest: long.clone(), max_agents: 256, ..Default::default() };
+    let spec = DetectionSceneSpec {
+        lanes: lanes.clone(),
+        seed: Some(11),
+        of_interest: long.clone(),
+        max_agents: 256,
+        ..Default::default()
+    };
     let plan = spec.plan(&Limits::default(), &Defaults::default(), card, || 0).expect("plan");
     let mut scene = DetectionScene::new(model.clone(), plan).expect("scene");
-    // per vehicle: (tracked d err, raw d err, cv d err, covered)
-    let mut blocks: BTreeMap<String, Vec<(f64, f64, f64, bool, f64, f64)>> = BTreeMap::new();
+    // per vehicle and step: (tracked d err, raw d err, cv d err, covered, tracked and cv speed err)
+    let mut blocks: BTreeMap<String, Vec<BlockStep>> = BTreeMap::new();
     for (&f, dets) in &frames {
         let t = (f - first) as f64 * r.sample_period_s;
         let frame = DetectionFrame {
@@ -318,7 +358,12 @@ fn long_streams(model: &std::sync::Arc<ServedModel>, card: Option<&TrackingDefau
     }
     println!(
         "blocks {n}: tracked below raw {below_raw}, within 1.5x CV {within}; pooled d RMSE tracked {:.3} raw {:.3} cv {:.3}; speed tracked {:.3} cv {:.3}; 90% coverage {:.3}",
-        rms(&pooled.0), rms(&pooled.1), rms(&pooled.2), rms(&pooled.3), rms(&pooled.4), cov as f64 / cov_n.max(1) as f64
+        rms(&pooled.0),
+        rms(&pooled.1),
+        rms(&pooled.2),
+        rms(&pooled.3),
+        rms(&pooled.4),
+        cov as f64 / cov_n.max(1) as f64
     );
 }
 
@@ -371,8 +416,11 @@ fn main() {
         return;
     }
     let csv = find_data().expect("US-101 data (GANTRACK_NGSIM_CSV)");
-    let windows: Vec<Recording> =
-        load_commonroad_windows(&csv, &LoadOptions::default()).expect("load").into_iter().map(|w| w.recording).collect();
+    let windows: Vec<Recording> = load_commonroad_windows(&csv, &LoadOptions::default())
+        .expect("load")
+        .into_iter()
+        .map(|w| w.recording)
+        .collect();
     let validation: Vec<&Recording> = windows.iter().filter(|r| VALIDATION.contains(&r.name.as_str())).collect();
     let (widths, left_edge) = lane_widths(&validation);
     let lanes = LaneSpec { widths_m: widths, left_edge_d_m: left_edge };
@@ -381,7 +429,9 @@ fn main() {
     let only: Option<usize> = std::env::var("WINDOWS").ok().and_then(|v| v.parse().ok());
     let use_windows: Vec<&Recording> = validation.iter().copied().take(only.unwrap_or(validation.len())).collect();
     let args: Vec<String> = std::env::args().skip(1).collect();
-    println!("| candidate | d | raw d | speed | rel_s | raw rel_s | ess frac | comps | rejected | refused | d by age (s) |");
+    println!(
+        "| candidate | d | raw d | speed | rel_s | raw rel_s | ess frac | comps | rejected | refused | d by age (s) |"
+    );
     for arg in args {
         let card = parse_card(&model, &arg);
         let _ = TrackingSetup::for_card(card.as_ref(), STATE_DIM, 100);

@@ -26,9 +26,9 @@ pub mod grid;
 pub mod scene;
 pub mod table;
 
-use gantrack_core::systems::highway::lanes::{LaneGeometry, MAX_LANES};
 use gantrack_core::model::tracking::TrackingDefaults;
 use gantrack_core::systems::highway::STATE_DIM;
+use gantrack_core::systems::highway::lanes::{LaneGeometry, MAX_LANES};
 use gantrack_core::systems::highway::neighbours::DEFAULT_MAX_NEIGHBOUR_DISTANCE_M;
 use gantrack_infer::tracking::TrackingSetup;
 

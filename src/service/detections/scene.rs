@@ -56,9 +56,7 @@ use gantrack_core::systems::highway::{
     MAX_VELOCITY_M_S, MIN_VELOCITY_M_S, NUM_SURROUNDING, Neighbour, STATE_CENTRE_LATERAL_OFFSET, STATE_CENTRE_VELOCITY,
     STATE_DIM, STATE_PRESENT, STATE_REL_D, STATE_REL_S, STATE_SURROUNDING_VELOCITY, write_absent,
 };
-use gantrack_infer::tracking::{
-    ClusteringOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter,
-};
+use gantrack_infer::tracking::{ClusteringOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter};
 
 use super::grid::Grid;
 use super::{
@@ -897,7 +895,8 @@ mod tests {
             let c = out.answers.iter().find(|a| a.id == "c").unwrap();
             let tracked = &scene.tracked["c"];
             if c.remaps == 0 {
-                before = tracked.filter.as_ref().map(|f| (f.step_index(), f.estimate().mean, f.particles().log_weights));
+                before =
+                    tracked.filter.as_ref().map(|f| (f.step_index(), f.estimate().mean, f.particles().log_weights));
                 continue;
             }
             let (step, mean, _) = before.clone().expect("the filter ran before the change");
@@ -905,7 +904,12 @@ mod tests {
             assert_eq!(filter.step_index(), step + 1, "the same filter, one step on (not a new one)");
             let now = filter.estimate().mean;
             let offset = STATE_CENTRE_LATERAL_OFFSET;
-            assert!((now[offset] - mean[offset]).abs() < 0.5, "the centre's belief kept: {} -> {}", mean[offset], now[offset]);
+            assert!(
+                (now[offset] - mean[offset]).abs() < 0.5,
+                "the centre's belief kept: {} -> {}",
+                mean[offset],
+                now[offset]
+            );
             let leader = c.neighbours.iter().find(|n| n.slot == "leader").unwrap();
             assert_eq!(leader.id, "b", "{c:?}");
             assert!(leader.present);

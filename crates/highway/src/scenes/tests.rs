@@ -421,8 +421,8 @@ fn folds_partition_the_recordings_and_spread_the_lane_changes() {
 /// `GANTRACK_NGSIM_CSV` overrides the path, else the shared data directory
 /// beside the repository (or `GANTRACK_DATA_DIR`).
 fn real_recordings() -> Option<Vec<Recording>> {
-    let path = std::env::var_os("GANTRACK_NGSIM_CSV")
-        .map_or_else(crate::dataset::default_real_csv, std::path::PathBuf::from);
+    let path =
+        std::env::var_os("GANTRACK_NGSIM_CSV").map_or_else(crate::dataset::default_real_csv, std::path::PathBuf::from);
     let path = gantrack_core::data_dir::require_or_skip(&path, "the US-101 CommonRoad CSV")?;
     Some(super::super::commonroad::load_commonroad_csv(&path).unwrap())
 }

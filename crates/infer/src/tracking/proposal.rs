@@ -556,8 +556,7 @@ impl Proposal for ConstantVelocityProposal {
         eps: &mut [f32],
     ) -> Result<Option<Vec<f32>>, TrackingError> {
         let s = self.noise_std.len();
-        let q: Vec<f32> =
-            (0..s).map(|k| if defer.get(k) == Some(&true) { self.noise_std[k] } else { 0.0 }).collect();
+        let q: Vec<f32> = (0..s).map(|k| if defer.get(k) == Some(&true) { self.noise_std[k] } else { 0.0 }).collect();
         if q.iter().all(|q| *q <= 0.0) || eps.len() != next.len() {
             self.propagate(windows, rows, exterior, rng, next)?;
             return Ok(None);
