@@ -258,7 +258,14 @@ fn cv_estimates(frames: &Frames, q: (f64, f64), period: f64) -> Truth {
 
 /// A simulated 5-lane scene (the simulator's defaults, `seed`), `duration_s` long.
 fn simulated(seed: u64, duration_s: f64) -> Recording {
-    let config = gantrack_highway::simulator::SimulatorConfig { seed, duration_s, ..Default::default() };
+    // A vehicle crosses the default 700-m section in under 300 grid steps (at most 248 seen
+    // with seed 1): twice that length gives 300-step blocks.
+    let config = gantrack_highway::simulator::SimulatorConfig {
+        seed,
+        duration_s,
+        section_length_m: 1400.0,
+        ..Default::default()
+    };
     gantrack_highway::simulator::simulate(&config).expect("simulate").recording
 }
 
@@ -295,6 +302,8 @@ fn long_streams(
         .collect();
     long.sort();
     long.truncate(interest);
+    // An empty list would track every vehicle (the scene's default): refuse instead.
+    assert!(!long.is_empty(), "no vehicle is in view for {need} frames; simulate a longer section");
     let spec = DetectionSceneSpec {
         lanes: lanes.clone(),
         seed: Some(11),
