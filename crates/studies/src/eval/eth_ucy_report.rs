@@ -545,11 +545,10 @@ pub fn render_standing(result: &StudyResult) -> String {
         let sgan = SGAN_20V_20.scenes[i];
         let ours = joint(PROPOSED);
         let cv = joint(CV_NOISE);
-        let candidates: Vec<(&str, (f64, f64))> =
-            [("proposed", ours), ("CV + noise", cv), ("SGAN-20V-20", Some(sgan))]
-                .into_iter()
-                .filter_map(|(n, v)| v.map(|v| (n, v)))
-                .collect();
+        let candidates: Vec<(&str, (f64, f64))> = [("proposed", ours), ("CV + noise", cv), ("SGAN-20V-20", Some(sgan))]
+            .into_iter()
+            .filter_map(|(n, v)| v.map(|v| (n, v)))
+            .collect();
         let lowest = |f: fn(&(f64, f64)) -> f64| {
             candidates.iter().min_by(|a, b| f(&a.1).total_cmp(&f(&b.1))).map_or("—", |c| c.0)
         };
@@ -788,7 +787,9 @@ mod tests {
             ),
             "{table}"
         );
-        assert!(table.contains("| ETH | 0.20 / 0.40 | 0.50 / 1.00 | 0.71 / 1.29 | proposed / proposed | wins (-0.30 / -0.60) |"));
+        assert!(table.contains(
+            "| ETH | 0.20 / 0.40 | 0.50 / 1.00 | 0.71 / 1.29 | proposed / proposed | wins (-0.30 / -0.60) |"
+        ));
         assert_eq!(versus((0.3, 0.9), (0.4, 0.8)), "mixed (-0.10 / +0.10)");
     }
 }
