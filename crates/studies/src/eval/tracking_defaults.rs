@@ -142,26 +142,7 @@ pub fn draw_scene(
         if !(size >= range.0 && size < range.1) {
             continue;
         }
-        let mut truth = Vec::with_capacity(steps);
-        let mut s = s0;
-        for _ in 0..steps {
-            truth.push(s);
-            s = if settings.process_noise > 0.0 {
-                params.advance_noisy(settings, s, rng)
-            } else {
-                params.advance(settings, s, false)
-            };
-        }
-        let measurements = truth
-            .iter()
-            .map(|x| {
-                [
-                    x[0] + measurement_std * rng.sample::<f64, _>(StandardNormal),
-                    x[1] + measurement_std * rng.sample::<f64, _>(StandardNormal),
-                ]
-            })
-            .collect();
-        return Ok(LvScene { params, orbit_size: size, truth, measurements });
+        return Ok(simulate_scene(params, s0, settings, steps, measurement_std, rng));
     }
     Err(TrackingStudyError::InvalidOptions(format!("no start with orbit size in [{}, {})", range.0, range.1)))
 }
@@ -173,6 +154,20 @@ fn draw_training_scene(settings: &LvSettings, steps: usize, measurement_std: f64
         rng.random_range(settings.init_low..=settings.init_high),
         rng.random_range(settings.init_low..=settings.init_high),
     ];
+    simulate_scene(params, s0, settings, steps, measurement_std, rng)
+}
+
+/// The scene of `params` from `s0`: `steps` true states (with the system's
+/// process noise when it has any), then each measured with absolute Gaussian
+/// noise of `measurement_std`, drawn in that order from `rng`.
+fn simulate_scene(
+    params: LvParams,
+    s0: [f64; 2],
+    settings: &LvSettings,
+    steps: usize,
+    measurement_std: f64,
+    rng: &mut StdRng,
+) -> LvScene {
     let mut truth = Vec::with_capacity(steps);
     let mut s = s0;
     for _ in 0..steps {
@@ -973,4 +968,28 @@ pub fn write_defaults_report(
     let md = render_defaults_report(studies, options, command, elapsed_s, &link);
     std::fs::write(markdown, md).map_err(super::tracking::io_error(markdown))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drawn_scenes_are_seeded_in_range_and_measured_with_the_stated_noise() {
+        let settings = LvSettings::default();
+        let draw = |seed| draw_scene(&settings, (1.0, 3.0), 2000, 0.05, &mut StdRng::seed_from_u64(seed)).unwrap();
+        let a = draw(5);
+        let again = draw(5);
+        assert_eq!((&a.truth, &a.measurements), (&again.truth, &again.measurements));
+        assert_ne!(a.truth, draw(6).truth);
+        assert!(a.orbit_size >= 1.0 && a.orbit_size < 3.0, "{}", a.orbit_size);
+        assert_eq!((a.truth.len(), a.measurements.len()), (2000, 2000));
+        let squares: f64 =
+            a.truth.iter().zip(&a.measurements).flat_map(|(t, m)| [m[0] - t[0], m[1] - t[1]]).map(|e| e * e).sum();
+        let std = (squares / 4000.0).sqrt();
+        assert!((std - 0.05).abs() < 0.005, "measurement noise {std}");
+        let training = draw_training_scene(&settings, 300, 0.05, &mut StdRng::seed_from_u64(7));
+        assert_eq!(training.truth.len(), 300);
+        assert!(training.truth[0].iter().all(|v| (settings.init_low..=settings.init_high).contains(v)));
+    }
 }
