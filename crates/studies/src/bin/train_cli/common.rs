@@ -13,14 +13,13 @@ use gantrack_learn::train::trainer::{EvalRecord, StepStats, TrainObserver, Train
 /// A progress bar with iteration, losses, validation MAE and ETA.
 /// With `dry_run`, times five training steps and prints the mean (returns
 /// false: nothing was trained); otherwise trains to `iterations` with a
-/// progress bar, checkpointing into `run_dir` (returns true).
+/// progress bar, checkpointing into `run.run_dir` (returns true).
 pub fn time_or_train(
     trainer: &mut Trainer,
     train: &gantrack_core::dataset::WindowedDataset,
     validation: &gantrack_core::dataset::WindowedDataset,
-    run_dir: &std::path::Path,
+    run: &RunArgs,
     iterations: u64,
-    quiet: bool,
     dry_run: bool,
 ) -> Result<bool> {
     if dry_run {
@@ -32,8 +31,8 @@ pub fn time_or_train(
         println!("{:.0} ms per training step (mean of {steps})", t.elapsed().as_secs_f64() * 1000.0 / steps as f64);
         return Ok(false);
     }
-    let mut progress = Progress::new(iterations, trainer.iteration(), quiet);
-    let result = trainer.run(train, validation, run_dir, &mut progress);
+    let mut progress = Progress::new(iterations, trainer.iteration(), run.quiet);
+    let result = trainer.run(train, validation, &run.run_dir, &mut progress);
     progress.finish();
     result?;
     Ok(true)

@@ -139,15 +139,7 @@ pub fn eth_ucy_train(args: EthUcyTrainArgs) -> Result<()> {
         Trainer::new(config, options.settings(), spec, &data.train)?
     };
     trainer.set_selection(Box::new(selection))?;
-    if !time_or_train(
-        &mut trainer,
-        &data.train,
-        &data.validation,
-        &args.run.run_dir,
-        args.iterations,
-        args.run.quiet,
-        args.dry_run,
-    )? {
+    if !time_or_train(&mut trainer, &data.train, &data.validation, &args.run, args.iterations, args.dry_run)? {
         return Ok(());
     }
     if let Some(out) = &args.output.export {

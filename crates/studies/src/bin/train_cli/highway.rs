@@ -341,15 +341,7 @@ pub fn highway_train(args: HighwayTrainArgs) -> Result<()> {
         println!("snapshots chosen by the rollout errors on {} validation cases", selection.cases());
         trainer.set_selection(Box::new(selection))?;
     }
-    if !time_or_train(
-        &mut trainer,
-        &data.train,
-        &data.validation,
-        &args.run.run_dir,
-        args.iterations,
-        args.run.quiet,
-        args.dry_run,
-    )? {
+    if !time_or_train(&mut trainer, &data.train, &data.validation, &args.run, args.iterations, args.dry_run)? {
         return Ok(());
     }
     if let Some(out) = &args.output.export {

@@ -247,15 +247,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         trainer.set_selection(Box::new(gantrack_studies::eval::lotka_volterra::LvRolloutSelection::new(lv)))?;
     }
     tracing::info!(iteration = trainer.iteration(), run_dir = %args.run.run_dir.display(), "training");
-    time_or_train(
-        &mut trainer,
-        &data.train,
-        &data.validation,
-        &args.run.run_dir,
-        args.iterations,
-        args.run.quiet,
-        false,
-    )?;
+    time_or_train(&mut trainer, &data.train, &data.validation, &args.run, args.iterations, false)?;
     if let Some(out) = &args.output.export {
         let card = export(&trainer, args.output.snapshot.into(), &data, "lotka-volterra", Vec::new(), out)?;
         println!(
