@@ -216,17 +216,22 @@ async fn close_scene(State(s): State<HttpState>, Path(id): Path<String>) -> Resu
     Ok(json(pb::CloseSceneResponse { closed: true }))
 }
 
+/// A body may repeat the scene id of its path, but not name another scene.
+fn same_scene(in_body: &str, in_path: &str) -> Result<(), HttpError> {
+    if in_body.is_empty() || in_body == in_path {
+        return Ok(());
+    }
+    let e = ServiceError::invalid("scene_id", format!("'{in_body}' differs from the scene '{in_path}' in the path"));
+    Err(HttpError::from(e))
+}
+
 async fn measurement(
     State(s): State<HttpState>,
     Path(id): Path<String>,
     PbJson(request): PbJson<pb::TrackRequest>,
 ) -> Response {
-    if !request.scene_id.is_empty() && request.scene_id != id {
-        let e = ServiceError::invalid(
-            "scene_id",
-            format!("'{}' differs from the scene '{id}' in the path", request.scene_id),
-        );
-        return HttpError::from(e).into_response();
+    if let Err(e) = same_scene(&request.scene_id, &id) {
+        return e.into_response();
     }
     let (spec, measurement, predict) = convert::track_parts(request);
     match s.engine.update_scene(&id, spec.as_ref(), measurement, predict, SceneOrigin::Unary).await {
@@ -251,12 +256,8 @@ async fn push_detections(
     Path(id): Path<String>,
     PbJson(request): PbJson<pb::PushDetectionsRequest>,
 ) -> Response {
-    if !request.scene_id.is_empty() && request.scene_id != id {
-        let e = ServiceError::invalid(
-            "scene_id",
-            format!("'{}' differs from the scene '{id}' in the path", request.scene_id),
-        );
-        return HttpError::from(e).into_response();
+    if let Err(e) = same_scene(&request.scene_id, &id) {
+        return e.into_response();
     }
     let (_, frame, predict) = detection_convert::frame(request);
     match s.engine.detections().push(&s.engine, &id, frame, predict).await {
@@ -443,6 +444,15 @@ mod tests {
 
     fn decode_err<T: DeserializeOwned + std::fmt::Debug>(body: &str) -> HttpError {
         decode_json::<T>(body.as_bytes()).unwrap_err()
+    }
+
+    #[test]
+    fn a_body_naming_another_scene_than_its_path_is_refused() {
+        assert!(same_scene("", "a").is_ok());
+        assert!(same_scene("a", "a").is_ok());
+        let e = same_scene("b", "a").unwrap_err();
+        assert_eq!((e.status, e.field.as_str()), (StatusCode::BAD_REQUEST, "scene_id"));
+        assert!(e.message.contains("'b' differs from the scene 'a'"), "{}", e.message);
     }
 
     #[test]
