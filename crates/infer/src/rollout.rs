@@ -425,12 +425,12 @@ impl ActionSampler for Predictor {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::SeedableRng;
+pub(crate) mod test_support {
+    //! A toy system for rollout and filter tests.
+    use gantrack_core::systems::DynamicSystem;
 
     /// `s_{t+1} = s_t + a_t`.
-    struct Additive(usize);
+    pub struct Additive(pub usize);
     impl DynamicSystem for Additive {
         fn name(&self) -> &str {
             "additive"
@@ -450,6 +450,13 @@ mod tests {
             }
         }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::Additive;
+    use super::*;
+    use rand::SeedableRng;
 
     fn predictor(seed: u64) -> Predictor {
         predictor_with(seed, false)

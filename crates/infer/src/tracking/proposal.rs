@@ -633,27 +633,7 @@ pub(crate) mod test_support {
         }
     }
 
-    /// `s_{t+1} = s_t + a_t`.
-    pub struct Additive(pub usize);
-    impl DynamicSystem for Additive {
-        fn name(&self) -> &str {
-            "additive"
-        }
-        fn state_dim(&self) -> usize {
-            self.0
-        }
-        fn action_dim(&self) -> usize {
-            self.0
-        }
-        fn sample_period(&self) -> f64 {
-            1.0
-        }
-        fn apply_action(&self, state: &[f32], action: &[f32], next: &mut [f32]) {
-            for ((n, s), a) in next.iter_mut().zip(state).zip(action) {
-                *n = s + a;
-            }
-        }
-    }
+    pub use crate::rollout::test_support::Additive;
 }
 
 #[cfg(test)]
