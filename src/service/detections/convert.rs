@@ -1,6 +1,7 @@
 //! Conversions between the detection messages of [`pb`] and the protocol-free
 //! types (both adapters go through here).
 
+use super::people::{PersonAnswer, PersonDetection, WorldState};
 use super::table::DetectionSceneView;
 use super::{
     Detection, DetectionAnswer, DetectionFrame, DetectionPrediction, DetectionSceneSpec, LaneSpec, RoadState,
@@ -39,7 +40,8 @@ pub fn frame(r: pb::PushDetectionsRequest) -> (String, DetectionFrame, Detection
         include_samples: f.include_samples,
         seed: f.seed,
     };
-    (r.scene_id, DetectionFrame { timestamp: r.timestamp, detections }, predict)
+    let people = r.people.into_iter().map(|p| PersonDetection { id: p.id, x_m: p.x_m, y_m: p.y_m }).collect();
+    (r.scene_id, DetectionFrame { timestamp: r.timestamp, detections, people }, predict)
 }
 
 /// Scene info.
@@ -89,6 +91,42 @@ fn vehicle(a: VehicleAnswer) -> pb::VehicleAnswer {
     }
 }
 
+fn world(s: WorldState) -> pb::WorldState {
+    pb::WorldState { x_m: s.x_m, y_m: s.y_m, vx_mps: s.vx_mps, vy_mps: s.vy_mps }
+}
+
+fn person(a: PersonAnswer) -> pb::PersonAnswer {
+    pb::PersonAnswer {
+        id: a.id,
+        tracking: a.tracking,
+        state: Some(world(a.state)),
+        neighbours: a
+            .neighbours
+            .into_iter()
+            .map(|n| pb::PersonNeighbour { slot: n.slot as u32, id: n.id, present: n.present, state: Some(world(n.state)) })
+            .collect(),
+        remaps: a.remaps,
+        forecast: a.forecast.map(|f| pb::PersonForecast {
+            times: f.times,
+            num_samples: f.num_samples as u32,
+            people: f
+                .people
+                .into_iter()
+                .map(|c| pb::PathForecast {
+                    id: c.id,
+                    x_p05_m: c.band_x_m.iter().map(|b| b[0]).collect(),
+                    x_p95_m: c.band_x_m.iter().map(|b| b[1]).collect(),
+                    y_p05_m: c.band_y_m.iter().map(|b| b[0]).collect(),
+                    y_p95_m: c.band_y_m.iter().map(|b| b[1]).collect(),
+                    mean_x_m: c.mean_x_m,
+                    mean_y_m: c.mean_y_m,
+                    samples: c.samples,
+                })
+                .collect(),
+        }),
+    }
+}
+
 /// The answer to a frame.
 pub fn answer(scene_id: String, a: DetectionAnswer) -> pb::PushDetectionsResponse {
     pb::PushDetectionsResponse {
@@ -98,5 +136,6 @@ pub fn answer(scene_id: String, a: DetectionAnswer) -> pb::PushDetectionsRespons
         vehicles: a.vehicles as u32,
         left: a.left,
         answers: a.answers.into_iter().map(vehicle).collect(),
+        people: a.people.into_iter().map(person).collect(),
     }
 }

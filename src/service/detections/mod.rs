@@ -23,6 +23,7 @@
 
 pub mod convert;
 pub mod grid;
+pub mod people;
 pub mod scene;
 pub mod table;
 
@@ -125,9 +126,9 @@ pub struct DetectionSceneSpec {
 /// A detection scene's options after defaults and limits.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DetectionPlan {
-    /// Lane geometry.
-    pub lanes: LaneGeometry,
-    /// Vehicles of interest (empty: all).
+    /// Lane geometry (road scenes; None for world-frame scenes).
+    pub lanes: Option<LaneGeometry>,
+    /// Agents of interest (empty: all).
     pub of_interest: Vec<String>,
     /// Unseen-for timeout, s.
     pub leave_after_s: f64,
@@ -181,7 +182,7 @@ pub fn check_agent_id(field: &str, id: &str) -> Result<(), ServiceError> {
 }
 
 impl DetectionSceneSpec {
-    /// Applies defaults and limits.
+    /// Applies defaults and limits for a road scene (the highway six-car model: lanes required).
     pub fn plan(
         &self,
         limits: &Limits,
@@ -190,6 +191,22 @@ impl DetectionSceneSpec {
         seed: impl FnOnce() -> u64,
     ) -> Result<DetectionPlan, ServiceError> {
         let lanes = self.lanes.geometry()?;
+        let fallback = TrackingSetup::for_card(card, STATE_DIM, defaults.particles);
+        let mut plan = self.plan_with(limits, defaults, fallback, DEFAULT_POSITION_STD_M, seed)?;
+        plan.lanes = Some(lanes);
+        Ok(plan)
+    }
+
+    /// Applies defaults and limits with `tracking` as the filter settings (its particle
+    /// count unless the spec gives one) and `default_position_std_m` for an unset position std.
+    pub fn plan_with(
+        &self,
+        limits: &Limits,
+        defaults: &Defaults,
+        tracking: TrackingSetup,
+        default_position_std_m: f64,
+        seed: impl FnOnce() -> u64,
+    ) -> Result<DetectionPlan, ServiceError> {
         let max_agents = match self.max_agents {
             0 => DEFAULT_MAX_AGENTS,
             n if n <= MAX_AGENTS_LIMIT => n,
@@ -212,7 +229,7 @@ impl DetectionSceneSpec {
                 format!("{} vehicles of interest exceed max_agents {max_agents}", of_interest.len()),
             ));
         }
-        let mut tracking = TrackingSetup::for_card(card, STATE_DIM, defaults.particles);
+        let mut tracking = tracking;
         let num_particles = if self.num_particles == 0 { tracking.particles } else { self.num_particles };
         tracking.particles = num_particles;
         if num_particles > limits.max_particles {
@@ -229,10 +246,10 @@ impl DetectionSceneSpec {
             ));
         }
         Ok(DetectionPlan {
-            lanes,
+            lanes: None,
             of_interest,
             leave_after_s: positive_or("options.leave_after_s", self.leave_after_s, DEFAULT_LEAVE_AFTER_S, 60.0)?,
-            position_std_m: positive_or("options.position_std_m", self.position_std_m, DEFAULT_POSITION_STD_M, 10.0)?,
+            position_std_m: positive_or("options.position_std_m", self.position_std_m, default_position_std_m, 10.0)?,
             speed_std_mps: positive_or("options.speed_std_mps", self.speed_std_mps, DEFAULT_SPEED_STD_MPS, 10.0)?,
             max_agents,
             num_particles,
@@ -262,8 +279,10 @@ pub struct Detection {
 pub struct DetectionFrame {
     /// Sensor time, s.
     pub timestamp: f64,
-    /// The vehicles seen.
+    /// The vehicles seen (road scenes).
     pub detections: Vec<Detection>,
+    /// The people seen (world-frame scenes).
+    pub people: Vec<people::PersonDetection>,
 }
 
 /// What to predict with an answer.
@@ -359,10 +378,12 @@ pub struct DetectionAnswer {
     pub grid_time: Option<f64>,
     /// Grid steps processed by this frame (0 while its grid cell is open).
     pub steps_processed: usize,
-    /// Vehicles in the scene now.
+    /// Agents (vehicles or people) in the scene now.
     pub vehicles: usize,
     /// Ids that left (unseen for the timeout) while processing this frame.
     pub left: Vec<String>,
-    /// Per vehicle of interest in the scene, by id.
+    /// Per vehicle of interest in the scene, by id (road scenes).
     pub answers: Vec<VehicleAnswer>,
+    /// Per person of interest in the scene, by id (world-frame scenes).
+    pub people: Vec<people::PersonAnswer>,
 }

@@ -49,7 +49,7 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-use gantrack_core::systems::highway::lanes::{DEFAULT_LANE_HOLD_S, LaneDebouncer};
+use gantrack_core::systems::highway::lanes::{DEFAULT_LANE_HOLD_S, LaneDebouncer, LaneGeometry};
 use gantrack_core::systems::highway::neighbours::{NeighbourCandidate, NeighbourRule, select_neighbours};
 use gantrack_core::systems::highway::positions::advance_centre_s;
 use gantrack_core::systems::highway::{
@@ -76,18 +76,18 @@ pub const TRACK_ACCEL_NOISE_D: f64 = 0.03;
 
 /// A constant-velocity Kalman filter on one coordinate.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Cv {
-    x: [f64; 2],
-    p: [[f64; 2]; 2],
+pub(crate) struct Cv {
+    pub(crate) x: [f64; 2],
+    pub(crate) p: [[f64; 2]; 2],
 }
 
 impl Cv {
-    fn new(z: f64, r: f64, v: Option<(f64, f64)>) -> Self {
+    pub(crate) fn new(z: f64, r: f64, v: Option<(f64, f64)>) -> Self {
         let (v, var) = v.unwrap_or((0.0, 100.0));
         Self { x: [z, v], p: [[r, 0.0], [0.0, var]] }
     }
 
-    fn predict(&mut self, dt: f64, q: f64) {
+    pub(crate) fn predict(&mut self, dt: f64, q: f64) {
         let [x, v] = self.x;
         self.x = [x + v * dt, v];
         let p = self.p;
@@ -97,7 +97,7 @@ impl Cv {
     }
 
     /// A scalar update of component `i` (0 position, 1 velocity).
-    fn update(&mut self, i: usize, z: f64, r: f64) {
+    pub(crate) fn update(&mut self, i: usize, z: f64, r: f64) {
         let s = self.p[i][i] + r;
         let k = [self.p[0][i] / s, self.p[1][i] / s];
         let y = z - self.x[i];
@@ -208,7 +208,7 @@ pub struct FilterHealth {
 }
 
 impl FilterHealth {
-    fn of(report: &gantrack_infer::tracking::StepReport) -> Self {
+    pub(crate) fn of(report: &gantrack_infer::tracking::StepReport) -> Self {
         let comps = &report.estimate.components;
         let particles: usize = comps.iter().map(|c| c.particles).sum();
         let ess: f64 = comps.iter().map(|c| c.ess).sum();
@@ -230,6 +230,7 @@ type CellDetections = BTreeMap<String, (f64, Detection)>;
 pub struct DetectionScene {
     model: Arc<ServedModel>,
     plan: DetectionPlan,
+    lanes: LaneGeometry,
     grid: Option<Grid>,
     last_time: Option<f64>,
     last_closed: Option<i64>,
@@ -254,12 +255,17 @@ impl DetectionScene {
                 format!("model '{}' is not a highway six-car model; detection scenes need one", model.id),
             ));
         }
+        let lanes = plan
+            .lanes
+            .clone()
+            .ok_or_else(|| ServiceError::invalid("options.lanes", "a road scene needs the lane geometry"))?;
         let stds = vec![plan.position_std_m; STATE_DIM];
         let measurement_model = GaussianMeasurement::diagonal(STATE_DIM, (0..STATE_DIM).collect(), &stds)
             .map_err(|e| ServiceError::invalid("options.position_std_m", e.to_string()))?;
         Ok(Self {
             model,
             plan,
+            lanes,
             grid: None,
             last_time: None,
             last_closed: None,
@@ -310,6 +316,12 @@ impl DetectionScene {
 
     /// Checks a frame without changing anything.
     fn validate(&self, frame: &DetectionFrame, max_gap: usize) -> Result<(), ServiceError> {
+        if !frame.people.is_empty() {
+            return Err(ServiceError::invalid(
+                "people",
+                format!("model '{}' takes road detections (field detections), not people in world metres", self.model.id),
+            ));
+        }
         check_timestamp("timestamp", frame.timestamp, self.dt())?;
         if let Some(last) = self.last_time {
             if frame.timestamp == last {
@@ -338,7 +350,7 @@ impl DetectionScene {
             }
         }
         let mut seen = BTreeSet::new();
-        let lanes = &self.plan.lanes;
+        let lanes = &self.lanes;
         for (i, det) in frame.detections.iter().enumerate() {
             let field = |f: &str| format!("detections[{i}].{f}");
             check_agent_id(&field("id"), &det.id)?;
@@ -468,7 +480,7 @@ impl DetectionScene {
             if let Some(v) = det.speed_mps {
                 vehicle.track_s.update(1, v, speed_r);
             }
-            vehicle.lane = vehicle.debouncer.push(t_k, p.lanes.lane_at(s, d));
+            vehicle.lane = vehicle.debouncer.push(t_k, self.lanes.lane_at(s, d));
             vehicle.last_seen = *t;
         }
         for (id, vehicle) in &mut self.vehicles {
@@ -515,7 +527,7 @@ impl DetectionScene {
     }
 
     fn lane_centre(&self, lane: u8, s: f64) -> f64 {
-        self.plan.lanes.lane_centre(lane, s).unwrap_or(0.0)
+        self.lanes.lane_centre(lane, s).unwrap_or(0.0)
     }
 
     /// The window `[H, S]` of a layout ending at the latest step, from the
@@ -703,7 +715,7 @@ impl DetectionScene {
         if let Some(filter) = &tracked.filter {
             let mean = filter.estimate().mean;
             if let Some(last) = self.vehicles.get_mut(id).and_then(|v| v.history.back_mut()) {
-                let lane_d = self.plan.lanes.lane_centre(layout.lane, last.s).unwrap_or(0.0);
+                let lane_d = self.lanes.lane_centre(layout.lane, last.s).unwrap_or(0.0);
                 last.tracked = Some((lane_d + mean[STATE_CENTRE_LATERAL_OFFSET], mean[STATE_CENTRE_VELOCITY]));
             }
         }
@@ -766,6 +778,7 @@ impl DetectionScene {
             vehicles: self.vehicles.len(),
             left,
             answers,
+            people: Vec::new(),
         })
     }
 
@@ -841,7 +854,7 @@ fn answer_time(scene: &DetectionScene) -> f64 {
 }
 
 /// 5 % and 95 % quantiles (nearest rank) of finite values.
-fn band(values: &mut [f64]) -> [f64; 2] {
+pub(crate) fn band(values: &mut [f64]) -> [f64; 2] {
     values.sort_by(f64::total_cmp);
     let n = values.len();
     if n == 0 {

@@ -11,6 +11,10 @@ use std::time::Instant;
 
 use tracing::info;
 
+use gantrack_core::systems::{DetectionFrameKind, detection_frame};
+use gantrack_infer::tracking::TrackingSetup;
+
+use super::people::{DEFAULT_PERSON_POSITION_STD_M, PeopleScene, fallback_tracking};
 use super::{DetectionAnswer, DetectionFrame, DetectionPrediction, DetectionScene, DetectionSceneSpec};
 use crate::service::engine::Engine;
 use crate::service::error::{ErrorKind, ServiceError};
@@ -23,7 +27,80 @@ struct Slot {
     particles: u64,
     last_used_ms: AtomicU64,
     frames: AtomicU64,
-    scene: Arc<tokio::sync::Mutex<DetectionScene>>,
+    scene: Arc<tokio::sync::Mutex<AnyScene>>,
+}
+
+/// A detection scene of either frame: road coordinates (highway models) or world
+/// metres (pedestrian models), as the model's system takes them.
+pub enum AnyScene {
+    /// Road coordinates.
+    Road(DetectionScene),
+    /// World metres.
+    World(PeopleScene),
+}
+
+impl AnyScene {
+    /// Opens the scene kind the model's system takes (the registry decides, see
+    /// `gantrack_core::systems::detection_frame`).
+    pub fn open(
+        model: Arc<crate::service::models::ServedModel>,
+        spec: &DetectionSceneSpec,
+        engine: &Engine,
+    ) -> Result<Self, ServiceError> {
+        let frame = detection_frame(&model.model.card.system)
+            .map_err(|e| ServiceError::invalid("options.model", e.to_string()))?;
+        let card = model.model.card.tracking.as_ref();
+        match frame {
+            DetectionFrameKind::Road => {
+                let plan = spec.plan(engine.limits(), engine.defaults(), card, || engine.draw_seed())?;
+                Ok(Self::Road(DetectionScene::new(model, plan)?))
+            }
+            DetectionFrameKind::World(system) => {
+                if !spec.lanes.widths_m.is_empty() {
+                    return Err(ServiceError::invalid(
+                        "options.lanes",
+                        format!("model '{}' takes world metres; lanes are for road scenes", model.id),
+                    ));
+                }
+                let particles = engine.defaults().particles;
+                let tracking = card.map_or_else(|| fallback_tracking(&system, particles), TrackingSetup::from_defaults);
+                let plan = spec.plan_with(
+                    engine.limits(),
+                    engine.defaults(),
+                    tracking,
+                    DEFAULT_PERSON_POSITION_STD_M,
+                    || engine.draw_seed(),
+                )?;
+                Ok(Self::World(PeopleScene::new(model, system, plan)?))
+            }
+            DetectionFrameKind::Unsupported => Err(ServiceError::invalid(
+                "options.model",
+                format!("model '{}' has no detection scenes (a highway or pedestrian model has)", model.id),
+            )),
+        }
+    }
+
+    /// Particles the scene may hold at most.
+    pub fn particle_budget(&self) -> usize {
+        match self {
+            Self::Road(s) => s.plan().particle_budget(),
+            Self::World(s) => s.plan().particle_budget(),
+        }
+    }
+
+    /// One frame (see the scenes' `push`).
+    pub fn push(
+        &mut self,
+        frame: &DetectionFrame,
+        predict: &DetectionPrediction,
+        default_samples: usize,
+        max_gap: usize,
+    ) -> Result<DetectionAnswer, ServiceError> {
+        match self {
+            Self::Road(s) => s.push(frame, predict, default_samples, max_gap),
+            Self::World(s) => s.push(frame, predict, default_samples, max_gap),
+        }
+    }
 }
 
 /// What a caller sees of a detection scene.
@@ -70,10 +147,8 @@ impl DetectionTable {
         }
         let model_id = if spec.model.is_empty() { DEFAULT_DETECTION_MODEL } else { spec.model.as_str() };
         let model = engine.models()?.get(model_id).map_err(|e| ServiceError { field: "options.model".into(), ..e })?;
-        let card = model.model.card.tracking.as_ref();
-        let plan = spec.plan(engine.limits(), engine.defaults(), card, || engine.draw_seed())?;
-        let particles = plan.particle_budget() as u64;
-        let scene = DetectionScene::new(model.clone(), plan)?;
+        let scene = AnyScene::open(model.clone(), spec, engine)?;
+        let particles = scene.particle_budget() as u64;
         let mut table = self.scenes.lock().unwrap_or_else(|p| p.into_inner());
         if table.contains_key(id) {
             return Err(ServiceError {

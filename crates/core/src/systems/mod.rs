@@ -212,6 +212,34 @@ pub fn build_system(spec: &SystemSpec) -> Result<Box<dyn DynamicSystem>, SystemE
     }
 }
 
+/// The frame a system's raw-detection scenes take (the service builds the
+/// system's layout from detections in it): the registry maps the kind, so the
+/// service never matches on kind strings.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DetectionFrameKind {
+    /// Road coordinates along a reference line (the six-car highway scene).
+    Road,
+    /// World metres in a plane (the pedestrian scene, with its settings).
+    World(pedestrian::PedestrianScene),
+    /// The system has no detection scenes.
+    Unsupported,
+}
+
+/// Which detection scenes a spec's system takes (see [`DetectionFrameKind`]).
+pub fn detection_frame(spec: &SystemSpec) -> Result<DetectionFrameKind, SystemError> {
+    let invalid = |reason: String| SystemError::InvalidSettings { kind: spec.kind.clone(), reason };
+    match spec.kind.as_str() {
+        highway::KIND => Ok(DetectionFrameKind::Road),
+        pedestrian::KIND => {
+            let settings: pedestrian::PedestrianSceneSettings =
+                serde_json::from_value(spec.settings.clone()).map_err(|e| invalid(e.to_string()))?;
+            Ok(DetectionFrameKind::World(pedestrian::PedestrianScene::from_settings(&settings).map_err(invalid)?))
+        }
+        lotka_volterra::KIND => Ok(DetectionFrameKind::Unsupported),
+        other => Err(SystemError::UnknownKind(other.to_string())),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

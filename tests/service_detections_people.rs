@@ -1,0 +1,263 @@
+//! World-frame detection scenes (pedestrian models) end to end, against the
+//! shipped `gantrack-serve` binary with default options, given the ETH split's
+//! benchmark model (`study-models/eth-ucy/eth`: trained without the ETH
+//! recording) as its model directory:
+//! - bad input (duplicate ids, non-finite and out-of-frame positions, time
+//!   going backwards, the agent cap, road detections or lanes for a
+//!   pedestrian model) gets clear errors and leaves the scene as it was;
+//! - a stretch of the real ETH test recording (`biwi_eth`, 2.5 Hz, people
+//!   entering and leaving) streamed frame by frame over HTTP as a sensor would,
+//!   with Gaussian noise of [`NOISE_M`] per axis added to every position; the
+//!   tracked positions are compared with the annotation and the raw
+//!   detections (target asserted: tracked below raw), and the 5-95 % bands of
+//!   the streamed 4.8 s forecasts are checked against the annotated futures
+//!   (coverage reported, not asserted). With `GANTRACK_RESULTS_DIR` set the
+//!   figures are written there (`detections-pedestrians.md`).
+//!
+//! The data is found as `gantrack_pedestrian::eth_ucy::find_data_dir` finds it
+//! (`GANTRACK_ETH_UCY_DIR`, else `shared/data/eth-ucy` in a parent directory);
+//! without it the real-data test fails when `GANTRACK_REQUIRE_TOOLS` is set and
+//! otherwise says loudly that it did not run.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use common::{Server, http};
+use gantrack_pedestrian::eth_ucy::{FRAME_STEP, Recording, find_data_dir};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, Normal};
+use serde_json::{Value, json};
+
+/// Noise added to every detected position, m per axis.
+const NOISE_M: f64 = 0.2;
+/// Grid steps of the recording streamed (CI-sized: 80 s).
+const STRETCH_STEPS: usize = 200;
+/// First frame index of the stretch.
+const STRETCH_FIRST: usize = 0;
+/// Forecast horizon, steps of 0.4 s (the benchmark's 12: 4.8 s).
+const HORIZON: usize = 12;
+/// Samples per forecast (the benchmark's 20).
+const SAMPLES: usize = 20;
+
+fn model_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("study-models/eth-ucy/eth")
+}
+
+fn post(server: &Server, path: &str, body: &Value) -> (u16, Value) {
+    let r = http(server.http, "POST", path, Some(&body.to_string()), &[]).expect("http");
+    (r.status, r.json())
+}
+
+fn open(server: &Server, id: &str, options: Value) -> Value {
+    let (status, body) = post(server, "/v1/detection-scenes", &json!({"scene_id": id, "options": options}));
+    assert_eq!(status, 201, "{body}");
+    body
+}
+
+#[test]
+fn bad_people_detections_get_clear_errors_and_leave_the_scene_unharmed() {
+    let server = Server::start(&model_dir(), &[]);
+    let (status, body) = post(
+        &server,
+        "/v1/detection-scenes",
+        &json!({"scene_id": "lanes", "options": {"model": "eth", "lanes": {"widths_m": [3.7]}}}),
+    );
+    assert_eq!(status, 400, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("world metres"), "{body}");
+    open(&server, "bad", json!({"model": "eth", "max_agents": 3, "num_particles": 20}));
+    let path = "/v1/detection-scenes/bad/detections";
+    let p = |id: &str, x: f64, y: f64| json!({"id": id, "x_m": x, "y_m": y});
+    let frame = |t: f64, people: Vec<Value>| json!({"timestamp": t, "people": people});
+    let (status, ok) = post(&server, path, &frame(0.0, vec![p("a", 0.0, 0.0), p("b", 2.0, 0.0)]));
+    assert_eq!(status, 200, "{ok}");
+    assert_eq!(ok["vehicles"], 2);
+    let cases: Vec<(Value, u16, &str, &str)> = vec![
+        (frame(0.4, vec![p("a", 0.4, 0.0), p("a", 0.5, 0.0)]), 400, "people[1].id", "twice"),
+        (json!({"timestamp": 0.4, "people": [{"id": "a", "x_m": "NaN", "y_m": 0.0}]}), 400, "people[0].x_m", "finite"),
+        (frame(0.4, vec![p("a", 2.0e5, 0.0)]), 400, "people[0].x_m", "beyond"),
+        (frame(-0.4, vec![p("a", 0.0, 0.0)]), 400, "timestamp", "backwards"),
+        (frame(0.4, vec![p("c", 1.0, 1.0), p("d", 1.0, 2.0)]), 429, "people", "max_agents"),
+        (json!({"timestamp": 0.4, "detections": [{"id": "a", "s_m": 1.0, "d_m": 1.0}]}), 400, "detections", "world"),
+    ];
+    for (body, code, field, words) in cases {
+        let (status, out) = post(&server, path, &body);
+        assert_eq!(status, code, "{body} -> {out}");
+        assert_eq!(out["error"]["field"], field, "{out}");
+        assert!(out["error"]["message"].as_str().unwrap().contains(words), "{out}");
+    }
+    // Unharmed: the next good frame is accepted and the scene still holds a and b.
+    let (status, out) = post(&server, path, &frame(0.4, vec![p("a", 0.4, 0.0), p("b", 2.4, 0.0)]));
+    assert_eq!(status, 200, "{out}");
+    assert_eq!((out["vehicles"].as_u64(), out["steps_processed"].as_u64()), (Some(2), Some(1)), "{out}");
+    let ids: Vec<&str> = out["people"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["a", "b"]);
+}
+
+/// Error lists of one stream.
+#[derive(Default)]
+struct Measures {
+    tracked: Vec<f64>,
+    raw: Vec<f64>,
+    /// (step, inside x band, inside y band) per forecast step with an annotated future.
+    coverage: Vec<(usize, bool, bool)>,
+    /// Per forecast with a full annotated future: (best-of-20 ADE, FDE) of the ego.
+    best_of: Vec<(f64, f64)>,
+    remaps: u64,
+    max_people: u64,
+    left: usize,
+    frames: usize,
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Streams frames `first..first + steps` of `rec` over HTTP (noise `noise` m, `seed`).
+fn stream(server: &Server, scene: &str, rec: &Recording, first: usize, steps: usize, noise: f64, seed: u64) -> Measures {
+    let period = 0.4;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let normal = Normal::new(0.0, 1.0).unwrap();
+    let truth = |i: usize, ped: i64| rec.position(i, ped);
+    let mut m = Measures::default();
+    let last = (first + steps).min(rec.frames.len());
+    let f0 = rec.frames[first];
+    let path = format!("/v1/detection-scenes/{scene}/detections");
+    for i in first..last {
+        let t = ((rec.frames[i] - f0) / FRAME_STEP) as f64 * period;
+        let mut raw: BTreeMap<String, [f64; 2]> = BTreeMap::new();
+        for d in &rec.detections[i] {
+            let z = [d.pos[0] + noise * normal.sample(&mut rng), d.pos[1] + noise * normal.sample(&mut rng)];
+            raw.insert(d.ped.to_string(), z);
+        }
+        let people: Vec<Value> = raw.iter().map(|(id, z)| json!({"id": id, "x_m": z[0], "y_m": z[1]})).collect();
+        let body = json!({
+            "timestamp": t,
+            "people": people,
+            "forecast": {"horizon": HORIZON, "num_samples": SAMPLES, "include_samples": true, "seed": "5"},
+        });
+        let (status, out) = post(server, &path, &body);
+        assert_eq!(status, 200, "frame {}: {out}", rec.frames[i]);
+        m.frames += 1;
+        m.max_people = m.max_people.max(out["vehicles"].as_u64().unwrap_or(0));
+        m.left += out["left"].as_array().map_or(0, Vec::len);
+        for a in out["people"].as_array().unwrap() {
+            let id = a["id"].as_str().unwrap();
+            let ped: i64 = id.parse().unwrap();
+            // pbjson writes 64-bit integers as strings.
+            let remaps = a["remaps"].as_str().and_then(|r| r.parse().ok()).or(a["remaps"].as_u64());
+            m.remaps = m.remaps.max(remaps.unwrap_or(0));
+            let (Some(true_now), Some(z)) = (truth(i, ped), raw.get(id)) else { continue };
+            if !a["tracking"].as_bool().unwrap() {
+                continue;
+            }
+            let st = &a["state"];
+            let est = [st["x_m"].as_f64().unwrap(), st["y_m"].as_f64().unwrap()];
+            m.tracked.push(dist(est, true_now));
+            m.raw.push(dist(*z, true_now));
+            let Some(fc) = a["forecast"]["people"].as_array().and_then(|p| p.first()) else { continue };
+            assert_eq!(fc["id"], id);
+            let col = |k: &str| -> Vec<f64> { fc[k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect() };
+            let (x05, x95, y05, y95) = (col("x_p05_m"), col("x_p95_m"), col("y_p05_m"), col("y_p95_m"));
+            let samples = col("samples");
+            let mut full = true;
+            let mut future = Vec::new();
+            for h in 0..HORIZON {
+                // Futures at exactly h + 1 steps of 0.4 s (frames FRAME_STEP apart).
+                let j = rec.frames.iter().position(|&f| f == rec.frames[i] + FRAME_STEP * (h as i64 + 1));
+                let Some(q) = j.and_then(|j| truth(j, ped)) else {
+                    full = false;
+                    continue;
+                };
+                m.coverage.push((h, (x05[h]..=x95[h]).contains(&q[0]), (y05[h]..=y95[h]).contains(&q[1])));
+                future.push(q);
+            }
+            if full && samples.len() == SAMPLES * HORIZON * 2 {
+                let (mut ade, mut fde) = (f64::INFINITY, f64::INFINITY);
+                for s in samples.chunks_exact(HORIZON * 2) {
+                    let e: Vec<f64> = (0..HORIZON).map(|h| dist([s[2 * h], s[2 * h + 1]], future[h])).collect();
+                    ade = ade.min(e.iter().sum::<f64>() / HORIZON as f64);
+                    fde = fde.min(e[HORIZON - 1]);
+                }
+                m.best_of.push((ade, fde));
+            }
+        }
+    }
+    m
+}
+
+fn find_recording(name: &str) -> Option<Recording> {
+    let dir = find_data_dir().ok()?;
+    Recording::read(name, &dir.join("all_data").join(format!("{name}.txt"))).ok()
+}
+
+#[test]
+fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
+    let Some(rec) = find_recording("biwi_eth") else {
+        if std::env::var_os("GANTRACK_REQUIRE_TOOLS").is_some() {
+            panic!("the ETH/UCY data is required (GANTRACK_REQUIRE_TOOLS is set) but was not found");
+        }
+        eprintln!("NOT RUN: ETH/UCY data not found (set GANTRACK_ETH_UCY_DIR)");
+        return;
+    };
+    let server = Server::start(&model_dir(), &[]);
+    open(&server, "eth", json!({"model": "eth", "seed": "11"}));
+    let started = std::time::Instant::now();
+    let m = stream(&server, "eth", &rec, STRETCH_FIRST, STRETCH_STEPS, NOISE_M, 7);
+    let elapsed = started.elapsed().as_secs_f64();
+    let (tracked, raw) = (rms(&m.tracked), rms(&m.raw));
+    let n = m.coverage.len().max(1) as f64;
+    let cov_x = m.coverage.iter().filter(|c| c.1).count() as f64 / n;
+    let cov_y = m.coverage.iter().filter(|c| c.2).count() as f64 / n;
+    let cov_xy = m.coverage.iter().filter(|c| c.1 && c.2).count() as f64 / n;
+    let ade = m.best_of.iter().map(|b| b.0).sum::<f64>() / m.best_of.len().max(1) as f64;
+    let fde = m.best_of.iter().map(|b| b.1).sum::<f64>() / m.best_of.len().max(1) as f64;
+    let mut per_step = String::new();
+    for h in [0, 5, 11] {
+        let at: Vec<&(usize, bool, bool)> = m.coverage.iter().filter(|c| c.0 == h).collect();
+        let both = at.iter().filter(|c| c.1 && c.2).count() as f64 / at.len().max(1) as f64;
+        let _ = write!(per_step, "| {:.1} s | {} | {:.3} |\n", 0.4 * (h + 1) as f64, at.len(), both);
+    }
+    let summary = format!(
+        "frames {} (grid steps of 0.4 s), people at once at most {}, left {}, most re-maps of one person {}, \
+         tracked estimates {}, forecasts scored {} ({} with a full 4.8 s future), {elapsed:.1} s",
+        m.frames,
+        m.max_people,
+        m.left,
+        m.remaps,
+        m.tracked.len(),
+        m.coverage.len(),
+        m.best_of.len()
+    );
+    let table = format!(
+        "| | position RMSE (m) |\n|---|---|\n| tracked (service defaults) | {tracked:.3} |\n| raw detections | {raw:.3} |\n\n\
+         90 % band (5-95 %, {SAMPLES} samples) coverage of the annotated future: x {cov_x:.3}, y {cov_y:.3}, both {cov_xy:.3}\n\n\
+         | horizon | forecasts | both inside |\n|---|---|---|\n{per_step}\n\
+         Best of {SAMPLES} of the streamed ego forecasts (each tracked person, every step with a full annotated future; \
+         not the offline study's cases): ADE {ade:.3} m, FDE {fde:.3} m\n"
+    );
+    eprintln!("{summary}\n{table}");
+    if let Some(dir) = std::env::var_os("GANTRACK_RESULTS_DIR") {
+        let text = format!(
+            "# Pedestrian detection scenes: a real ETH recording streamed as raw detections\n\n\
+             Regenerated by `GANTRACK_RESULTS_DIR=docs/results cargo test --release --test service_detections_people real_eth`.\n\n\
+             The shipped `gantrack-serve` with default options, its model directory `study-models/eth-ucy/eth` (the ETH \
+             split's benchmark model: never trained on `biwi_eth`); frames {STRETCH_FIRST}..{} of `biwi_eth` (2.5 Hz, \
+             every annotated person, people entering and leaving), Gaussian noise {NOISE_M} m per axis added to every \
+             position, streamed over HTTP one frame at a time with a {HORIZON}-step ({SAMPLES}-sample) forecast each.\n\n\
+             {summary}\n\n{table}",
+            STRETCH_FIRST + STRETCH_STEPS
+        );
+        std::fs::write(Path::new(&dir).join("detections-pedestrians.md"), text).unwrap();
+    }
+    assert!(m.tracked.len() > 200 && m.left > 0 && m.max_people >= 3, "{summary}");
+    assert!(m.coverage.len() > 100, "{summary}");
+    assert!(tracked < raw, "tracked {tracked:.3} m is not below the raw detections' {raw:.3} m\n{summary}");
+}
