@@ -118,7 +118,7 @@ paths:
         "429": { $ref: "#/components/responses/Error" }
   /v1/detection-scenes:
     post:
-      summary: Open a detection scene (raw detections in, every vehicle's six-car neighbourhood built by the service)
+      summary: Open a detection scene (raw detections in; the service builds every agent's layout: a vehicle's six-car neighbourhood on the road, or a person's nearest neighbours in world metres for a pedestrian model)
       requestBody:
         required: true
         content:
@@ -150,7 +150,7 @@ paths:
     parameters:
       - { name: id, in: path, required: true, schema: { type: string, pattern: "^[A-Za-z0-9._:-]{1,128}$" } }
     post:
-      summary: Send one frame of detections; answered per tracked vehicle (estimate, neighbours, optional forecast)
+      summary: Send one frame of detections (vehicles, or people for a pedestrian model); answered per tracked agent (estimate, neighbours, optional forecast)
       requestBody:
         required: true
         content:
@@ -158,7 +158,7 @@ paths:
             schema: { $ref: "#/components/schemas/PushDetectionsRequest" }
       responses:
         "200":
-          description: Every tracked vehicle's answer
+          description: Every tracked agent's answer
           content:
             application/json:
               schema: { $ref: "#/components/schemas/PushDetectionsResponse" }
@@ -300,11 +300,11 @@ components:
     DetectionSceneOptions:
       type: object
       properties:
-        model: { type: string, description: "empty = highway" }
+        model: { type: string, description: "empty = highway; its system decides the frame: road (highway) or world metres (pedestrian)" }
         lanes: { $ref: "#/components/schemas/LaneGeometry" }
-        of_interest: { type: array, items: { type: string }, description: "vehicles that get a filter and an answer; empty = all" }
+        of_interest: { type: array, items: { type: string }, description: "agents that get a filter and an answer; empty = all" }
         leave_after_s: { type: number, format: double, description: "0 = 1 s" }
-        position_std_m: { type: number, format: double, description: "0 = 0.3 m" }
+        position_std_m: { type: number, format: double, description: "0 = 0.3 m (road) or 0.2 m per axis (world)" }
         speed_std_mps: { type: number, format: double, description: "0 = 0.5 m/s" }
         max_agents: { type: integer, format: uint32, description: "0 = 64, at most 256" }
         num_particles: { type: integer, format: uint32 }
@@ -327,8 +327,15 @@ components:
       properties:
         scene_id: { type: string, description: "optional here (the path names the scene); must match if given" }
         timestamp: { type: number, format: double }
-        detections: { type: array, items: { $ref: "#/components/schemas/Detection" } }
+        detections: { type: array, items: { $ref: "#/components/schemas/Detection" }, description: "road scenes" }
         forecast: { $ref: "#/components/schemas/DetectionForecastOptions" }
+        people: { type: array, items: { $ref: "#/components/schemas/PersonDetection" }, description: "world-frame scenes (pedestrian models)" }
+    PersonDetection:
+      type: object
+      properties:
+        id: { type: string }
+        x_m: { type: number, format: double }
+        y_m: { type: number, format: double }
     Detection:
       type: object
       properties:
@@ -339,7 +346,7 @@ components:
     DetectionForecastOptions:
       type: object
       properties:
-        horizon: { type: integer, format: uint32, description: "steps of 0.2 s; 0 = no forecast" }
+        horizon: { type: integer, format: uint32, description: "model steps (0.2 s highway, 0.4 s pedestrian); 0 = no forecast" }
         num_samples: { type: integer, format: uint32 }
         include_samples: { type: boolean }
         seed: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
@@ -349,9 +356,50 @@ components:
         scene_id: { type: string }
         grid_time: { type: number, format: double, description: "absent before the first grid step" }
         steps_processed: { type: integer, format: uint32 }
-        vehicles: { type: integer, format: uint32 }
+        vehicles: { type: integer, format: uint32, description: "agents (vehicles or people) in the scene" }
         left: { type: array, items: { type: string } }
-        answers: { type: array, items: { $ref: "#/components/schemas/VehicleAnswer" } }
+        answers: { type: array, items: { $ref: "#/components/schemas/VehicleAnswer" }, description: "road scenes" }
+        people: { type: array, items: { $ref: "#/components/schemas/PersonAnswer" }, description: "world-frame scenes" }
+    PersonAnswer:
+      type: object
+      properties:
+        id: { type: string }
+        tracking: { type: boolean, description: "false while its first window (3.2 s) collects" }
+        state: { $ref: "#/components/schemas/WorldState" }
+        neighbours: { type: array, items: { $ref: "#/components/schemas/PersonNeighbour" } }
+        remaps: { type: string, format: uint64, description: "64-bit integer: written as a string, read from a string or a number" }
+        forecast: { $ref: "#/components/schemas/PersonForecast" }
+    WorldState:
+      type: object
+      properties:
+        x_m: { type: number, format: double }
+        y_m: { type: number, format: double }
+        vx_mps: { type: number, format: double }
+        vy_mps: { type: number, format: double }
+    PersonNeighbour:
+      type: object
+      properties:
+        slot: { type: integer, format: uint32, description: "1 = nearest" }
+        id: { type: string }
+        present: { type: boolean }
+        state: { $ref: "#/components/schemas/WorldState" }
+    PersonForecast:
+      type: object
+      properties:
+        times: { type: array, items: { type: number, format: double } }
+        num_samples: { type: integer, format: uint32 }
+        people: { type: array, items: { $ref: "#/components/schemas/PathForecast" } }
+    PathForecast:
+      type: object
+      properties:
+        id: { type: string }
+        mean_x_m: { type: array, items: { type: number, format: double } }
+        mean_y_m: { type: array, items: { type: number, format: double } }
+        x_p05_m: { type: array, items: { type: number, format: double } }
+        x_p95_m: { type: array, items: { type: number, format: double } }
+        y_p05_m: { type: array, items: { type: number, format: double } }
+        y_p95_m: { type: array, items: { type: number, format: double } }
+        samples: { type: array, items: { type: number, format: double }, description: "[num_samples, horizon, 2] (x, y)" }
     VehicleAnswer:
       type: object
       properties:

@@ -166,6 +166,7 @@ fn run(
                     .filter(|(_, _, d)| *d > lanes.left_edge_d_m - 1.5 && *d < right_edge + 1.5)
                     .map(|(id, s, d)| Detection { id: id.clone(), s_m: *s, d_m: *d, speed_mps: None })
                     .collect(),
+                people: Vec::new(),
             };
             let out = scene.push(&frame, &DetectionPrediction::default(), 20, 10).expect("push");
             if out.steps_processed == 0 || out.grid_time.is_none_or(|g| (g - t).abs() > 1e-6) {
@@ -324,6 +325,7 @@ fn long_streams(
                 .filter(|(_, _, d)| *d > -1.5 && *d < 3.7 * 5.0 + 1.5)
                 .map(|(id, s, d)| Detection { id: id.clone(), s_m: *s, d_m: *d, speed_mps: None })
                 .collect(),
+            people: Vec::new(),
         };
         let out = scene.push(&frame, &DetectionPrediction::default(), 20, 10).expect("push");
         if out.steps_processed == 0 || out.grid_time.is_none_or(|g| (g - t).abs() > 1e-6) {

@@ -7,7 +7,8 @@
 //! constant-velocity tracks'.
 //!
 //! `cargo run --release --example people_tuning -- [candidates...]` where a candidate is
-//! `particles:q_vel:q_rel:chain` (chain `d` = displacement, `t` = track velocity), or
+//! `particles:q_vel:q_rel:chain[:q_track]` (chain `d` = displacement, `t` = track velocity;
+//! `q_track` the tracks' white-noise acceleration, m²/s³), or
 //! `default`. The data comes from `GANTRACK_ETH_UCY_DIR` or `shared/data/eth-ucy` in a
 //! parent directory.
 
@@ -52,11 +53,11 @@ fn run(model: &Arc<ServedModel>, candidate: &str, rec: &Recording, seed: u64, e:
     };
     let parts: Vec<&str> = candidate.split(':').collect();
     let (particles, chain) = match parts.as_slice() {
-        [p, _, _, c] => (p.parse().map_err(|_| "particles")?, if *c == "t" { PositionChain::TrackVelocity } else { PositionChain::Displacement }),
+        [p, _, _, c, ..] => (p.parse().map_err(|_| "particles")?, if *c == "t" { PositionChain::TrackVelocity } else { PositionChain::Displacement }),
         _ => (Defaults::default().particles, gantrack::service::detections::people::DEFAULT_POSITION_CHAIN),
     };
     let mut tracking = fallback_tracking(&system, particles);
-    if let [_, qv, qr, _] = parts.as_slice() {
+    if let [_, qv, qr, _, ..] = parts.as_slice() {
         let (qv, qr): (f32, f32) = (qv.parse().map_err(|_| "q_vel")?, qr.parse().map_err(|_| "q_rel")?);
         tracking.noise = tracking
             .noise
@@ -74,6 +75,9 @@ fn run(model: &Arc<ServedModel>, candidate: &str, rec: &Recording, seed: u64, e:
         .plan_with(&Limits::default(), &Defaults::default(), tracking, NOISE_M, || 0)
         .map_err(|e| e.to_string())?;
     let mut scene = PeopleScene::new(model.clone(), system, plan).map_err(|e| e.to_string())?.with_position_chain(chain);
+    if let Some(q) = parts.get(4) {
+        scene = scene.with_track_accel_noise(q.parse().map_err(|_| "q_track")?);
+    }
     let mut rng = StdRng::seed_from_u64(seed);
     let normal = Normal::new(0.0, NOISE_M).map_err(|e| e.to_string())?;
     let f0 = rec.frames[0];

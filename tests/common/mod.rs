@@ -289,3 +289,49 @@ fn ensure_python_inner(modules: &[&str], pip_packages: &[&str]) -> Option<PathBu
         .unwrap_or(false);
     (ok && check(&python)).then_some(python)
 }
+
+/// The README's section starting at `heading` (e.g. `"\n## Detection scenes"`) up to the
+/// next second-level heading.
+pub fn readme_section(heading: &str) -> String {
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let start = readme.find(heading).unwrap_or_else(|| panic!("README has no section {heading:?}"));
+    let rest = &readme[start + 1..];
+    let end = rest[3..].find("\n## ").map_or(rest.len(), |i| i + 3);
+    rest[..end].to_string()
+}
+
+/// The commands of a README section's `sh` blocks that start with `program` (`curl` or
+/// `grpcurl`; a command runs until the next line starting with a program name or the
+/// block's end).
+pub fn readme_commands(section: &str, program: &str) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let (mut in_sh, mut mine) = (false, false);
+    for line in section.lines() {
+        if line.starts_with("```") {
+            in_sh = line.trim() == "```sh";
+            mine = false;
+            continue;
+        }
+        if !in_sh || line.starts_with('#') {
+            continue;
+        }
+        if line.starts_with("curl ") || line.starts_with("grpcurl ") {
+            mine = line.starts_with(&format!("{program} "));
+            if mine {
+                out.push(line.to_string());
+            }
+        } else if mine && let Some(last) = out.last_mut() {
+            last.push('\n');
+            last.push_str(line);
+        }
+    }
+    out
+}
+
+/// Runs `command` with `sh -c` and returns its standard output (panics on failure).
+pub fn run_sh(command: &str) -> String {
+    let out = std::process::Command::new("sh").args(["-c", command]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "failed: {command}\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    stdout
+}

@@ -68,9 +68,9 @@ pub const DEFAULT_PERSON_POSITION_STD_M: f64 = 0.2;
 pub const MAX_ABS_POSITION_M: f64 = 1.0e5;
 /// Default process noise of a velocity component per step, m/s, for a pedestrian
 /// card without tracking defaults (chosen on validation files).
-pub const DEFAULT_VELOCITY_NOISE_MPS: f64 = 0.15;
+pub const DEFAULT_VELOCITY_NOISE_MPS: f64 = 0.3;
 /// Default process noise of a relative position per step, m (same choice).
-pub const DEFAULT_REL_NOISE_M: f64 = 0.1;
+pub const DEFAULT_REL_NOISE_M: f64 = 1.0;
 
 /// How a tracked ego's position follows from its filter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -84,7 +84,7 @@ pub enum PositionChain {
 }
 
 /// The default [`PositionChain`] (chosen on validation files).
-pub const DEFAULT_POSITION_CHAIN: PositionChain = PositionChain::Displacement;
+pub const DEFAULT_POSITION_CHAIN: PositionChain = PositionChain::TrackVelocity;
 
 /// One detected person.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -253,6 +253,7 @@ pub struct PeopleScene {
     filters_started: u64,
     measurement_model: Arc<GaussianMeasurement>,
     chain: PositionChain,
+    track_accel_noise: f64,
 }
 
 fn rotate(from: &EgoFrame, to: &EgoFrame, v: [f64; 2]) -> [f64; 2] {
@@ -286,7 +287,14 @@ impl PeopleScene {
             filters_started: 0,
             measurement_model: Arc::new(measurement_model),
             chain: DEFAULT_POSITION_CHAIN,
+            track_accel_noise: TRACK_ACCEL_NOISE,
         })
+    }
+
+    /// The same scene with another white-noise acceleration of the persons' tracks, m²/s³.
+    pub fn with_track_accel_noise(mut self, q: f64) -> Self {
+        self.track_accel_noise = q;
+        self
     }
 
     /// The same scene with another [`PositionChain`] (for studies of the default).
@@ -390,7 +398,7 @@ impl PeopleScene {
     fn process_step(&mut self, k: i64, detections: CellDetections<PersonDetection>, left: &mut Vec<String>) {
         let Some(grid) = self.clock.grid() else { return };
         let (t_k, dt, keep) = (grid.time(k), self.dt(), self.h() + 2);
-        let r = self.plan.position_std_m.powi(2);
+        let (r, q) = (self.plan.position_std_m.powi(2), self.track_accel_noise);
         let mut gone = Vec::new();
         for (id, person) in &mut self.people {
             if t_k - person.last_seen > self.plan.leave_after_s + 1e-9 && !detections.contains_key(id) {
@@ -398,7 +406,7 @@ impl PeopleScene {
                 continue;
             }
             for axis in &mut person.track {
-                axis.predict(dt, TRACK_ACCEL_NOISE);
+                axis.predict(dt, q);
             }
         }
         for id in &gone {

@@ -58,14 +58,13 @@ use gantrack_core::systems::highway::{
 };
 use gantrack_infer::tracking::{ClusteringOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter};
 
-use super::grid::Grid;
+use super::grid::{CellDetections, Clock};
 use super::{
     CarForecast, Detection, DetectionAnswer, DetectionFrame, DetectionPlan, DetectionPrediction, MAX_ABS_S_M,
     MAX_OFF_ROAD_M, MAX_SPEED_MPS, NeighbourAnswer, RoadState, VehicleAnswer, VehicleForecast, check_agent_id,
 };
 use crate::service::error::{ErrorKind, ServiceError};
 use crate::service::models::ServedModel;
-use crate::service::time::check_timestamp;
 
 /// Default white-noise acceleration of a vehicle's constant-velocity track
 /// along `s`, m²/s³ (chosen on the US-101 validation windows by
@@ -223,19 +222,13 @@ impl FilterHealth {
     }
 }
 
-/// The latest detection (time, detection) of each vehicle in a grid cell.
-type CellDetections = BTreeMap<String, (f64, Detection)>;
 
 /// One detection scene (blocking: call it on the worker pool).
 pub struct DetectionScene {
     model: Arc<ServedModel>,
     plan: DetectionPlan,
     lanes: LaneGeometry,
-    grid: Option<Grid>,
-    last_time: Option<f64>,
-    last_closed: Option<i64>,
-    /// The open cell and the latest detection (time, detection) of each vehicle in it.
-    open: Option<(i64, CellDetections)>,
+    clock: Clock<Detection>,
     vehicles: BTreeMap<String, Vehicle>,
     tracked: BTreeMap<String, Tracked>,
     filters_started: u64,
@@ -263,13 +256,10 @@ impl DetectionScene {
         let measurement_model = GaussianMeasurement::diagonal(STATE_DIM, (0..STATE_DIM).collect(), &stds)
             .map_err(|e| ServiceError::invalid("options.position_std_m", e.to_string()))?;
         Ok(Self {
+            clock: Clock::new(model.time_step),
             model,
             plan,
             lanes,
-            grid: None,
-            last_time: None,
-            last_closed: None,
-            open: None,
             vehicles: BTreeMap::new(),
             tracked: BTreeMap::new(),
             filters_started: 0,
@@ -322,33 +312,7 @@ impl DetectionScene {
                 format!("model '{}' takes road detections (field detections), not people in world metres", self.model.id),
             ));
         }
-        check_timestamp("timestamp", frame.timestamp, self.dt())?;
-        if let Some(last) = self.last_time {
-            if frame.timestamp == last {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!("{} repeats the previous frame's time", frame.timestamp),
-                ));
-            }
-            if frame.timestamp < last {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!("{} is before the previous frame at {last}; time must not go backwards", frame.timestamp),
-                ));
-            }
-        }
-        if let (Some(grid), Some(closed)) = (self.grid, self.last_closed) {
-            let gap = grid.place(frame.timestamp).cell - closed;
-            if gap > max_gap as i64 {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!(
-                        "{} is {gap} grid steps after the last one; at most {max_gap} may be skipped",
-                        frame.timestamp
-                    ),
-                ));
-            }
-        }
+        self.clock.check(frame.timestamp, max_gap)?;
         let mut seen = BTreeSet::new();
         let lanes = &self.lanes;
         for (i, det) in frame.detections.iter().enumerate() {
@@ -410,42 +374,18 @@ impl DetectionScene {
         max_gap: usize,
     ) -> Result<DetectionAnswer, ServiceError> {
         self.validate(frame, max_gap)?;
-        let grid = *self.grid.get_or_insert(Grid { origin: frame.timestamp, step: self.model.time_step });
-        self.last_time = Some(frame.timestamp);
-        let place = grid.place(frame.timestamp);
+        let cells = self.clock.advance(frame.timestamp, frame.detections.iter().map(|d| (d.id.clone(), d.clone())));
+        let steps = cells.len();
         let mut left = Vec::new();
-        let mut steps = 0;
-        if let Some((cell, _)) = &self.open
-            && *cell < place.cell
-        {
-            self.close_open(&mut left);
-            steps += 1;
-        }
-        let next = self.last_closed.map_or(place.cell, |c| c + 1);
-        for cell in next..place.cell {
-            self.process_step(cell, BTreeMap::new(), &mut left);
-            steps += 1;
-        }
-        let open = self.open.get_or_insert_with(|| (place.cell, BTreeMap::new()));
-        for det in &frame.detections {
-            open.1.insert(det.id.clone(), (frame.timestamp, det.clone()));
-        }
-        if place.on_grid {
-            self.close_open(&mut left);
-            steps += 1;
+        for (k, detections) in cells {
+            self.process_step(k, detections, &mut left);
         }
         self.answer(steps, left, predict, default_samples)
     }
 
-    fn close_open(&mut self, left: &mut Vec<String>) {
-        if let Some((cell, detections)) = self.open.take() {
-            self.process_step(cell, detections, left);
-        }
-    }
-
     /// Grid step `k` with the latest detection of each vehicle in its cell.
-    fn process_step(&mut self, k: i64, detections: CellDetections, left: &mut Vec<String>) {
-        let Some(grid) = self.grid else { return };
+    fn process_step(&mut self, k: i64, detections: CellDetections<Detection>, left: &mut Vec<String>) {
+        let Some(grid) = self.clock.grid() else { return };
         let (t_k, dt, keep) = (grid.time(k), self.dt(), self.h() + 1);
         // 1. Samples: each vehicle's constant-velocity track, causal.
         let p = &self.plan;
@@ -500,7 +440,6 @@ impl DetectionScene {
             self.tracked.remove(&id);
             left.push(id);
         }
-        self.last_closed = Some(k);
         // 2.-4. Centres.
         let candidates: Vec<NeighbourCandidate<&str>> = self
             .vehicles
@@ -773,7 +712,7 @@ impl DetectionScene {
             answers.push(answer);
         }
         Ok(DetectionAnswer {
-            grid_time: self.last_closed.zip(self.grid).map(|(k, g)| g.time(k)),
+            grid_time: self.clock.grid_time(),
             steps_processed,
             vehicles: self.vehicles.len(),
             left,
@@ -850,7 +789,7 @@ impl DetectionScene {
 }
 
 fn answer_time(scene: &DetectionScene) -> f64 {
-    scene.last_closed.zip(scene.grid).map_or(0.0, |(k, g)| g.time(k))
+    scene.clock.grid_time().unwrap_or(0.0)
 }
 
 /// 5 % and 95 % quantiles (nearest rank) of finite values.
@@ -903,7 +842,7 @@ mod tests {
             // "b" drives in the left lane, then is in the centre's lane from 4 s on.
             let b_d = if t < 4.0 { 1.85 } else { 5.55 };
             dets.push(det("b", 20.0 + 20.0 * t, b_d));
-            let frame = DetectionFrame { timestamp: t, detections: dets };
+            let frame = DetectionFrame { timestamp: t, detections: dets, people: Vec::new() };
             let out = scene.push(&frame, &predict, 10, 10).unwrap();
             let c = out.answers.iter().find(|a| a.id == "c").unwrap();
             let tracked = &scene.tracked["c"];
