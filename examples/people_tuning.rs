@@ -17,9 +17,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use gantrack::service::config::{Defaults, Limits};
-use gantrack::service::detections::people::{
-    PeopleScene, PersonDetection, PositionChain, fallback_tracking,
-};
+use gantrack::service::detections::people::{PeopleScene, PersonDetection, PositionChain, fallback_tracking};
 use gantrack::service::detections::{DetectionFrame, DetectionPrediction, DetectionSceneSpec};
 use gantrack::service::models::ServedModel;
 use gantrack_core::systems::{DetectionFrameKind, detection_frame};
@@ -31,7 +29,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
 /// Validation files of the ETH split (its model was selected on these; none is biwi_eth).
-const VALIDATION: [&str; 2] = ["biwi_hotel_val", "crowds_zara01_val"];
+const VALIDATION: [&str; 3] = ["biwi_hotel_val", "crowds_zara01_val", "crowds_zara02_val"];
 const NOISE_M: f64 = 0.2;
 const STEPS: usize = 150;
 
@@ -53,7 +51,10 @@ fn run(model: &Arc<ServedModel>, candidate: &str, rec: &Recording, seed: u64, e:
     };
     let parts: Vec<&str> = candidate.split(':').collect();
     let (particles, chain) = match parts.as_slice() {
-        [p, _, _, c, ..] => (p.parse().map_err(|_| "particles")?, if *c == "t" { PositionChain::TrackVelocity } else { PositionChain::Displacement }),
+        [p, _, _, c, ..] => (
+            p.parse().map_err(|_| "particles")?,
+            if *c == "t" { PositionChain::TrackVelocity } else { PositionChain::Displacement },
+        ),
         _ => (Defaults::default().particles, gantrack::service::detections::people::DEFAULT_POSITION_CHAIN),
     };
     let mut tracking = fallback_tracking(&system, particles);
@@ -71,10 +72,10 @@ fn run(model: &Arc<ServedModel>, candidate: &str, rec: &Recording, seed: u64, e:
             .collect();
     }
     let spec = DetectionSceneSpec { seed: Some(11), ..Default::default() };
-    let plan = spec
-        .plan_with(&Limits::default(), &Defaults::default(), tracking, NOISE_M, || 0)
-        .map_err(|e| e.to_string())?;
-    let mut scene = PeopleScene::new(model.clone(), system, plan).map_err(|e| e.to_string())?.with_position_chain(chain);
+    let plan =
+        spec.plan_with(&Limits::default(), &Defaults::default(), tracking, NOISE_M, || 0).map_err(|e| e.to_string())?;
+    let mut scene =
+        PeopleScene::new(model.clone(), system, plan).map_err(|e| e.to_string())?.with_position_chain(chain);
     if let Some(q) = parts.get(4) {
         scene = scene.with_track_accel_noise(q.parse().map_err(|_| "q_track")?);
     }
@@ -85,7 +86,10 @@ fn run(model: &Arc<ServedModel>, candidate: &str, rec: &Recording, seed: u64, e:
         let t = ((rec.frames[i] - f0) / FRAME_STEP) as f64 * 0.4;
         let mut raw = BTreeMap::new();
         for d in &rec.detections[i] {
-            raw.insert(d.ped.to_string(), ([d.pos[0] + normal.sample(&mut rng), d.pos[1] + normal.sample(&mut rng)], d.pos));
+            raw.insert(
+                d.ped.to_string(),
+                ([d.pos[0] + normal.sample(&mut rng), d.pos[1] + normal.sample(&mut rng)], d.pos),
+            );
         }
         let people = raw.iter().map(|(id, (z, _))| PersonDetection { id: id.clone(), x_m: z[0], y_m: z[1] }).collect();
         let frame = DetectionFrame { timestamp: t, detections: Vec::new(), people };

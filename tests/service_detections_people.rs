@@ -26,7 +26,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use common::{Server, http};
-use gantrack_pedestrian::eth_ucy::{FRAME_STEP, Recording, find_data_dir};
+use gantrack_pedestrian::eth_ucy::{FRAME_STEP, OBS_STEPS, Recording, WINDOW_STEPS, benchmark_windows, find_data_dir};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
@@ -42,6 +42,34 @@ const STRETCH_FIRST: usize = 0;
 const HORIZON: usize = 12;
 /// Samples per forecast (the benchmark's 20).
 const SAMPLES: usize = 20;
+
+/// How the defaults of a pedestrian card without tracking defaults were chosen (measured by
+/// `examples/people_tuning.rs` on validation files; never the test recording).
+const FIT: &str = "## Settings (chosen on validation files)
+
+The pedestrian card has no tracking defaults, so the service uses `people::fallback_tracking`:
+100 particles, additive process noise 0.3 m/s per step on every velocity and 1.0 m on every relative
+position, none on presence flags, the guided proposal, roughening 0.2, the outlier gate; each
+person's constant-velocity track with white-noise acceleration 0.05 m²/s³; the position estimate
+predicted with the posterior ego velocity and updated by the detection (`PositionChain::TrackVelocity`).
+Chosen by `cargo run --release --example people_tuning -- CANDIDATES` on the first 150 steps of
+`biwi_hotel_val`, `crowds_zara01_val` (and, for the track noise, `crowds_zara02_val`), noise 0.2 m,
+position RMSE (raw 0.278 / 0.281 m):
+
+| particles : q_vel : q_rel : chain : q_track | tracked | CV track |
+|---|---|---|
+| 100 : 0.15 : 0.1 : displacement : 0.5 | 0.541 | 0.227 |
+| 100 : 0.15 : 0.1 : track : 0.5 | 0.253 | 0.227 |
+| 100 : 0.05 / 0.3 / 0.5 : 0.1 : track : 0.5 | 0.360 / 0.235 / 0.236 | 0.227 |
+| 100 : 0.3 : 0.03 / 0.3 / 0.5 / 1.0 : track : 0.5 | 0.239 / 0.222 / 0.222 / 0.220 | 0.227 |
+| 200 : 0.3 : 0.3 : track : 0.5 | 0.221 | 0.227 |
+| 100 : 0.3 : 1.0 : track : 0.2 / 0.1 / 0.05 (2 files) | 0.210 / 0.203 / 0.201 | 0.213 / 0.204 / 0.197 |
+| 100 : 0.3 : 1.0 : track : 0.02 / 0.05 / 0.1 / 0.5 (3 files) | 0.209 / 0.201 / 0.204 / 0.218 | 0.195 / 0.199 / 0.206 / 0.230 |
+
+On the validation files the tracked error is below raw but only level with the persons' own
+constant-velocity tracks. The forecasts are the model's own rollouts from the posterior (no
+tracking noise).
+";
 
 fn model_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("study-models/eth-ucy/eth")
@@ -106,6 +134,8 @@ struct Measures {
     coverage: Vec<(usize, bool, bool)>,
     /// Per forecast with a full annotated future: (best-of-20 ADE, FDE) of the ego.
     best_of: Vec<(f64, f64)>,
+    /// The same on the offline benchmark's cases (`cases`: frame index, pedestrian).
+    best_of_cases: Vec<(f64, f64)>,
     remaps: u64,
     max_people: u64,
     left: usize,
@@ -121,7 +151,14 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// Streams frames `first..first + steps` of `rec` over HTTP (noise `noise` m, `seed`).
-fn stream(server: &Server, scene: &str, rec: &Recording, first: usize, steps: usize, noise: f64, seed: u64) -> Measures {
+fn stream(
+    server: &Server,
+    scene: &str,
+    rec: &Recording,
+    (first, steps): (usize, usize),
+    (noise, seed): (f64, u64),
+    cases: &std::collections::BTreeSet<(usize, i64)>,
+) -> Measures {
     let period = 0.4;
     let mut rng = StdRng::seed_from_u64(seed);
     let normal = Normal::new(0.0, 1.0).unwrap();
@@ -187,10 +224,38 @@ fn stream(server: &Server, scene: &str, rec: &Recording, first: usize, steps: us
                     fde = fde.min(e[HORIZON - 1]);
                 }
                 m.best_of.push((ade, fde));
+                if cases.contains(&(i, ped)) {
+                    m.best_of_cases.push((ade, fde));
+                }
             }
         }
     }
     m
+}
+
+fn mean_pair(v: &[(f64, f64)]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    (v.iter().map(|b| b.0).sum::<f64>() / n, v.iter().map(|b| b.1).sum::<f64>() / n)
+}
+
+/// 95 % percentile bootstrap intervals of the two means (fixed seed).
+fn bootstrap(v: &[(f64, f64)], draws: usize, seed: u64) -> ((f64, f64), (f64, f64)) {
+    use rand::Rng;
+    if v.is_empty() {
+        return ((f64::NAN, f64::NAN), (f64::NAN, f64::NAN));
+    }
+    let mut rng = StdRng::seed_from_u64(seed);
+    let (mut a, mut f) = (Vec::with_capacity(draws), Vec::with_capacity(draws));
+    for _ in 0..draws {
+        let pick: Vec<(f64, f64)> = (0..v.len()).map(|_| v[rng.random_range(0..v.len())]).collect();
+        let (x, y) = mean_pair(&pick);
+        a.push(x);
+        f.push(y);
+    }
+    a.sort_by(f64::total_cmp);
+    f.sort_by(f64::total_cmp);
+    let q = |s: &[f64], p: f64| s[((p * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)];
+    ((q(&a, 0.025), q(&a, 0.975)), (q(&f, 0.025), q(&f, 0.975)))
 }
 
 fn find_recording(name: &str) -> Option<Recording> {
@@ -210,15 +275,46 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
     let server = Server::start(&model_dir(), &[]);
     open(&server, "eth", json!({"model": "eth", "seed": "11"}));
     let started = std::time::Instant::now();
-    let m = stream(&server, "eth", &rec, STRETCH_FIRST, STRETCH_STEPS, NOISE_M, 7);
+    let none = std::collections::BTreeSet::new();
+    let m = stream(&server, "eth", &rec, (STRETCH_FIRST, STRETCH_STEPS), (NOISE_M, 7), &none);
     let elapsed = started.elapsed().as_secs_f64();
     let (tracked, raw) = (rms(&m.tracked), rms(&m.raw));
     let n = m.coverage.len().max(1) as f64;
     let cov_x = m.coverage.iter().filter(|c| c.1).count() as f64 / n;
     let cov_y = m.coverage.iter().filter(|c| c.2).count() as f64 / n;
     let cov_xy = m.coverage.iter().filter(|c| c.1 && c.2).count() as f64 / n;
-    let ade = m.best_of.iter().map(|b| b.0).sum::<f64>() / m.best_of.len().max(1) as f64;
-    let fde = m.best_of.iter().map(|b| b.1).sum::<f64>() / m.best_of.len().max(1) as f64;
+    let (ade, fde) = mean_pair(&m.best_of);
+    // Zero added noise, the offline study's cases inside the stretch: the benchmark windows
+    // (Social GAN's loader) whose 20 frames lie in it, each scored pedestrian at the
+    // window's last observed frame; per-pedestrian best of 20 (independent filters per
+    // person, so the joint rule does not apply).
+    let end = STRETCH_FIRST + STRETCH_STEPS;
+    let cases: std::collections::BTreeSet<(usize, i64)> = benchmark_windows(std::slice::from_ref(&rec))
+        .iter()
+        .filter(|w| w.first_index >= STRETCH_FIRST && w.first_index + WINDOW_STEPS <= end)
+        .flat_map(|w| w.scored.iter().map(move |p| (w.first_index + OBS_STEPS - 1, p.ped)))
+        .collect();
+    open(&server, "eth0", json!({"model": "eth", "seed": "11"}));
+    let m0 = stream(&server, "eth0", &rec, (STRETCH_FIRST, STRETCH_STEPS), (0.0, 7), &cases);
+    let (ade0, fde0) = mean_pair(&m0.best_of_cases);
+    // Constant velocity on the same cases (last observed velocity, annotation): how hard they are.
+    let cv_cases: Vec<(f64, f64)> = benchmark_windows(std::slice::from_ref(&rec))
+        .iter()
+        .filter(|w| w.first_index >= STRETCH_FIRST && w.first_index + WINDOW_STEPS <= end)
+        .flat_map(|w| w.scored.iter())
+        .map(|p| {
+            let (a, b) = (p.positions[OBS_STEPS - 2], p.positions[OBS_STEPS - 1]);
+            let e: Vec<f64> = (1..=HORIZON)
+                .map(|h| {
+                    let k = h as f64;
+                    dist([b[0] + k * (b[0] - a[0]), b[1] + k * (b[1] - a[1])], p.positions[OBS_STEPS - 1 + h])
+                })
+                .collect();
+            (e.iter().sum::<f64>() / HORIZON as f64, e[HORIZON - 1])
+        })
+        .collect();
+    let (cv_ade, cv_fde) = mean_pair(&cv_cases);
+    let (ci_ade, ci_fde) = bootstrap(&m0.best_of_cases, 2000, 3);
     let mut per_step = String::new();
     for h in [0, 5, 11] {
         let at: Vec<&(usize, bool, bool)> = m.coverage.iter().filter(|c| c.0 == h).collect();
@@ -241,7 +337,19 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
          90 % band (5-95 %, {SAMPLES} samples) coverage of the annotated future: x {cov_x:.3}, y {cov_y:.3}, both {cov_xy:.3}\n\n\
          | horizon | forecasts | both inside |\n|---|---|---|\n{per_step}\n\
          Best of {SAMPLES} of the streamed ego forecasts (each tracked person, every step with a full annotated future; \
-         not the offline study's cases): ADE {ade:.3} m, FDE {fde:.3} m\n"
+         not the offline study's cases): ADE {ade:.3} m, FDE {fde:.3} m\n\n\
+         At zero added noise, on the offline study's cases inside the stretch ({} of the {} benchmark \
+         pedestrian-windows whose 20 frames lie in it had a streamed forecast: the person tracked at the last \
+         observed frame), per-pedestrian best of {SAMPLES}: ADE {ade0:.3} m (95 % bootstrap {:.3}-{:.3}), \
+         FDE {fde0:.3} m ({:.3}-{:.3}); constant velocity on the same cases: ADE {cv_ade:.3} m, FDE {cv_fde:.3} m. The offline study's per-pedestrian figure for the whole ETH test set \
+         (docs/results/eth-ucy.md, joint rollout of the crowd from the 8 observed steps): 0.80 / 1.69 m; \
+         not the same case set, and the offline interval on this subset is not computed here.\n",
+        m0.best_of_cases.len(),
+        cases.len(),
+        ci_ade.0,
+        ci_ade.1,
+        ci_fde.0,
+        ci_fde.1,
     );
     eprintln!("{summary}\n{table}");
     if let Some(dir) = std::env::var_os("GANTRACK_RESULTS_DIR") {
@@ -252,13 +360,14 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
              split's benchmark model: never trained on `biwi_eth`); frames {STRETCH_FIRST}..{} of `biwi_eth` (2.5 Hz, \
              every annotated person, people entering and leaving), Gaussian noise {NOISE_M} m per axis added to every \
              position, streamed over HTTP one frame at a time with a {HORIZON}-step ({SAMPLES}-sample) forecast each.\n\n\
-             {summary}\n\n{table}",
+             {summary}\n\n{table}\n{FIT}",
             STRETCH_FIRST + STRETCH_STEPS
         );
         std::fs::write(Path::new(&dir).join("detections-pedestrians.md"), text).unwrap();
     }
     assert!(m.tracked.len() > 200 && m.left > 0 && m.max_people >= 3, "{summary}");
     assert!(m.coverage.len() > 100, "{summary}");
+    assert!(!m0.best_of_cases.is_empty() && ade0.is_finite(), "no benchmark case was forecast\n{summary}");
     assert!(tracked < raw, "tracked {tracked:.3} m is not below the raw detections' {raw:.3} m\n{summary}");
 }
 
@@ -288,8 +397,13 @@ fn the_readme_pedestrian_examples_work_against_the_eth_model() {
             assert_eq!((&outputs[0]["scene_id"], &outputs[0]["model"]), (&json!("plaza"), &json!("eth")));
             assert_eq!(outputs[1]["vehicles"], 2, "{}", outputs[1]);
             let second = &outputs[2];
-            assert_eq!((second["steps_processed"].as_u64(), second["vehicles"].as_u64()), (Some(1), Some(3)), "{second}");
-            let ids: Vec<&str> = second["people"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
+            assert_eq!(
+                (second["steps_processed"].as_u64(), second["vehicles"].as_u64()),
+                (Some(1), Some(3)),
+                "{second}"
+            );
+            let ids: Vec<&str> =
+                second["people"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
             assert_eq!(ids, ["ann", "bob", "cat"], "{second}");
             assert_eq!(second["people"][0]["tracking"], false, "{second}");
             assert_eq!(outputs[3]["closed"], true);

@@ -103,7 +103,12 @@ fn person(a: PersonAnswer) -> pb::PersonAnswer {
         neighbours: a
             .neighbours
             .into_iter()
-            .map(|n| pb::PersonNeighbour { slot: n.slot as u32, id: n.id, present: n.present, state: Some(world(n.state)) })
+            .map(|n| pb::PersonNeighbour {
+                slot: n.slot as u32,
+                id: n.id,
+                present: n.present,
+                state: Some(world(n.state)),
+            })
             .collect(),
         remaps: a.remaps,
         forecast: a.forecast.map(|f| pb::PersonForecast {

@@ -117,7 +117,11 @@ impl<D: Clone> Clock<D> {
 
     /// Takes a checked frame: returns the grid steps it closes, in order, each with the
     /// latest detection of every agent in its cell (empty for cells without a frame).
-    pub fn advance(&mut self, t: f64, detections: impl IntoIterator<Item = (String, D)>) -> Vec<(i64, CellDetections<D>)> {
+    pub fn advance(
+        &mut self,
+        t: f64,
+        detections: impl IntoIterator<Item = (String, D)>,
+    ) -> Vec<(i64, CellDetections<D>)> {
         let grid = *self.grid.get_or_insert(Grid { origin: t, step: self.step });
         self.last_time = Some(t);
         let place = grid.place(t);

@@ -33,6 +33,11 @@
 //!    with the ego's heading, so most steps re-express the particles; only a
 //!    change of neighbours counts as a re-map in the answer.
 //!
+//! # Forecasts
+//! `sample_futures_with` the model's own proposal (no process noise) from the
+//! filter's posterior: the model's predictive distribution, as the offline
+//! study samples it, not widened by the tracking noise.
+//!
 //! # One person in several scenes
 //! As for vehicles: each ego's filter holds its own, conditional belief about
 //! its neighbours; they are not fused. A person's answer is its own filter's;
@@ -61,7 +66,7 @@ use crate::service::models::ServedModel;
 
 /// White-noise acceleration of a person's constant-velocity track, m²/s³ per axis
 /// (chosen on validation files, see `docs/results/detections.md`).
-pub const TRACK_ACCEL_NOISE: f64 = 0.5;
+pub const TRACK_ACCEL_NOISE: f64 = 0.05;
 /// Default standard deviation of a detected position, m per axis.
 pub const DEFAULT_PERSON_POSITION_STD_M: f64 = 0.2;
 /// Largest `|x|` or `|y|` accepted, m (out of frame beyond).
@@ -444,8 +449,12 @@ impl PeopleScene {
         }
         left.extend(gone);
         // Egos: step in the old layout, then re-map to the new one.
-        let egos: Vec<String> =
-            self.people.iter().filter(|(id, p)| self.of_interest(id) && p.history.len() > self.h()).map(|(id, _)| id.clone()).collect();
+        let egos: Vec<String> = self
+            .people
+            .iter()
+            .filter(|(id, p)| self.of_interest(id) && p.history.len() > self.h())
+            .map(|(id, _)| id.clone())
+            .collect();
         for id in &egos {
             self.step_ego(id);
         }
@@ -629,8 +638,11 @@ impl PeopleScene {
         let snapshot = filter.particles();
         let last = &base[(h - 1) * s..h * s];
         let mut windows = Vec::with_capacity(snapshot.log_weights.len() * h * s);
-        let before: Vec<Option<usize>> =
-            new.slots.iter().map(|id| old.slots.iter().enumerate().find(|(i, o)| *o == id && old.present[*i]).map(|(i, _)| i)).collect();
+        let before: Vec<Option<usize>> = new
+            .slots
+            .iter()
+            .map(|id| old.slots.iter().enumerate().find(|(i, o)| *o == id && old.present[*i]).map(|(i, _)| i))
+            .collect();
         for x in snapshot.states.chunks_exact(s) {
             let mut shift = vec![0.0f32; s];
             let ego = rotate(&old.frame, &new.frame, pair(x, STATE_EGO_VELOCITY[0]));
@@ -702,7 +714,8 @@ impl PeopleScene {
         let mut answers = Vec::new();
         for (id, tracked) in &self.tracked {
             let Some(now) = self.people.get(id).and_then(Person::latest) else { continue };
-            let track_state = |s: &Sample| WorldState { x_m: s.pos[0], y_m: s.pos[1], vx_mps: s.vel[0], vy_mps: s.vel[1] };
+            let track_state =
+                |s: &Sample| WorldState { x_m: s.pos[0], y_m: s.pos[1], vx_mps: s.vel[0], vy_mps: s.vel[1] };
             let mut answer = PersonAnswer {
                 id: id.clone(),
                 tracking: tracked.filter.is_some(),
@@ -759,8 +772,11 @@ impl PeopleScene {
         let horizon = predict.horizon;
         let s = self.system.state_dim();
         let mut rng = StdRng::seed_from_u64(predict.seed.unwrap_or(self.plan.seed));
-        let futures =
-            filter.sample_futures(k, horizon, &mut rng).map_err(|e| ServiceError::internal(format!("{e}")))?;
+        // The model's own rollouts from the posterior: the filter's process noise is a
+        // tracking device (one-step model mismatch), not part of the predictive distribution.
+        let futures = filter
+            .sample_futures_with(&self.model.proposal, k, horizon, &mut rng)
+            .map_err(|e| ServiceError::internal(format!("{e}")))?;
         let dt = self.dt();
         let f = &layout.frame;
         let mut who: Vec<(String, Option<usize>)> = vec![(answer.id.clone(), None)];

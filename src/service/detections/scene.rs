@@ -222,7 +222,6 @@ impl FilterHealth {
     }
 }
 
-
 /// One detection scene (blocking: call it on the worker pool).
 pub struct DetectionScene {
     model: Arc<ServedModel>,
@@ -309,7 +308,10 @@ impl DetectionScene {
         if !frame.people.is_empty() {
             return Err(ServiceError::invalid(
                 "people",
-                format!("model '{}' takes road detections (field detections), not people in world metres", self.model.id),
+                format!(
+                    "model '{}' takes road detections (field detections), not people in world metres",
+                    self.model.id
+                ),
             ));
         }
         self.clock.check(frame.timestamp, max_gap)?;

@@ -1346,6 +1346,27 @@ impl MixtureFilter {
     /// drawn systematically by posterior weight, then [`Proposal::rollout`] runs once for all.
     /// Uses `rng`, not the filter's generator, so predicting does not change the filter.
     pub fn sample_futures(&self, k: usize, horizon: usize, rng: &mut StdRng) -> Result<Futures, TrackingError> {
+        self.sample_futures_with(&*self.proposal, k, horizon, rng)
+    }
+
+    /// [`Self::sample_futures`] rolled forward by another proposal over the same state (e.g. the
+    /// model without the filter's process noise: its own predictive distribution).
+    pub fn sample_futures_with(
+        &self,
+        proposal: &dyn Proposal,
+        k: usize,
+        horizon: usize,
+        rng: &mut StdRng,
+    ) -> Result<Futures, TrackingError> {
+        if proposal.state_dim() != self.state.s || proposal.history_len() != self.state.h {
+            return Err(TrackingError::InvalidConfig(format!(
+                "the proposal's window [{}, {}] differs from the filter's [{}, {}]",
+                proposal.history_len(),
+                proposal.state_dim(),
+                self.state.h,
+                self.state.s
+            )));
+        }
         self.check_draws(k, horizon)?;
         let (h, s) = (self.state.h, self.state.s);
         let ancestors = self.draw(k, rng)?;
@@ -1353,7 +1374,7 @@ impl MixtureFilter {
             ancestors.iter().flat_map(|&i| self.state.windows[i * h * s..(i + 1) * h * s].to_vec()).collect();
         let of = self.state.component_of();
         let components = ancestors.iter().map(|&i| self.state.components[of[i]].label).collect();
-        let states = self.proposal.rollout(&windows, k, horizon, rng)?;
+        let states = proposal.rollout(&windows, k, horizon, rng)?;
         if states.len() != k * horizon * s {
             return Err(TrackingError::InvalidConfig(format!(
                 "proposal rollout returned {} values, expected {k} x {horizon} x {s}",
