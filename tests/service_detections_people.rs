@@ -36,8 +36,6 @@ use serde_json::{Value, json};
 const NOISE_M: f64 = 0.2;
 /// Grid steps of the recording streamed (CI-sized: 80 s).
 const STRETCH_STEPS: usize = 200;
-/// First frame index of the stretch.
-const STRETCH_FIRST: usize = 0;
 /// Forecast horizon, steps of 0.4 s (the benchmark's 12: 4.8 s).
 const HORIZON: usize = 12;
 /// Samples per forecast (the benchmark's 20).
@@ -233,6 +231,40 @@ fn stream(
     m
 }
 
+/// Coverage per forecast step (x, y, both) against the nominal 0.9, as an SVG line chart.
+fn coverage_svg(coverage: &[(usize, bool, bool)]) -> String {
+    let (w, h, pad) = (640.0, 320.0, 40.0);
+    let frac = |step: usize, pick: fn(&(usize, bool, bool)) -> bool| {
+        let at: Vec<&(usize, bool, bool)> = coverage.iter().filter(|c| c.0 == step).collect();
+        at.iter().filter(|c| pick(c)).count() as f64 / at.len().max(1) as f64
+    };
+    let x = |step: usize| pad + step as f64 / (HORIZON - 1) as f64 * (w - 2.0 * pad);
+    let y = |v: f64| h - pad - v * (h - 2.0 * pad);
+    let line = |pick: fn(&(usize, bool, bool)) -> bool| {
+        (0..HORIZON).map(|k| format!("{:.1},{:.1}", x(k), y(frac(k, pick)))).collect::<Vec<_>>().join(" ")
+    };
+    format!(
+        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">
+<rect width="100%" height="100%" fill="white"/>
+<line x1="{pad}" y1="{y0}" x2="{x1}" y2="{y0}" stroke="black"/><line x1="{pad}" y1="{pad}" x2="{pad}" y2="{y0}" stroke="black"/>
+<line x1="{pad}" y1="{y90}" x2="{x1}" y2="{y90}" stroke="#7f7f7f" stroke-dasharray="4 4"/>
+<text x="{pad}" y="20">share of annotated futures inside the 5-95 % band (0 to 1) per forecast step, 0.4 to 4.8 s</text>
+<polyline fill="none" stroke="#1f77b4" stroke-width="2" points="{both}"/>
+<polyline fill="none" stroke="#2ca02c" stroke-width="1" points="{xs}"/>
+<polyline fill="none" stroke="#ff7f0e" stroke-width="1" points="{ys}"/>
+<text x="{lx}" y="40" fill="#1f77b4">x and y inside</text><text x="{lx}" y="56" fill="#2ca02c">x inside</text><text x="{lx}" y="72" fill="#ff7f0e">y inside</text><text x="{lx}" y="88" fill="#7f7f7f">nominal 0.9 (dashed)</text>
+</svg>
+"##,
+        y0 = h - pad,
+        x1 = w - pad,
+        y90 = y(0.9),
+        lx = w - 170.0,
+        both = line(|c| c.1 && c.2),
+        xs = line(|c| c.1),
+        ys = line(|c| c.2),
+    )
+}
+
 fn mean_pair(v: &[(f64, f64)]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     (v.iter().map(|b| b.0).sum::<f64>() / n, v.iter().map(|b| b.1).sum::<f64>() / n)
@@ -276,7 +308,7 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
     open(&server, "eth", json!({"model": "eth", "seed": "11"}));
     let started = std::time::Instant::now();
     let none = std::collections::BTreeSet::new();
-    let m = stream(&server, "eth", &rec, (STRETCH_FIRST, STRETCH_STEPS), (NOISE_M, 7), &none);
+    let m = stream(&server, "eth", &rec, (0, STRETCH_STEPS), (NOISE_M, 7), &none);
     let elapsed = started.elapsed().as_secs_f64();
     let (tracked, raw) = (rms(&m.tracked), rms(&m.raw));
     let n = m.coverage.len().max(1) as f64;
@@ -288,19 +320,19 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
     // (Social GAN's loader) whose 20 frames lie in it, each scored pedestrian at the
     // window's last observed frame; per-pedestrian best of 20 (independent filters per
     // person, so the joint rule does not apply).
-    let end = STRETCH_FIRST + STRETCH_STEPS;
+    let end = STRETCH_STEPS;
     let cases: std::collections::BTreeSet<(usize, i64)> = benchmark_windows(std::slice::from_ref(&rec))
         .iter()
-        .filter(|w| w.first_index >= STRETCH_FIRST && w.first_index + WINDOW_STEPS <= end)
+        .filter(|w| w.first_index + WINDOW_STEPS <= end)
         .flat_map(|w| w.scored.iter().map(move |p| (w.first_index + OBS_STEPS - 1, p.ped)))
         .collect();
     open(&server, "eth0", json!({"model": "eth", "seed": "11"}));
-    let m0 = stream(&server, "eth0", &rec, (STRETCH_FIRST, STRETCH_STEPS), (0.0, 7), &cases);
+    let m0 = stream(&server, "eth0", &rec, (0, STRETCH_STEPS), (0.0, 7), &cases);
     let (ade0, fde0) = mean_pair(&m0.best_of_cases);
     // Constant velocity on the same cases (last observed velocity, annotation): how hard they are.
     let cv_cases: Vec<(f64, f64)> = benchmark_windows(std::slice::from_ref(&rec))
         .iter()
-        .filter(|w| w.first_index >= STRETCH_FIRST && w.first_index + WINDOW_STEPS <= end)
+        .filter(|w| w.first_index + WINDOW_STEPS <= end)
         .flat_map(|w| w.scored.iter())
         .map(|p| {
             let (a, b) = (p.positions[OBS_STEPS - 2], p.positions[OBS_STEPS - 1]);
@@ -319,7 +351,7 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
     for h in [0, 5, 11] {
         let at: Vec<&(usize, bool, bool)> = m.coverage.iter().filter(|c| c.0 == h).collect();
         let both = at.iter().filter(|c| c.1 && c.2).count() as f64 / at.len().max(1) as f64;
-        let _ = write!(per_step, "| {:.1} s | {} | {:.3} |\n", 0.4 * (h + 1) as f64, at.len(), both);
+        let _ = writeln!(per_step, "| {:.1} s | {} | {:.3} |", 0.4 * (h + 1) as f64, at.len(), both);
     }
     let summary = format!(
         "frames {} (grid steps of 0.4 s), people at once at most {}, left {}, most re-maps of one person {}, \
@@ -357,13 +389,15 @@ fn a_real_eth_recording_streamed_as_raw_detections_is_tracked_and_measured() {
             "# Pedestrian detection scenes: a real ETH recording streamed as raw detections\n\n\
              Regenerated by `GANTRACK_RESULTS_DIR=docs/results cargo test --release --test service_detections_people real_eth`.\n\n\
              The shipped `gantrack-serve` with default options, its model directory `study-models/eth-ucy/eth` (the ETH \
-             split's benchmark model: never trained on `biwi_eth`); frames {STRETCH_FIRST}..{} of `biwi_eth` (2.5 Hz, \
+             split's benchmark model: never trained on `biwi_eth`); frames 0..{} of `biwi_eth` (2.5 Hz, \
              every annotated person, people entering and leaving), Gaussian noise {NOISE_M} m per axis added to every \
              position, streamed over HTTP one frame at a time with a {HORIZON}-step ({SAMPLES}-sample) forecast each.\n\n\
-             {summary}\n\n{table}\n{FIT}",
-            STRETCH_FIRST + STRETCH_STEPS
+             {summary}\n\n{table}\n{{FIGURE}}\n{FIT}",
+            STRETCH_STEPS
         );
+        let text = text.replace("{FIGURE}", "![90 % band coverage per forecast step](detections-pedestrians.svg)\n");
         std::fs::write(Path::new(&dir).join("detections-pedestrians.md"), text).unwrap();
+        std::fs::write(Path::new(&dir).join("detections-pedestrians.svg"), coverage_svg(&m.coverage)).unwrap();
     }
     assert!(m.tracked.len() > 200 && m.left > 0 && m.max_people >= 3, "{summary}");
     assert!(m.coverage.len() > 100, "{summary}");
