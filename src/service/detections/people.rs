@@ -834,3 +834,73 @@ impl PeopleScene {
 fn pair_f64(x: &[f64], i: usize) -> [f64; 2] {
     [x.get(i).copied().unwrap_or(0.0), x.get(i + 1).copied().unwrap_or(0.0)]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::config::{Defaults, Limits};
+    use crate::service::detections::DetectionSceneSpec;
+    use gantrack_core::systems::{DetectionFrameKind, detection_frame};
+    use gantrack_infer::inference::InferenceBackend;
+
+    fn scene() -> PeopleScene {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("study-models/eth-ucy/eth");
+        let model = Arc::new(ServedModel::load("eth", &dir, InferenceBackend::F32).unwrap());
+        let DetectionFrameKind::World(system) = detection_frame(&model.model.card.system).unwrap() else {
+            panic!("the ETH model is a pedestrian model");
+        };
+        let spec = DetectionSceneSpec {
+            of_interest: vec!["e".into()],
+            num_particles: 40,
+            seed: Some(3),
+            ..Default::default()
+        };
+        let tracking = fallback_tracking(&system, 40);
+        let plan = spec.plan_with(&Limits::default(), &Defaults::default(), tracking, 0.05, || 0).unwrap();
+        PeopleScene::new(model, system, plan).unwrap()
+    }
+
+    fn person(id: &str, x: f64, y: f64) -> PersonDetection {
+        PersonDetection { id: id.into(), x_m: x, y_m: y }
+    }
+
+    /// A walker joining beside the ego becomes its nearest neighbour: the filter is re-mapped
+    /// (the same filter, one step on), keeps its belief about the ego's velocity, and the new
+    /// neighbour enters at its tracked relative position in the ego's frame.
+    #[test]
+    fn a_joining_neighbour_re_maps_the_filter_without_resetting_it() {
+        let mut scene = scene();
+        let predict = DetectionPrediction::default();
+        let mut before = None;
+        for k in 0..20 {
+            let t = 0.4 * k as f64;
+            // The ego walks along +y at 1 m/s; "n" joins at 5.2 s, 1 m to its +x side.
+            let mut people = vec![person("e", 0.0, t)];
+            if t > 5.0 {
+                people.push(person("n", 1.0, t));
+            }
+            let out =
+                scene.push(&DetectionFrame { timestamp: t, detections: Vec::new(), people }, &predict, 10, 10).unwrap();
+            let e = out.people.iter().find(|a| a.id == "e").unwrap();
+            let tracked = &scene.tracked["e"];
+            if e.remaps == 0 {
+                before = tracked.filter.as_ref().map(|f| (f.step_index(), f.estimate().mean));
+                continue;
+            }
+            let (step, mean) = before.clone().expect("the filter ran before the change");
+            let filter = tracked.filter.as_ref().expect("still tracking after the change");
+            assert_eq!(filter.step_index(), step + 1, "the same filter, one step on");
+            let now = filter.estimate().mean;
+            // Walking along world +y: the ego frame's x axis; speed about 1 m/s kept.
+            assert!((now[0] - mean[0]).abs() < 0.3 && (now[0] - 1.0).abs() < 0.3, "{} -> {}", mean[0], now[0]);
+            let n = &e.neighbours[0];
+            assert_eq!((n.slot, n.id.as_str(), n.present), (1, "n", true), "{e:?}");
+            // World +x is the ego frame's -y: the state holds rel_y about -1.
+            let b = state_slot(0);
+            assert!((now[b + SLOT_REL[1]] + 1.0).abs() < 0.3 && now[b + SLOT_REL[0]].abs() < 0.3, "{now:?}");
+            assert!((n.state.x_m - e.state.x_m - 1.0).abs() < 0.3, "{n:?} vs {:?}", e.state);
+            return;
+        }
+        panic!("no re-map happened");
+    }
+}
