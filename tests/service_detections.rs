@@ -524,3 +524,32 @@ fn the_readme_detection_examples_work_against_the_shipped_models() {
     assert_eq!(outputs[1]["vehicles"], 2, "{}", outputs[1]);
     assert_eq!(outputs[2]["closed"], true);
 }
+
+/// The Python example client's detection stream (grpcio, stubs from the proto) against the
+/// shipped models: a simulated convoy streamed as raw detections, tracked below raw.
+#[test]
+fn python_example_client_streams_detections() {
+    let Some(python) = common::ensure_python(&["grpc", "grpc_tools"], &["grpcio==1.86.0", "grpcio-tools==1.85.4"])
+    else {
+        eprintln!("NOT RUN: the Python client's detection stream (no grpcio)");
+        return;
+    };
+    let server = Server::start(&models(), &[]);
+    let stubs = common::temp_dir("python-detections");
+    let out = std::process::Command::new(python)
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/python/client.py"))
+        .args(["--target", &server.grpc.to_string(), "--detections-only", "--stubs-dir", stubs.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let line = stdout.lines().find(|l| l.starts_with("detections:")).unwrap_or_else(|| panic!("{stdout}"));
+    let number = |after: &str| -> f64 {
+        let rest = &line[line.find(after).unwrap() + after.len()..];
+        rest.split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let (tracked, raw) = (number("RMSE tracked "), number(", raw "));
+    eprintln!("{line}");
+    assert!(number("detections: ") >= 100.0, "{line}");
+    assert!(tracked < raw, "{line}");
+}

@@ -14,6 +14,11 @@ With --http URL (e.g. http://127.0.0.1:8080) it does the same over the HTTP/JSON
 API with the same protobuf messages: bodies written by json_format.MessageToJson
 (lowerCamelCase names, 64-bit integers as strings) and answers read back by
 json_format.Parse, which refuses unknown fields. --http-only skips gRPC.
+
+With --detections it streams raw detections instead (needs the highway model):
+a detection scene on a three-lane road, 8 s of a simulated convoy at 10 Hz with
+0.3 m of noise on s and d, and prints the tracked lateral error against the raw
+detections'. --detections-only skips everything else.
 """
 
 import argparse
@@ -115,6 +120,43 @@ def over_http(base, token, pb, history, truth):
     call("DELETE", "/v1/scenes/python-http", None, pb.CloseSceneResponse)
 
 
+def detection_stream(stub, pb, metadata, seconds=8.0, rate_hz=10.0, noise_m=0.3):
+    """A convoy in the middle lane (lane centre d = 5.55 m) with a car in each side lane,
+    streamed as raw detections; returns (tracked, raw) RMS lateral errors of the tracked cars."""
+    rng = random.Random(1)
+    stub.OpenDetectionScene(
+        pb.OpenDetectionSceneRequest(
+            scene_id="python-detections",
+            options=pb.DetectionSceneOptions(lanes=pb.LaneGeometry(widths_m=[3.7, 3.7, 3.7]), seed=1),
+        ),
+        metadata=metadata,
+    )
+    cars = {"ego": (0.0, 5.55, 25.0), "lead": (30.0, 5.7, 24.0), "left": (5.0, 1.9, 26.0), "right": (-8.0, 9.1, 23.0)}
+    tracked, raw = [], []
+    steps = int(seconds * rate_hz)
+    for k in range(steps + 1):
+        t = k / rate_hz
+        truth = {cid: (s0 + v * t, d + 0.2 * math.sin(0.5 * t + s0)) for cid, (s0, d, v) in cars.items()}
+        seen = {cid: (s + rng.gauss(0, noise_m), d + rng.gauss(0, noise_m)) for cid, (s, d) in truth.items()}
+        answer = stub.PushDetections(
+            pb.PushDetectionsRequest(
+                scene_id="python-detections",
+                timestamp=t,
+                detections=[pb.Detection(id=cid, s_m=s, d_m=d) for cid, (s, d) in seen.items()],
+            ),
+            metadata=metadata,
+        )
+        if answer.steps_processed == 0:
+            continue
+        for a in answer.answers:
+            if a.tracking:
+                tracked.append((a.state.d_m - truth[a.id][1]) ** 2)
+                raw.append((seen[a.id][1] - truth[a.id][1]) ** 2)
+    stub.CloseDetectionScene(pb.CloseDetectionSceneRequest(scene_id="python-detections"), metadata=metadata)
+    rms = lambda v: math.sqrt(sum(v) / max(len(v), 1))
+    return rms(tracked), rms(raw), len(tracked)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--target", default="127.0.0.1:50051", help="gRPC address of gantrack-serve")
@@ -122,6 +164,8 @@ def main():
     parser.add_argument("--token", default=os.environ.get("GANTRACK_AUTH_TOKEN"), help="bearer token, if the server needs one")
     parser.add_argument("--http", default=None, help="also use the HTTP/JSON API at this base URL")
     parser.add_argument("--http-only", action="store_true", help="with --http: skip the gRPC calls")
+    parser.add_argument("--detections", action="store_true", help="also stream raw detections (highway model)")
+    parser.add_argument("--detections-only", action="store_true", help="only the detection stream")
     args = parser.parse_args()
 
     generate_stubs(args.stubs_dir or tempfile.mkdtemp(prefix="gantrack-stubs-"))
@@ -139,6 +183,11 @@ def main():
     metadata = [("authorization", "Bearer " + args.token)] if args.token else None
     channel = grpc.insecure_channel(args.target)
     grpc.channel_ready_future(channel).result(timeout=30)
+    if args.detections or args.detections_only:
+        tracked, raw, n = detection_stream(rpc.DetectionServiceStub(channel), pb, metadata)
+        print(f"detections: {n} tracked estimates, lateral RMSE tracked {tracked:.3f} m, raw {raw:.3f} m")
+        if args.detections_only:
+            return
     stub = rpc.PredictionServiceStub(channel)
 
     models = stub.ListModels(pb.ListModelsRequest(), metadata=metadata)
