@@ -49,7 +49,7 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-use gantrack_core::systems::highway::lanes::{DEFAULT_LANE_HOLD_S, LaneDebouncer};
+use gantrack_core::systems::highway::lanes::{DEFAULT_LANE_HOLD_S, LaneDebouncer, LaneGeometry};
 use gantrack_core::systems::highway::neighbours::{NeighbourCandidate, NeighbourRule, select_neighbours};
 use gantrack_core::systems::highway::positions::advance_centre_s;
 use gantrack_core::systems::highway::{
@@ -58,14 +58,13 @@ use gantrack_core::systems::highway::{
 };
 use gantrack_infer::tracking::{ClusteringOptions, GaussianMeasurement, InitialBelief, Measurement, MixtureFilter};
 
-use super::grid::Grid;
+use super::grid::{CellDetections, Clock};
 use super::{
     CarForecast, Detection, DetectionAnswer, DetectionFrame, DetectionPlan, DetectionPrediction, MAX_ABS_S_M,
     MAX_OFF_ROAD_M, MAX_SPEED_MPS, NeighbourAnswer, RoadState, VehicleAnswer, VehicleForecast, check_agent_id,
 };
 use crate::service::error::{ErrorKind, ServiceError};
 use crate::service::models::ServedModel;
-use crate::service::time::check_timestamp;
 
 /// Default white-noise acceleration of a vehicle's constant-velocity track
 /// along `s`, m²/s³ (chosen on the US-101 validation windows by
@@ -76,18 +75,18 @@ pub const TRACK_ACCEL_NOISE_D: f64 = 0.03;
 
 /// A constant-velocity Kalman filter on one coordinate.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Cv {
-    x: [f64; 2],
-    p: [[f64; 2]; 2],
+pub(crate) struct Cv {
+    pub(crate) x: [f64; 2],
+    pub(crate) p: [[f64; 2]; 2],
 }
 
 impl Cv {
-    fn new(z: f64, r: f64, v: Option<(f64, f64)>) -> Self {
+    pub(crate) fn new(z: f64, r: f64, v: Option<(f64, f64)>) -> Self {
         let (v, var) = v.unwrap_or((0.0, 100.0));
         Self { x: [z, v], p: [[r, 0.0], [0.0, var]] }
     }
 
-    fn predict(&mut self, dt: f64, q: f64) {
+    pub(crate) fn predict(&mut self, dt: f64, q: f64) {
         let [x, v] = self.x;
         self.x = [x + v * dt, v];
         let p = self.p;
@@ -97,7 +96,7 @@ impl Cv {
     }
 
     /// A scalar update of component `i` (0 position, 1 velocity).
-    fn update(&mut self, i: usize, z: f64, r: f64) {
+    pub(crate) fn update(&mut self, i: usize, z: f64, r: f64) {
         let s = self.p[i][i] + r;
         let k = [self.p[0][i] / s, self.p[1][i] / s];
         let y = z - self.x[i];
@@ -208,7 +207,7 @@ pub struct FilterHealth {
 }
 
 impl FilterHealth {
-    fn of(report: &gantrack_infer::tracking::StepReport) -> Self {
+    pub(crate) fn of(report: &gantrack_infer::tracking::StepReport) -> Self {
         let comps = &report.estimate.components;
         let particles: usize = comps.iter().map(|c| c.particles).sum();
         let ess: f64 = comps.iter().map(|c| c.ess).sum();
@@ -223,18 +222,12 @@ impl FilterHealth {
     }
 }
 
-/// The latest detection (time, detection) of each vehicle in a grid cell.
-type CellDetections = BTreeMap<String, (f64, Detection)>;
-
 /// One detection scene (blocking: call it on the worker pool).
 pub struct DetectionScene {
     model: Arc<ServedModel>,
     plan: DetectionPlan,
-    grid: Option<Grid>,
-    last_time: Option<f64>,
-    last_closed: Option<i64>,
-    /// The open cell and the latest detection (time, detection) of each vehicle in it.
-    open: Option<(i64, CellDetections)>,
+    lanes: LaneGeometry,
+    clock: Clock<Detection>,
     vehicles: BTreeMap<String, Vehicle>,
     tracked: BTreeMap<String, Tracked>,
     filters_started: u64,
@@ -254,16 +247,18 @@ impl DetectionScene {
                 format!("model '{}' is not a highway six-car model; detection scenes need one", model.id),
             ));
         }
+        let lanes = plan
+            .lanes
+            .clone()
+            .ok_or_else(|| ServiceError::invalid("options.lanes", "a road scene needs the lane geometry"))?;
         let stds = vec![plan.position_std_m; STATE_DIM];
         let measurement_model = GaussianMeasurement::diagonal(STATE_DIM, (0..STATE_DIM).collect(), &stds)
             .map_err(|e| ServiceError::invalid("options.position_std_m", e.to_string()))?;
         Ok(Self {
+            clock: Clock::new(model.time_step),
             model,
             plan,
-            grid: None,
-            last_time: None,
-            last_closed: None,
-            open: None,
+            lanes,
             vehicles: BTreeMap::new(),
             tracked: BTreeMap::new(),
             filters_started: 0,
@@ -310,35 +305,18 @@ impl DetectionScene {
 
     /// Checks a frame without changing anything.
     fn validate(&self, frame: &DetectionFrame, max_gap: usize) -> Result<(), ServiceError> {
-        check_timestamp("timestamp", frame.timestamp, self.dt())?;
-        if let Some(last) = self.last_time {
-            if frame.timestamp == last {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!("{} repeats the previous frame's time", frame.timestamp),
-                ));
-            }
-            if frame.timestamp < last {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!("{} is before the previous frame at {last}; time must not go backwards", frame.timestamp),
-                ));
-            }
+        if !frame.people.is_empty() {
+            return Err(ServiceError::invalid(
+                "people",
+                format!(
+                    "model '{}' takes road detections (field detections), not people in world metres",
+                    self.model.id
+                ),
+            ));
         }
-        if let (Some(grid), Some(closed)) = (self.grid, self.last_closed) {
-            let gap = grid.place(frame.timestamp).cell - closed;
-            if gap > max_gap as i64 {
-                return Err(ServiceError::invalid(
-                    "timestamp",
-                    format!(
-                        "{} is {gap} grid steps after the last one; at most {max_gap} may be skipped",
-                        frame.timestamp
-                    ),
-                ));
-            }
-        }
+        self.clock.check(frame.timestamp, max_gap)?;
         let mut seen = BTreeSet::new();
-        let lanes = &self.plan.lanes;
+        let lanes = &self.lanes;
         for (i, det) in frame.detections.iter().enumerate() {
             let field = |f: &str| format!("detections[{i}].{f}");
             check_agent_id(&field("id"), &det.id)?;
@@ -398,42 +376,18 @@ impl DetectionScene {
         max_gap: usize,
     ) -> Result<DetectionAnswer, ServiceError> {
         self.validate(frame, max_gap)?;
-        let grid = *self.grid.get_or_insert(Grid { origin: frame.timestamp, step: self.model.time_step });
-        self.last_time = Some(frame.timestamp);
-        let place = grid.place(frame.timestamp);
+        let cells = self.clock.advance(frame.timestamp, frame.detections.iter().map(|d| (d.id.clone(), d.clone())));
+        let steps = cells.len();
         let mut left = Vec::new();
-        let mut steps = 0;
-        if let Some((cell, _)) = &self.open
-            && *cell < place.cell
-        {
-            self.close_open(&mut left);
-            steps += 1;
-        }
-        let next = self.last_closed.map_or(place.cell, |c| c + 1);
-        for cell in next..place.cell {
-            self.process_step(cell, BTreeMap::new(), &mut left);
-            steps += 1;
-        }
-        let open = self.open.get_or_insert_with(|| (place.cell, BTreeMap::new()));
-        for det in &frame.detections {
-            open.1.insert(det.id.clone(), (frame.timestamp, det.clone()));
-        }
-        if place.on_grid {
-            self.close_open(&mut left);
-            steps += 1;
+        for (k, detections) in cells {
+            self.process_step(k, detections, &mut left);
         }
         self.answer(steps, left, predict, default_samples)
     }
 
-    fn close_open(&mut self, left: &mut Vec<String>) {
-        if let Some((cell, detections)) = self.open.take() {
-            self.process_step(cell, detections, left);
-        }
-    }
-
     /// Grid step `k` with the latest detection of each vehicle in its cell.
-    fn process_step(&mut self, k: i64, detections: CellDetections, left: &mut Vec<String>) {
-        let Some(grid) = self.grid else { return };
+    fn process_step(&mut self, k: i64, detections: CellDetections<Detection>, left: &mut Vec<String>) {
+        let Some(grid) = self.clock.grid() else { return };
         let (t_k, dt, keep) = (grid.time(k), self.dt(), self.h() + 1);
         // 1. Samples: each vehicle's constant-velocity track, causal.
         let p = &self.plan;
@@ -468,7 +422,7 @@ impl DetectionScene {
             if let Some(v) = det.speed_mps {
                 vehicle.track_s.update(1, v, speed_r);
             }
-            vehicle.lane = vehicle.debouncer.push(t_k, p.lanes.lane_at(s, d));
+            vehicle.lane = vehicle.debouncer.push(t_k, self.lanes.lane_at(s, d));
             vehicle.last_seen = *t;
         }
         for (id, vehicle) in &mut self.vehicles {
@@ -488,7 +442,6 @@ impl DetectionScene {
             self.tracked.remove(&id);
             left.push(id);
         }
-        self.last_closed = Some(k);
         // 2.-4. Centres.
         let candidates: Vec<NeighbourCandidate<&str>> = self
             .vehicles
@@ -515,7 +468,7 @@ impl DetectionScene {
     }
 
     fn lane_centre(&self, lane: u8, s: f64) -> f64 {
-        self.plan.lanes.lane_centre(lane, s).unwrap_or(0.0)
+        self.lanes.lane_centre(lane, s).unwrap_or(0.0)
     }
 
     /// The window `[H, S]` of a layout ending at the latest step, from the
@@ -703,7 +656,7 @@ impl DetectionScene {
         if let Some(filter) = &tracked.filter {
             let mean = filter.estimate().mean;
             if let Some(last) = self.vehicles.get_mut(id).and_then(|v| v.history.back_mut()) {
-                let lane_d = self.plan.lanes.lane_centre(layout.lane, last.s).unwrap_or(0.0);
+                let lane_d = self.lanes.lane_centre(layout.lane, last.s).unwrap_or(0.0);
                 last.tracked = Some((lane_d + mean[STATE_CENTRE_LATERAL_OFFSET], mean[STATE_CENTRE_VELOCITY]));
             }
         }
@@ -761,11 +714,12 @@ impl DetectionScene {
             answers.push(answer);
         }
         Ok(DetectionAnswer {
-            grid_time: self.last_closed.zip(self.grid).map(|(k, g)| g.time(k)),
+            grid_time: self.clock.grid_time(),
             steps_processed,
             vehicles: self.vehicles.len(),
             left,
             answers,
+            people: Vec::new(),
         })
     }
 
@@ -837,11 +791,11 @@ impl DetectionScene {
 }
 
 fn answer_time(scene: &DetectionScene) -> f64 {
-    scene.last_closed.zip(scene.grid).map_or(0.0, |(k, g)| g.time(k))
+    scene.clock.grid_time().unwrap_or(0.0)
 }
 
 /// 5 % and 95 % quantiles (nearest rank) of finite values.
-fn band(values: &mut [f64]) -> [f64; 2] {
+pub(crate) fn band(values: &mut [f64]) -> [f64; 2] {
     values.sort_by(f64::total_cmp);
     let n = values.len();
     if n == 0 {
@@ -890,7 +844,7 @@ mod tests {
             // "b" drives in the left lane, then is in the centre's lane from 4 s on.
             let b_d = if t < 4.0 { 1.85 } else { 5.55 };
             dets.push(det("b", 20.0 + 20.0 * t, b_d));
-            let frame = DetectionFrame { timestamp: t, detections: dets };
+            let frame = DetectionFrame { timestamp: t, detections: dets, people: Vec::new() };
             let out = scene.push(&frame, &predict, 10, 10).unwrap();
             let c = out.answers.iter().find(|a| a.id == "c").unwrap();
             let tracked = &scene.tracked["c"];
