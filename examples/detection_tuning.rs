@@ -31,8 +31,6 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
-const VALIDATION: [&str; 5] =
-    ["USA_US101-12_1_T-1", "USA_US101-18_1_T-1", "USA_US101-27_1_T-1", "USA_US101-3_1_T-1", "USA_US101-8_1_T-1"];
 const NOISE_M: f64 = 0.3;
 
 fn find_data() -> Option<PathBuf> {
@@ -430,7 +428,11 @@ fn main() {
         .into_iter()
         .map(|w| w.recording)
         .collect();
-    let validation: Vec<&Recording> = windows.iter().filter(|r| VALIDATION.contains(&r.name.as_str())).collect();
+    // The pinned split's validation windows (crates/highway/splits/us101.json), never its test windows.
+    let pinned = gantrack_highway::pinned_split::PinnedSplit::us101()
+        .and_then(|s| s.sets(None))
+        .expect("the pinned US-101 split");
+    let validation: Vec<&Recording> = windows.iter().filter(|r| pinned.validation.contains(&r.name)).collect();
     let (widths, left_edge) = lane_widths(&validation);
     let lanes = LaneSpec { widths_m: widths, left_edge_d_m: left_edge };
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway");

@@ -108,19 +108,12 @@ fn find_data() -> Option<PathBuf> {
     Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().map(|d| d.join(rel)).find(|p| p.is_file())
 }
 
-/// Validation windows of the highway study (docs/results/highway.md): the
-/// lane widths and the reference's process noise are chosen on these only.
-const VALIDATION: [&str; 5] =
-    ["USA_US101-12_1_T-1", "USA_US101-18_1_T-1", "USA_US101-27_1_T-1", "USA_US101-3_1_T-1", "USA_US101-8_1_T-1"];
-/// Test windows of the highway study.
-const TEST: [&str; 6] = [
-    "USA_US101-10_1_T-1",
-    "USA_US101-11_1_T-1",
-    "USA_US101-17_1_T-1",
-    "USA_US101-21_1_T-1",
-    "USA_US101-2_1_T-1",
-    "USA_US101-5_1_T-1",
-];
+/// The pinned split of the highway study (`crates/highway/splits/us101.json`,
+/// the windows the shipped model was trained on): the lane widths and the
+/// reference's process noise are chosen on its validation windows only.
+fn pinned_sets() -> gantrack_highway::pinned_split::WindowSets {
+    gantrack_highway::pinned_split::PinnedSplit::us101().and_then(|s| s.sets(None)).expect("the pinned US-101 split")
+}
 const NOISE_M: f64 = 0.3;
 
 /// The client's map: lanes 1-5 with widths from the median `d` of each lane on
@@ -256,8 +249,9 @@ fn a_real_us101_window_streamed_as_raw_detections_is_tracked_and_measured() {
         .into_iter()
         .map(|w| w.recording)
         .collect();
-    let validation: Vec<&Recording> = windows.iter().filter(|r| VALIDATION.contains(&r.name.as_str())).collect();
-    assert_eq!(validation.len(), VALIDATION.len());
+    let sets = pinned_sets();
+    let validation: Vec<&Recording> = windows.iter().filter(|r| sets.validation.contains(&r.name)).collect();
+    assert_eq!(validation.len(), sets.validation.len());
     let (widths, left_edge) = lane_widths(&validation);
     // The reference's process noise: the best of a grid on the validation windows (d and s separately).
     let grid = [0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
@@ -283,7 +277,7 @@ fn a_real_us101_window_streamed_as_raw_detections_is_tracked_and_measured() {
     // The longest test window.
     let window = windows
         .iter()
-        .filter(|r| TEST.contains(&r.name.as_str()))
+        .filter(|r| sets.test.contains(&r.name))
         .max_by_key(|r| r.tracks.iter().filter_map(|t| t.last_frame()).max().unwrap_or(0))
         .expect("a test window");
     let period = window.sample_period_s;

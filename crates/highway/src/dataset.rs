@@ -16,12 +16,16 @@
 //!   train:test 4:1, lane changes half left and half right, plus a validation
 //!   split of one tenth of that size.
 //! - **Real** ([`build_real_data`]): the 22 CommonRoad US-101 windows, split by
-//!   window into train and test (`test_fraction` 0.2, seed 2019) with
-//!   [`split_by_recording`]; the validation windows are then split off the
-//!   *training* windows the same way, so model selection never sees a test window.
-//!   With [`RealDataConfig::fold`] set, the test windows are one fold of a
-//!   cross-validation by window ([`split_fold`]) instead, and validation is split
-//!   off the other folds in the same way.
+//!   window into train, validation and test by the checked-in split
+//!   ([`PinnedSplit::us101`], [`WindowSplit::PinnedUs101`], the default): the
+//!   windows the shipped models were trained, selected and tested on, whatever
+//!   today's case cutting gives per window. With [`RealDataConfig::fold`] set,
+//!   the test and validation windows are those of one pinned cross-validation
+//!   fold instead. [`WindowSplit::Seeded`] draws a split from the per-window case
+//!   counts instead ([`split_by_recording`], [`split_fold`]; for recordings
+//!   without a pinned split: it moves when case cutting changes), the
+//!   validation windows split off the *training* windows, so model selection
+//!   never sees a test window.
 //!
 //! Invariants: a recording (simulation run or real window) contributes to one
 //! split only; every windowed set has [`HISTORY_STEPS`]-state windows and
@@ -37,6 +41,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::commonroad::{CommonRoadError, load_commonroad_csv};
+use super::pinned_split::{PinnedSplit, PinnedSplitError, Side, WindowSets};
 use gantrack_core::systems::highway::HISTORY_STEPS;
 
 use super::scenes::{
@@ -83,6 +88,12 @@ pub enum DatasetError {
     /// The real data could not be read.
     #[error(transparent)]
     Real(#[from] CommonRoadError),
+    /// The pinned split is unusable or does not fit the recordings.
+    #[error(transparent)]
+    Split(#[from] PinnedSplitError),
+    /// A recording that the pinned split does not name.
+    #[error("recording {0} is in no side of the pinned split (another data file? use a seeded split)")]
+    UnsplitRecording(String),
     /// A configuration value is unusable.
     #[error("invalid data configuration: {0}")]
     InvalidConfig(String),
@@ -228,18 +239,57 @@ pub struct RealDataConfig {
     pub csv_path: PathBuf,
     /// Scene extraction settings.
     pub scenes: SceneConfig,
+    /// Which windows are train, validation and test.
+    #[serde(default)]
+    pub split: WindowSplit,
+    /// When set, the test windows are this cross-validation fold instead (and
+    /// the validation windows that fold's).
+    #[serde(default)]
+    pub fold: Option<CrossValidationFold>,
+}
+
+/// How the real windows are split.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WindowSplit {
+    /// The checked-in US-101 split and folds ([`PinnedSplit::us101`]): the
+    /// windows the shipped and study models were trained on. Every recording
+    /// must be named in it.
+    #[default]
+    PinnedUs101,
+    /// Drawn from the per-window case counts with seeded shuffles; moves when
+    /// case cutting changes, so never for models already trained.
+    Seeded(SeededSplit),
+}
+
+/// The seeded split's shares and seeds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SeededSplit {
     /// Share of cases whose windows go to the test split.
     pub test_fraction: f64,
-    /// Seed of the train/test split.
+    /// Seed of the train/test split (and of the folds).
     pub split_seed: u64,
     /// Share of the training cases whose windows become the validation split.
     pub validation_fraction: f64,
     /// Seed of the validation split (drawn from the training windows only).
     pub validation_seed: u64,
-    /// When set, the test windows are this cross-validation fold instead of the
-    /// `test_fraction` split (the folds are drawn with `split_seed`).
-    #[serde(default)]
-    pub fold: Option<CrossValidationFold>,
+}
+
+impl Default for SeededSplit {
+    /// The settings the pinned US-101 split was once drawn with.
+    fn default() -> Self {
+        Self { test_fraction: 0.2, split_seed: 2019, validation_fraction: 0.2, validation_seed: 2020 }
+    }
+}
+
+impl WindowSplit {
+    /// How the split is named in data descriptions and reports.
+    pub fn label(&self) -> String {
+        match self {
+            Self::PinnedUs101 => "pinned split us101 (crates/highway/splits/us101.json)".into(),
+            Self::Seeded(s) => format!("split seeds {}/{}", s.split_seed, s.validation_seed),
+        }
+    }
 }
 
 /// One fold of a cross-validation by window over the real data (see
@@ -249,15 +299,7 @@ pub use gantrack_core::model::CrossValidationFold;
 
 impl Default for RealDataConfig {
     fn default() -> Self {
-        Self {
-            csv_path: default_real_csv(),
-            scenes: SceneConfig::default(),
-            test_fraction: 0.2,
-            split_seed: 2019,
-            validation_fraction: 0.2,
-            validation_seed: 2020,
-            fold: None,
-        }
+        Self { csv_path: default_real_csv(), scenes: SceneConfig::default(), split: WindowSplit::default(), fold: None }
     }
 }
 
@@ -286,6 +328,15 @@ pub struct CaseSplits {
 }
 
 impl CaseSplits {
+    /// The recordings of each side, as a model card records them.
+    pub fn windows(&self) -> gantrack_core::model::DataWindows {
+        gantrack_core::model::DataWindows {
+            train: self.train_recordings.clone(),
+            validation: self.validation_recordings.clone(),
+            test: self.test_recordings.clone(),
+        }
+    }
+
     /// Label counts `(train, validation, test)`.
     pub fn counts(&self) -> (LabelCounts, LabelCounts, LabelCounts) {
         (LabelCounts::of(&self.train), LabelCounts::of(&self.validation), LabelCounts::of(&self.test))
@@ -484,9 +535,12 @@ pub fn real_data_from_recordings(
     recordings: &[Recording],
     config: &RealDataConfig,
 ) -> Result<SourceData, DatasetError> {
-    for (name, v) in [("test_fraction", config.test_fraction), ("validation_fraction", config.validation_fraction)] {
-        if !(v.is_finite() && v > 0.0 && v < 1.0) {
-            return Err(DatasetError::InvalidConfig(format!("{name} must be in (0, 1), got {v}")));
+    if let WindowSplit::Seeded(seeded) = &config.split {
+        for (name, v) in [("test_fraction", seeded.test_fraction), ("validation_fraction", seeded.validation_fraction)]
+        {
+            if !(v.is_finite() && v > 0.0 && v < 1.0) {
+                return Err(DatasetError::InvalidConfig(format!("{name} must be in (0, 1), got {v}")));
+            }
         }
     }
     let mut smoothed_recordings = Vec::with_capacity(recordings.len());
@@ -499,18 +553,12 @@ pub fn real_data_from_recordings(
         all.extend(cases);
         smoothed_recordings.push(recording);
     }
-    let outer = match config.fold {
-        Some(fold) => split_fold(all, fold.folds, fold.index, config.split_seed)?,
-        None => split_by_recording(all, config.test_fraction, config.split_seed)?,
-    };
-    let inner = split_by_recording(outer.train, config.validation_fraction, config.validation_seed)?;
-    let cases = CaseSplits {
-        train: inner.train,
-        validation: inner.test,
-        test: outer.test,
-        train_recordings: inner.train_recordings,
-        validation_recordings: inner.test_recordings,
-        test_recordings: outer.test_recordings,
+    let cases = match config.split {
+        WindowSplit::PinnedUs101 => {
+            let sets = PinnedSplit::us101()?.sets(config.fold)?;
+            pinned_case_splits(recordings, all, &sets)?
+        }
+        WindowSplit::Seeded(seeded) => seeded_case_splits(all, &seeded, config.fold)?,
     };
     let mut reports = [
         real_report(&smoothed_recordings, &cases.train_recordings, &cases.train),
@@ -522,7 +570,7 @@ pub fn real_data_from_recordings(
     let [train, validation, test] = windowed(&cases)?;
     let (tr, va, te) = cases.counts();
     let mut description = format!(
-        "real NGSIM US-101 (CommonRoad windows, EKF-smoothed), split by window: train {} windows (LK/LCL/LCR {}/{}/{}), validation {} windows from the training windows ({}/{}/{}), test {} windows ({}/{}/{}); split seeds {}/{}",
+        "real NGSIM US-101 (CommonRoad windows, EKF-smoothed), split by window: train {} windows (LK/LCL/LCR {}/{}/{}), validation {} windows from the training windows ({}/{}/{}), test {} windows ({}/{}/{}); {}",
         cases.train_recordings.len(),
         tr.lane_keeping,
         tr.lane_change_left,
@@ -535,13 +583,63 @@ pub fn real_data_from_recordings(
         te.lane_keeping,
         te.lane_change_left,
         te.lane_change_right,
-        config.split_seed,
-        config.validation_seed,
+        config.split.label(),
     );
     if let Some(fold) = config.fold {
         description.push_str(&format!("; test windows = cross-validation fold {fold}"));
     }
     Ok(SourceData { cases, train, validation, test, reports, description, fold: config.fold })
+}
+
+/// The cases on each side of a pinned split. Every recording must be in the
+/// split; windows without a case are listed on no side.
+fn pinned_case_splits(
+    recordings: &[Recording],
+    cases: Vec<SceneCase>,
+    sets: &WindowSets,
+) -> Result<CaseSplits, DatasetError> {
+    if let Some(unknown) = recordings.iter().find(|r| sets.side_of(&r.name).is_none()) {
+        return Err(DatasetError::UnsplitRecording(unknown.name.clone()));
+    }
+    let mut out = CaseSplits::default();
+    for case in cases {
+        let (side, names) = match sets.side_of(&case.recording) {
+            Some(Side::Train) => (&mut out.train, &mut out.train_recordings),
+            Some(Side::Validation) => (&mut out.validation, &mut out.validation_recordings),
+            Some(Side::Test) => (&mut out.test, &mut out.test_recordings),
+            None => return Err(DatasetError::UnsplitRecording(case.recording)),
+        };
+        if names.last() != Some(&case.recording) {
+            names.push(case.recording.clone());
+        }
+        side.push(case);
+    }
+    for names in [&mut out.train_recordings, &mut out.validation_recordings, &mut out.test_recordings] {
+        names.sort();
+        names.dedup();
+    }
+    Ok(out)
+}
+
+/// The cases on each side of a split drawn from the case counts.
+fn seeded_case_splits(
+    all: Vec<SceneCase>,
+    seeded: &SeededSplit,
+    fold: Option<CrossValidationFold>,
+) -> Result<CaseSplits, DatasetError> {
+    let outer = match fold {
+        Some(fold) => split_fold(all, fold.folds, fold.index, seeded.split_seed)?,
+        None => split_by_recording(all, seeded.test_fraction, seeded.split_seed)?,
+    };
+    let inner = split_by_recording(outer.train, seeded.validation_fraction, seeded.validation_seed)?;
+    Ok(CaseSplits {
+        train: inner.train,
+        validation: inner.test,
+        test: outer.test,
+        train_recordings: inner.train_recordings,
+        validation_recordings: inner.test_recordings,
+        test_recordings: outer.test_recordings,
+    })
 }
 
 /// Loads the real windows from `config.csv_path` and builds the real sets.
@@ -664,6 +762,34 @@ mod tests {
     }
 
     #[test]
+    fn the_pinned_split_names_every_real_window_and_is_what_the_pipeline_uses() {
+        let Some(path) = gantrack_core::data_dir::require_or_skip(&default_real_csv(), "the real US-101 windows")
+        else {
+            return;
+        };
+        let recordings = load_commonroad_csv(&path).unwrap();
+        let mut names: Vec<String> = recordings.iter().map(|r| r.name.clone()).collect();
+        names.sort();
+        let pinned = PinnedSplit::us101().unwrap();
+        assert_eq!(names, pinned.windows(), "the pinned split names exactly the 22 windows of the data");
+        let sets = pinned.sets(None).unwrap();
+        let data = real_data_from_recordings(&recordings, &RealDataConfig::default()).unwrap();
+        let c = &data.cases;
+        // Each side's windows (those with a case) are the pinned side's windows:
+        // USA_US101-22, a training window of the shipped models, is never tested.
+        assert!(c.test_recordings.iter().all(|w| sets.test.contains(w)), "{:?}", c.test_recordings);
+        assert!(c.validation_recordings.iter().all(|w| sets.validation.contains(w)));
+        assert!(c.train_recordings.iter().all(|w| sets.train.contains(w)));
+        assert!(!c.test_recordings.contains(&"USA_US101-22_1_T-1".to_string()));
+        assert_eq!(c.test_recordings.len(), 6, "every pinned test window still has cases");
+        // A recording the split does not name is refused, not silently put on a side.
+        let mut extra = recordings[0].clone();
+        extra.name = "elsewhere".into();
+        let err = real_data_from_recordings(&[extra], &RealDataConfig::default()).unwrap_err();
+        assert!(matches!(err, DatasetError::UnsplitRecording(ref n) if n == "elsewhere"), "{err}");
+    }
+
+    #[test]
     fn cross_validation_folds_parse_one_based_and_test_every_real_window_once() {
         let fold: CrossValidationFold = "2/5".parse().unwrap();
         assert_eq!(fold, CrossValidationFold { index: 1, folds: 5 });
@@ -702,7 +828,8 @@ mod tests {
 
     #[test]
     fn invalid_real_fractions_are_rejected() {
-        let config = RealDataConfig { validation_fraction: 1.0, ..RealDataConfig::default() };
+        let seeded = SeededSplit { validation_fraction: 1.0, ..SeededSplit::default() };
+        let config = RealDataConfig { split: WindowSplit::Seeded(seeded), ..RealDataConfig::default() };
         assert!(matches!(real_data_from_recordings(&[], &config), Err(DatasetError::InvalidConfig(_))));
     }
 }

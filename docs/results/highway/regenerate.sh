@@ -2,7 +2,7 @@
 # Regenerates docs/results/highway.md and its figures from the shipped models
 # (about 6 minutes on one core). Run from the repository root.
 set -euo pipefail
-cargo run --release --bin gantrack-train -- highway-study \
+${GANTRACK_TRAIN:-cargo run --release --bin gantrack-train --} highway-study \
   --model models/highway --pretrained-model study-models/highway/pretrained \
   --baseline cam=models/highway/baselines/cam --baseline gmr=models/highway/baselines/gmr \
   --baseline p-mlp=models/highway/baselines/p-mlp --baseline p-lstm=models/highway/baselines/p-lstm \
@@ -24,5 +24,5 @@ cargo run --release --bin gantrack-train -- highway-study \
   --note "Proposed (one-step selection): the previously shipped model: the same pre-training, fine-tuned 5,000 iterations (lr 1e-4, seed 3) without the average, snapshot by the one-step validation MAE. Drawing lane-change windows 5 or 10 times as often in fine-tuning (--lane-change-weight) was tried with that recipe and was not better on the validation lane changes." \
   --note "Proposed (paper inputs): an earlier shipped model with the paper's inputs only (same schedule, fine-tuned at lr 3e-4, chosen on the real validation windows among lr 1e-4 x 3,000, lr 3e-4 x 5,000 and a second pre-training at lr 3e-4 x 25,000)." \
   --note "Baselines: GMR (8 components, EM on 3-step history + action), P-MLP (100,000 + 10,000 iterations), P-LSTM (30,000 + 5,000 iterations), all with the same relative action normalisation and RMSProp lr 1e-4, snapshots by the one-step validation MAE and no weight average (the proposed model's averaging and rollout selection were not given to them); CAM needs no training. The paper's baselines see the same history windows, without the state-change encoding; P-MLP (state changes) and P-LSTM (state changes) are the same baselines trained with it (train-baseline --input-deltas), so the encoding's effect can be told apart from the adversarial model's." \
-  --note "Only 5 real lane-change cases fall in this split's test windows; docs/results/highway-crossval.md cross-validates the same recipes over all 22 real windows (5 folds by window, all 27 real lane-change cases tested once) with paired bootstrap intervals against CAM." \
+  --note "Only 4 real lane-change cases fall in this split's test windows; docs/results/highway-crossval.md cross-validates the same recipes over all 22 real windows (5 folds by window, all 27 real lane-change cases of the case rule it was run with tested once) with paired bootstrap intervals against CAM." \
   "$@"

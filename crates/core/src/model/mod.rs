@@ -17,6 +17,7 @@ pub mod normaliser;
 pub mod params;
 pub mod tensor_file;
 pub mod tracking;
+pub mod windows;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -31,6 +32,7 @@ pub use fold::{CrossValidationFold, FoldMismatch};
 use normaliser::Normaliser;
 use params::{Network, param_specs};
 use tensor_file::{NamedTensor, TensorFileError};
+pub use windows::{DataWindows, WindowLeak};
 
 /// Format tag of model cards written by this version.
 pub const MODEL_FORMAT: &str = "gantrack-model/1";
@@ -69,6 +71,10 @@ pub struct ModelCard {
     /// cards written before the field existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fold: Option<CrossValidationFold>,
+    /// The recordings (real windows) of its training, validation and test
+    /// data, named (absent in cards written before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_windows: Option<DataWindows>,
     /// The proposal settings that make the model's filter work (see [`tracking`]); cards
     /// without them still load, and the service then uses its own defaults.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -97,6 +103,7 @@ impl ModelCard {
             weights_file: String::new(),
             weights_sha256: String::new(),
             fold: None,
+            data_windows: None,
             tracking: None,
             calibration: None,
         }

@@ -204,6 +204,10 @@ pub struct BaselineCard {
     /// cards written before the field existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fold: Option<CrossValidationFold>,
+    /// The recordings (real windows) of its last stage's training, validation
+    /// and test data (absent in cards written before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_windows: Option<gantrack_core::model::DataWindows>,
 }
 
 /// Training provenance written into a card by [`save`].
@@ -219,6 +223,8 @@ pub struct TrainingRecord {
     pub notes: Vec<String>,
     /// The cross-validation fold it was trained for, if any.
     pub fold: Option<CrossValidationFold>,
+    /// The recordings of its (last stage's) data, if they have names.
+    pub data_windows: Option<gantrack_core::model::DataWindows>,
 }
 
 /// A baseline model of any kind.
@@ -339,6 +345,7 @@ pub fn save(dir: &Path, model: &Baseline, record: TrainingRecord) -> Result<Base
         weights_file,
         weights_sha256,
         fold: record.fold,
+        data_windows: record.data_windows,
     };
     let card_path = dir.join(CARD_FILE);
     let text = serde_json::to_string_pretty(&card)

@@ -30,6 +30,9 @@ pub struct JobData {
     /// The cross-validation fold whose windows are `test`, for the card
     /// ([`ModelCard::fold`]); `None` for an ordinary split.
     pub fold: Option<CrossValidationFold>,
+    /// The recordings of `train`, `validation` and `test`, for the card
+    /// ([`ModelCard::data_windows`]); `None` where examples have no recordings.
+    pub data_windows: Option<gantrack_core::model::DataWindows>,
 }
 
 /// Sizes of the Lotka-Volterra data sets.
@@ -87,6 +90,7 @@ pub fn lotka_volterra_data(
             sizes.train, settings.train_offset_span, sizes.validation, sizes.test
         ),
         fold: None,
+        data_windows: None,
     }
 }
 
@@ -178,6 +182,7 @@ pub fn export(
         weights_file: String::new(),
         weights_sha256: String::new(),
         fold: data.fold,
+        data_windows: data.data_windows.clone(),
         tracking: None,
         calibration: None,
     };

@@ -746,7 +746,7 @@ pub fn highway_sets(
         ),
         data: HeldOut::HighwayCases(cases.to_vec()),
     };
-    let real_seeds = format!("real NGSIM US-101 windows, split seeds {}/{}", real.split_seed, real.validation_seed);
+    let real_seeds = format!("real NGSIM US-101 windows, {}", real.split.label());
     let sim_what = "simulated runs";
     Ok(HighwaySets {
         real_validation: set(

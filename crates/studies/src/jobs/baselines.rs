@@ -39,7 +39,7 @@ use gantrack_learn::baselines::{Baseline, BaselineCard, BaselineError, BaselineK
 use gantrack_learn::train::trainer::mix_seed;
 
 /// One stage's data: training and validation (model selection) windows.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Stage<'a> {
     /// Training windows.
     pub train: &'a WindowedDataset,
@@ -50,6 +50,8 @@ pub struct Stage<'a> {
     /// The cross-validation fold whose windows were held out of this stage,
     /// if any (recorded on the card; see [`BaselineCard::fold`]).
     pub fold: Option<gantrack_core::model::CrossValidationFold>,
+    /// The recordings of the stage's sides, for the card.
+    pub data_windows: Option<gantrack_core::model::DataWindows>,
 }
 
 impl<'a> Stage<'a> {
@@ -60,6 +62,7 @@ impl<'a> Stage<'a> {
             validation: &source.validation,
             description: &source.description,
             fold: source.fold,
+            data_windows: Some(source.cases.windows()),
         }
     }
 }
@@ -215,10 +218,10 @@ pub fn train_baseline(
             let cam = Cam::new(CamConfig::highway(options.cam_lateral))?;
             (Baseline::Cam(cam), serde_json::json!({"fitted": false}))
         }
-        BaselineKind::Gmr => train_gmr(options, simulated, real.as_ref(), &mut metrics)?,
+        BaselineKind::Gmr => train_gmr(options, simulated.clone(), real.as_ref(), &mut metrics)?,
         BaselineKind::PMlp | BaselineKind::PLstm => {
             let arch = if kind == BaselineKind::PMlp { Architecture::Mlp } else { Architecture::Lstm };
-            train_net(arch, options, simulated, real.as_ref(), run_dir, &mut metrics, observer)?
+            train_net(arch, options, simulated.clone(), real.as_ref(), run_dir, &mut metrics, observer)?
         }
     };
     metrics.insert("simulated_validation_mae".into(), one_step_mae(&model, simulated.validation, options.seed)?);
@@ -231,10 +234,18 @@ pub fn train_baseline(
     let training = serde_json::json!({ "options": options, "stages": training });
     // A fold of the real stage (the simulated stage has none) names the held-out windows.
     let fold = real.as_ref().and_then(|r| r.fold).or(simulated.fold);
+    let data_windows = real.as_ref().map_or(&simulated.data_windows, |r| &r.data_windows).clone();
     save(
         out,
         &model,
-        TrainingRecord { system: crate::jobs::highway::HIGHWAY_KIND.into(), training, metrics, notes, fold },
+        TrainingRecord {
+            system: crate::jobs::highway::HIGHWAY_KIND.into(),
+            training,
+            metrics,
+            notes,
+            fold,
+            data_windows,
+        },
     )
 }
 
@@ -420,12 +431,24 @@ mod tests {
             gmr_finetune_iterations: 2,
             ..BaselineTrainOptions::default()
         };
-        let sim = Stage { train: &sim_train, validation: &sim_val, description: "synthetic sim", fold: None };
-        let real = Stage { train: &real_train, validation: &real_val, description: "synthetic real", fold: None };
+        let sim = Stage {
+            train: &sim_train,
+            validation: &sim_val,
+            description: "synthetic sim",
+            fold: None,
+            data_windows: None,
+        };
+        let real = Stage {
+            train: &real_train,
+            validation: &real_val,
+            description: "synthetic real",
+            fold: None,
+            data_windows: None,
+        };
         for kind in BaselineKind::ALL {
             let run = temp_dir(&format!("job-run-{kind}"));
             let out = temp_dir(&format!("job-out-{kind}"));
-            let card = train_baseline(kind, &options, sim, Some(real), &run, &out, &mut Quiet).unwrap();
+            let card = train_baseline(kind, &options, sim.clone(), Some(real.clone()), &run, &out, &mut Quiet).unwrap();
             assert!(card.metrics["real_validation_mae"].is_finite(), "{kind}");
             assert!(card.metrics["real_validation_mae_centre_velocity_mps"].is_finite(), "{kind}");
             let loaded = load(&out).unwrap();
@@ -433,7 +456,8 @@ mod tests {
             if matches!(kind, BaselineKind::PMlp | BaselineKind::PLstm) {
                 assert!(card.metrics["finetune_best_iteration"] <= 10.0);
                 // Re-running the finished job resumes both stages without training.
-                let again = train_baseline(kind, &options, sim, Some(real), &run, &out, &mut Quiet).unwrap();
+                let again =
+                    train_baseline(kind, &options, sim.clone(), Some(real.clone()), &run, &out, &mut Quiet).unwrap();
                 assert_eq!(again.weights_sha256, card.weights_sha256);
             }
         }

@@ -122,6 +122,7 @@ pub fn job_data(source: &SourceData) -> JobData {
         test: source.test.clone(),
         description: source.description.clone(),
         fold: source.fold,
+        data_windows: Some(source.cases.windows()),
     }
 }
 

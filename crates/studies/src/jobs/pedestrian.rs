@@ -139,6 +139,7 @@ pub fn job_data(scene: &PedestrianScene, data: &SplitData) -> JobData {
         test,
         // Leave-one-out splits are not cross-validation folds of the highway data.
         fold: None,
+        data_windows: None,
     }
 }
 

@@ -423,11 +423,31 @@ pub fn train_baseline(args: TrainBaselineArgs) -> Result<()> {
         ensure_writable_dir(&run_dir)?;
         ensure_writable_dir(&out)?;
         let mut progress = BaselineProgress(kind.name().to_string());
-        let card = run_job(kind, &options, sim_stage, Some(real_stage), &run_dir, &out, &mut progress)
+        let card = run_job(kind, &options, sim_stage.clone(), Some(real_stage.clone()), &run_dir, &out, &mut progress)
             .with_context(|| format!("training {kind}"))?;
         println!("{kind}: exported {} with metrics {:?}", out.display(), card.metrics);
     }
     Ok(())
+}
+
+/// The leakage guard of the real-data studies: a model whose card names the
+/// windows it was trained or selected on (`windows`, its `data_windows`) is
+/// refused when one of them is a test window of the pinned split (of `fold`,
+/// when given), the windows the study scores it on. Cards without the field
+/// (simulated-only models) pass.
+pub fn ensure_unseen(
+    windows: Option<&gantrack_core::model::DataWindows>,
+    fold: Option<gantrack_core::model::CrossValidationFold>,
+    dir: &Path,
+) -> Result<()> {
+    let Some(windows) = windows else {
+        return Ok(());
+    };
+    let test = gantrack_highway::pinned_split::PinnedSplit::us101()?.sets(fold)?.test;
+    windows.check_unseen(&test).map_err(|why| {
+        let of = fold.map(|f| format!(" of cross-validation fold {f}")).unwrap_or_default();
+        anyhow::anyhow!("{} may not be scored on the test windows{of}: {why}", dir.display())
+    })
 }
 
 /// Refuses a model whose card does not record that it was fine-tuned with the
@@ -487,6 +507,7 @@ pub fn nested_fold_column(
                 .with_context(|| format!("loading {}", dir.display()))?;
             let description = describe_model(&model.card, dir);
             ensure_trained_for_fold(model.card.fold, k, folds, dir)?;
+            ensure_unseen(model.card.data_windows.as_ref(), model.card.fold, dir)?;
             let Some(&score) = model.card.metrics.get("validation_selection_score") else {
                 bail!("{} records no validation selection score (train it with --select-by-rollout)", dir.display());
             };
@@ -542,6 +563,7 @@ pub fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
             let model = load(dir)?;
             let description = describe_model(&model.card, dir);
             ensure_trained_for_fold(model.card.fold, k, folds, dir)?;
+            ensure_unseen(model.card.data_windows.as_ref(), model.card.fold, dir)?;
             descriptions.push(format!("fold {}: {description}", k + 1));
             samplers.push(Box::new(model.predictor));
         }
@@ -569,6 +591,7 @@ pub fn highway_crossval(args: HighwayCrossvalArgs) -> Result<()> {
             }
             let description = loaded.card.notes.join("; ");
             ensure_trained_for_fold(loaded.card.fold, k, folds, dir)?;
+            ensure_unseen(loaded.card.data_windows.as_ref(), loaded.card.fold, dir)?;
             notes.push(format!("fold {}: {} ({description})", k + 1, dir.display()));
             samplers.push(Box::new(loaded.model));
         }
@@ -642,7 +665,12 @@ pub fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     let load = |dir: &Path| {
         gantrack_infer::model::load_model(dir, Some(HIGHWAY_KIND)).with_context(|| format!("loading {}", dir.display()))
     };
+    // Scoring on the test windows: no model may have been trained or selected on one.
+    let guard = |windows: Option<&gantrack_core::model::DataWindows>, dir: &Path| {
+        if args.on_validation { Ok(()) } else { ensure_unseen(windows, None, dir) }
+    };
     let proposed = load(&args.model)?;
+    guard(proposed.card.data_windows.as_ref(), &args.model)?;
     let mut models = vec![ModelColumn {
         name: "Proposed".into(),
         description: describe_model(&proposed.card, &args.model),
@@ -661,6 +689,7 @@ pub fn highway_study(args: HighwayStudyArgs) -> Result<()> {
             if loaded.model.kind() != kind {
                 bail!("{} holds a {} baseline, not {kind}", dir.display(), loaded.model.kind());
             }
+            guard(loaded.card.data_windows.as_ref(), dir)?;
             notes.push(format!("{} ({})", dir.display(), loaded.card.notes.join("; ")));
             samplers.push(Box::new(loaded.model));
         }
@@ -668,6 +697,7 @@ pub fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     if let Some(dir) = &args.pretrained_model {
         let pre = load(dir)?;
+        guard(pre.card.data_windows.as_ref(), dir)?;
         models.push(ModelColumn {
             name: "Proposed (sim only)".into(),
             description: describe_model(&pre.card, dir),
@@ -676,6 +706,7 @@ pub fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_baselines {
         let loaded = gantrack_learn::baselines::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+        guard(loaded.card.data_windows.as_ref(), dir)?;
         models.push(ModelColumn {
             name: label.clone(),
             description: format!("{} ({})", dir.display(), loaded.card.notes.join("; ")),
@@ -684,6 +715,7 @@ pub fn highway_study(args: HighwayStudyArgs) -> Result<()> {
     }
     for (label, dir) in &args.extra_models {
         let extra = load(dir)?;
+        guard(extra.card.data_windows.as_ref(), dir)?;
         models.push(ModelColumn {
             name: label.clone(),
             description: describe_model(&extra.card, dir),
