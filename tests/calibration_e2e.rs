@@ -140,3 +140,85 @@ async fn served_bands_carry_the_cards_calibration() {
     let calibrated = c.update_scene(ask(false)).await.unwrap().into_inner().prediction.unwrap();
     check_bands(&raw, &calibrated, calibration.for_source(PredictionSource::Posterior));
 }
+
+/// The shipped highway model is calibrated too: a one-off Predict for a highway
+/// history (the centre, a leader and a left neighbour present, the other slots
+/// absent) says `calibrated: true`, keeps the medians, and widens every
+/// continuous component's 5-95 % band of a present agent by the card's factor
+/// (linear space) against the raw samples of the same seed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_highway_prediction_carries_the_cards_calibration() {
+    let models = common::temp_dir("shipped-highway");
+    common::copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/highway"), &models.join("highway"));
+    let card = read_card(&models.join("highway")).unwrap();
+    let cal = card.calibration.expect("the shipped highway card carries a calibration").predict;
+    let server = Server::start(&models, &[]);
+    let mut c = PredictionServiceClient::connect(server.grpc_url()).await.unwrap();
+    let obs = |id: &str, values: Vec<f64>| pb::AgentObservation { agent_id: id.into(), values, covariance: vec![] };
+    let history: Vec<pb::HistoryStep> = (0..10)
+        .map(|t| {
+            let t = f64::from(t);
+            let absent = |id: &str, d: f64| obs(id, vec![150.0, d, 12.0, 0.0]);
+            pb::HistoryStep {
+                agents: vec![
+                    obs("centre", vec![0.005 * t, 12.0]),
+                    obs("leader", vec![25.0 + 0.1 * t, 0.0, 12.5, 1.0]),
+                    obs("left_alongside", vec![2.0 - 0.2 * t, -3.6, 11.0, 1.0]),
+                    absent("left_ahead", -3.66),
+                    absent("right_alongside", 3.66),
+                    absent("right_ahead", 3.66),
+                ],
+            }
+        })
+        .collect();
+    let horizon = cal.horizon();
+    let request = |uncalibrated| pb::PredictRequest {
+        model: "highway".into(),
+        history: history.clone(),
+        timestamp: 1.8,
+        options: Some(pb::PredictionOptions {
+            horizon: horizon as u32,
+            num_samples: SAMPLES as u32,
+            quantiles: vec![0.05, 0.5, 0.95],
+            seed: Some(3),
+            uncalibrated,
+            ..Default::default()
+        }),
+    };
+    let raw = c.predict(request(true)).await.unwrap().into_inner().prediction.unwrap();
+    let served = c.predict(request(false)).await.unwrap().into_inner().prediction.unwrap();
+    assert!(!raw.calibrated);
+    assert!(served.calibrated, "a default highway prediction must be calibrated");
+    let system = gantrack_core::systems::build_system(&card.system).unwrap();
+    let agents = system.agents();
+    let mut checked = 0;
+    for (a, (r, k)) in agents.iter().zip(raw.summary.iter().zip(&served.summary)) {
+        if !matches!(a.id.as_str(), "centre" | "leader" | "left_alongside") {
+            continue;
+        }
+        let d = a.state_indices.len();
+        for (j, &component) in a.state_indices.iter().enumerate() {
+            if a.components[j] == "present" {
+                continue;
+            }
+            for t in 0..horizon {
+                let q = |s: &pb::AgentSummary, level: usize| s.quantiles[level].values[t * d + j];
+                let (m_raw, m_cal) = (q(r, 1), q(k, 1));
+                assert!((m_raw - m_cal).abs() < 1e-4 * (1.0 + m_raw.abs()), "{} {t}: median moved", a.id);
+                let f = cal.factor(t, component);
+                for level in [0, 2] {
+                    let expected = m_raw + f * (q(r, level) - m_raw);
+                    let got = q(k, level);
+                    assert!(
+                        (got - expected).abs() < 1e-3 * (1.0 + (expected - m_raw).abs()),
+                        "{}.{} step {t}: {got} against {expected} (factor {f})",
+                        a.id,
+                        a.components[j]
+                    );
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, (2 + 3 + 3) * horizon);
+}

@@ -1,7 +1,7 @@
 //! The calibration commands of `gantrack-train`: fitting the split-conformal
 //! spread calibration into model cards, and the calibration report.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -69,6 +69,11 @@ pub struct CalibrationReportArgs {
     /// Report to write (figures and results.json go to the sibling directory of its stem).
     #[arg(long, default_value = "docs/results/calibration.md")]
     out: PathBuf,
+    /// An earlier run's results.json: a model whose directory, card calibrations
+    /// and test sets are unchanged keeps its stored evaluations (the page says
+    /// which); every other model is measured.
+    #[arg(long)]
+    reuse: Option<PathBuf>,
 }
 
 pub fn parse_tracked(s: &str) -> Result<(String, f64), String> {
@@ -168,12 +173,28 @@ pub fn calibrate(args: CalibrationArgs) -> Result<()> {
 }
 
 pub fn calibration_report(args: CalibrationReportArgs) -> Result<()> {
-    use gantrack_studies::eval::calibration::{CalibrationReport, model_sets, report_model, write_report};
+    use gantrack_studies::eval::calibration::{
+        CalibrationReport, model_sets, report_model, reusable_report, write_report,
+    };
     let started = std::time::Instant::now();
+    let stored: Option<CalibrationReport> = match &args.reuse {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?)
+        }
+        None => None,
+    };
     let setup = calibration_setup(&args.data, 0.9)?;
     let mut models = Vec::new();
+    let mut reused = Vec::new();
     for (id, dir, model) in &setup.models {
         let sets = model_sets(id, model, &setup.inputs, setup.highway.as_ref())?;
+        if let Some(old) = stored.as_ref().and_then(|s| reusable_report(s, id, dir, model, &sets, &setup.inputs)) {
+            println!("{id:<28} reused from {}", args.reuse.as_deref().unwrap_or(Path::new("-")).display());
+            reused.push(id.clone());
+            models.push(old);
+            continue;
+        }
         let bar = example_bar();
         let report = report_model(id, dir, model, &sets, &setup.inputs, &mut |set, done, total| {
             bar.set_length(total as u64);
@@ -193,7 +214,8 @@ pub fn calibration_report(args: CalibrationReportArgs) -> Result<()> {
         }
         models.push(report);
     }
-    let report = CalibrationReport { command: recorded_command(), elapsed_s: started.elapsed().as_secs_f64(), models };
+    let report =
+        CalibrationReport { command: recorded_command(), elapsed_s: started.elapsed().as_secs_f64(), models, reused };
     write_report(&report, &args.out)?;
     println!("wrote {}", args.out.display());
     Ok(())
