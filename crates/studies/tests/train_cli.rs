@@ -192,11 +192,12 @@ fn fold_finetune(init: &str, run_dir: &Path, model: &Path, fold: &str, extra: &[
     run(&args)
 }
 
-/// Two one-iteration fine-tunes, one per cross-validation fold, then the
-/// cross-validation report over them: every real case is scored once, by the
-/// model of its own fold; a nested selection between two seeds per fold; and
-/// the refusals (folds out of order, one fold, no validation score, a fold on
-/// the pretrain phase).
+/// Five one-iteration fine-tunes, one per cross-validation fold of the pinned
+/// split, then the cross-validation report over them: every real case is
+/// scored once, by the model of its own fold; a nested selection between two
+/// seeds per fold; and the refusals (folds out of order, one fold, a fold the
+/// pinned split does not have, no validation score, a fold on the pretrain
+/// phase).
 #[test]
 fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     // The trainer finds the same CSV by default (its `--csv` default).
@@ -211,8 +212,9 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     let dir = temp("hw-crossval");
     let init = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")).join("models/highway");
     let init = init.to_str().unwrap().to_string();
+    const FOLDS: [&str; 5] = ["1/5", "2/5", "3/5", "4/5", "5/5"];
     let mut models = Vec::new();
-    for fold in ["1/2", "2/2"] {
+    for fold in FOLDS {
         let tag = fold.replace('/', "-of-");
         let model = dir.join(format!("model-{tag}"));
         let o = fold_finetune(&init, &dir.join(format!("run-{tag}")), &model, fold, &[]);
@@ -226,45 +228,36 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
         assert!(card.contains(&typed), "{card}");
         models.push(model.to_str().unwrap().to_string());
     }
+    // A fold the pinned split does not have is refused.
+    let o = fold_finetune(&init, &dir.join("run-bad"), &dir.join("model-bad"), "1/2", &[]);
+    assert!(!o.status.success() && stderr(&o).contains("5 cross-validation folds, not fold 1/2"), "{}", stderr(&o));
     let out = dir.join("cv.md");
     let cam = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../..")).join("models/highway/baselines/cam");
-    let o = run(&[
-        "highway-crossval",
-        "--fold-model",
-        &models[0],
-        "--fold-model",
-        &models[1],
-        "--cam",
-        cam.to_str().unwrap(),
-        "--samples",
-        "2",
-        "--min-k",
-        "1",
-        "--seeds",
-        "1",
-        "--bootstrap",
-        "20",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let fold_models = |order: &[usize]| -> Vec<String> {
+        order.iter().flat_map(|&i| ["--fold-model".to_string(), models[i].clone()]).collect()
+    };
+    let mut args: Vec<String> = vec!["highway-crossval".into()];
+    args.extend(fold_models(&[0, 1, 2, 3, 4]));
+    for a in ["--cam", cam.to_str().unwrap(), "--samples", "2", "--min-k", "1", "--seeds", "1", "--bootstrap", "20"] {
+        args.push(a.into());
+    }
+    args.extend(["--out".to_string(), out.to_str().unwrap().to_string()]);
+    let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(&out).unwrap();
-    assert!(md.starts_with("# Highway: 2-fold cross-validation"), "{md}");
-    assert!(md.contains("| 1/2 |") && md.contains("| 2/2 |") && md.contains("Proposed (per fold) − CAM"), "{md}");
+    assert!(md.starts_with("# Highway: 5-fold cross-validation"), "{md}");
+    assert!(md.contains("| 1/5 |") && md.contains("| 5/5 |") && md.contains("Proposed (per fold) − CAM"), "{md}");
+    // The pinned folds' test windows (docs/results/highway-crossval.md).
+    assert!(md.contains("| USA_US101-24_1_T-1 |"), "{md}");
     assert!(dir.join("cv").join("centre-difference.svg").exists());
 
     // Fold models in the wrong order are refused by their cards.
-    let o = run(&[
-        "highway-crossval",
-        "--fold-model",
-        &models[1],
-        "--fold-model",
-        &models[0],
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut args: Vec<String> = vec!["highway-crossval".into()];
+    args.extend(fold_models(&[1, 0, 2, 3, 4]));
+    args.extend(["--out".to_string(), out.to_str().unwrap().to_string()]);
+    let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(
-        !o.status.success() && stderr(&o).contains("was not fine-tuned for cross-validation fold 1/2"),
+        !o.status.success() && stderr(&o).contains("was not fine-tuned for cross-validation fold 1/5"),
         "{}",
         stderr(&o)
     );
@@ -275,10 +268,20 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     // per fold by the validation score its card records.
     let mut candidate_args = Vec::new();
     for seed in ["1", "2"] {
-        for fold in ["1/2", "2/2"] {
+        for fold in FOLDS {
             let tag = format!("seed-{seed}-{}", fold.replace('/', "-of-"));
             let model = dir.join(format!("model-{tag}"));
-            let extra = ["--eval-every", "1", "--select-by-rollout", "--seed", seed];
+            let extra = [
+                "--eval-every",
+                "1",
+                "--select-by-rollout",
+                "--selection-lane-keeping",
+                "2",
+                "--selection-samples",
+                "2",
+                "--seed",
+                seed,
+            ];
             let o = fold_finetune(&init, &dir.join(format!("run-{tag}")), &model, fold, &extra);
             assert!(o.status.success(), "{}", stderr(&o));
             candidate_args.push("--fold-candidate".to_string());
@@ -300,17 +303,12 @@ fn highway_crossval_scores_each_fold_with_its_own_fine_tune() {
     );
     assert!(md.contains("| seed 1 |") && md.contains("| seed 2 |"), "{md}");
     // A candidate whose card records no validation score (no --select-by-rollout) is refused.
-    let o = run(&[
-        "highway-crossval",
-        "--fold-candidate",
-        &format!("plain={}", models[0]),
-        "--fold-candidate",
-        &format!("plain={}", models[1]),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut args: Vec<String> = vec!["highway-crossval".into()];
+    args.extend(models.iter().flat_map(|m| ["--fold-candidate".to_string(), format!("plain={m}")]));
+    args.extend(["--out".to_string(), out.to_str().unwrap().to_string()]);
+    let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!o.status.success() && stderr(&o).contains("records no validation selection score"), "{}", stderr(&o));
-    let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "1/2"]);
+    let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "1/5"]);
     assert!(!o.status.success() && stderr(&o).contains("needs --phase finetune"), "{}", stderr(&o));
     let o = run(&["highway-train", "--phase", "pretrain", "--run-dir", dir.to_str().unwrap(), "--fold", "3/2"]);
     assert!(!o.status.success() && stderr(&o).contains("expected fold K/N"), "{}", stderr(&o));

@@ -902,7 +902,11 @@ mod tests {
         let with_columns = |columns: Vec<FoldColumn>| CrossValidationInputs {
             columns,
             reference: "CAM".into(),
-            real: RealDataConfig::default(),
+            // Simulated runs have no pinned split: the seeded folds by recording.
+            real: RealDataConfig {
+                split: gantrack_highway::dataset::WindowSplit::Seeded(Default::default()),
+                ..RealDataConfig::default()
+            },
             folds: 2,
             scoring: ScoringSettings { samples: 2, min_k: 1, kde_floor_m: 0.1 },
             seeds: vec![1, 2],
