@@ -2,7 +2,7 @@
 //! where its scene window and next step exist, as a [`WindowedDataset`] of
 //! pedestrian scenes, and the benchmark windows as crowds.
 
-use crate::eth_ucy::{OBS_STEPS, Recording, Window};
+use crate::eth_ucy::{OBS_STEPS, PRED_STEPS, Recording, WINDOW_STEPS, Window};
 use gantrack_core::dataset::WindowedDataset;
 use gantrack_core::systems::DynamicSystem;
 use gantrack_core::systems::pedestrian::{Crowd, HISTORY_STEPS, PedestrianScene};
@@ -72,6 +72,56 @@ pub fn observed_crowd(window: &Window) -> Crowd {
     crowd
 }
 
+/// The whole crowd of `window` over its [`WINDOW_STEPS`] steps: the scored
+/// pedestrians (agent `i` is `window.scored[i]`) at every step, then the
+/// context pedestrians where they were seen in the observed steps.
+pub fn window_crowd(window: &Window) -> Crowd {
+    let mut crowd = Crowd::new(window.scored.len() + window.context.len(), WINDOW_STEPS);
+    for (a, p) in window.scored.iter().enumerate() {
+        for (t, q) in p.positions.iter().enumerate() {
+            crowd.set(a, t, Some(*q));
+        }
+    }
+    for (n, p) in window.context.iter().enumerate() {
+        for (t, q) in p.observed.iter().enumerate() {
+            crowd.set(window.scored.len() + n, t, *q);
+        }
+    }
+    crowd
+}
+
+/// One scored pedestrian of a benchmark window as a state-level example of
+/// its scene: the history window the model is given (from the observed steps
+/// only) and the true continuation in the same layout, frame and slots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateWindow {
+    /// `HISTORY_STEPS x state_dim` states ending at the last observed step.
+    pub history: Vec<f32>,
+    /// `PRED_STEPS x state_dim` true states after it.
+    pub future: Vec<f32>,
+    /// Per neighbour slot: its neighbour is seen at the last observed step and
+    /// at every future step (only then is its continuation a truth).
+    pub slot_seen: Vec<bool>,
+}
+
+/// Every scored pedestrian of `window` as the ego of a [`StateWindow`].
+pub fn state_windows(scene: &PedestrianScene, window: &Window) -> Vec<StateWindow> {
+    let crowd = window_crowd(window);
+    let c = OBS_STEPS - 1;
+    let candidates = crowd.candidates(c);
+    let sd = scene.state_dim();
+    let mut out = Vec::with_capacity(window.scored.len());
+    for ego in 0..window.scored.len() {
+        let mut history = vec![0.0f32; HISTORY_STEPS * sd];
+        let mut future = vec![0.0f32; PRED_STEPS * sd];
+        let Some(view) = scene.encode_window(&crowd, ego, c, &candidates, &mut history) else { continue };
+        if let Some(slot_seen) = scene.encode_continuation(&crowd, &view, PRED_STEPS, &mut future) {
+            out.push(StateWindow { history, future, slot_seen });
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,5 +143,30 @@ mod tests {
         assert_eq!(data.history_len, HISTORY_STEPS);
         // The first example's ego walks at 1.25 m/s straight ahead.
         assert!((data.action(0)[0] - 1.25).abs() < 1e-5 && data.action(0)[1].abs() < 1e-5);
+    }
+
+    #[test]
+    fn state_windows_see_the_observed_steps_and_continue_them() {
+        // Two walkers side by side for 20 frames: each is the other's neighbour.
+        let mut text = String::new();
+        for f in 0..20i64 {
+            text.push_str(&format!("{} 1 {} 0\n{} 2 {} 1\n", f * 10, f as f64 * 0.5, f * 10, f as f64 * 0.5));
+        }
+        let rec = Recording::parse("toy", &text, "toy").unwrap();
+        let windows = crate::eth_ucy::benchmark_windows(std::slice::from_ref(&rec));
+        assert_eq!(windows.len(), 1);
+        let scene = PedestrianScene::from_settings(&PedestrianSceneSettings::default()).unwrap();
+        let examples = state_windows(&scene, &windows[0]);
+        assert_eq!(examples.len(), 2);
+        let sd = scene.state_dim();
+        for e in &examples {
+            assert_eq!((e.history.len(), e.future.len()), (HISTORY_STEPS * sd, PRED_STEPS * sd));
+            assert_eq!(e.slot_seen, vec![true, false, false, false]);
+            // 1.25 m/s straight ahead in the ego frame, then and later; the neighbour 1 m to the side.
+            for state in e.history.chunks(sd).chain(e.future.chunks(sd)) {
+                assert!((state[0] - 1.25).abs() < 1e-5 && state[1].abs() < 1e-5, "{state:?}");
+                assert!((state[3].abs() - 1.0).abs() < 1e-5 && state[6] == 1.0, "{state:?}");
+            }
+        }
     }
 }

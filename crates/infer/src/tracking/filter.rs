@@ -1033,11 +1033,17 @@ impl MixtureFilter {
                 state.log_weights.reserve_exact(options.particles);
                 state.components.reserve_exact(live.len());
                 let total: f64 = live.iter().map(|(_, hyp)| hyp.weight).sum();
+                // A fixed component (a presence flag) is never perturbed, not even by the spread.
+                let fixed: Vec<bool> = (0..s).map(|k| options.scale(k) == StateScale::Fixed).collect();
                 for ((label, hyp), n) in live.iter().zip(budgets(options.particles, live.len())) {
                     let start = state.log_weights.len();
                     for _ in 0..n {
-                        let shift: Vec<f32> =
-                            hyp.spread.iter().map(|sd| sd * rng.sample::<f32, _>(StandardNormal)).collect();
+                        let shift: Vec<f32> = hyp
+                            .spread
+                            .iter()
+                            .zip(&fixed)
+                            .map(|(sd, &fixed)| if fixed { 0.0 } else { sd * rng.sample::<f32, _>(StandardNormal) })
+                            .collect();
                         state.windows.extend(
                             hyp.window
                                 .chunks_exact(s)
@@ -2000,6 +2006,17 @@ mod tests {
         let p = f.particles();
         assert!(p.states.chunks_exact(2).all(|x| x[0] >= POSITIVE_FLOOR));
         assert!(p.states.chunks_exact(2).any(|x| x[1] < 0.0), "absolute components are left alone");
+    }
+
+    #[test]
+    fn the_initial_spread_leaves_fixed_components_alone() {
+        // A presence flag (fixed) at 1 with a spread given for every component.
+        let belief = InitialBelief::history(line_window([0.5, 1.0], [0.0, 0.0]), vec![0.1; 2]);
+        let options =
+            FilterOptions { scales: vec![StateScale::Absolute, StateScale::Fixed], ..FilterOptions::new(50, 0) };
+        let p = MixtureFilter::new(cv(0.0), gaussian(0.1), &belief, options).unwrap().particles();
+        assert!(p.states.chunks_exact(2).all(|x| x[1] == 1.0), "a flag was perturbed");
+        assert!(p.states.chunks_exact(2).any(|x| x[0] != 0.5), "the spread still moves the other component");
     }
 
     #[test]

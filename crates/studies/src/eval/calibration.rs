@@ -128,8 +128,36 @@ pub fn component_rules(model: &LoadedModel) -> Vec<ComponentRule> {
             }
             rules
         }
-        _ => vec![ComponentRule::new(ScaleSpace::Linear); s],
+        _ => system_rules(model.system.as_ref()),
     }
+}
+
+/// The calibration rules a system's own declarations imply: a positive
+/// component in log space (it stays positive), a flag unscaled, and an
+/// agent's other components gated by its flag (scored and scaled only where
+/// the agent is present), every other component linearly.
+pub fn system_rules(system: &dyn gantrack_core::systems::DynamicSystem) -> Vec<ComponentRule> {
+    use gantrack_core::systems::ValueDomain;
+    let domains = system.state_domains();
+    let mut rules: Vec<ComponentRule> = domains
+        .iter()
+        .map(|d| match d {
+            ValueDomain::Positive => ComponentRule::new(ScaleSpace::Log),
+            ValueDomain::Flag => ComponentRule::new(ScaleSpace::Unscaled),
+            ValueDomain::Real | ValueDomain::Interval { .. } => ComponentRule::new(ScaleSpace::Linear),
+        })
+        .collect();
+    for agent in system.agents() {
+        let flag = agent.state_indices.iter().copied().find(|&i| domains.get(i) == Some(&ValueDomain::Flag));
+        if let Some(flag) = flag {
+            for &i in &agent.state_indices {
+                if i != flag && i < rules.len() {
+                    rules[i].present_flag = Some(flag);
+                }
+            }
+        }
+    }
+    rules
 }
 
 /// Names of the state components, for tables (`x`, `y`; highway `leader.rel_s`, ...).
@@ -150,7 +178,17 @@ pub fn component_names(model: &LoadedModel) -> Vec<String> {
             names[STATE_CENTRE_LATERAL_OFFSET] = "centre.lateral_offset".into();
             names
         }
-        _ => (0..s).map(|i| format!("s{i}")).collect(),
+        _ => {
+            let mut names: Vec<String> = (0..s).map(|i| format!("s{i}")).collect();
+            for agent in model.system.agents() {
+                for (&i, c) in agent.state_indices.iter().zip(&agent.components) {
+                    if let Some(n) = names.get_mut(i) {
+                        *n = format!("{}.{c}", agent.id);
+                    }
+                }
+            }
+            names
+        }
     }
 }
 
@@ -213,6 +251,21 @@ pub enum HeldOut {
     },
     /// Highway cases (exact histories, true futures).
     HighwayCases(Vec<SceneCase>),
+    /// State-level examples of any system: exact histories and true futures
+    /// in its state layout (pedestrian windows, see `eval::eth_ucy`).
+    States(Vec<StateExample>),
+}
+
+/// One state-level held-out example: the history the model is given, the
+/// true future after it and which state components are scored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateExample {
+    /// `history_len x S` states, oldest first.
+    pub history: Vec<f32>,
+    /// `steps x S` true states after the history.
+    pub future: Vec<f32>,
+    /// Per state component: whether its truth counts (`S` values).
+    pub scored: Vec<bool>,
 }
 
 impl HeldOut {
@@ -220,7 +273,7 @@ impl HeldOut {
     pub fn source(&self) -> PredictionSource {
         match self {
             Self::LvTracked { .. } => PredictionSource::Posterior,
-            Self::LvSystems { .. } | Self::HighwayCases(_) => PredictionSource::History,
+            Self::LvSystems { .. } | Self::HighwayCases(_) | Self::States(_) => PredictionSource::History,
         }
     }
 
@@ -230,6 +283,7 @@ impl HeldOut {
             Self::LvSystems { systems, .. } => *systems,
             Self::LvTracked { scenes, .. } => *scenes,
             Self::HighwayCases(cases) => cases.len(),
+            Self::States(examples) => examples.len(),
         }
     }
 
@@ -242,7 +296,7 @@ impl HeldOut {
     pub fn seed(&self) -> Option<u64> {
         match self {
             Self::LvSystems { seed, .. } | Self::LvTracked { seed, .. } => Some(*seed),
-            Self::HighwayCases(_) => None,
+            Self::HighwayCases(_) | Self::States(_) => None,
         }
     }
 }
@@ -450,6 +504,43 @@ fn for_each_example(
                     let truth = &case.states[HISTORY_STEPS * s..(HISTORY_STEPS + horizon) * s];
                     let samples = &mut out[i * k * horizon * s..(i + 1) * k * horizon * s];
                     visit(Example { samples, truth, scored: &scored })?;
+                }
+                done += chunk.len();
+                progress(done, total);
+            }
+        }
+        HeldOut::States(examples) => {
+            let mut done = 0;
+            for (chunk_index, chunk) in examples.chunks(EXAMPLES_PER_CHUNK).enumerate() {
+                let mut histories = Vec::with_capacity(chunk.len() * k * h * s);
+                for e in chunk {
+                    if e.history.len() != h * s || e.future.len() < horizon * s || e.scored.len() != s {
+                        return Err(CalibrationEvalError::Invalid(format!(
+                            "a state example has {} history values, {} future values and {} scored flags; \
+                             the model needs {} and at least {} and {s}",
+                            e.history.len(),
+                            e.future.len(),
+                            e.scored.len(),
+                            h * s,
+                            horizon * s
+                        )));
+                    }
+                    for _ in 0..k {
+                        histories.extend_from_slice(&e.history);
+                    }
+                }
+                let mut roll_rng = StdRng::seed_from_u64(mix_seed(sampling.seed, chunk_index as u64));
+                let mut out = model.predictor.rollout(
+                    model.system.as_ref(),
+                    &histories,
+                    chunk.len() * k,
+                    horizon,
+                    &mut roll_rng,
+                )?;
+                check_finite_rows(&out, model)?;
+                for (i, e) in chunk.iter().enumerate() {
+                    let samples = &mut out[i * k * horizon * s..(i + 1) * k * horizon * s];
+                    visit(Example { samples, truth: &e.future[..horizon * s], scored: &e.scored })?;
                 }
                 done += chunk.len();
                 progress(done, total);
@@ -1156,6 +1247,9 @@ pub struct CalibrationInputs {
     pub tracked_test_scenes: usize,
     /// Highway: which validation data to fit on.
     pub highway_fit: HighwayFitData,
+    /// Pedestrian models: the validation set the fit uses and the test set of
+    /// the report (`eval::eth_ucy::calibration_sets`); `None` refuses them.
+    pub pedestrian: Option<(HeldOutSet, HeldOutSet)>,
     /// Seed of the samples on validation data.
     pub fit_sampling_seed: u64,
     /// Seed of the samples on test data.
@@ -1174,6 +1268,7 @@ impl Default for CalibrationInputs {
             tracked_validation_scenes: 300,
             tracked_test_scenes: 300,
             highway_fit: HighwayFitData::Real,
+            pedestrian: None,
             fit_sampling_seed: 11,
             test_sampling_seed: 12,
         }
@@ -1238,6 +1333,18 @@ pub fn model_sets(
                 tracked_fit: None,
                 tracked_tests: Vec::new(),
                 horizon: FUTURE_STEPS,
+            })
+        }
+        gantrack_core::systems::pedestrian::KIND => {
+            let (fit, test) = inputs.pedestrian.clone().ok_or_else(|| {
+                CalibrationEvalError::Invalid("pedestrian models need the ETH/UCY validation windows".into())
+            })?;
+            Ok(ModelSets {
+                predict_fit: fit,
+                predict_tests: vec![test],
+                tracked_fit: None,
+                tracked_tests: Vec::new(),
+                horizon: gantrack_pedestrian::eth_ucy::PRED_STEPS,
             })
         }
         other => Err(CalibrationEvalError::Invalid(format!("no calibration data for '{other}' models"))),

@@ -30,8 +30,9 @@ use gantrack_core::systems::pedestrian::crowd::{CrowdError, joint_rollout};
 use gantrack_core::systems::pedestrian::{PedestrianScene, PedestrianSceneSettings, STEP_PERIOD_S};
 use gantrack_infer::rollout::{ActionSampler, RolloutError};
 use gantrack_learn::train::trainer::mix_seed;
-use gantrack_pedestrian::dataset::observed_crowd;
-use gantrack_pedestrian::eth_ucy::{BEST_OF, OBS_STEPS, PRED_STEPS, Split, TrainingScenes, Window};
+use super::calibration::{HeldOut, HeldOutSet, StateExample};
+use gantrack_pedestrian::dataset::{StateWindow, observed_crowd, state_windows};
+use gantrack_pedestrian::eth_ucy::{BEST_OF, OBS_STEPS, PRED_STEPS, Split, TrainingScenes, WINDOW_STEPS, Window};
 
 /// Name of the validation score (`TrainSettings::select_by`).
 pub const JOINT_SELECTION: &str = "eth-ucy-joint-best-of-20";
@@ -50,7 +51,13 @@ pub fn card_name(scenes: TrainingScenes) -> String {
 /// Refuses a model whose card does not name `split` as the scenes it was
 /// trained for (a model that saw the test scene, or another split's).
 pub fn check_card_split(card: &ModelCard, split: Split) -> Result<(), EthUcyEvalError> {
-    let expected = card_name(TrainingScenes::Split(split));
+    check_card_scenes(card, TrainingScenes::Split(split))
+}
+
+/// Refuses a model whose card does not name `scenes` as what it was trained for.
+pub fn check_card_scenes(card: &ModelCard, scenes: TrainingScenes) -> Result<(), EthUcyEvalError> {
+    let split = scenes.name();
+    let expected = card_name(scenes);
     if card.name == expected {
         Ok(())
     } else {
@@ -566,6 +573,77 @@ pub fn export_predictions(
 /// A position rounded to 0.1 mm (keeps the export small; far below the data's 1 cm resolution).
 fn round_mm(p: [f64; 2]) -> [f64; 2] {
     [(p[0] * 1e4).round() / 1e4, (p[1] * 1e4).round() / 1e4]
+}
+
+/// The served pedestrian model's held-out data for the band calibration:
+/// every scored pedestrian of the validation windows of `recordings` (the
+/// `val/*_val.txt` files, never a training file) as a state-level example of
+/// its scene ([`state_windows`]), split in time: per recording, windows
+/// that end before the median start of its windows are the fit's, windows
+/// that start at or after it are the test's (no frame in both). Scored: the
+/// ego's velocity at every step, a neighbour slot's relative position and
+/// velocity where its neighbour is seen throughout, never the presence flags.
+pub fn calibration_examples(
+    scene: &PedestrianScene,
+    recordings: &[gantrack_pedestrian::eth_ucy::Recording],
+) -> (Vec<StateExample>, Vec<StateExample>) {
+    let windows = gantrack_pedestrian::eth_ucy::benchmark_windows(recordings);
+    let (mut fit, mut test) = (Vec::new(), Vec::new());
+    for r in 0..recordings.len() {
+        let mut starts: Vec<usize> = windows.iter().filter(|w| w.recording == r).map(|w| w.first_index).collect();
+        if starts.is_empty() {
+            continue;
+        }
+        starts.sort_unstable();
+        let median = starts[starts.len() / 2];
+        for w in windows.iter().filter(|w| w.recording == r) {
+            let out = if w.first_index + WINDOW_STEPS <= median {
+                &mut fit
+            } else if w.first_index >= median {
+                &mut test
+            } else {
+                continue;
+            };
+            out.extend(state_windows(scene, w).into_iter().map(|e| state_example(scene, e)));
+        }
+    }
+    (fit, test)
+}
+
+/// A [`StateWindow`] as a calibration example (see [`calibration_examples`]).
+fn state_example(scene: &PedestrianScene, e: StateWindow) -> StateExample {
+    use gantrack_core::systems::DynamicSystem;
+    use gantrack_core::systems::pedestrian::{SLOT_PRESENT, SLOT_STATE_DIM, STATE_EGO_VELOCITY, state_slot};
+    let mut scored = vec![false; scene.state_dim()];
+    for i in STATE_EGO_VELOCITY {
+        scored[i] = true;
+    }
+    for (k, &seen) in e.slot_seen.iter().enumerate() {
+        for o in (0..SLOT_STATE_DIM).filter(|&o| o != SLOT_PRESENT) {
+            scored[state_slot(k) + o] = seen;
+        }
+    }
+    StateExample { history: e.history, future: e.future, scored }
+}
+
+/// The fit and test sets of [`calibration_examples`] over the validation
+/// files of `data`, named for the report.
+pub fn calibration_sets(scene: &PedestrianScene, data: &gantrack_pedestrian::eth_ucy::SplitData) -> (HeldOutSet, HeldOutSet) {
+    let (fit, test) = calibration_examples(scene, &data.validation);
+    let files: Vec<String> = data.validation.iter().map(|r| format!("{}_val", r.name)).collect();
+    let set = |name: &str, half: &str, examples: Vec<StateExample>| HeldOutSet {
+        name: name.to_string(),
+        description: format!(
+            "{} pedestrian-windows (each scored pedestrian as the ego of its scene, exact 7-state histories, the true 12 steps in the same frame and slots) of the benchmark windows in the {half} of each validation file ({}); the model never trained on these files",
+            examples.len(),
+            files.join(", ")
+        ),
+        data: HeldOut::States(examples),
+    };
+    (
+        set("validation windows, first half", "first half (windows ending before the median window start)", fit),
+        set("validation windows, second half", "second half (windows starting at or after the median window start)", test),
+    )
 }
 
 #[cfg(test)]

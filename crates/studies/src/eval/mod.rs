@@ -3,6 +3,7 @@
 pub mod calibration;
 pub mod eth_ucy;
 pub mod eth_ucy_report;
+pub mod eth_ucy_tracking;
 pub mod highway;
 pub mod highway_crossval;
 pub mod highway_report;

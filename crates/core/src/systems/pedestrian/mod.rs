@@ -65,6 +65,11 @@ pub const SLOT_REL: [usize; 2] = [0, 1];
 pub const SLOT_VELOCITY: [usize; 2] = [2, 3];
 /// Offset of the slot's presence flag inside its block.
 pub const SLOT_PRESENT: usize = 4;
+/// Largest speed along either axis of a pedestrian (m/s) that a state may
+/// hold: the fastest human sprints reach about 12.4 m/s, so a faster velocity
+/// component is a sensor or unit error, not a walker. The ETH/UCY annotations
+/// never exceed 6.1 m/s (one ETH annotation jump; walkers stay below 3 m/s).
+pub const MAX_SPEED_M_S: f64 = 12.5;
 
 /// First state index of slot `k`'s block.
 pub const fn state_slot(k: usize) -> usize {
@@ -358,6 +363,55 @@ impl PedestrianScene {
         Some(())
     }
 
+    /// The true continuation of the scene `view` (from [`Self::encode_window`]
+    /// on the same crowd) over `steps` steps, in the scene's layout with the
+    /// window's frame and slots held fixed: what a rollout of the scene
+    /// predicts. Writes the states at `c + 1 ..= c + steps` (`steps x
+    /// state_dim` values) into `out` and returns, per slot, whether its
+    /// neighbour was seen at `c` and at every one of those steps (a slot without
+    /// is written as absent from the first step its neighbour is missing).
+    /// `None` when the ego is not seen at every step or `out` has the wrong length.
+    pub fn encode_continuation(
+        &self,
+        crowd: &Crowd,
+        view: &EgoView,
+        steps: usize,
+        out: &mut [f32],
+    ) -> Option<Vec<bool>> {
+        let (c, s_dim, dt) = (view.current, self.state_dim(), self.dt());
+        if out.len() != steps * s_dim {
+            return None;
+        }
+        let velocity = |a: usize, s: usize| -> Option<[f64; 2]> {
+            let d = sub(crowd.get(a, s)?, crowd.get(a, s - 1)?);
+            Some(view.frame.to_local([d[0] / dt, d[1] / dt]))
+        };
+        let mut seen: Vec<bool> = (0..self.slots()).map(|k| view.neighbours.get(k).is_some()).collect();
+        for t in 0..steps {
+            let s = c + 1 + t;
+            let state = &mut out[t * s_dim..(t + 1) * s_dim];
+            let ego_pos = crowd.get(view.ego, s)?;
+            let ego_v = velocity(view.ego, s)?;
+            state[STATE_EGO_VELOCITY[0]] = ego_v[0] as f32;
+            state[STATE_EGO_VELOCITY[1]] = ego_v[1] as f32;
+            for (slot, seen) in seen.iter_mut().enumerate() {
+                let block = &mut state[state_slot(slot)..state_slot(slot) + SLOT_STATE_DIM];
+                let at = view.neighbours.get(slot).and_then(|&j| Some((crowd.get(j, s)?, velocity(j, s)?)));
+                match at {
+                    Some((q, v)) if *seen => {
+                        let rel = view.frame.to_local(sub(q, ego_pos));
+                        block.copy_from_slice(&[rel[0] as f32, rel[1] as f32, v[0] as f32, v[1] as f32, 1.0]);
+                    }
+                    _ => {
+                        *seen = false;
+                        block.copy_from_slice(&[0.0, 0.0, ego_v[0] as f32, ego_v[1] as f32, 0.0]);
+                    }
+                }
+            }
+        }
+        Some(seen)
+    }
+
     /// The ego's next world position from the scene's action: `p_c + dt * v`
     /// with the action's ego velocity turned back into the world.
     pub fn ego_next_position(&self, crowd: &Crowd, view: &EgoView, action: &[f32]) -> Option<[f64; 2]> {
@@ -395,10 +449,19 @@ impl DynamicSystem for PedestrianScene {
         reference
     }
 
-    /// Presence flags are 0 or 1; every other component is any finite value.
+    /// Velocity components (the ego's and every slot's) lie within
+    /// [`MAX_SPEED_M_S`] of zero, presence flags are 0 or 1, relative positions
+    /// are any finite value.
     fn state_domains(&self) -> Vec<ValueDomain> {
+        let speed = ValueDomain::Interval { min: -MAX_SPEED_M_S, max: MAX_SPEED_M_S };
         let mut domains = vec![ValueDomain::Real; self.state_dim()];
+        for i in STATE_EGO_VELOCITY {
+            domains[i] = speed;
+        }
         for k in 0..self.slots() {
+            for o in SLOT_VELOCITY {
+                domains[state_slot(k) + o] = speed;
+            }
             domains[state_slot(k) + SLOT_PRESENT] = ValueDomain::Flag;
         }
         domains
@@ -497,6 +560,33 @@ mod tests {
     }
 
     #[test]
+    fn the_continuation_holds_the_frame_and_slots_of_the_window() {
+        let s = scene();
+        let mut c = crowd(12);
+        // The neighbour leaves after step 9.
+        for t in 10..12 {
+            c.set(1, t, None);
+        }
+        let (h, sd) = (HISTORY_STEPS, s.state_dim());
+        let mut w = vec![0.0f32; h * sd];
+        let view = s.encode_window(&c, 0, 8, &c.candidates(8), &mut w).unwrap();
+        let mut future = vec![0.0f32; 3 * sd];
+        let seen = s.encode_continuation(&c, &view, 3, &mut future).unwrap();
+        assert_eq!(seen, vec![false, false, false, false]);
+        // Step 9 equals the last state of the window ending at 9 (same frame, same slots).
+        let mut w9 = vec![0.0f32; h * sd];
+        s.encode_window(&c, 0, 9, &c.candidates(9), &mut w9).unwrap();
+        assert_eq!(&future[..sd], &w9[(h - 1) * sd..]);
+        // Step 10: the neighbour is gone, its slot absent.
+        assert_eq!(future[sd + state_slot(0) + SLOT_PRESENT], 0.0);
+        assert!((future[2 * sd] - 1.0).abs() < 1e-6);
+        let seen = s.encode_continuation(&c, &view, 1, &mut future[..sd]).unwrap();
+        assert_eq!(seen, vec![true, false, false, false]);
+        // The ego must be seen throughout.
+        assert!(s.encode_continuation(&c, &view, 4, &mut vec![0.0; 4 * sd]).is_none());
+    }
+
+    #[test]
     fn the_neighbour_rule_uses_the_present_and_past_only() {
         let s = scene();
         let mut c = crowd(10);
@@ -540,6 +630,16 @@ mod tests {
         let domains = s.state_domains();
         assert_eq!(domains[state_slot(2) + SLOT_PRESENT], ValueDomain::Flag);
         assert_eq!(domains.iter().filter(|d| **d == ValueDomain::Flag).count(), s.slots());
+        // Velocities: the ego's and each slot's, nothing else.
+        let speed = ValueDomain::Interval { min: -MAX_SPEED_M_S, max: MAX_SPEED_M_S };
+        let speeds: Vec<usize> = (0..s.state_dim()).filter(|&i| domains[i] == speed).collect();
+        let mut expected = STATE_EGO_VELOCITY.to_vec();
+        for k in 0..s.slots() {
+            expected.extend(SLOT_VELOCITY.map(|o| state_slot(k) + o));
+        }
+        assert_eq!(speeds, expected);
+        assert!(domains[STATE_EGO_VELOCITY[0]].contains(-1.3) && !domains[STATE_EGO_VELOCITY[0]].contains(1e6));
+        assert_eq!(domains[state_slot(0) + SLOT_REL[0]], ValueDomain::Real);
     }
 
     #[test]

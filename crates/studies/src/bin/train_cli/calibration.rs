@@ -48,6 +48,9 @@ pub struct CalibrationDataArgs {
     /// The real US-101 windows (CommonRoad-derived CSV).
     #[arg(long, default_value_os_t = gantrack_highway::dataset::default_real_csv())]
     csv: PathBuf,
+    /// The ETH/UCY folder for pedestrian models (default: $GANTRACK_ETH_UCY_DIR or ../shared/data/eth-ucy).
+    #[arg(long)]
+    eth_ucy_dir: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -129,6 +132,22 @@ pub fn calibration_setup(args: &CalibrationDataArgs, level: f64) -> Result<Calib
         Some(highway_sets(&RealDataConfig::with_csv(&args.csv), &SimulatedDataConfig::default())?)
     } else {
         None
+    };
+    let pedestrian = models.iter().find(|(_, _, m)| m.card.system.kind == gantrack_core::systems::pedestrian::KIND);
+    let inputs = match pedestrian {
+        Some((_, _, model)) => {
+            use gantrack_pedestrian::eth_ucy::{SplitData, TrainingScenes, find_data_dir};
+            let dir = match &args.eth_ucy_dir {
+                Some(d) => d.clone(),
+                None => find_data_dir()?,
+            };
+            let data = SplitData::read(&dir, TrainingScenes::All).with_context(|| format!("reading {}", dir.display()))?;
+            let scene = gantrack_studies::eval::eth_ucy::scene_of(&model.card)?;
+            let sets = gantrack_studies::eval::eth_ucy::calibration_sets(&scene, &data);
+            eprintln!("ETH/UCY validation windows: {} fit and {} test pedestrian-windows", sets.0.data.len(), sets.1.data.len());
+            CalibrationInputs { pedestrian: Some(sets), ..inputs }
+        }
+        None => inputs,
     };
     Ok(CalibrationSetup { inputs, models, highway })
 }

@@ -292,9 +292,10 @@ pub fn eth_ucy_study(args: EthUcyStudyArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct EthUcyValidateArgs {
-    /// The split whose validation files to score on (the other scenes' val/*_val.txt).
-    #[arg(long, value_parser = parse_split)]
-    split: Split,
+    /// The split whose validation files to score on (the other scenes' val/*_val.txt),
+    /// or `all` (every scene's: the served model's).
+    #[arg(long, value_parser = parse_scenes)]
+    split: TrainingScenes,
     /// A model directory to score (repeatable; its card must name the split).
     #[arg(long = "model")]
     models: Vec<PathBuf>,
@@ -316,14 +317,14 @@ pub fn eth_ucy_validate(args: EthUcyValidateArgs) -> Result<()> {
     use gantrack_pedestrian::eth_ucy::BEST_OF;
     use gantrack_studies::eval::eth_ucy::{ConstantVelocity, CvNoise, Metrics, choose_cv_noise, score_windows};
     let dir = data_dir(&args.data_dir)?;
-    let split_data = SplitData::read(&dir, TrainingScenes::Split(args.split))?;
+    let split_data = SplitData::read(&dir, args.split)?;
     let validation = benchmark_windows(&split_data.validation);
     let windows = thin_windows(&validation, args.ped_windows as usize);
     let mut rows: Vec<(String, Metrics)> = Vec::new();
     for model_dir in &args.models {
         let model = gantrack_infer::model::load_model(model_dir, Some(PEDESTRIAN_KIND))
             .with_context(|| format!("cannot load the model in {}", model_dir.display()))?;
-        gantrack_studies::eval::eth_ucy::check_card_split(&model.card, args.split)?;
+        gantrack_studies::eval::eth_ucy::check_card_scenes(&model.card, args.split)?;
         let scene = gantrack_studies::eval::eth_ucy::scene_of(&model.card)?;
         let m =
             score_windows(&SceneModel { scene, sampler: &model.predictor }, &windows, BEST_OF, args.seed, &mut |_| {})?;

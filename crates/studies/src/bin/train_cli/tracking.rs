@@ -75,6 +75,12 @@ pub struct TrackingDefaultsArgs {
     /// Write the fitted defaults into each card (otherwise only print them).
     #[arg(long)]
     write: bool,
+    /// Pedestrian models: measurement noise of the validation streams (m and m/s).
+    #[arg(long, default_value_t = 0.1)]
+    pedestrian_measurement_std: f64,
+    /// Pedestrian models: the ETH/UCY folder (default: $GANTRACK_ETH_UCY_DIR or ../shared/data/eth-ucy).
+    #[arg(long)]
+    eth_ucy_dir: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -146,11 +152,14 @@ pub fn tracking_study(args: TrackingStudyArgs) -> Result<()> {
 pub fn tracking_defaults(args: TrackingDefaultsArgs) -> Result<()> {
     use gantrack_studies::eval::tracking_defaults::{FitOptions, LvModel, fit_lv_defaults};
     for dir in &args.models {
-        let loaded =
-            load_model(dir, Some(lotka_volterra::KIND)).with_context(|| format!("cannot load {}", dir.display()))?;
-        let model = LvModel::from_loaded(&model_name(dir), loaded)?;
-        let options = FitOptions { scenes: args.scenes, steps: args.steps, ..FitOptions::default() };
-        let defaults = fit_lv_defaults(&model, &options, &mut |line| eprintln!("{line}"))?;
+        let loaded = load_model(dir, None).with_context(|| format!("cannot load {}", dir.display()))?;
+        let defaults = if loaded.card.system.kind == gantrack_core::systems::pedestrian::KIND {
+            pedestrian_defaults(&loaded, &args)?
+        } else {
+            let model = LvModel::from_loaded(&model_name(dir), loaded)?;
+            let options = FitOptions { scenes: args.scenes, steps: args.steps, ..FitOptions::default() };
+            fit_lv_defaults(&model, &options, &mut |line| eprintln!("{line}"))?
+        };
         println!("{}: {}", dir.display(), serde_json::to_string(&defaults)?);
         if args.write {
             let mut card = gantrack_core::model::read_card(dir)?;
@@ -166,6 +175,30 @@ pub fn tracking_defaults(args: TrackingDefaultsArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The tracking defaults of a pedestrian model, fitted on the first half of
+/// the ETH/UCY validation windows (the calibration's fit half).
+fn pedestrian_defaults(
+    model: &gantrack_infer::model::LoadedModel,
+    args: &TrackingDefaultsArgs,
+) -> Result<gantrack_core::model::tracking::TrackingDefaults> {
+    use gantrack_pedestrian::eth_ucy::{SplitData, TrainingScenes, find_data_dir};
+    use gantrack_studies::eval::eth_ucy::{calibration_sets, scene_of};
+    use gantrack_studies::eval::eth_ucy_tracking::{PedestrianFitOptions, fit_pedestrian_defaults};
+    let dir = match &args.eth_ucy_dir {
+        Some(d) => d.clone(),
+        None => find_data_dir()?,
+    };
+    let data = SplitData::read(&dir, TrainingScenes::All).with_context(|| format!("reading {}", dir.display()))?;
+    let (fit, _) = calibration_sets(&scene_of(&model.card)?, &data);
+    let gantrack_studies::eval::calibration::HeldOut::States(examples) = &fit.data else {
+        anyhow::bail!("the pedestrian fit set holds no state examples");
+    };
+    let options =
+        PedestrianFitOptions { measurement_std: args.pedestrian_measurement_std, ..PedestrianFitOptions::default() };
+    let data = format!("{}: {}", fit.name, fit.description);
+    Ok(fit_pedestrian_defaults(model, examples, &data, &options, &mut |line| eprintln!("{line}"))?)
 }
 
 pub fn tracking_defaults_study(args: TrackingDefaultsStudyArgs) -> Result<()> {
