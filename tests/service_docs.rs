@@ -4,7 +4,18 @@
 
 mod common;
 
-use common::{Server, shipped_models, which};
+use common::{Server, copy_dir, temp_dir, which};
+
+/// The shipped models the examples name: `lotka-volterra` (the default) and `pedestrian`.
+fn example_models() -> std::path::PathBuf {
+    let dir = temp_dir("docs-models");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for id in ["lotka-volterra", "pedestrian"] {
+        assert!(shipped.join(id).join("card.json").is_file(), "models/{id} is not shipped");
+        copy_dir(&shipped.join(id), &dir.join(id));
+    }
+    dir
+}
 
 /// The curl commands of the document's `sh` code blocks (a command runs until
 /// the next line that starts with `curl` or the end of its block).
@@ -51,7 +62,7 @@ fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
     let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
     let commands = curl_commands(service_section(&readme));
     assert!(commands.len() >= 12, "found only {} curl examples", commands.len());
-    let server = Server::start(&shipped_models(), &[]);
+    let server = Server::start(&example_models(), &[]);
     let addr = server.http.to_string();
     for command in &commands {
         // -f: fail on HTTP errors; the documented address is replaced by the test server's.
@@ -63,7 +74,19 @@ fn every_curl_example_in_the_service_docs_works_against_the_shipped_model() {
         if !command.contains("/metrics") {
             let json: serde_json::Value =
                 serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{command}: {e}: {stdout}"));
-            if command.contains("/v1/predict") {
+            if command.contains("/v1/predict") && command.contains(r#""model": "pedestrian""#) {
+                let p = &json["prediction"];
+                assert_eq!(p["model"], "pedestrian", "{stdout}");
+                assert_eq!(p["calibrated"], true, "{stdout}");
+                // 12 steps of 0.4 s after 2.4, the grid's exact decimals.
+                assert!(stdout.contains(r#""times":[2.8,3.2,3.6,4.0,4.4,4.8,5.2,5.6,6.0,6.4,6.8,7.2]"#), "{stdout}");
+                let agents: Vec<&str> =
+                    p["summary"].as_array().unwrap().iter().map(|a| a["agent_id"].as_str().unwrap()).collect();
+                assert_eq!(agents, ["ego", "neighbour_1", "neighbour_2", "neighbour_3", "neighbour_4"]);
+                // The ego's mean velocity: 2 components x 12 steps.
+                assert_eq!(p["summary"][0]["mean"].as_array().unwrap().len(), 24, "{stdout}");
+                assert_eq!(p["representatives"].as_array().unwrap().len(), 3);
+            } else if command.contains("/v1/predict") {
                 let p = &json["prediction"];
                 assert_eq!(p["times"].as_array().unwrap().len(), 10);
                 // The history ends at 0.45: the predicted times are the grid's exact decimals.

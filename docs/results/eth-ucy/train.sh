@@ -3,9 +3,10 @@
 # (about an hour each on a shared 2-core machine): the five benchmark models,
 # one per leave-one-out split, into study-models/eth-ucy/<split>. SPLITS=all
 # trains the served model on every scene's training files into
-# models/pedestrian; it is not in the default list because no benchmark model
-# beats constant velocity with noise on validation yet (docs/results/eth-ucy.md),
-# so the service ships no pedestrian model. Each run is
+# models/pedestrian (shipped with 6,000 iterations: SPLITS=all bash
+# docs/results/eth-ucy/train.sh --iterations 6000 --eval-every 500
+# --checkpoint-every 500; its validation figures beside constant velocity are
+# in the README). Each run is
 # seeded and checkpointed in runs/eth-ucy/<split>; run this script again after
 # an interruption and it resumes where it stopped (finished runs are skipped).
 # Run from the repository root; extra arguments go to every eth-ucy-train call.
