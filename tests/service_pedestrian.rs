@@ -147,12 +147,8 @@ async fn predict_serves_the_pedestrian_model_over_grpc_and_http() {
     let r = http(server.http, "POST", "/v1/predict", Some(&body), &[]).unwrap();
     assert_eq!(r.status, 200, "{}", r.body);
     let json = r.json();
-    let v: Vec<f64> = json["prediction"]["summary"][0]["mean"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
+    let v: Vec<f64> =
+        json["prediction"]["summary"][0]["mean"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert_eq!(v.len(), 24);
     for (a, b) in v.iter().zip(&ego.mean) {
         assert!((a - b).abs() < 1e-9, "{a} vs {b}");
@@ -168,7 +164,8 @@ async fn a_state_level_pedestrian_scene_tracks_and_predicts() {
     let crowd = crowd(8 + steps);
     let sd = scene.state_dim();
     // The true states of the stream: the last state of the window ending at each step.
-    let all: Vec<Vec<f64>> = (7..=7 + steps).map(|c_end| window(&scene, &crowd, c_end)[HISTORY_STEPS - 1].clone()).collect();
+    let all: Vec<Vec<f64>> =
+        (7..=7 + steps).map(|c_end| window(&scene, &crowd, c_end)[HISTORY_STEPS - 1].clone()).collect();
     // Straight walkers keep one frame and one set of neighbours, so the last
     // states of successive windows continue each other.
     let initial = window(&scene, &crowd, 7);
@@ -287,7 +284,8 @@ async fn impossible_pedestrian_states_are_refused_with_400() {
     // The slots' relative positions keep their sign (the card's noise is absolute, not log-scale).
     let follower_rel_x = r.json()["estimate"]["mean"][state_slot(1)].as_f64().unwrap();
     assert!((follower_rel_x + 1.2).abs() < 0.2, "{follower_rel_x}");
-    let m = serde_json::json!({"measurement": {"timestamp": 3.2, "agents": [{"agent_id": "ego", "values": [80.0, 0.0]}]}});
+    let m =
+        serde_json::json!({"measurement": {"timestamp": 3.2, "agents": [{"agent_id": "ego", "values": [80.0, 0.0]}]}});
     let r = http(server.http, "POST", "/v1/scenes/walkers/measurements", Some(&m.to_string()), &[]).unwrap();
     assert_eq!(r.status, 400, "{}", r.body);
     assert!(r.body.contains("ego.vx is 80") && r.body.contains("12.5"), "{}", r.body);

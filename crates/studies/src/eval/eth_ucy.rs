@@ -25,12 +25,12 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::calibration::{HeldOut, HeldOutSet, StateExample};
 use gantrack_core::model::ModelCard;
 use gantrack_core::systems::pedestrian::crowd::{CrowdError, joint_rollout};
 use gantrack_core::systems::pedestrian::{PedestrianScene, PedestrianSceneSettings, STEP_PERIOD_S};
 use gantrack_infer::rollout::{ActionSampler, RolloutError};
 use gantrack_learn::train::trainer::mix_seed;
-use super::calibration::{HeldOut, HeldOutSet, StateExample};
 use gantrack_pedestrian::dataset::{StateWindow, observed_crowd, state_windows};
 use gantrack_pedestrian::eth_ucy::{BEST_OF, OBS_STEPS, PRED_STEPS, Split, TrainingScenes, WINDOW_STEPS, Window};
 
@@ -628,7 +628,10 @@ fn state_example(scene: &PedestrianScene, e: StateWindow) -> StateExample {
 
 /// The fit and test sets of [`calibration_examples`] over the validation
 /// files of `data`, named for the report.
-pub fn calibration_sets(scene: &PedestrianScene, data: &gantrack_pedestrian::eth_ucy::SplitData) -> (HeldOutSet, HeldOutSet) {
+pub fn calibration_sets(
+    scene: &PedestrianScene,
+    data: &gantrack_pedestrian::eth_ucy::SplitData,
+) -> (HeldOutSet, HeldOutSet) {
     let (fit, test) = calibration_examples(scene, &data.validation);
     let files: Vec<String> = data.validation.iter().map(|r| format!("{}_val", r.name)).collect();
     let set = |name: &str, half: &str, examples: Vec<StateExample>| HeldOutSet {
@@ -642,7 +645,11 @@ pub fn calibration_sets(scene: &PedestrianScene, data: &gantrack_pedestrian::eth
     };
     (
         set("validation windows, first half", "first half (windows ending before the median window start)", fit),
-        set("validation windows, second half", "second half (windows starting at or after the median window start)", test),
+        set(
+            "validation windows, second half",
+            "second half (windows starting at or after the median window start)",
+            test,
+        ),
     )
 }
 

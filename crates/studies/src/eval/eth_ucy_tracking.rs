@@ -163,8 +163,8 @@ fn track_streams(
     let groups: Vec<Vec<usize>> = model.system.agents().into_iter().map(|a| a.state_indices).collect();
     let domains = model.system.state_domains();
     let measurement = Arc::new(GaussianMeasurement::diagonal(s, (0..s).collect(), &vec![measurement_std; s])?);
-    let noise = Normal::new(0.0, measurement_std)
-        .map_err(|e| PedestrianFitError::Invalid(format!("measurement_std: {e}")))?;
+    let noise =
+        Normal::new(0.0, measurement_std).map_err(|e| PedestrianFitError::Invalid(format!("measurement_std: {e}")))?;
     let mut totals = StreamTotals::default();
     for (i, e) in streams.iter().enumerate() {
         let mut rng = StdRng::seed_from_u64(mix_seed(FIT_SEED + 1, i as u64));

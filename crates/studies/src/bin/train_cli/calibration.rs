@@ -141,10 +141,15 @@ pub fn calibration_setup(args: &CalibrationDataArgs, level: f64) -> Result<Calib
                 Some(d) => d.clone(),
                 None => find_data_dir()?,
             };
-            let data = SplitData::read(&dir, TrainingScenes::All).with_context(|| format!("reading {}", dir.display()))?;
+            let data =
+                SplitData::read(&dir, TrainingScenes::All).with_context(|| format!("reading {}", dir.display()))?;
             let scene = gantrack_studies::eval::eth_ucy::scene_of(&model.card)?;
             let sets = gantrack_studies::eval::eth_ucy::calibration_sets(&scene, &data);
-            eprintln!("ETH/UCY validation windows: {} fit and {} test pedestrian-windows", sets.0.data.len(), sets.1.data.len());
+            eprintln!(
+                "ETH/UCY validation windows: {} fit and {} test pedestrian-windows",
+                sets.0.data.len(),
+                sets.1.data.len()
+            );
             CalibrationInputs { pedestrian: Some(sets), ..inputs }
         }
         None => inputs,
