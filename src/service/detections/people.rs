@@ -91,6 +91,19 @@ pub enum PositionChain {
 /// The default [`PositionChain`] (chosen on validation files).
 pub const DEFAULT_POSITION_CHAIN: PositionChain = PositionChain::TrackVelocity;
 
+/// Which dynamics roll a pedestrian forecast forward from the filter's posterior.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ForecastSource {
+    /// The model's own rollouts: the generator without the filter's process noise.
+    Model,
+    /// The filter's proposal: the generator plus the tracking process noise per step.
+    Filter,
+}
+
+/// The default [`ForecastSource`] (chosen on validation files by
+/// `examples/people_tuning.rs --forecast`, see `docs/results/detections-pedestrians.md`).
+pub const DEFAULT_FORECAST_SOURCE: ForecastSource = ForecastSource::Model;
+
 /// One detected person.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PersonDetection {
@@ -259,6 +272,7 @@ pub struct PeopleScene {
     measurement_model: Arc<GaussianMeasurement>,
     chain: PositionChain,
     track_accel_noise: f64,
+    forecast_source: ForecastSource,
 }
 
 fn rotate(from: &EgoFrame, to: &EgoFrame, v: [f64; 2]) -> [f64; 2] {
@@ -293,6 +307,7 @@ impl PeopleScene {
             measurement_model: Arc::new(measurement_model),
             chain: DEFAULT_POSITION_CHAIN,
             track_accel_noise: TRACK_ACCEL_NOISE,
+            forecast_source: DEFAULT_FORECAST_SOURCE,
         })
     }
 
@@ -305,6 +320,12 @@ impl PeopleScene {
     /// The same scene with another [`PositionChain`] (for studies of the default).
     pub fn with_position_chain(mut self, chain: PositionChain) -> Self {
         self.chain = chain;
+        self
+    }
+
+    /// The same scene with another [`ForecastSource`] (for studies of the default).
+    pub fn with_forecast_source(mut self, source: ForecastSource) -> Self {
+        self.forecast_source = source;
         self
     }
 
@@ -772,11 +793,11 @@ impl PeopleScene {
         let horizon = predict.horizon;
         let s = self.system.state_dim();
         let mut rng = StdRng::seed_from_u64(predict.seed.unwrap_or(self.plan.seed));
-        // The model's own rollouts from the posterior: the filter's process noise is a
-        // tracking device (one-step model mismatch), not part of the predictive distribution.
-        let futures = filter
-            .sample_futures_with(&self.model.proposal, k, horizon, &mut rng)
-            .map_err(|e| ServiceError::internal(format!("{e}")))?;
+        let futures = match self.forecast_source {
+            ForecastSource::Model => filter.sample_futures_with(&self.model.proposal, k, horizon, &mut rng),
+            ForecastSource::Filter => filter.sample_futures(k, horizon, &mut rng),
+        }
+        .map_err(|e| ServiceError::internal(format!("{e}")))?;
         let dt = self.dt();
         let f = &layout.frame;
         let mut who: Vec<(String, Option<usize>)> = vec![(answer.id.clone(), None)];
