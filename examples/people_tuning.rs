@@ -88,7 +88,8 @@ fn score_forecasts(
     let spec = DetectionSceneSpec { seed: Some(11), ..Default::default() };
     let plan =
         spec.plan_with(&Limits::default(), &Defaults::default(), tracking, NOISE_M, || 0).map_err(|e| e.to_string())?;
-    let mut scene = PeopleScene::new(model.clone(), system, plan).map_err(|e| e.to_string())?.with_forecast_source(source);
+    let mut scene =
+        PeopleScene::new(model.clone(), system, plan).map_err(|e| e.to_string())?.with_forecast_source(source);
     let mut rng = StdRng::seed_from_u64(seed);
     let normal = Normal::new(0.0, 1.0).map_err(|e| e.to_string())?;
     let predict = DetectionPrediction { horizon: HORIZON, num_samples: SAMPLES, include_samples: true, seed: Some(5) };

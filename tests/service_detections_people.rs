@@ -65,8 +65,30 @@ position RMSE (raw 0.278 / 0.281 m):
 | 100 : 0.3 : 1.0 : track : 0.02 / 0.05 / 0.1 / 0.5 (3 files) | 0.209 / 0.201 / 0.204 / 0.218 | 0.195 / 0.199 / 0.206 / 0.230 |
 
 On the validation files the tracked error is below raw but only level with the persons' own
-constant-velocity tracks. The forecasts are the model's own rollouts from the posterior (no
-tracking noise).
+constant-velocity tracks.
+
+### Forecast source (chosen on validation files)
+
+The forecasts are the model's own rollouts from the posterior (`ForecastSource::Model`, no
+tracking noise), not the filter's proposal (`ForecastSource::Filter`, the generator plus the
+process noise above). Chosen by `cargo run --release --example people_tuning -- --forecast`: the
+first 200 steps of `biwi_hotel_val`, `crowds_zara01_val`, `crowds_zara02_val` streamed with a
+12-step, 20-sample forecast per tracked person (30,469 forecast steps with an annotated future,
+1,910 forecasts with a full 4.8 s one). Rule, fixed before the run: the source whose mean per-axis
+5-95 % coverage at noise 0.2 m lies in 0.85-0.95 if exactly one does, else the lower best-of-20 ADE
+at noise 0.2 m. Neither lies in the range (0.710 too narrow, 0.956 just too wide), so the ADE
+decides: the model's own rollouts.
+
+| source | noise (m) | coverage x / y / mean / both | best-of-20 ADE / FDE (m) |
+|---|---|---|---|
+| model's own | 0.2 | 0.727 / 0.693 / 0.710 / 0.529 | 0.365 / 0.570 |
+| model's own | 0 | 0.878 / 0.831 / 0.854 / 0.748 | 0.285 / 0.475 |
+| filter's proposal | 0.2 | 0.963 / 0.949 / 0.956 / 0.920 | 0.664 / 0.832 |
+| filter's proposal | 0 | 0.985 / 0.984 / 0.985 / 0.971 | 0.629 / 0.767 |
+
+(An earlier revision had made the same choice after seeing the ETH test recording; it is now made
+on these validation files only. The model's own bands are narrower on the test recording than on
+validation: see the coverage above.)
 ";
 
 fn model_dir() -> PathBuf {

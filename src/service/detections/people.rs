@@ -34,9 +34,13 @@
 //!    change of neighbours counts as a re-map in the answer.
 //!
 //! # Forecasts
-//! `sample_futures_with` the model's own proposal (no process noise) from the
-//! filter's posterior: the model's predictive distribution, as the offline
-//! study samples it, not widened by the tracking noise.
+//! By default ([`DEFAULT_FORECAST_SOURCE`]) `sample_futures_with` the model's own
+//! proposal (no process noise) from the filter's posterior: the model's
+//! predictive distribution, as the offline study samples it, not widened by the
+//! tracking noise. [`ForecastSource::Filter`] rolls the filter's proposal
+//! instead. Chosen on validation files (`examples/people_tuning.rs --forecast`):
+//! neither source's bands reach 85-95 % coverage there (0.71 and 0.96 per
+//! axis), and the model's own has the lower best-of-20 ADE (0.37 against 0.66 m).
 //!
 //! # One person in several scenes
 //! As for vehicles: each ego's filter holds its own, conditional belief about
@@ -923,5 +927,30 @@ mod tests {
             return;
         }
         panic!("no re-map happened");
+    }
+
+    /// The two forecast sources roll the same posterior forward: the filter's proposal adds the
+    /// tracking process noise each step, so its 5-95 % bands are wider than the model's own at
+    /// the end of the horizon (same scene, same stream, same seed).
+    #[test]
+    fn filter_sourced_forecasts_are_wider_than_the_models_own() {
+        let predict = DetectionPrediction { horizon: 6, num_samples: 40, include_samples: false, seed: Some(9) };
+        let width = |source: ForecastSource| {
+            let mut scene = scene().with_forecast_source(source);
+            let mut last = None;
+            for k in 0..12 {
+                let t = 0.4 * k as f64;
+                let frame = DetectionFrame { timestamp: t, detections: Vec::new(), people: vec![person("e", 0.0, t)] };
+                let out = scene.push(&frame, &predict, 10, 10).unwrap();
+                last = out.people.into_iter().find(|a| a.id == "e").and_then(|a| a.forecast);
+            }
+            let fc = last.expect("a forecast at the last step");
+            let ego = &fc.people[0];
+            let b = ego.band_x_m[5];
+            let c = ego.band_y_m[5];
+            (b[1] - b[0]).max(c[1] - c[0])
+        };
+        let (model, filter) = (width(ForecastSource::Model), width(ForecastSource::Filter));
+        assert!(filter > model, "filter band {filter} m, model band {model} m");
     }
 }
