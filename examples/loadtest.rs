@@ -7,7 +7,18 @@
 //! cargo build --release --bin gantrack-serve --example loadtest
 //! target/release/examples/loadtest --scenes 50,100,200 --duration-s 20
 //! target/release/examples/loadtest --models-dir /tmp/vehicle-model --scenes 100,200
+//! target/release/examples/loadtest --detections --scenes 1,2 --duration-s 20
 //! ```
+//!
+//! With `--detections` each scene is instead a detection scene of the highway model
+//! (`PushDetections`, every vehicle of interest) fed the densest US-101 test window of the
+//! pinned split (most vehicles in one frame) as raw detections (`s`, `d`, no speed, noise
+//! 0.3 m) at the recording's 10 Hz, paced in real time: a late answer delays the next frame
+//! (no frame is skipped), so a server that cannot keep up shows as fewer frames per second
+//! than 10. It reports frames/s, vehicles per frame, tracked vehicle answers per second
+//! (agents tracked per second) and per-frame latency. The data comes from
+//! `GANTRACK_NGSIM_CSV` or `shared/data/ngsim/us101_commonroad_tracks.csv` in a parent
+//! directory.
 //!
 //! For every N it starts a fresh server (the binary next to this example unless
 //! `--server-bin` is given) on ports chosen by the OS, opens N scenes with a
@@ -84,6 +95,12 @@ struct Args {
     /// Without it the budget is off (`--admission-update-hz 0`): the raw capacity.
     #[arg(long)]
     admission: bool,
+    /// Detection scenes of a real US-101 window instead of state-level Track streams.
+    #[arg(long)]
+    detections: bool,
+    /// Lane widths (m, leftmost first; `d` is measured from the left edge) of detection scenes.
+    #[arg(long, value_delimiter = ',', default_value = "3.66,3.66,3.66,3.66,3.66")]
+    lane_widths_m: Vec<f64>,
 }
 
 struct RunResult {
@@ -203,7 +220,7 @@ fn agents_of(
         .collect()
 }
 
-async fn start_server(args: &Args, scenes: usize) -> Result<(std::process::Child, String)> {
+async fn start_server(args: &Args, scenes: usize, particles: usize) -> Result<(std::process::Child, String)> {
     let bin = match &args.server_bin {
         Some(b) => b.clone(),
         None => {
@@ -215,7 +232,7 @@ async fn start_server(args: &Args, scenes: usize) -> Result<(std::process::Child
         .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--log-format", "json"])
         .args(["--log-filter", "warn,gantrack::service::server=info"])
         .args(["--workers", &args.workers.to_string(), "--max-scenes", &(scenes + 10).to_string()])
-        .args(["--max-total-particles", &((scenes + 10) * args.particles as usize).to_string()])
+        .args(["--max-total-particles", &particles.to_string()])
         .args(if args.admission { &[][..] } else { &["--admission-update-hz", "0"][..] })
         .env_remove("RUST_LOG")
         .stdin(Stdio::null())
@@ -243,7 +260,7 @@ async fn start_server(args: &Args, scenes: usize) -> Result<(std::process::Child
 }
 
 async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
-    let (mut child, url) = start_server(args, scenes).await?;
+    let (mut child, url) = start_server(args, scenes, (scenes + 10) * args.particles as usize).await?;
     let pid = child.id();
     let mut channels = Vec::new();
     let started = Instant::now();
@@ -379,9 +396,217 @@ async fn run(args: &Args, scenes: usize) -> Result<RunResult> {
     })
 }
 
+/// Noisy detections `(id, s, d)` per frame of one recording, in frame order.
+type DetectionFrames = Vec<Vec<(String, f64, f64)>>;
+
+/// The pinned split's test window with the most vehicles in one frame, as noisy detections.
+fn densest_test_window() -> Result<(String, f64, DetectionFrames)> {
+    use gantrack_highway::commonroad::{LoadOptions, load_commonroad_windows};
+    let rel = std::path::Path::new("shared/data/ngsim/us101_commonroad_tracks.csv");
+    let csv = match std::env::var_os("GANTRACK_NGSIM_CSV") {
+        Some(p) => PathBuf::from(p),
+        None => std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .map(|d| d.join(rel))
+            .find(|p| p.is_file())
+            .context("US-101 data not found (set GANTRACK_NGSIM_CSV)")?,
+    };
+    let test = gantrack_highway::pinned_split::PinnedSplit::us101()?.sets(None)?.test;
+    let windows = load_commonroad_windows(&csv, &LoadOptions::default())?;
+    let per_frame = |r: &gantrack_highway::track::Recording| {
+        let mut frames: std::collections::BTreeMap<i64, Vec<(String, f64, f64)>> = Default::default();
+        let noise = Normal::new(0.0, 0.3).expect("normal");
+        let mut rng = StdRng::seed_from_u64(7);
+        for t in &r.tracks {
+            for p in &t.points {
+                let z = (p.s_m + noise.sample(&mut rng), p.d_m + noise.sample(&mut rng));
+                frames.entry(p.frame).or_default().push((t.vehicle_id.to_string(), z.0, z.1));
+            }
+        }
+        frames.into_values().collect::<Vec<_>>()
+    };
+    let best = windows
+        .iter()
+        .filter(|w| test.contains(&w.recording.name))
+        .map(|w| (w, per_frame(&w.recording)))
+        .max_by_key(|(_, f)| f.iter().map(Vec::len).max().unwrap_or(0))
+        .context("no test window")?;
+    Ok((best.0.recording.name.clone(), best.0.recording.sample_period_s, best.1))
+}
+
+/// One run of `scenes` detection scenes streaming the same window.
+struct DetectionRun {
+    scenes: usize,
+    frames_per_s: f64,
+    vehicles_per_frame: f64,
+    tracked_per_s: f64,
+    p50_ms: f64,
+    p99_ms: f64,
+    errors: usize,
+    server_cpu_share: f64,
+    load_before: String,
+    load_after: String,
+}
+
+async fn run_detections(
+    args: &Args,
+    scenes: usize,
+    (period_s, frames): (f64, &std::sync::Arc<DetectionFrames>),
+) -> Result<DetectionRun> {
+    use gantrack::service::pb::detection_service_client::DetectionServiceClient;
+    let max_agents = 256u32;
+    let (mut child, url) =
+        start_server(args, scenes, (scenes + 1) * max_agents as usize * args.particles as usize).await?;
+    let pid = child.id();
+    let started = Instant::now();
+    let channel = loop {
+        match Channel::from_shared(url.clone())?.connect().await {
+            Ok(ch) => break ch,
+            Err(_) if started.elapsed() < Duration::from_secs(60) => {}
+            Err(e) => bail!("cannot connect: {e}"),
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let lanes = pb::LaneGeometry { widths_m: args.lane_widths_m.clone(), left_edge_d_m: 0.0 };
+    for n in 0..scenes {
+        let options = pb::DetectionSceneOptions {
+            model: args.model.clone(),
+            lanes: Some(lanes.clone()),
+            max_agents,
+            num_particles: args.particles,
+            seed: Some(n as u64),
+            ..Default::default()
+        };
+        DetectionServiceClient::new(channel.clone())
+            .open_detection_scene(pb::OpenDetectionSceneRequest {
+                scene_id: format!("det-{n}"),
+                options: Some(options),
+            })
+            .await?;
+    }
+    let period = Duration::from_secs_f64(period_s);
+    let load_before = loadavg();
+    let cpu_before = cpu_seconds(pid).unwrap_or(0.0);
+    let t0 = Instant::now() + Duration::from_millis(500);
+    let measure_from = t0 + Duration::from_secs_f64(args.warmup_s);
+    let measure_to = measure_from + Duration::from_secs_f64(args.duration_s);
+    let mut tasks = Vec::new();
+    for n in 0..scenes {
+        let (frames, channel) = (frames.clone(), channel.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut client = DetectionServiceClient::new(channel);
+            let (mut latencies, mut errors, mut vehicles, mut tracked) = (Vec::new(), 0usize, 0usize, 0usize);
+            let mut next = t0 + period.mul_f64(n as f64 / scenes as f64);
+            for (k, dets) in frames.iter().enumerate() {
+                tokio::time::sleep_until(next.into()).await;
+                let sent = Instant::now();
+                if sent >= measure_to {
+                    break;
+                }
+                let request = pb::PushDetectionsRequest {
+                    scene_id: format!("det-{n}"),
+                    timestamp: k as f64 * period_s,
+                    detections: dets
+                        .iter()
+                        .map(|(id, s, d)| pb::Detection { id: id.clone(), s_m: *s, d_m: *d, speed_mps: None })
+                        .collect(),
+                    ..Default::default()
+                };
+                let answer = client.push_detections(request).await;
+                let latency = sent.elapsed().as_secs_f64() * 1000.0;
+                next = (next + period).max(Instant::now());
+                if sent < measure_from {
+                    continue;
+                }
+                latencies.push(latency);
+                match answer {
+                    Ok(a) => {
+                        let a = a.into_inner();
+                        vehicles += a.vehicles as usize;
+                        tracked += a.answers.iter().filter(|v| v.tracking).count();
+                    }
+                    Err(e) => {
+                        eprintln!("scene {n} frame {k}: {e}");
+                        errors += 1;
+                    }
+                }
+            }
+            (latencies, errors, vehicles, tracked)
+        }));
+    }
+    let (mut latencies, mut errors, mut vehicles, mut tracked) = (Vec::new(), 0, 0, 0);
+    for t in tasks {
+        let (l, e, v, k) = t.await?;
+        latencies.extend(l);
+        errors += e;
+        vehicles += v;
+        tracked += k;
+    }
+    let cpu = cpu_seconds(pid).unwrap_or(0.0) - cpu_before;
+    let load_after = loadavg();
+    let _ = Command::new("kill").args(["-TERM", &pid.to_string()]).status();
+    let _ = child.wait();
+    let wall = t0.elapsed().as_secs_f64();
+    let measured = Instant::now().min(measure_to).saturating_duration_since(measure_from).as_secs_f64().max(1e-9);
+    let frames_sent = latencies.len();
+    latencies.sort_by(f64::total_cmp);
+    Ok(DetectionRun {
+        scenes,
+        frames_per_s: frames_sent as f64 / measured,
+        vehicles_per_frame: vehicles as f64 / frames_sent.max(1) as f64,
+        tracked_per_s: tracked as f64 / measured,
+        p50_ms: percentile(&latencies, 0.5),
+        p99_ms: percentile(&latencies, 0.99),
+        errors,
+        server_cpu_share: cpu / wall.max(1e-9),
+        load_before,
+        load_after,
+    })
+}
+
+async fn detections_main(args: &Args) -> Result<()> {
+    let (name, period_s, frames) = densest_test_window()?;
+    let most = frames.iter().map(Vec::len).max().unwrap_or(0);
+    println!(
+        "detection scenes of the densest pinned US-101 test window {name} ({} frames at {:.0} Hz, up to {most} vehicles \
+         in one frame, all of interest), {} particles per vehicle, {} s measured after {} s warm-up",
+        frames.len(),
+        1.0 / period_s,
+        args.particles,
+        args.duration_s,
+        args.warmup_s
+    );
+    println!(
+        "| scenes | frames/s (target {:.0} per scene) | vehicles per frame | tracked vehicles/s | p50 ms | p99 ms | errors | server CPU (cores) | load 1/5/15 before -> after |",
+        1.0 / period_s
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let frames = std::sync::Arc::new(frames);
+    for &n in &args.scenes {
+        let r = run_detections(args, n, (period_s, &frames)).await?;
+        println!(
+            "| {} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.2} | {} -> {} |",
+            r.scenes,
+            r.frames_per_s,
+            r.vehicles_per_frame,
+            r.tracked_per_s,
+            r.p50_ms,
+            r.p99_ms,
+            r.errors,
+            r.server_cpu_share,
+            r.load_before,
+            r.load_after
+        );
+    }
+    Ok(())
+}
+
 #[tokio::main]
 async fn main() -> Result<()> {
     let args = Args::parse();
+    if args.detections {
+        return detections_main(&args).await;
+    }
     println!(
         "model dir {}, {} particles/scene, {} Hz, {} s measured after {} s warm-up, {} connections, predict every {}",
         args.models_dir.display(),
