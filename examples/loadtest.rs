@@ -15,8 +15,11 @@
 //! pinned split (most vehicles in one frame) as raw detections (`s`, `d`, no speed, noise
 //! 0.3 m) at the recording's 10 Hz, paced in real time: a late answer delays the next frame
 //! (no frame is skipped), so a server that cannot keep up shows as fewer frames per second
-//! than 10. It reports frames/s, vehicles per frame, tracked vehicle answers per second
-//! (agents tracked per second) and per-frame latency. The data comes from
+//! than 10. It reports frames/s, vehicles per frame, tracked vehicle answers per second,
+//! vehicle filter steps per second (tracked answers times the grid steps each frame processed:
+//! the model's grid is 0.2 s, so a 10 Hz stream steps every filter on every other frame) and
+//! per-frame latency. The window lasts 8 s and vehicles track
+//! after 2 s of history, so use e.g. `--warmup-s 2.5 --duration-s 5.5`. The data comes from
 //! `GANTRACK_NGSIM_CSV` or `shared/data/ngsim/us101_commonroad_tracks.csv` in a parent
 //! directory.
 //!
@@ -440,6 +443,7 @@ struct DetectionRun {
     frames_per_s: f64,
     vehicles_per_frame: f64,
     tracked_per_s: f64,
+    updates_per_s: f64,
     p50_ms: f64,
     p99_ms: f64,
     errors: usize,
@@ -477,32 +481,42 @@ async fn run_detections(
             seed: Some(n as u64),
             ..Default::default()
         };
-        DetectionServiceClient::new(channel.clone())
-            .open_detection_scene(pb::OpenDetectionSceneRequest {
-                scene_id: format!("det-{n}"),
-                options: Some(options),
-            })
-            .await?;
+        let request = pb::OpenDetectionSceneRequest { scene_id: format!("det-{n}"), options: Some(options) };
+        // The server answers UNAVAILABLE until its models are loaded.
+        loop {
+            match DetectionServiceClient::new(channel.clone()).open_detection_scene(request.clone()).await {
+                Ok(_) => break,
+                Err(e) if e.code() == tonic::Code::Unavailable && started.elapsed() < Duration::from_secs(60) => {
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                Err(e) => bail!("opening detection scene {n}: {e}"),
+            }
+        }
     }
     let period = Duration::from_secs_f64(period_s);
     let load_before = loadavg();
     let cpu_before = cpu_seconds(pid).unwrap_or(0.0);
     let t0 = Instant::now() + Duration::from_millis(500);
     let measure_from = t0 + Duration::from_secs_f64(args.warmup_s);
-    let measure_to = measure_from + Duration::from_secs_f64(args.duration_s);
+    // The window is short (8 s): measure at most until its last frame.
+    let span = Duration::from_secs_f64(period_s * frames.len() as f64);
+    let measure_to = (measure_from + Duration::from_secs_f64(args.duration_s)).min(t0 + span);
     let mut tasks = Vec::new();
     for n in 0..scenes {
         let (frames, channel) = (frames.clone(), channel.clone());
         tasks.push(tokio::spawn(async move {
             let mut client = DetectionServiceClient::new(channel);
-            let (mut latencies, mut errors, mut vehicles, mut tracked) = (Vec::new(), 0usize, 0usize, 0usize);
+            let (mut latencies, mut errors, mut vehicles, mut tracked, mut updates) =
+                (Vec::new(), 0usize, 0usize, 0usize, 0usize);
             let mut next = t0 + period.mul_f64(n as f64 / scenes as f64);
             for (k, dets) in frames.iter().enumerate() {
-                tokio::time::sleep_until(next.into()).await;
-                let sent = Instant::now();
-                if sent >= measure_to {
+                // A frame counts by its scheduled time; a late answer pushes the schedule back.
+                let at = next;
+                if at >= measure_to {
                     break;
                 }
+                tokio::time::sleep_until(at.into()).await;
+                let sent = Instant::now();
                 let request = pb::PushDetectionsRequest {
                     scene_id: format!("det-{n}"),
                     timestamp: k as f64 * period_s,
@@ -515,7 +529,7 @@ async fn run_detections(
                 let answer = client.push_detections(request).await;
                 let latency = sent.elapsed().as_secs_f64() * 1000.0;
                 next = (next + period).max(Instant::now());
-                if sent < measure_from {
+                if at < measure_from {
                     continue;
                 }
                 latencies.push(latency);
@@ -523,7 +537,9 @@ async fn run_detections(
                     Ok(a) => {
                         let a = a.into_inner();
                         vehicles += a.vehicles as usize;
-                        tracked += a.answers.iter().filter(|v| v.tracking).count();
+                        let on = a.answers.iter().filter(|v| v.tracking).count();
+                        tracked += on;
+                        updates += on * a.steps_processed as usize;
                     }
                     Err(e) => {
                         eprintln!("scene {n} frame {k}: {e}");
@@ -531,12 +547,13 @@ async fn run_detections(
                     }
                 }
             }
-            (latencies, errors, vehicles, tracked)
+            (latencies, errors, vehicles, tracked, updates)
         }));
     }
-    let (mut latencies, mut errors, mut vehicles, mut tracked) = (Vec::new(), 0, 0, 0);
+    let (mut latencies, mut errors, mut vehicles, mut tracked, mut updates) = (Vec::new(), 0, 0, 0, 0);
     for t in tasks {
-        let (l, e, v, k) = t.await?;
+        let (l, e, v, k, u) = t.await?;
+        updates += u;
         latencies.extend(l);
         errors += e;
         vehicles += v;
@@ -547,7 +564,8 @@ async fn run_detections(
     let _ = Command::new("kill").args(["-TERM", &pid.to_string()]).status();
     let _ = child.wait();
     let wall = t0.elapsed().as_secs_f64();
-    let measured = Instant::now().min(measure_to).saturating_duration_since(measure_from).as_secs_f64().max(1e-9);
+    // Paced frames end at the window's end; a late server's frames run on past it.
+    let measured = measure_to.saturating_duration_since(measure_from).as_secs_f64().max(1e-9);
     let frames_sent = latencies.len();
     latencies.sort_by(f64::total_cmp);
     Ok(DetectionRun {
@@ -555,6 +573,7 @@ async fn run_detections(
         frames_per_s: frames_sent as f64 / measured,
         vehicles_per_frame: vehicles as f64 / frames_sent.max(1) as f64,
         tracked_per_s: tracked as f64 / measured,
+        updates_per_s: updates as f64 / measured,
         p50_ms: percentile(&latencies, 0.5),
         p99_ms: percentile(&latencies, 0.99),
         errors,
@@ -577,19 +596,20 @@ async fn detections_main(args: &Args) -> Result<()> {
         args.warmup_s
     );
     println!(
-        "| scenes | frames/s (target {:.0} per scene) | vehicles per frame | tracked vehicles/s | p50 ms | p99 ms | errors | server CPU (cores) | load 1/5/15 before -> after |",
+        "| scenes | frames/s (target {:.0} per scene) | vehicles per frame | tracked vehicle answers/s | vehicle filter steps/s | p50 ms | p99 ms | errors | server CPU (cores) | load 1/5/15 before -> after |",
         1.0 / period_s
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let frames = std::sync::Arc::new(frames);
     for &n in &args.scenes {
         let r = run_detections(args, n, (period_s, &frames)).await?;
         println!(
-            "| {} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.2} | {} -> {} |",
+            "| {} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.2} | {} -> {} |",
             r.scenes,
             r.frames_per_s,
             r.vehicles_per_frame,
             r.tracked_per_s,
+            r.updates_per_s,
             r.p50_ms,
             r.p99_ms,
             r.errors,
