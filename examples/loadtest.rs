@@ -104,6 +104,9 @@ struct Args {
     /// Lane widths (m, leftmost first; `d` is measured from the left edge) of detection scenes.
     #[arg(long, value_delimiter = ',', default_value = "3.66,3.66,3.66,3.66,3.66")]
     lane_widths_m: Vec<f64>,
+    /// Detection mode: also write the rows as an SVG bar chart here.
+    #[arg(long)]
+    svg: Option<PathBuf>,
 }
 
 struct RunResult {
@@ -601,6 +604,7 @@ async fn detections_main(args: &Args) -> Result<()> {
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let frames = std::sync::Arc::new(frames);
+    let mut rows = Vec::new();
     for &n in &args.scenes {
         let r = run_detections(args, n, (period_s, &frames)).await?;
         println!(
@@ -617,8 +621,52 @@ async fn detections_main(args: &Args) -> Result<()> {
             r.load_before,
             r.load_after
         );
+        rows.push(r);
+    }
+    if let Some(path) = &args.svg {
+        std::fs::write(path, detections_svg(&rows, 1.0 / period_s))?;
     }
     Ok(())
+}
+
+/// Tracked vehicle answers/s per scene count against real time (frames/s x vehicles per frame).
+fn detections_svg(rows: &[DetectionRun], rate_hz: f64) -> String {
+    let (w, h, pad) = (640.0, 320.0, 50.0);
+    let top =
+        rows.iter().map(|r| r.tracked_per_s.max(r.scenes as f64 * rate_hz * r.vehicles_per_frame)).fold(1.0, f64::max)
+            * 1.1;
+    let y = |v: f64| h - pad - v / top * (h - 2.0 * pad);
+    let slot = (w - 2.0 * pad) / rows.len().max(1) as f64;
+    let mut body = String::new();
+    for (i, r) in rows.iter().enumerate() {
+        let x = pad + slot * i as f64;
+        let real_time = r.scenes as f64 * rate_hz * r.vehicles_per_frame;
+        body += &format!(
+            "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"#1f77b4\"/>\n\
+             <line x1=\"{:.1}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"#d62728\" stroke-dasharray=\"4 4\"/>\n\
+             <text x=\"{:.1}\" y=\"{:.1}\">{} scene(s): {:.0}/s</text>\n",
+            x + 0.2 * slot,
+            y(r.tracked_per_s),
+            0.6 * slot,
+            y(0.0) - y(r.tracked_per_s),
+            x + 0.1 * slot,
+            y(real_time),
+            x + 0.9 * slot,
+            y(real_time),
+            x + 0.2 * slot,
+            h - pad + 16.0,
+            r.scenes,
+            r.tracked_per_s
+        );
+    }
+    format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <text x=\"{pad}\" y=\"20\">tracked vehicle answers per second (bars) vs real time at {rate_hz:.0} Hz (dashed), 0 to {top:.0}</text>\n\
+         <line x1=\"{pad}\" y1=\"{y0:.1}\" x2=\"{x1:.1}\" y2=\"{y0:.1}\" stroke=\"black\"/>\n{body}</svg>\n",
+        y0 = y(0.0),
+        x1 = w - pad
+    )
 }
 
 #[tokio::main]
