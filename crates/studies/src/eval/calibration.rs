@@ -342,6 +342,28 @@ struct Example<'a> {
     scored: &'a [bool],
 }
 
+/// Rolls out `k` futures of `horizon` steps from each of `rows` history windows (each window
+/// repeated `k` times, in order), seeded by `seed`, and checks that every value is finite.
+fn rollout_repeated<'a>(
+    model: &LoadedModel,
+    windows: impl Iterator<Item = &'a [f32]>,
+    rows: usize,
+    k: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<Vec<f32>, CalibrationEvalError> {
+    let mut histories = Vec::new();
+    for window in windows {
+        for _ in 0..k {
+            histories.extend_from_slice(window);
+        }
+    }
+    let mut rng = StdRng::seed_from_u64(seed);
+    let out = model.predictor.rollout(model.system.as_ref(), &histories, rows * k, horizon, &mut rng)?;
+    check_finite_rows(&out, model)?;
+    Ok(out)
+}
+
 fn check_finite_rows(samples: &[f32], model: &LoadedModel) -> Result<(), CalibrationEvalError> {
     match samples.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(CalibrationEvalError::Invalid(format!(
@@ -469,28 +491,18 @@ fn for_each_example(
             }
             let mut done = 0;
             for (chunk_index, chunk) in cases.chunks(EXAMPLES_PER_CHUNK).enumerate() {
-                let mut histories = Vec::with_capacity(chunk.len() * k * h * s);
-                for case in chunk {
-                    if case.states.len() != (HISTORY_STEPS + FUTURE_STEPS) * s {
-                        return Err(CalibrationEvalError::Invalid(format!(
-                            "case has {} state values",
-                            case.states.len()
-                        )));
-                    }
-                    let window = &case.states[(CURRENT_STEP + 1 - h) * s..(CURRENT_STEP + 1) * s];
-                    for _ in 0..k {
-                        histories.extend_from_slice(window);
-                    }
+                if let Some(case) = chunk.iter().find(|c| c.states.len() != (HISTORY_STEPS + FUTURE_STEPS) * s) {
+                    return Err(CalibrationEvalError::Invalid(format!("case has {} state values", case.states.len())));
                 }
-                let mut roll_rng = StdRng::seed_from_u64(mix_seed(sampling.seed, chunk_index as u64));
-                let mut out = model.predictor.rollout(
-                    model.system.as_ref(),
-                    &histories,
-                    chunk.len() * k,
+                let windows = chunk.iter().map(|c| &c.states[(CURRENT_STEP + 1 - h) * s..(CURRENT_STEP + 1) * s]);
+                let mut out = rollout_repeated(
+                    model,
+                    windows,
+                    chunk.len(),
+                    k,
                     horizon,
-                    &mut roll_rng,
+                    mix_seed(sampling.seed, chunk_index as u64),
                 )?;
-                check_finite_rows(&out, model)?;
                 for (i, case) in chunk.iter().enumerate() {
                     let current = case.state(CURRENT_STEP);
                     let mut scored = vec![true; s];
@@ -512,7 +524,6 @@ fn for_each_example(
         HeldOut::States(examples) => {
             let mut done = 0;
             for (chunk_index, chunk) in examples.chunks(EXAMPLES_PER_CHUNK).enumerate() {
-                let mut histories = Vec::with_capacity(chunk.len() * k * h * s);
                 for e in chunk {
                     if e.history.len() != h * s || e.future.len() < horizon * s || e.scored.len() != s {
                         return Err(CalibrationEvalError::Invalid(format!(
@@ -525,19 +536,16 @@ fn for_each_example(
                             horizon * s
                         )));
                     }
-                    for _ in 0..k {
-                        histories.extend_from_slice(&e.history);
-                    }
                 }
-                let mut roll_rng = StdRng::seed_from_u64(mix_seed(sampling.seed, chunk_index as u64));
-                let mut out = model.predictor.rollout(
-                    model.system.as_ref(),
-                    &histories,
-                    chunk.len() * k,
+                let windows = chunk.iter().map(|e| e.history.as_slice());
+                let mut out = rollout_repeated(
+                    model,
+                    windows,
+                    chunk.len(),
+                    k,
                     horizon,
-                    &mut roll_rng,
+                    mix_seed(sampling.seed, chunk_index as u64),
                 )?;
-                check_finite_rows(&out, model)?;
                 for (i, e) in chunk.iter().enumerate() {
                     let samples = &mut out[i * k * horizon * s..(i + 1) * k * horizon * s];
                     visit(Example { samples, truth: &e.future[..horizon * s], scored: &e.scored })?;
